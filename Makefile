@@ -1,0 +1,35 @@
+# DeepSim developer entry points. Every target builds the virtual environment it needs.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+SHARED ?= ../shared
+OUT ?= out
+
+.PHONY: venv test demo eval bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev,bench]'
+	touch $@
+
+venv: $(VENV)/.installed
+
+test: venv
+	$(PY) -m pytest -q tests
+
+demo: venv
+	$(PY) -m benchmarks.make_demo_pair $(OUT)/demo
+	$(VENV)/bin/deepsim match $(OUT)/demo/left.tif $(OUT)/demo/right.tif --out $(OUT)/demo/result --disp-min -12 --disp-max 12 --model ncc
+	@echo "outputs in $(OUT)/demo/result"
+
+eval: venv
+	$(PY) -m benchmarks.eval_middlebury --data $(SHARED)/data/middlebury-v2
+
+bench: venv
+	$(PY) -m benchmarks.sgm_throughput
+	$(PY) -m benchmarks.end_to_end
+	$(PY) -m benchmarks.memory_large
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache

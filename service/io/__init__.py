@@ -1,0 +1,1 @@
+"""Reading inputs (images, masks, datasets) and writing the outputs of a match."""

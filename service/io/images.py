@@ -1,0 +1,146 @@
+"""Image and mask reading: PNG, JPEG, TIFF (8/16-bit, one band or RGB, LZW/predictor GeoTIFF).
+
+TIFF goes through tifffile (with imagecodecs for LZW, deflate and predictors); PNG and
+JPEG through imagecodecs. RGB is converted to grey (Rec. 601 luma). Supported sample
+types: uint8, uint16, int16; anything else is refused.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import imagecodecs
+import numpy as np
+import tifffile
+
+from service.errors import InputError
+
+#: GeoTIFF and GDAL tags copied from the left image to the outputs.
+GEO_TAGS = (33550, 33922, 34264, 34735, 34736, 34737, 42112, 50844)
+SUPPORTED_DTYPES = (np.uint8, np.uint16, np.int16)
+TIFF_SUFFIXES = {".tif", ".tiff"}
+
+
+@dataclass
+class Image:
+    """A grey image in its native sample type, with the GeoTIFF tags it carried."""
+
+    data: np.ndarray
+    path: str
+    geo_tags: list[tuple] = field(default_factory=list)
+    nodata: float | None = None
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.data.shape  # type: ignore[return-value]
+
+
+def _read_tiff(path: Path) -> tuple[np.ndarray, list[tuple], float | None]:
+    with tifffile.TiffFile(path) as tif:
+        if not tif.pages:
+            raise InputError(f"{path}: TIFF without images")
+        page = tif.pages.first
+        data = page.asarray()
+        tags = []
+        for code in GEO_TAGS:
+            tag = page.tags.get(code)
+            if tag is not None:
+                count = 0 if isinstance(tag.value, str) else tag.count
+                tags.append((code, int(tag.dtype), count, tag.value, True))
+        nodata = None
+        nd = page.tags.get(42113)
+        if nd is not None:
+            try:
+                nodata = float(str(nd.value).strip("\x00 "))
+            except ValueError:
+                nodata = None
+        if page.planarconfig == 1 or data.ndim == 2:
+            pass
+        elif data.ndim == 3 and data.shape[0] in (3, 4) and data.shape[0] < data.shape[-1]:
+            data = np.moveaxis(data, 0, -1)  # planar RGB(A) -> interleaved
+    return data, tags, nodata
+
+
+def _to_grey(data: np.ndarray, path: str) -> np.ndarray:
+    if data.ndim == 2:
+        return data
+    if data.ndim == 3 and data.shape[2] == 1:
+        return data[:, :, 0]
+    if data.ndim == 3 and data.shape[2] in (3, 4):
+        rgb = data[:, :, :3].astype(np.float32)
+        grey = 0.299 * rgb[:, :, 0] + 0.587 * rgb[:, :, 1] + 0.114 * rgb[:, :, 2]
+        info = np.iinfo(data.dtype)
+        return np.clip(np.rint(grey), info.min, info.max).astype(data.dtype)
+    if data.ndim == 3 and data.shape[2] == 2:  # grey + alpha
+        return data[:, :, 0]
+    raise InputError(f"{path}: unsupported image layout {data.shape}; expected one band or RGB")
+
+
+def read_image(path: str | Path) -> Image:
+    """Read an image as grey in its native type; raises InputError with a one-line reason."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    if p.stat().st_size == 0:
+        raise InputError(f"{p}: empty file")
+    tags: list[tuple] = []
+    nodata = None
+    try:
+        if p.suffix.lower() in TIFF_SUFFIXES:
+            data, tags, nodata = _read_tiff(p)
+        else:
+            data = imagecodecs.imread(str(p))
+    except InputError:
+        raise
+    except Exception as exc:  # codecs raise many types for corrupt or foreign files
+        raise InputError(f"{p}: cannot be read as an image ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+    data = np.asarray(data)
+    if data.dtype == np.bool_ or data.dtype not in SUPPORTED_DTYPES:
+        raise InputError(f"{p}: unsupported sample type {data.dtype}; use 8-bit or 16-bit integer images")
+    data = _to_grey(data, str(p))
+    if data.size == 0 or min(data.shape) == 0:
+        raise InputError(f"{p}: image has no pixels")
+    return Image(np.ascontiguousarray(data), str(p), tags, nodata)
+
+
+def read_mask(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
+    """A validity mask (non-zero = valid), boolean, checked against ``shape`` (H, W)."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    if p.stat().st_size == 0:
+        raise InputError(f"{p}: empty file")
+    try:
+        data = tifffile.imread(p) if p.suffix.lower() in TIFF_SUFFIXES else imagecodecs.imread(str(p))
+    except Exception as exc:
+        raise InputError(f"{p}: cannot be read as a mask ({type(exc).__name__})") from None
+    data = np.asarray(data)
+    if data.ndim == 3:
+        data = data[:, :, 0]
+    if data.shape != tuple(shape):
+        raise InputError(f"{p}: mask is {data.shape[1]}x{data.shape[0]} but the image is {shape[1]}x{shape[0]}")
+    return data != 0
+
+
+def valid_pixels(image: Image) -> np.ndarray:
+    """Pixels that are not the image's declared nodata value."""
+    if image.nodata is None or not np.isfinite(image.nodata):
+        return np.ones(image.shape, bool)
+    return image.data != image.nodata
+
+
+def normalise(data: np.ndarray, valid: np.ndarray, low_pct: float = 0.1, high_pct: float = 99.9) -> np.ndarray:
+    """float32 grey in about 0..1, computed once per scene.
+
+    8-bit: x / 255. 16-bit (often 11-12 bits effective) and int16: robust percentiles of the
+    valid pixels mapped to 0 and 1 (values beyond them are kept, not clipped).
+    """
+    if data.dtype == np.uint8:
+        return data.astype(np.float32) / np.float32(255.0)
+    vals = data[valid]
+    if vals.size == 0:
+        return np.zeros(data.shape, np.float32)
+    lo, hi = np.percentile(vals, [low_pct, high_pct])
+    scale = float(hi - lo) if hi > lo else 1.0
+    return ((data.astype(np.float32) - np.float32(lo)) / np.float32(scale)).astype(np.float32)

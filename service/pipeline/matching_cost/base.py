@@ -1,0 +1,32 @@
+"""The interface every matching cost implements."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from service.pipeline.volume import BandedVolume
+
+
+class MatchingCost(ABC):
+    """A cost for matching left (x, y) with right (x - d, y), in [0, 1] (0 = identical).
+
+    ``prepare`` sees whole images of one pyramid level once; ``volume`` then fills a banded
+    volume for a band of rows, only inside each pixel's interval [lo, hi].
+    """
+
+    name: str = "abstract"
+
+    @abstractmethod
+    def prepare(self, left: np.ndarray, right: np.ndarray, left_valid: np.ndarray, right_valid: np.ndarray) -> None:
+        """Per-level set-up on float32 grey images (H, W) in about 0..1 and boolean masks."""
+
+    @abstractmethod
+    def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
+        """Costs for image rows ``rows``; ``lo``/``hi`` (n_rows, W) int32, inclusive."""
+
+    @staticmethod
+    def similarity(cost: np.ndarray) -> np.ndarray:
+        """Similarity in [0, 1] for a cost of this matcher (default 1 - cost)."""
+        return 1.0 - cost

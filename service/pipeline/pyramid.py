@@ -1,0 +1,105 @@
+"""Image pyramid (scale 1/2^k) and the per-level plan of the multi-resolution matcher."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from service.errors import InputError
+
+#: The smallest level an NCC window (7 x 7) and SGM can work on, in pixels per side.
+MIN_LEVEL_SIZE = 8
+
+
+@dataclass(frozen=True)
+class Level:
+    """One pyramid level: scale 1/2^index, its shape, matcher and disparity range (level pixels)."""
+
+    index: int
+    shape: tuple[int, int]
+    matcher: str
+    disp_min: int
+    disp_max: int
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["scale"] = 1.0 / 2**self.index
+        return d
+
+
+def level_shape(shape: tuple[int, int], k: int) -> tuple[int, int]:
+    """Shape of level k: ceil(H / 2^k) x ceil(W / 2^k)."""
+    return (math.ceil(shape[0] / 2**k), math.ceil(shape[1] / 2**k))
+
+
+def coarsest_level(
+    shape: tuple[int, int], disp_min: int, disp_max: int, max_coarse_range: int = 32, min_coarse_size: int = 64
+) -> int:
+    """The coarsest level index K.
+
+    The smallest k whose range (disp_max - disp_min) / 2^k is at most ``max_coarse_range``,
+    but never so coarse that the smaller image side drops under ``min_coarse_size``.
+    """
+    span = disp_max - disp_min
+    k_range = 0
+    while span / 2**k_range > max_coarse_range:
+        k_range += 1
+    k_size = 0
+    while min(shape) / 2 ** (k_size + 1) >= min_coarse_size:
+        k_size += 1
+    return min(k_range, k_size)
+
+
+def plan_levels(
+    shape: tuple[int, int],
+    disp_min: int,
+    disp_max: int,
+    matchers: dict[int, str] | str = "ncc",
+    levels: int | None = None,
+    max_coarse_range: int = 32,
+    min_coarse_size: int = 64,
+) -> list[Level]:
+    """Levels from coarsest to finest (index K .. 0).
+
+    ``matchers`` maps a level index to a matcher name, or names one matcher for all.
+    ``levels`` forces the number of levels (K + 1); by default it follows ``coarsest_level``.
+    """
+    if levels is None:
+        top = coarsest_level(shape, disp_min, disp_max, max_coarse_range, min_coarse_size)
+    else:
+        if levels < 1:
+            raise InputError(f"levels must be at least 1, got {levels}")
+        top = levels - 1
+    coarse = level_shape(shape, top)
+    if min(coarse) < MIN_LEVEL_SIZE:
+        raise InputError(
+            f"image {shape[1]}x{shape[0]} is too small for {top + 1} pyramid level(s): "
+            f"the coarsest would be {coarse[1]}x{coarse[0]}, under {MIN_LEVEL_SIZE} px"
+        )
+    plan = []
+    for k in range(top, -1, -1):
+        name = matchers if isinstance(matchers, str) else matchers.get(k, "ncc")
+        plan.append(
+            Level(k, level_shape(shape, k), name, math.floor(disp_min / 2**k), math.ceil(disp_max / 2**k))
+        )
+    return plan
+
+
+def downsample(image: np.ndarray) -> np.ndarray:
+    """Half-resolution image by 2 x 2 averaging (odd sizes: the last row/column repeated)."""
+    h, w = image.shape
+    if h % 2 or w % 2:
+        image = np.pad(image, ((0, h % 2), (0, w % 2)), mode="edge")
+    img = image.astype(np.float32, copy=False)
+    return 0.25 * (img[0::2, 0::2] + img[1::2, 0::2] + img[0::2, 1::2] + img[1::2, 1::2])
+
+
+def build(image: np.ndarray, valid: np.ndarray, top: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """[(image, valid)] for levels 0 .. top; a coarse pixel is valid when most of its four are."""
+    out = [(image.astype(np.float32, copy=False), valid.astype(bool, copy=False))]
+    for _ in range(top):
+        img, ok = out[-1]
+        out.append((downsample(img), downsample(ok.astype(np.float32)) >= 0.5))
+    return out

@@ -1,0 +1,171 @@
+"""Semi-global matching (Hirschmueller 2008) on banded volumes with per-pixel offsets.
+
+For each path direction r, L_r(p, d) = C(p, d) + min(L_r(p-r, d), L_r(p-r, d +- 1) + P1,
+min_k L_r(p-r, k) + P2) - min_k L_r(p-r, k), where L_r(p-r, d) is +infinity when d is
+outside the band of p-r and a path starts (L_r = C) at the image border. The result is
+the sum of L_r over the directions, a volume with the same offsets as the input.
+
+The scan is vectorised over whole rows (or columns): one Python step per row, with the
+paths that share a scan order (the three downward ones, the three upward ones, then
+left-to-right and right-to-left) stacked and advanced together.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.pipeline.volume import INVALID, BandedVolume
+
+#: (dy, dx) of the previous pixel relative to the current one is (-dy, -dx).
+DIRECTIONS_8 = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
+DIRECTIONS_4 = ((0, 1), (0, -1), (1, 0), (-1, 0))
+
+
+@dataclass(frozen=True)
+class Penalties:
+    """SGM penalties, in cost units.
+
+    ``p2`` is the fixed penalty for jumps over one disparity; with ``adaptive`` it becomes
+    Pandora's inverse gradient form ``alpha / (|I(p) - I(p-r)| + beta) + gamma`` on the
+    guide image's grey values (0..1 after normalisation), never below ``p1``.
+    """
+
+    p1: float = 0.1
+    p2: float = 0.5
+    adaptive: bool = False
+    alpha: float = 0.05
+    beta: float = 0.1
+    gamma: float = 0.2
+
+
+def _scan_groups(directions: tuple[tuple[int, int], ...]):
+    """Group directions by scan order: (transposed, step, [secondary shifts])."""
+    groups: dict[tuple[bool, int], list[int]] = {}
+    for dy, dx in directions:
+        if dy == 0:
+            key, shift = (True, dx), 0
+        else:
+            key, shift = (False, dy), dx
+        groups.setdefault(key, []).append(shift)
+    return [(t, s, shifts) for (t, s), shifts in groups.items()]
+
+
+def aggregate(
+    volume: BandedVolume,
+    penalties: Penalties = Penalties(),
+    guide: np.ndarray | None = None,
+    directions: tuple[tuple[int, int], ...] = DIRECTIONS_8,
+) -> np.ndarray:
+    """Sum of the SGM path costs over ``directions``: float32 (H, W, K), same offsets.
+
+    ``guide`` is the left grey image (H, W), float32 in 0..1, required when the
+    penalties are adaptive.
+    """
+    if penalties.adaptive and guide is None:
+        raise ValueError("adaptive P2 needs the guide image")
+    cost, offset = volume.cost, volume.offset
+    total = np.zeros_like(cost)
+    dense = bool((offset == offset.flat[0]).all()) if offset.size else True
+    for transposed, step, shifts in _scan_groups(directions):
+        if transposed:
+            c = cost.transpose(1, 0, 2)
+            o = offset.T
+            g = guide.T if guide is not None else None
+            out = total.transpose(1, 0, 2)
+        else:
+            c, o, g, out = cost, offset, guide, total
+        _scan(c, o, g, out, step, shifts, penalties, dense)
+    return total
+
+
+def _shift_rows(src: np.ndarray, shift: int, fill, dst: np.ndarray) -> None:
+    """dst[j] = src[j - shift] along axis 0, ``fill`` where j - shift is outside."""
+    if shift == 0:
+        dst[...] = src
+    elif shift > 0:
+        dst[shift:] = src[:-shift]
+        dst[:shift] = fill
+    else:
+        dst[:shift] = src[-shift:]
+        dst[shift:] = fill
+
+
+def _scan(
+    cost: np.ndarray,
+    offset: np.ndarray,
+    guide: np.ndarray | None,
+    total: np.ndarray,
+    step: int,
+    shifts: list[int],
+    pen: Penalties,
+    dense: bool,
+) -> None:
+    """Advance the paths of one scan order over axis 0, adding each L_r into ``total``."""
+    n0, n1, k = cost.shape
+    npath = len(shifts)
+    f32 = np.float32
+    p1 = f32(pen.p1)
+    prev = np.full((npath, n1, k), INVALID, f32)
+    aligned = np.empty_like(prev)
+    cur = np.empty_like(prev)
+    tmp = np.empty((npath, n1, k - 1), f32) if k > 1 else None
+    mprev = np.empty((npath, n1, 1), f32)
+    malign = np.empty_like(mprev)
+    p2 = np.empty((npath, n1, 1), f32)
+    p2.fill(pen.p2)
+    if not dense:
+        kk = np.arange(k, dtype=np.int32)
+        dshift = np.empty((npath, n1), np.int32)
+    order = range(n0) if step > 0 else range(n0 - 1, -1, -1)
+    first = True
+    for i in order:
+        if first:
+            # Paths start here: L = C, written as a step from an all-INVALID previous row.
+            mprev.fill(INVALID)
+        else:
+            np.min(prev, axis=2, keepdims=True, out=mprev)
+        for q, t in enumerate(shifts):
+            _shift_rows(prev[q], t, INVALID, aligned[q])
+            _shift_rows(mprev[q], t, INVALID, malign[q])
+        if not first:
+            ip = i - step
+            if not dense:
+                for q, t in enumerate(shifts):
+                    _shift_rows(offset[ip], t, 0, dshift[q])
+                    np.subtract(offset[i], dshift[q], out=dshift[q])
+                    if t > 0:
+                        dshift[q, :t] = 0
+                    elif t < 0:
+                        dshift[q, t:] = 0
+                if dshift.any():
+                    idx = kk + dshift[:, :, None]
+                    outside = (idx < 0) | (idx >= k)
+                    np.clip(idx, 0, k - 1, out=idx)
+                    aligned = np.take_along_axis(aligned, idx, axis=2)
+                    aligned[outside] = INVALID
+            if pen.adaptive:
+                for q, t in enumerate(shifts):
+                    gp = p2[q, :, 0]
+                    _shift_rows(guide[ip], t, 0, gp)
+                    np.subtract(guide[i], gp, out=gp)
+                    np.abs(gp, out=gp)
+                    gp += f32(pen.beta)
+                    np.divide(f32(pen.alpha), gp, out=gp)
+                    gp += f32(pen.gamma)
+                    np.maximum(gp, p1, out=gp)
+        # cur = min(aligned[d], aligned[d -+ 1] + P1, m + P2) - m + C
+        np.copyto(cur, aligned)
+        if k > 1:
+            np.add(aligned[:, :, :-1], p1, out=tmp)
+            np.minimum(cur[:, :, 1:], tmp, out=cur[:, :, 1:])
+            np.add(aligned[:, :, 1:], p1, out=tmp)
+            np.minimum(cur[:, :, :-1], tmp, out=cur[:, :, :-1])
+        np.add(malign, p2, out=mprev)
+        np.minimum(cur, mprev, out=cur)
+        cur -= malign
+        cur += cost[i]
+        total[i] += cur.sum(axis=0) if npath > 1 else cur[0]
+        prev, cur = cur, prev
+        first = False
