@@ -15,11 +15,11 @@ import numpy as np
 
 from service.errors import InputError
 from service.pipeline import matching_cost, pyramid
-from service.pipeline.disparity import right_disparity, winner_take_all
+from service.pipeline.disparity import winner_take_all
 from service.pipeline.filters import median
 from service.pipeline.intervals import propagate
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate
-from service.pipeline.validation import fill_occlusions, left_right_check
+from service.pipeline.validation import fill_invalid, left_right_check
 from service.pipeline.volume import INVALID_THRESHOLD
 
 Progress = Callable[[float, str], None]
@@ -41,6 +41,7 @@ class MatchConfig:
     lr_threshold: float = 1.0
     median_size: int = 3
     fill_occlusions: bool = True
+    fill_mismatches: bool = True
     memory_budget_mb: float = 384.0
     strip_margin: int = 32
 
@@ -87,8 +88,13 @@ def match(
     right_valid: np.ndarray | None = None,
     config: MatchConfig | None = None,
     progress: Progress | None = None,
+    trace: list[dict] | None = None,
 ) -> MatchResult:
-    """Match an epipolar pair of float32 grey images (about 0..1) of the same shape."""
+    """Match an epipolar pair of float32 grey images (about 0..1) of the same shape.
+
+    ``trace``, when given, receives one dict per level (index, lo, hi, disparity) for
+    inspection and tests.
+    """
     config = config or MatchConfig()
     if left.shape != right.shape:
         raise InputError(f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size")
@@ -124,90 +130,129 @@ def match(
         if disp is None:
             lo = np.full(lvl.shape, lvl.disp_min, np.int32)
             hi = np.full(lvl.shape, lvl.disp_max, np.int32)
+            lo_r, hi_r = lo, hi
         else:
             t = time.perf_counter()
-            lo, hi = propagate(disp, lvl.shape, lvl.disp_min, lvl.disp_max, config.dilate_disp, config.dilate_plane)
+            args = (lvl.shape, lvl.disp_min, lvl.disp_max, config.dilate_disp, config.dilate_plane)
+            lo, hi = propagate(disp, *args)
+            lo_r, hi_r = propagate(disp_r, *args)
             timings["intervals"] += time.perf_counter() - t
+        # The right view is matched as a left view in mirrored images: mirrored right (x', y)
+        # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
         cost = matching_cost.create(lvl.matcher, window=config.window)
         cost.prepare(img_l, img_r, ok_l, ok_r)
+        cost_r = matching_cost.create(lvl.matcher, window=config.window)
+        cost_r.prepare(img_r[:, ::-1].copy(), img_l[:, ::-1].copy(), ok_r[:, ::-1].copy(), ok_l[:, ::-1].copy())
 
         def level_progress(f: float, stage: str, _i=i, _done=done) -> None:
             if progress:
                 progress(_done + weights[_i] * f, f"level {lvl.index} {stage}")
 
-        out = _match_level(cost, img_l, ok_l, lo, hi, config, timings, level_progress)
+        views = (
+            _View(cost, img_l, ok_l, lo, hi),
+            _View(cost_r, img_r[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1]),
+        )
+        out = _match_level(views, config, timings, level_progress)
         done += weights[i]
-        disp = out[0]
+        disp, disp_r = out[0], out[4]
+        if trace is not None:
+            trace.append({"index": lvl.index, "lo": lo, "hi": hi, "disparity": disp})
     assert out is not None
-    disp, sim, occ, mism = out
+    disp, sim, occ, mism = out[:4]
     if progress:
         progress(1.0, "done")
     return MatchResult(disp, sim, occ.astype(np.uint8), mism, plan, dict(timings))
 
 
 def _strip_rows(width: int, band: int, budget_mb: float) -> int:
-    # cost + aggregate + the NCC scatter buffer, float32 each, plus per-pixel work arrays
-    per_row = width * (band * 4 * 3 + 64)
+    # left cost + right cost + aggregate, float32 each, plus per-pixel work arrays
+    per_row = width * (band * 4 * 3 + 96)
     return max(16, int(budget_mb * 2**20 // per_row))
 
 
-def _match_level(
-    cost: matching_cost.MatchingCost,
-    guide: np.ndarray,
-    valid: np.ndarray,
-    lo: np.ndarray,
-    hi: np.ndarray,
-    config: MatchConfig,
-    timings: dict[str, float],
-    progress: Progress,
-):
-    """Disparity, similarity, occlusion and mismatch of one level, computed in row strips."""
-    h, w = guide.shape
-    lo = np.where(valid, lo, 1).astype(np.int32)
-    hi = np.where(valid, hi, 0).astype(np.int32)
-    band = int(max(1, (hi - lo + 1).max()))
-    rows = _strip_rows(w, band, config.memory_budget_mb)
-    margin = config.strip_margin if rows < h else 0
+@dataclass
+class _View:
+    """One view of a level as the matcher sees it (the right view mirrored)."""
+
+    cost: matching_cost.MatchingCost
+    guide: np.ndarray
+    valid: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.lo = np.where(self.valid, self.lo, 1).astype(np.int32)
+        self.hi = np.where(self.valid, self.hi, 0).astype(np.int32)
+
+    @property
+    def band(self) -> int:
+        return int(max(1, (self.hi - self.lo + 1).max()))
+
+
+def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float]):
+    """Cost volume, SGM and winner-take-all of one view over ``rows``."""
     directions = DIRECTIONS_8 if config.directions == 8 else DIRECTIONS_4
+    t = time.perf_counter()
+    vol = view.cost.volume(rows, view.lo[rows], view.hi[rows])
+    timings["cost"] += time.perf_counter() - t
+    t = time.perf_counter()
+    agg = aggregate(vol, config.penalties, view.guide[rows], directions)
+    timings["sgm"] += time.perf_counter() - t
+    t = time.perf_counter()
+    d, _, has = winner_take_all(agg, vol.offset)
+    timings["disparity"] += time.perf_counter() - t
+    return vol, d, has
+
+
+def _finish(d: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, ok: np.ndarray, config: MatchConfig) -> np.ndarray:
+    if config.fill_occlusions:
+        d = fill_invalid(d, occluded, mismatched if config.fill_mismatches else np.zeros_like(mismatched), ok)
+    d = median(d, config.median_size)
+    d[~ok] = np.nan
+    return d
+
+
+def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[str, float], progress: Progress):
+    """Disparity, similarity, occlusion, mismatch of the left view and the (mirrored) right
+    disparity of one level, computed in row strips."""
+    left, right = views
+    h, w = left.guide.shape
+    rows = _strip_rows(w, max(left.band, right.band), config.memory_budget_mb)
+    margin = config.strip_margin if rows < h else 0
     disp = np.empty((h, w), np.float32)
+    disp_r = np.empty((h, w), np.float32)
     sim = np.zeros((h, w), np.float32)
     occ = np.zeros((h, w), bool)
     mism = np.zeros((h, w), bool)
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         e0, e1 = max(0, r0 - margin), min(h, r1 + margin)
+        ext = slice(e0, e1)
         core = slice(r0 - e0, r0 - e0 + (r1 - r0))
+        vol, d, has = _wta(left, ext, config, timings)
+        progress((r0 + 0.5 * (r1 - r0)) / h, "left view")
+        _, dm, has_m = _wta(right, ext, config, timings)
+        progress((r0 + 0.9 * (r1 - r0)) / h, "right view")
         t = time.perf_counter()
-        vol = cost.volume(slice(e0, e1), lo[e0:e1], hi[e0:e1])
-        timings["cost"] += time.perf_counter() - t
-        progress((r0 + 0.4 * (r1 - r0)) / h, "cost")
-        t = time.perf_counter()
-        agg = aggregate(vol, config.penalties, guide[e0:e1], directions)
-        timings["sgm"] += time.perf_counter() - t
-        progress((r0 + 0.9 * (r1 - r0)) / h, "sgm")
-        t = time.perf_counter()
-        d, idx, has = winner_take_all(agg, vol.offset)
-        d_right = right_disparity(agg, vol.offset)
-        del agg
-        timings["disparity"] += time.perf_counter() - t
-        t = time.perf_counter()
-        ok = valid[e0:e1]
-        o, m = left_right_check(d, d_right, config.lr_threshold)
+        dr, has_r = dm[:, ::-1], has_m[:, ::-1]
+        ok, ok_r = left.valid[ext], right.valid[ext][:, ::-1]
+        o, m = left_right_check(d, dr, config.lr_threshold)
         o |= ok & ~has
-        if config.fill_occlusions:
-            d = fill_occlusions(d, o | ~has, ok)
-        d = median(d, config.median_size)
-        d[~ok] = np.nan
+        o_r, m_r = left_right_check(dm, d[:, ::-1], config.lr_threshold)
+        o_r = o_r[:, ::-1] | (ok_r & ~has_r)
+        d = _finish(d, o, m, ok, config)
+        dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, config)
         # similarity at the final (rounded) disparity where it lies in the band
         k = np.rint(np.nan_to_num(d, nan=-1e6)).astype(np.int64) - vol.offset
         inband = (k >= 0) & (k < vol.band)
         raw = np.take_along_axis(vol.cost, np.clip(k, 0, vol.band - 1)[:, :, None], axis=2)[:, :, 0]
         usable = inband & (raw < INVALID_THRESHOLD)
-        s = np.where(usable, cost.similarity(np.where(usable, raw, 1.0)), 0.0)
+        s = np.where(usable, left.cost.similarity(np.where(usable, raw, 1.0)), 0.0)
         disp[r0:r1] = d[core]
+        disp_r[r0:r1] = dr[core]
         sim[r0:r1] = np.clip(s[core], 0.0, 1.0)
         occ[r0:r1] = o[core] & ok[core]
         mism[r0:r1] = m[core] & ok[core]
         timings["validation"] += time.perf_counter() - t
         progress(r1 / h, "level")
-    return disp, sim, occ, mism
+    return disp, sim, occ, mism, disp_r

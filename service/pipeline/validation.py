@@ -10,33 +10,38 @@ def left_right_check(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(occluded, mismatched) boolean (H, W) from the left and right disparities.
 
-    A left pixel fails when its right match x - d has no disparity or one that differs by
-    more than ``threshold``. After Hirschmueller (2008), a failure is an occlusion when the
-    right pixel is claimed by a nearer surface (its disparity is larger than the left one,
-    or it is outside the image) and a mismatch otherwise. NaN left pixels are neither.
+    ``disp_right`` is the right view's disparity: right (x, y) matches left (x + d, y).
+    A left pixel fails the check when its right match x - d has no disparity or one that
+    differs by more than ``threshold``. After Hirschmueller (2008), a failed pixel is
+    occluded when no right pixel maps onto it (within ``threshold``), and mismatched when
+    some right pixel does (it could have been matched). NaN left pixels are neither.
     """
     h, w = disp_left.shape
-    have = np.isfinite(disp_left)
-    xr = np.rint(np.arange(w, dtype=np.float32)[None, :] - np.where(have, disp_left, 0)).astype(np.int64)
-    inside = have & (xr >= 0) & (xr < w)
     rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    cols = np.arange(w, dtype=np.float32)[None, :]
+    have = np.isfinite(disp_left)
+    xr = np.rint(cols - np.where(have, disp_left, 0)).astype(np.int64)
+    inside = have & (xr >= 0) & (xr < w)
     dr = np.full((h, w), np.nan, np.float32)
     dr[inside] = disp_right[rows[inside], xr[inside]]
     agree = inside & (np.abs(dr - disp_left) <= threshold)
     fail = have & ~agree
-    occluded = fail & (~inside | ~np.isfinite(dr) | (dr > disp_left))
-    mismatched = fail & ~occluded
+    # Left pixels that some right pixel maps onto: x = xr + d_right.
+    have_r = np.isfinite(disp_right)
+    target = cols + np.where(have_r, disp_right, 0)
+    reached = np.zeros((h, w), bool)
+    reach = int(np.floor(threshold))
+    for t in range(-reach, reach + 1):
+        xt = np.rint(target + t).astype(np.int64)
+        ok = have_r & (xt >= 0) & (xt < w)
+        reached[rows[ok], xt[ok]] = True
+    occluded = fail & ~reached
+    mismatched = fail & reached
     return occluded, mismatched
 
 
-def fill_occlusions(disp: np.ndarray, holes: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Fill ``holes`` along each row with the farther (smaller) of the nearest kept disparities
-    to the left and to the right (the background side, Hirschmueller 2008).
-
-    ``valid`` marks pixels that must end with a value (the input's valid pixels); rows
-    with no kept value at all are left as they are.
-    """
-    keep = np.isfinite(disp) & ~holes
+def _nearest_kept(disp: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Along each row, the nearest kept disparity on the left and on the right (inf if none)."""
     h, w = disp.shape
     cols = np.arange(w)
     idx_l = np.where(keep, cols[None, :], -1)
@@ -46,8 +51,30 @@ def fill_occlusions(disp: np.ndarray, holes: np.ndarray, valid: np.ndarray) -> n
     rows = np.arange(h)[:, None]
     left_val = np.where(idx_l >= 0, disp[rows, np.clip(idx_l, 0, w - 1)], np.inf)
     right_val = np.where(idx_r < w, disp[rows, np.clip(idx_r, 0, w - 1)], np.inf)
-    fill = np.minimum(left_val, right_val)
+    return left_val, right_val
+
+
+def fill_invalid(
+    disp: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, valid: np.ndarray
+) -> np.ndarray:
+    """Fill failed pixels along each row from the nearest kept disparities on both sides.
+
+    Occluded pixels take the farther (smaller) of the two, the background side
+    (Hirschmueller 2008); mismatched pixels take the median of the two and their own value.
+    ``valid`` marks the pixels that must end with a value; a side with no kept value is
+    ignored, and rows with no kept value at all are left as they are.
+    """
+    keep = np.isfinite(disp) & ~occluded & ~mismatched
+    left_val, right_val = _nearest_kept(disp, keep)
     out = disp.copy()
-    target = valid & ~keep & np.isfinite(fill)
-    out[target] = fill[target]
+    background = np.minimum(left_val, right_val)
+    target = valid & occluded & ~keep & np.isfinite(background)
+    out[target] = background[target]
+    # one-sided neighbours: the median of (own, side, side) is the side's value
+    lv = np.where(np.isfinite(left_val), left_val, right_val)
+    rv = np.where(np.isfinite(right_val), right_val, left_val)
+    own = np.where(np.isfinite(disp), disp, lv)
+    med = np.maximum(np.minimum(lv, rv), np.minimum(np.maximum(lv, rv), own))
+    target = valid & mismatched & ~occluded & np.isfinite(med)
+    out[target] = med[target]
     return out

@@ -23,58 +23,66 @@ class ZeroMeanNCC(MatchingCost):
         self.eps = np.float32(eps)
 
     def prepare(self, left, right, left_valid, right_valid) -> None:
-        w = self.window
-        self.left = left.astype(np.float32, copy=False)
-        self.right = right.astype(np.float32, copy=False)
+        w, half = self.window, self.window // 2
+        left = left.astype(np.float32, copy=False)
+        right = right.astype(np.float32, copy=False)
+        # Windows read mirrored borders; the padded copies make every window exact.
+        self.left_pad = np.pad(left, half, mode="symmetric")
+        self.right_pad = np.pad(right, half, mode="symmetric")
+        self.shape = left.shape
         self.left_valid = left_valid
         self.right_valid = right_valid
-        self.mean_l = uniform_filter(self.left, w, mode="reflect")
-        self.mean_r = uniform_filter(self.right, w, mode="reflect")
-        var_l = uniform_filter(self.left * self.left, w, mode="reflect") - self.mean_l**2
-        var_r = uniform_filter(self.right * self.right, w, mode="reflect") - self.mean_r**2
+        self.mean_l = uniform_filter(left, w, mode="reflect")
+        self.mean_r = uniform_filter(right, w, mode="reflect")
+        var_l = uniform_filter(left * left, w, mode="reflect") - self.mean_l**2
+        var_r = uniform_filter(right * right, w, mode="reflect") - self.mean_r**2
         self.std_l = np.sqrt(np.maximum(var_l, 0) + self.eps)
         self.std_r = np.sqrt(np.maximum(var_r, 0) + self.eps)
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
-        h_img, w_img = self.left.shape
-        r0, r1 = rows.start, rows.stop
+        h_img, w_img = self.shape
         half = self.window // 2
-        e0, e1 = max(0, r0 - half), min(h_img, r1 + half)
-        crop = slice(r0 - e0, r0 - e0 + (r1 - r0))
+        r0, r1 = rows.start, rows.stop
         vol = BandedVolume.from_intervals(lo, hi)
         n, w, k = vol.shape
-        # A trash cell at index k takes the writes of non-candidates.
-        buf = np.full((n, w, k + 1), INVALID, np.float32)
-        left_ext = self.left[e0:e1]
-        mean_l = self.mean_l[r0:r1]
-        std_l = self.std_l[r0:r1]
-        left_ok = self.left_valid[r0:r1]
         have = hi >= lo
         if not have.any():
             return vol
-        d_lo = int(lo[have].min())
-        d_hi = int(hi[have].max())
-        prod = np.empty_like(left_ext)
+        # A trash cell at index k takes the writes of non-candidates.
+        buf = np.full((n, w, k + 1), INVALID, np.float32)
+        left_pad = self.left_pad[r0 : r1 + 2 * half]
+        right_pad = self.right_pad[r0 : r1 + 2 * half]
+        wp = w_img + 2 * half
+        inner = (slice(half, half + n), slice(half, half + w))
+        mean_l = self.mean_l[r0:r1]
+        std_l = self.std_l[r0:r1]
+        left_ok = self.left_valid[r0:r1]
+        prod = np.empty_like(left_pad)
         idx = np.empty((n, w), np.int32)
-        for d in range(d_lo, d_hi + 1):
-            # Right pixel x - d: columns [x0, x1) of the left have it inside the image.
+        mr = np.empty((n, w), np.float32)
+        sr = np.empty((n, w), np.float32)
+        inside = np.empty((n, w), bool)
+        for d in range(int(lo[have].min()), int(hi[have].max()) + 1):
+            # Centres x whose right pixel x - d is inside the image: [x0, x1).
             x0, x1 = max(0, d), min(w_img, w_img + d)
             if x0 >= x1:
                 continue
-            prod.fill(0)
-            np.multiply(left_ext[:, x0:x1], self.right[e0:e1, x0 - d : x1 - d], out=prod[:, x0:x1])
-            cross = uniform_filter(prod, self.window, mode="reflect")[crop]
-            mr = np.zeros((n, w), np.float32)
-            sr = np.ones((n, w), np.float32)
+            p0, p1 = max(0, d), min(wp, wp + d)  # the same in padded coordinates
+            prod[:, :p0] = 0
+            prod[:, p1:] = 0
+            np.multiply(left_pad[:, p0:p1], right_pad[:, p0 - d : p1 - d], out=prod[:, p0:p1])
+            cross = uniform_filter(prod, self.window, mode="constant")[inner]
+            mr.fill(0)
+            sr.fill(1)
+            inside.fill(False)
             mr[:, x0:x1] = self.mean_r[r0:r1, x0 - d : x1 - d]
             sr[:, x0:x1] = self.std_r[r0:r1, x0 - d : x1 - d]
-            ncc = (cross - mean_l * mr) / (std_l * sr)
-            np.clip(ncc, -1.0, 1.0, out=ncc)
-            cost = (1.0 - ncc) * np.float32(0.5)
-            ok = (lo <= d) & (d <= hi) & left_ok
-            inside = np.zeros((n, w), bool)
             inside[:, x0:x1] = self.right_valid[r0:r1, x0 - d : x1 - d]
-            ok &= inside
+            cross -= mean_l * mr
+            cross /= std_l * sr
+            np.clip(cross, -1.0, 1.0, out=cross)
+            cost = (1.0 - cross) * np.float32(0.5)
+            ok = (lo <= d) & (d <= hi) & left_ok & inside
             np.subtract(d, vol.offset, out=idx)
             idx[~ok] = k
             np.put_along_axis(buf, idx[:, :, None], cost[:, :, None], axis=2)

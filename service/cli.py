@@ -1,0 +1,103 @@
+"""The ``deepsim`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from service import __version__
+from service.errors import InputError
+from service.pipeline.matcher import MatchConfig
+from service.pipeline.sgm import Penalties
+from service.run import KNOWN_MODELS, SIMILARITIES, MatchRequest, run_match
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="deepsim", description="DeepSim stereo matching")
+    p.add_argument("--version", action="version", version=f"deepsim {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+    m = sub.add_parser(
+        "match",
+        help="match an epipolar pair",
+        description="Match LEFT against RIGHT. Disparity d: left (x, y) matches right (x - d, y).",
+    )
+    m.add_argument("left")
+    m.add_argument("right")
+    m.add_argument("--out", required=True, help="output folder (created)")
+    m.add_argument("--disp-min", type=int, help="smallest disparity, pixels (default -width/8)")
+    m.add_argument("--disp-max", type=int, help="largest disparity, pixels (default +width/8)")
+    m.add_argument("--model", default="ncc", help=f"matching model ({', '.join(KNOWN_MODELS)})")
+    m.add_argument("--similarity", default="cosine", choices=SIMILARITIES, help="learned similarity head")
+    m.add_argument("--left-mask", help="left validity mask, non-zero = valid")
+    m.add_argument("--right-mask", help="right validity mask, non-zero = valid")
+    m.add_argument("--levels", type=int, help="number of pyramid levels (default: from the range and size)")
+    m.add_argument("--p1", type=float, help="SGM penalty P1 (cost units)")
+    m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units)")
+    m.add_argument("--adaptive-p2", action="store_true", help="P2 from the image gradient (Pandora's inverseGradient)")
+    m.add_argument("--memory-mb", type=float, help="memory budget per row strip, MiB")
+    m.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    m.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def _progress_printer(quiet: bool):
+    if quiet or not sys.stderr.isatty():
+        return None
+    last = [0.0]
+
+    def show(fraction: float, stage: str) -> None:
+        now = time.monotonic()
+        if now - last[0] > 0.2 or fraction >= 1.0:
+            last[0] = now
+            sys.stderr.write(f"\r{100 * fraction:5.1f}%  {stage:<28}")
+            if fraction >= 1.0:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    return show
+
+
+def _config(args) -> MatchConfig:
+    config = MatchConfig()
+    pen = config.penalties
+    config.penalties = Penalties(
+        p1=args.p1 if args.p1 is not None else pen.p1,
+        p2=args.p2 if args.p2 is not None else pen.p2,
+        adaptive=args.adaptive_p2 or pen.adaptive,
+    )
+    if args.levels is not None:
+        config.levels = args.levels
+    if args.memory_mb is not None:
+        config.memory_budget_mb = args.memory_mb
+    return config
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "match":
+            req = MatchRequest(
+                args.left, args.right, args.out, args.disp_min, args.disp_max, args.model,
+                args.similarity, args.left_mask, args.right_mask,
+            )
+            meta = run_match(req, _config(args), _progress_printer(args.quiet))
+            if not args.quiet:
+                t = meta["timings_s"]["total"]
+                print(f"wrote {args.out} ({meta['inputs']['size']['width']}x{meta['inputs']['size']['height']}, {t:.2f} s)")
+        return 0
+    except InputError as exc:
+        print(f"deepsim: error: {exc}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("deepsim: error: out of memory; lower --memory-mb or the disparity range", file=sys.stderr)
+        return 3
+    except Exception as exc:  # an internal fault: one line unless --debug
+        if getattr(args, "debug", False):
+            raise
+        print(f"deepsim: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

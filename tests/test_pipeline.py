@@ -1,0 +1,108 @@
+"""End-to-end behaviour of the NCC pipeline on random-dot stereograms with exact truth."""
+
+import numpy as np
+import pytest
+
+from service.pipeline.intervals import propagate
+from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.pyramid import coarsest_level, plan_levels
+from service.synthetic import Plane, random_dot_scene, render
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return random_dot_scene(256, seed=1)
+
+
+@pytest.fixture(scope="module")
+def result(scene):
+    return match(scene.left, scene.right, -16, 20)
+
+
+def test_random_dots_accuracy(scene, result):
+    ok = ~scene.occluded
+    err = np.abs(result.disparity - scene.disparity)
+    bad = float((err[ok] > 1).mean())
+    print(f"non-occluded pixels off by more than 1 px: {100 * bad:.2f}%")
+    assert len(result.levels) >= 2, "the scene must exercise the pyramid"
+    assert bad <= 0.01
+    assert np.nanmin(scene.disparity) < 0 < np.nanmax(scene.disparity)
+
+
+def test_random_dots_occlusion(scene, result):
+    occ = result.occlusion.astype(bool)
+    truth = scene.occluded
+    recall = (occ & truth).sum() / truth.sum()
+    iou = (occ & truth).sum() / (occ | truth).sum()
+    print(f"occlusion recall {100 * recall:.1f}%, IoU {100 * iou:.1f}%")
+    assert truth.sum() > 500
+    assert recall >= 0.70
+
+
+def test_outputs_follow_the_contract(scene, result):
+    assert result.disparity.dtype == np.float32 and result.disparity.shape == scene.left.shape
+    assert np.isfinite(result.disparity).all(), "NaN only at nodata, and this pair has none"
+    assert result.occlusion.dtype == np.uint8 and set(np.unique(result.occlusion)) <= {0, 1}
+    assert (result.similarity >= 0).all() and (result.similarity <= 1).all()
+    assert result.similarity[~scene.occluded].mean() > 0.8
+
+
+def test_nodata_never_matches_and_gets_nan(scene):
+    lv = np.ones(scene.left.shape, bool)
+    lv[100:140, 60:90] = False
+    rv = np.ones(scene.left.shape, bool)
+    rv[:, :20] = False
+    r = match(scene.left, scene.right, -16, 20, lv, rv)
+    assert np.isnan(r.disparity[~lv]).all()
+    assert np.isfinite(r.disparity[lv]).all()
+    assert (r.occlusion[~lv] == 0).all()
+    # a left pixel whose match lies in the right nodata band cannot be "matched" there
+    x = np.arange(scene.left.shape[1])[None, :]
+    into_nodata = lv & (np.rint(x - r.disparity) < 20) & (np.rint(x - r.disparity) >= 0)
+    assert r.occlusion[into_nodata].mean() > 0.5
+
+
+def test_row_strips_agree_with_one_strip(scene):
+    whole = match(scene.left, scene.right, -16, 20)
+    cfg = MatchConfig(memory_budget_mb=0.5)
+    strips = match(scene.left, scene.right, -16, 20, config=cfg)
+    same = np.abs(whole.disparity - strips.disparity) <= 0.5
+    assert same.mean() > 0.995
+
+
+def test_interval_propagation_keeps_the_truth():
+    """On smooth scenes the true disparity stays inside every level's interval."""
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        planes = [Plane(float(rng.uniform(-20, 0)), float(rng.uniform(0, 0.08)), float(rng.uniform(-0.04, 0.04)))]
+        s = render((256, 320), planes, seed=seed, noise=0.01)
+        trace: list[dict] = []
+        match(s.left, s.right, -40, 40, config=MatchConfig(levels=4), trace=trace)
+        for t in trace[1:]:
+            k = t["index"]
+            truth = s.disparity[:: 2**k, :: 2**k] / 2**k
+            lo, hi = t["lo"][: truth.shape[0], : truth.shape[1]], t["hi"][: truth.shape[0], : truth.shape[1]]
+            inside = (lo <= np.floor(truth)) & (np.ceil(truth) <= hi)
+            assert inside.all(), f"seed {seed} level {k}: {100 * (1 - inside.mean()):.2f}% lost"
+
+
+def test_propagate_window_and_clipping():
+    coarse = np.full((4, 4), 3.0, np.float32)
+    coarse[0, 0] = 10.0
+    lo, hi = propagate(coarse, (8, 8), -20, 18)
+    assert lo.shape == (8, 8)
+    assert hi[0, 0] == 18 and lo[7, 7] == 6 - 7 and hi[7, 7] == 6 + 7
+    assert hi[6, 6] == 13  # the 7x7 window at (6, 6) reaches (3, 3) only
+    nan = np.full((4, 4), np.nan, np.float32)
+    lo, hi = propagate(nan, (8, 8), -5, 5)
+    assert (lo == -5).all() and (hi == 5).all()
+
+
+def test_plan_levels():
+    assert coarsest_level((375, 450), 0, 58) == 1
+    assert coarsest_level((4096, 4096), -64, 64) == 3
+    assert coarsest_level((100, 100), -200, 200) == 0  # stops at about 64 px
+    plan = plan_levels((4096, 4096), -64, 64)
+    assert [lv.index for lv in plan] == [3, 2, 1, 0]
+    assert plan[0].disp_min == -8 and plan[0].disp_max == 8
+    assert plan[-1].shape == (4096, 4096)

@@ -1,0 +1,105 @@
+"""The vectorised SGM against a slow, obviously-correct per-pixel implementation."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from service.pipeline.sgm import DIRECTIONS_8, Penalties, aggregate
+from service.pipeline.volume import INVALID, BandedVolume
+
+
+def reference_path(cost, offset, direction, pen: Penalties, guide=None):
+    """L_r by the textbook recurrence, one pixel and one disparity at a time (float64)."""
+    h, w, k = cost.shape
+    dy, dx = direction
+    out = np.zeros((h, w, k))
+    ys = range(h) if dy >= 0 else range(h - 1, -1, -1)
+    xs = range(w) if dx >= 0 else range(w - 1, -1, -1)
+    order = [(y, x) for y in ys for x in xs] if dy != 0 else [(y, x) for x in xs for y in range(h)]
+    for y, x in order:
+        py, px = y - dy, x - dx
+        if not (0 <= py < h and 0 <= px < w):
+            out[y, x] = cost[y, x]
+            continue
+        prev = {int(offset[py, px]) + j: out[py, px, j] for j in range(k)}
+        m = min(prev.values())
+        p2 = pen.p2
+        if pen.adaptive:
+            grad = abs(float(guide[y, x]) - float(guide[py, px]))
+            p2 = max(pen.p1, pen.alpha / (grad + pen.beta) + pen.gamma)
+        for j in range(k):
+            d = int(offset[y, x]) + j
+            best = min(
+                prev.get(d, np.inf),
+                prev.get(d - 1, np.inf) + pen.p1,
+                prev.get(d + 1, np.inf) + pen.p1,
+                m + p2,
+            )
+            out[y, x, j] = cost[y, x, j] + best - m
+    return out
+
+
+def random_volume(rng, h=6, w=7, k=4, banded=True, invalid=0.1):
+    cost = rng.random((h, w, k)).astype(np.float32)
+    cost[rng.random((h, w, k)) < invalid] = INVALID
+    offset = rng.integers(-2, 3, (h, w)).astype(np.int32) if banded else np.zeros((h, w), np.int32)
+    return BandedVolume(cost, offset)
+
+
+@pytest.mark.parametrize("direction", DIRECTIONS_8)
+@pytest.mark.parametrize("banded", [False, True])
+def test_each_direction_matches_reference(direction, banded):
+    rng = np.random.default_rng(hash((direction, banded)) % 2**32)
+    vol = random_volume(rng, banded=banded)
+    pen = Penalties(p1=0.15, p2=0.6)
+    ours = aggregate(vol, pen, directions=(direction,))
+    ref = reference_path(vol.cost.astype(np.float64), vol.offset, direction, pen)
+    valid = vol.cost < 1e29
+    np.testing.assert_allclose(ours[valid], ref[valid], rtol=1e-5, atol=1e-5)
+    assert (ours[~valid] >= 1e29).all()
+
+
+def test_adaptive_p2_matches_reference():
+    rng = np.random.default_rng(7)
+    vol = random_volume(rng, h=5, w=8, k=5)
+    guide = rng.random((5, 8)).astype(np.float32)
+    pen = Penalties(p1=0.1, p2=0.5, adaptive=True, alpha=0.05, beta=0.1, gamma=0.2)
+    for direction in DIRECTIONS_8:
+        ours = aggregate(vol, pen, guide=guide, directions=(direction,))
+        ref = reference_path(vol.cost.astype(np.float64), vol.offset, direction, pen, guide)
+        valid = vol.cost < 1e29
+        np.testing.assert_allclose(ours[valid], ref[valid], rtol=1e-5, atol=1e-5)
+
+
+def test_eight_paths_sum_the_single_paths():
+    rng = np.random.default_rng(3)
+    vol = random_volume(rng, h=9, w=11, k=6)
+    pen = Penalties()
+    total = aggregate(vol, pen)
+    parts = sum(aggregate(vol, pen, directions=(d,)).astype(np.float64) for d in DIRECTIONS_8)
+    valid = vol.cost < 1e29
+    np.testing.assert_allclose(total[valid], parts[valid], rtol=1e-5)
+
+
+def test_dense_volume_equals_banded_volume_with_same_cells():
+    """A dense volume and the same cells stored with per-pixel offsets give the same sums."""
+    rng = np.random.default_rng(5)
+    h, w, dmin, dmax = 7, 9, -3, 4
+    dense = rng.random((h, w, dmax - dmin + 1)).astype(np.float32)
+    ours_dense = aggregate(BandedVolume(dense, np.full((h, w), dmin, np.int32)))
+    # the same cells with a per-pixel offset and INVALID padding beyond the range
+    offset = rng.integers(dmin - 2, dmin + 1, (h, w)).astype(np.int32)
+    k = dmax - dmin + 1 + 2
+    banded = np.full((h, w, k), INVALID, np.float32)
+    for y, x in itertools.product(range(h), range(w)):
+        for j in range(k):
+            d = offset[y, x] + j
+            if dmin <= d <= dmax:
+                banded[y, x, j] = dense[y, x, d - dmin]
+    ours_banded = aggregate(BandedVolume(banded, offset))
+    for y, x in itertools.product(range(h), range(w)):
+        for j in range(k):
+            d = offset[y, x] + j
+            if dmin <= d <= dmax:
+                assert ours_banded[y, x, j] == pytest.approx(ours_dense[y, x, d - dmin], rel=1e-5)
