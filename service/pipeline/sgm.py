@@ -108,15 +108,17 @@ def _scan(
     f32 = np.float32
     p1 = f32(pen.p1)
     prev = np.full((npath, n1, k), INVALID, f32)
-    aligned = np.empty_like(prev)
     cur = np.empty_like(prev)
-    tmp = np.empty((npath, n1, k - 1), f32) if k > 1 else None
+    # ext[..., j] holds the previous pixel's L at disparity offset + j - 1 (j = 0 .. K + 1)
+    ext = np.full((npath, n1, k + 2), INVALID, f32)
+    mid = ext[:, :, 1 : k + 1]
+    tmp = np.empty_like(prev)
     mprev = np.empty((npath, n1, 1), f32)
     malign = np.empty_like(mprev)
     p2 = np.empty((npath, n1, 1), f32)
     p2.fill(pen.p2)
     if not dense:
-        kk = np.arange(k, dtype=np.int32)
+        kk = np.arange(-1, k + 1, dtype=np.int32)
         dshift = np.empty((npath, n1), np.int32)
     order = range(n0) if step > 0 else range(n0 - 1, -1, -1)
     first = True
@@ -127,41 +129,43 @@ def _scan(
         else:
             np.min(prev, axis=2, keepdims=True, out=mprev)
         for q, t in enumerate(shifts):
-            _shift_rows(prev[q], t, INVALID, aligned[q])
             _shift_rows(mprev[q], t, INVALID, malign[q])
-        if not first:
+        if first or dense:
+            for q, t in enumerate(shifts):
+                _shift_rows(prev[q], t, INVALID, mid[q])
+        else:
             ip = i - step
-            if not dense:
-                for q, t in enumerate(shifts):
-                    _shift_rows(offset[ip], t, 0, dshift[q])
-                    np.subtract(offset[i], dshift[q], out=dshift[q])
-                    if t > 0:
-                        dshift[q, :t] = 0
-                    elif t < 0:
-                        dshift[q, t:] = 0
-                if dshift.any():
-                    idx = kk + dshift[:, :, None]
-                    outside = (idx < 0) | (idx >= k)
-                    np.clip(idx, 0, k - 1, out=idx)
-                    aligned = np.take_along_axis(aligned, idx, axis=2)
-                    aligned[outside] = INVALID
-            if pen.adaptive:
-                for q, t in enumerate(shifts):
-                    gp = p2[q, :, 0]
-                    _shift_rows(guide[ip], t, 0, gp)
-                    np.subtract(guide[i], gp, out=gp)
-                    np.abs(gp, out=gp)
-                    gp += f32(pen.beta)
-                    np.divide(f32(pen.alpha), gp, out=gp)
-                    gp += f32(pen.gamma)
-                    np.maximum(gp, p1, out=gp)
-        # cur = min(aligned[d], aligned[d -+ 1] + P1, m + P2) - m + C
-        np.copyto(cur, aligned)
-        if k > 1:
-            np.add(aligned[:, :, :-1], p1, out=tmp)
-            np.minimum(cur[:, :, 1:], tmp, out=cur[:, :, 1:])
-            np.add(aligned[:, :, 1:], p1, out=tmp)
-            np.minimum(cur[:, :, :-1], tmp, out=cur[:, :, :-1])
+            for q, t in enumerate(shifts):
+                _shift_rows(offset[ip], t, 0, dshift[q])
+                np.subtract(offset[i], dshift[q], out=dshift[q])
+                if t > 0:
+                    dshift[q, :t] = 0
+                elif t < 0:
+                    dshift[q, t:] = 0
+            idx = kk + dshift[:, :, None]
+            outside = (idx < 0) | (idx >= k)
+            np.clip(idx, 0, k - 1, out=idx)
+            for q, t in enumerate(shifts):
+                shifted = tmp[q]
+                _shift_rows(prev[q], t, INVALID, shifted)
+                ext[q] = np.take_along_axis(shifted, idx[q], axis=1)
+            ext[outside] = INVALID
+        if pen.adaptive and not first:
+            ip = i - step
+            for q, t in enumerate(shifts):
+                gp = p2[q, :, 0]
+                _shift_rows(guide[ip], t, 0, gp)
+                np.subtract(guide[i], gp, out=gp)
+                np.abs(gp, out=gp)
+                gp += f32(pen.beta)
+                np.divide(f32(pen.alpha), gp, out=gp)
+                gp += f32(pen.gamma)
+                np.maximum(gp, p1, out=gp)
+        # cur = min(L[d], L[d - 1] + P1, L[d + 1] + P1, m + P2) - m + C
+        np.add(ext[:, :, : k], p1, out=cur)
+        np.add(ext[:, :, 2:], p1, out=tmp)
+        np.minimum(cur, tmp, out=cur)
+        np.minimum(cur, mid, out=cur)
         np.add(malign, p2, out=mprev)
         np.minimum(cur, mprev, out=cur)
         cur -= malign
