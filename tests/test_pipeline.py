@@ -100,9 +100,10 @@ def test_propagate_window_and_clipping():
 
 def test_plan_levels():
     assert coarsest_level((375, 450), 0, 58) == 1
-    assert coarsest_level((4096, 4096), -64, 64) == 3
-    assert coarsest_level((100, 100), -200, 200) == 0  # stops at about 64 px
+    assert coarsest_level((4096, 4096), -64, 64) == 2
+    assert coarsest_level((4096, 4096), -100, 100) == 3
+    assert coarsest_level((100, 100), -40, 40) == 0  # stops at about 64 px
     plan = plan_levels((4096, 4096), -64, 64)
-    assert [lv.index for lv in plan] == [3, 2, 1, 0]
-    assert plan[0].disp_min == -8 and plan[0].disp_max == 8
+    assert [lv.index for lv in plan] == [2, 1, 0]
+    assert plan[0].disp_min == -16 and plan[0].disp_max == 16
     assert plan[-1].shape == (4096, 4096)

@@ -1,0 +1,128 @@
+"""The command line: contract of ``deepsim match`` and one-line errors for every bad input."""
+
+import subprocess
+import sys
+
+import imagecodecs
+import numpy as np
+import pytest
+import tifffile
+
+from service.cli import main
+from service.synthetic import random_dot_scene
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pair")
+    s = random_dot_scene(96, seed=2)
+    left, right = s.as_uint(8)
+    imagecodecs.imwrite(str(d / "left.png"), left)
+    imagecodecs.imwrite(str(d / "right.png"), right)
+    return d
+
+
+def run(args, capsys):
+    rc = main(args)
+    err = capsys.readouterr().err
+    return rc, err
+
+
+def match_args(pair, out, *extra):
+    return ["match", str(pair / "left.png"), str(pair / "right.png"), "--out", str(out), "--quiet", *extra]
+
+
+def expect_error(capsys, args, fragment):
+    rc, err = run(args, capsys)
+    assert rc == 2, err
+    lines = [line for line in err.strip().splitlines() if line]
+    assert len(lines) == 1 and lines[0].startswith("deepsim: error:"), err
+    assert fragment in lines[0], lines[0]
+    assert "Traceback" not in err
+
+
+def test_console_script_runs(pair, tmp_path):
+    out = tmp_path / "o"
+    cmd = [sys.executable, "-m", "service.cli", *match_args(pair, out, "--disp-min", "-12", "--disp-max", "16")]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    for name in ("disparity.tif", "similarity.tif", "occlusion.tif", "metadata.json"):
+        assert (out / name).is_file()
+    assert tifffile.imread(out / "disparity.tif").shape == (96, 96)
+
+
+def test_default_range(pair, tmp_path, capsys):
+    rc, err = run(match_args(pair, tmp_path / "o"), capsys)
+    assert rc == 0, err
+
+
+def test_missing_file(pair, tmp_path, capsys):
+    expect_error(capsys, ["match", str(tmp_path / "nope.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "no such file")
+
+
+def test_empty_file(pair, tmp_path, capsys):
+    (tmp_path / "empty.png").write_bytes(b"")
+    expect_error(capsys, ["match", str(tmp_path / "empty.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "empty file")
+
+
+def test_not_an_image(pair, tmp_path, capsys):
+    (tmp_path / "text.png").write_text("hello, not a png")
+    expect_error(capsys, ["match", str(tmp_path / "text.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "cannot be read")
+
+
+def test_truncated_image(pair, tmp_path, capsys):
+    data = (pair / "left.png").read_bytes()
+    (tmp_path / "cut.png").write_bytes(data[: len(data) // 3])
+    expect_error(capsys, ["match", str(tmp_path / "cut.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "cannot be read")
+
+
+def test_sizes_differ(pair, tmp_path, capsys):
+    imagecodecs.imwrite(str(tmp_path / "small.png"), np.zeros((90, 96), np.uint8))
+    expect_error(capsys, ["match", str(pair / "left.png"), str(tmp_path / "small.png"), "--out", str(tmp_path / "o")], "differ in size")
+
+
+def test_mask_wrong_size(pair, tmp_path, capsys):
+    imagecodecs.imwrite(str(tmp_path / "m.png"), np.ones((50, 50), np.uint8))
+    expect_error(capsys, match_args(pair, tmp_path / "o", "--left-mask", str(tmp_path / "m.png")), "mask is 50x50")
+
+
+def test_inverted_range(pair, tmp_path, capsys):
+    expect_error(capsys, match_args(pair, tmp_path / "o", "--disp-min", "10", "--disp-max", "-10"), "inverted")
+
+
+def test_range_wider_than_image(pair, tmp_path, capsys):
+    expect_error(capsys, match_args(pair, tmp_path / "o", "--disp-min", "-60", "--disp-max", "60"), "wider than the image")
+
+
+def test_half_range(pair, tmp_path, capsys):
+    expect_error(capsys, match_args(pair, tmp_path / "o", "--disp-min", "-3"), "both --disp-min and --disp-max")
+
+
+def test_image_too_small(tmp_path, capsys):
+    img = np.zeros((6, 40), np.uint8)
+    imagecodecs.imwrite(str(tmp_path / "a.png"), img)
+    expect_error(capsys, ["match", str(tmp_path / "a.png"), str(tmp_path / "a.png"), "--out", str(tmp_path / "o"),
+                          "--disp-min", "-2", "--disp-max", "2"], "too small")
+
+
+def test_too_many_levels(pair, tmp_path, capsys):
+    expect_error(capsys, match_args(pair, tmp_path / "o", "--levels", "6", "--disp-min", "-4", "--disp-max", "4"), "too small")
+
+
+def test_all_nodata(pair, tmp_path, capsys):
+    imagecodecs.imwrite(str(tmp_path / "zero.png"), np.zeros((96, 96), np.uint8))
+    expect_error(capsys, match_args(pair, tmp_path / "o", "--left-mask", str(tmp_path / "zero.png")), "no valid pixel")
+
+
+def test_float_image_refused(pair, tmp_path, capsys):
+    tifffile.imwrite(tmp_path / "f.tif", np.zeros((96, 96), np.float32))
+    expect_error(capsys, ["match", str(tmp_path / "f.tif"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "unsupported sample type float32")
+
+
+def test_int32_image_refused(pair, tmp_path, capsys):
+    tifffile.imwrite(tmp_path / "i.tif", np.zeros((96, 96), np.int32))
+    expect_error(capsys, ["match", str(tmp_path / "i.tif"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "unsupported sample type int32")
+
+
+def test_unknown_model(pair, tmp_path, capsys):
+    expect_error(capsys, match_args(pair, tmp_path / "o", "--model", "msaff-nope"), "unknown model")
