@@ -20,7 +20,7 @@ test: venv
 
 demo: venv
 	$(PY) -m benchmarks.make_demo_pair $(OUT)/demo
-	$(VENV)/bin/deepsim match $(OUT)/demo/left.tif $(OUT)/demo/right.tif --out $(OUT)/demo/result --disp-min -12 --disp-max 12 --model ncc
+	$(VENV)/bin/deepsim match $(OUT)/demo/left.tif $(OUT)/demo/right.tif --out $(OUT)/demo/result --disp-min -12 --disp-max 14 --model ncc
 	@echo "outputs in $(OUT)/demo/result"
 
 eval: venv

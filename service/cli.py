@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 
 from service import __version__
 from service.errors import InputError
 from service.pipeline.matcher import MatchConfig
-from service.pipeline.sgm import Penalties
 from service.run import KNOWN_MODELS, SIMILARITIES, MatchRequest, run_match
 
 
@@ -34,7 +34,10 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--levels", type=int, help="number of pyramid levels (default: from the range and size)")
     m.add_argument("--p1", type=float, help="SGM penalty P1 (cost units)")
     m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units)")
-    m.add_argument("--adaptive-p2", action="store_true", help="P2 from the image gradient (Pandora's inverseGradient)")
+    m.add_argument(
+        "--p2-mode", choices=("adaptive", "constant"),
+        help="adaptive (default): P2 from the image gradient, Pandora's inverseGradient; constant: P2 everywhere",
+    )
     m.add_argument("--memory-mb", type=float, help="memory budget per row strip, MiB")
     m.add_argument("--quiet", action="store_true", help="no progress on stderr")
     m.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -61,11 +64,16 @@ def _progress_printer(quiet: bool):
 def _config(args) -> MatchConfig:
     config = MatchConfig()
     pen = config.penalties
-    config.penalties = Penalties(
-        p1=args.p1 if args.p1 is not None else pen.p1,
-        p2=args.p2 if args.p2 is not None else pen.p2,
-        adaptive=args.adaptive_p2 or pen.adaptive,
-    )
+    changes = {}
+    if args.p1 is not None:
+        changes["p1"] = args.p1
+    if args.p2 is not None:
+        changes["p2"] = args.p2
+        changes["alpha"] = 0.1 * args.p2
+        changes["gamma"] = 0.3 * args.p2
+    if args.p2_mode is not None:
+        changes["adaptive"] = args.p2_mode == "adaptive"
+    config.penalties = dataclasses.replace(pen, **changes)
     if args.levels is not None:
         config.levels = args.levels
     if args.memory_mb is not None:

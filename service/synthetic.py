@@ -98,14 +98,17 @@ def render(shape: tuple[int, int], planes: list[Plane], seed: int = 0, grain: fl
     return SyntheticPair(left.astype(np.float32), right.astype(np.float32), disp_l.astype(np.float32), occluded)
 
 
-def random_dot_scene(size: int = 256, seed: int = 0, noise: float = 0.01) -> SyntheticPair:
+def random_dot_scene(size: int = 256, seed: int = 0, noise: float = 0.01, depth: float = 1.0) -> SyntheticPair:
     """The standard test scene: slanted background with negative and positive disparities,
-    a fronto-parallel box, a slanted box and a box at negative disparity."""
-    s = size
+    a fronto-parallel box, a slanted box and a box at negative disparity.
+
+    Disparities span about -9 .. 14 px, times ``depth``.
+    """
+    s, k = size, depth
     planes = [
-        Plane(-6.0, 10.0 / s, 2.0 / s),  # background from -6 to about +6
-        Plane(14.0, rect=(s // 5, s // 5, s // 2, s // 2)),
-        Plane(6.0, 4.0 / s, 0.0, rect=(int(0.55 * s), int(0.3 * s), int(0.85 * s), int(0.7 * s))),
-        Plane(-9.0, rect=(int(0.25 * s), int(0.7 * s), int(0.6 * s), int(0.9 * s))),
+        Plane(-6.0 * k, 10.0 * k / s, 2.0 * k / s),  # background from -6 to about +6
+        Plane(14.0 * k, rect=(s // 5, s // 5, s // 2, s // 2)),
+        Plane(6.0 * k, 4.0 * k / s, 0.0, rect=(int(0.55 * s), int(0.3 * s), int(0.85 * s), int(0.7 * s))),
+        Plane(-9.0 * k, rect=(int(0.25 * s), int(0.7 * s), int(0.6 * s), int(0.9 * s))),
     ]
     return render((s, s), planes, seed=seed, noise=noise)

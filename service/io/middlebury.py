@@ -1,7 +1,8 @@
 """Reader for the Middlebury 2001/2003 layout of ``shared/data/middlebury-v2``.
 
 Each scene folder holds imL.png, imR.png, groundtruth.png (disparity x scale, 0 = unknown),
-info.txt (scale, number of levels n: disparities in [0, n-1]), nonocc.png, all.png, disc.png.
+info.txt (scale, number of levels n: disparities in [0, n-1]), nonocc.png, all.png, disc.png
+(255 = inside the region; disc.png marks other non-occluded pixels 128).
 """
 
 from __future__ import annotations
@@ -43,9 +44,9 @@ def load(root: str | Path, name: str) -> MiddleburyPair:
         left=imagecodecs.imread(str(folder / "imL.png")),
         right=imagecodecs.imread(str(folder / "imR.png")),
         disparity=disp,
-        nonocc=_grey0(folder / "nonocc.png") > 0,
-        all=_grey0(folder / "all.png") > 0,
-        disc=_grey0(folder / "disc.png") > 0,
+        nonocc=_grey0(folder / "nonocc.png") == 255,
+        all=_grey0(folder / "all.png") == 255,
+        disc=_grey0(folder / "disc.png") == 255,
         disp_min=0,
         disp_max=int(levels) - 1,
     )

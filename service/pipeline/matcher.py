@@ -31,7 +31,10 @@ class MatchConfig:
 
     model: str = "ncc"
     window: int = 7
-    penalties: Penalties = field(default_factory=lambda: Penalties(p1=0.05, p2=0.4))
+    # tuned on the four Middlebury pairs for the NCC cost (D1 plateau within 0.3 points)
+    penalties: Penalties = field(
+        default_factory=lambda: Penalties(p1=0.2, p2=0.5, adaptive=True, alpha=0.05, beta=0.1, gamma=0.15)
+    )
     directions: int = 8
     levels: int | None = None
     max_coarse_range: int = 32
