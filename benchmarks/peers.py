@@ -9,16 +9,22 @@ def sgbm(left: np.ndarray, right: np.ndarray, disp_min: int, disp_max: int, bloc
     """OpenCV StereoSGBM, HH mode (8 paths), dense (no uniqueness, speckle or LR invalidation).
 
     numDisparities must be a multiple of 16: the range is rounded up, never narrowed.
+    SGBM leaves its leftmost minDisparity + numDisparities columns empty; both images are
+    padded on the left (edge values) by that width and the result cropped, so those columns
+    get values as ours do (the fairer comparison: holes count as errors).
     Returns float32 disparity, NaN where SGBM gives none. Same sign convention as ours.
     """
     import cv2
 
     n = ((disp_max - disp_min + 1 + 15) // 16) * 16
+    pad = max(0, disp_min + n)
+    left = np.pad(left, ((0, 0), (pad, 0)), mode="edge")
+    right = np.pad(right, ((0, 0), (pad, 0)), mode="edge")
     matcher = cv2.StereoSGBM_create(
         minDisparity=disp_min, numDisparities=n, blockSize=block, P1=8 * block * block, P2=32 * block * block,
         disp12MaxDiff=-1, uniquenessRatio=0, speckleWindowSize=0, mode=cv2.STEREO_SGBM_MODE_HH,
     )
-    d = matcher.compute(left, right).astype(np.float32) / 16.0
+    d = matcher.compute(left, right).astype(np.float32)[:, pad:] / 16.0
     d[d < disp_min] = np.nan
     return d
 

@@ -30,10 +30,15 @@ class MatchConfig:
     """Parameters of the matcher (disparities in pixels of the level they apply to)."""
 
     model: str = "ncc"
+    #: NCC window at the coarse levels (index > ``fine_from``: 1/8 and coarser, the paper's NCC
+    #: levels) and at the fine ones (where the learned cost goes; with SGM on top a 3 x 3 NCC
+    #: measured best there on Middlebury: D1 teddy 5.8% against 9.6% for 7 x 7)
     window: int = 7
-    # tuned on the four Middlebury pairs for the NCC cost (D1 plateau within 0.3 points)
+    fine_window: int = 3
+    fine_from: int = 2
+    # tuned on the four Middlebury pairs for the NCC cost
     penalties: Penalties = field(
-        default_factory=lambda: Penalties(p1=0.2, p2=0.5, adaptive=True, alpha=0.05, beta=0.1, gamma=0.15)
+        default_factory=lambda: Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
     )
     directions: int = 8
     levels: int | None = None
@@ -42,7 +47,7 @@ class MatchConfig:
     dilate_disp: int = 7
     dilate_plane: int = 3
     lr_threshold: float = 1.0
-    median_size: int = 3
+    median_size: int = 5
     fill_occlusions: bool = True
     fill_mismatches: bool = True
     memory_budget_mb: float = 384.0
@@ -142,9 +147,10 @@ def match(
             timings["intervals"] += time.perf_counter() - t
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
-        cost = matching_cost.create(lvl.matcher, window=config.window)
+        window = config.window if lvl.index > config.fine_from else config.fine_window
+        cost = matching_cost.create(lvl.matcher, window=window)
         cost.prepare(img_l, img_r, ok_l, ok_r)
-        cost_r = matching_cost.create(lvl.matcher, window=config.window)
+        cost_r = matching_cost.create(lvl.matcher, window=window)
         cost_r.prepare(img_r[:, ::-1].copy(), img_l[:, ::-1].copy(), ok_r[:, ::-1].copy(), ok_l[:, ::-1].copy())
 
         def level_progress(f: float, stage: str, _i=i, _done=done) -> None:
