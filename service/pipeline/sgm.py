@@ -118,7 +118,13 @@ def _scan(
     p2 = np.empty((npath, n1, 1), f32)
     p2.fill(pen.p2)
     if not dense:
-        kk = np.arange(-1, k + 1, dtype=np.int32)
+        # prev_pad[..., M + 1 + j] = shifted L at band index j; INVALID around it, so that
+        # the K + 2 cells for an offset change delta start at M + delta (|delta| <= M).
+        reach = k + 1
+        prev_pad = np.full((npath, n1, k + 2 + 2 * reach), INVALID, f32)
+        windows = np.lib.stride_tricks.sliding_window_view(prev_pad, k + 2, axis=2)
+        qq = np.arange(npath)[:, None]
+        jj = np.arange(n1)[None, :]
         dshift = np.empty((npath, n1), np.int32)
     order = range(n0) if step > 0 else range(n0 - 1, -1, -1)
     first = True
@@ -142,14 +148,11 @@ def _scan(
                     dshift[q, :t] = 0
                 elif t < 0:
                     dshift[q, t:] = 0
-            idx = kk + dshift[:, :, None]
-            outside = (idx < 0) | (idx >= k)
-            np.clip(idx, 0, k - 1, out=idx)
+            np.clip(dshift, -reach, reach, out=dshift)
+            dshift += reach
             for q, t in enumerate(shifts):
-                shifted = tmp[q]
-                _shift_rows(prev[q], t, INVALID, shifted)
-                ext[q] = np.take_along_axis(shifted, idx[q], axis=1)
-            ext[outside] = INVALID
+                _shift_rows(prev[q], t, INVALID, prev_pad[q, :, reach + 1 : reach + 1 + k])
+            ext[...] = windows[qq, jj, dshift]
         if pen.adaptive and not first:
             ip = i - step
             for q, t in enumerate(shifts):

@@ -39,52 +39,52 @@ class ZeroMeanNCC(MatchingCost):
         self.std_l = np.sqrt(np.maximum(var_l, 0) + self.eps)
         self.std_r = np.sqrt(np.maximum(var_r, 0) + self.eps)
 
+    #: columns per block: each block loops only over its own disparities, on the bounding
+    #: box of the pixels that need each one, so the work follows the band, not the range
+    block = 128
+
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
-        h_img, w_img = self.shape
-        half = self.window // 2
-        r0, r1 = rows.start, rows.stop
         vol = BandedVolume.from_intervals(lo, hi)
         n, w, k = vol.shape
-        have = hi >= lo
-        if not have.any():
-            return vol
         # A trash cell at index k takes the writes of non-candidates.
         buf = np.full((n, w, k + 1), INVALID, np.float32)
-        left_pad = self.left_pad[r0 : r1 + 2 * half]
-        right_pad = self.right_pad[r0 : r1 + 2 * half]
-        wp = w_img + 2 * half
-        inner = (slice(half, half + n), slice(half, half + w))
-        mean_l = self.mean_l[r0:r1]
-        std_l = self.std_l[r0:r1]
-        left_ok = self.left_valid[r0:r1]
-        prod = np.empty_like(left_pad)
-        idx = np.empty((n, w), np.int32)
-        mr = np.empty((n, w), np.float32)
-        sr = np.empty((n, w), np.float32)
-        inside = np.empty((n, w), bool)
-        for d in range(int(lo[have].min()), int(hi[have].max()) + 1):
-            # Centres x whose right pixel x - d is inside the image: [x0, x1).
-            x0, x1 = max(0, d), min(w_img, w_img + d)
-            if x0 >= x1:
-                continue
-            p0, p1 = max(0, d), min(wp, wp + d)  # the same in padded coordinates
-            prod[:, :p0] = 0
-            prod[:, p1:] = 0
-            np.multiply(left_pad[:, p0:p1], right_pad[:, p0 - d : p1 - d], out=prod[:, p0:p1])
-            cross = uniform_filter(prod, self.window, mode="constant")[inner]
-            mr.fill(0)
-            sr.fill(1)
-            inside.fill(False)
-            mr[:, x0:x1] = self.mean_r[r0:r1, x0 - d : x1 - d]
-            sr[:, x0:x1] = self.std_r[r0:r1, x0 - d : x1 - d]
-            inside[:, x0:x1] = self.right_valid[r0:r1, x0 - d : x1 - d]
-            cross -= mean_l * mr
-            cross /= std_l * sr
-            np.clip(cross, -1.0, 1.0, out=cross)
-            cost = (1.0 - cross) * np.float32(0.5)
-            ok = (lo <= d) & (d <= hi) & left_ok & inside
-            np.subtract(d, vol.offset, out=idx)
-            idx[~ok] = k
-            np.put_along_axis(buf, idx[:, :, None], cost[:, :, None], axis=2)
+        for c0 in range(0, w, self.block):
+            c1 = min(w, c0 + self.block)
+            self._fill_block(buf, rows.start, c0, lo[:, c0:c1], hi[:, c0:c1], vol.offset[:, c0:c1])
         vol.cost = np.ascontiguousarray(buf[:, :, :k])
         return vol
+
+    def _fill_block(self, buf, r0: int, c0: int, lo: np.ndarray, hi: np.ndarray, offset: np.ndarray) -> None:
+        """Costs of columns [c0, c0 + lo.shape[1]) of the strip starting at image row r0."""
+        h_img, w_img = self.shape
+        half = self.window // 2
+        k = buf.shape[2] - 1
+        have = hi >= lo
+        if not have.any():
+            return
+        for d in range(int(lo[have].min()), int(hi[have].max()) + 1):
+            need = have & (lo <= d) & (d <= hi)
+            rows_any = np.flatnonzero(need.any(axis=1))
+            cols_any = np.flatnonzero(need.any(axis=0))
+            if rows_any.size == 0:
+                continue
+            ra, rb = int(rows_any[0]), int(rows_any[-1]) + 1
+            # image columns of the box, narrowed to those whose right pixel x - d exists
+            x0 = max(c0 + int(cols_any[0]), d)
+            x1 = min(c0 + int(cols_any[-1]) + 1, w_img + d)
+            if x0 >= x1:
+                continue
+            ya, yb = r0 + ra, r0 + rb
+            prod = self.left_pad[ya : yb + 2 * half, x0 : x1 + 2 * half] * self.right_pad[
+                ya : yb + 2 * half, x0 - d : x1 - d + 2 * half
+            ]
+            cross = uniform_filter(prod, self.window, mode="constant")[half : half + rb - ra, half : half + x1 - x0]
+            cross -= self.mean_l[ya:yb, x0:x1] * self.mean_r[ya:yb, x0 - d : x1 - d]
+            cross /= self.std_l[ya:yb, x0:x1] * self.std_r[ya:yb, x0 - d : x1 - d]
+            np.clip(cross, -1.0, 1.0, out=cross)
+            cost = (1.0 - cross) * np.float32(0.5)
+            la, lb = x0 - c0, x1 - c0  # block-local columns
+            ok = need[ra:rb, la:lb] & self.left_valid[ya:yb, x0:x1] & self.right_valid[ya:yb, x0 - d : x1 - d]
+            idx = d - offset[ra:rb, la:lb]
+            idx[~ok] = k
+            np.put_along_axis(buf[ra:rb, x0:x1], idx[:, :, None], cost[:, :, None], axis=2)
