@@ -5,12 +5,12 @@ PY := $(VENV)/bin/python
 SHARED ?= ../shared
 OUT ?= out
 
-.PHONY: venv test demo eval bench clean
+.PHONY: venv test demo eval bench train-msaff clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev,bench]'
+	$(PY) -m pip install --quiet -e '.[dev,bench,training]'
 	touch $@
 
 venv: $(VENV)/.installed
@@ -30,6 +30,10 @@ bench: venv
 	$(PY) -m benchmarks.sgm_throughput
 	$(PY) -m benchmarks.end_to_end
 	$(PY) -m benchmarks.memory_large
+
+train-msaff: venv
+	nohup $(PY) -m training train --config training/configs/msaff.toml --out runs/msaff-cpu > runs/msaff-cpu.log 2>&1 &
+	@echo "training in the background: tail -f runs/msaff-cpu.log (rerun to resume)"
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

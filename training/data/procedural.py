@@ -28,6 +28,7 @@ class AerialSceneConfig:
     roads: tuple[int, int] = (0, 3)
     noise: tuple[float, float] = (0.003, 0.02)
     sixteen_bit: float = 0.3  # probability of a 12-bit-in-16 simulation
+    radiometry: bool = True  # per-view gain, gamma, noise and quantisation (off: exact renders)
 
 
 def _rotated_box(xs, ys, cx, cy, hw, hh, ang):
@@ -132,7 +133,8 @@ def aerial_scene(rng: np.random.Generator, cfg: AerialSceneConfig = AerialSceneC
         return textures.windows(z, rows + xw, floor_h, spacing, wall_tone, glass) + 0.03 * rng.standard_normal(z.shape)
 
     left, right, disp, occ = render_pair(height, albedo, k, d0, w, margin, facade)
-    left, right = _radiometry(rng, left, right, cfg)
+    if cfg.radiometry:
+        left, right = _radiometry(rng, left, right, cfg)
     return StereoSample(left, right, disp, occ, source="aerial")
 
 

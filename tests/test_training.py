@@ -1,0 +1,205 @@
+"""The training subproject: architectures, data generators, mining, losses, loop, export."""
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="the training extra (torch) is not installed")
+
+from scipy.ndimage import map_coordinates  # noqa: E402
+
+from training import models  # noqa: E402
+from training.data import folder as folder_data  # noqa: E402
+from training.data.procedural import AerialSceneConfig, aerial_scene  # noqa: E402
+from training.data.tiles import make_batch  # noqa: E402
+from training.data.warping import SKIMAGE_PHOTOS, warped_scene  # noqa: E402
+from training.evaluation import auc, inter_area  # noqa: E402
+from training.losses import bce, triplet  # noqa: E402
+from training.mining import Stage, mine  # noqa: E402
+
+torch.set_num_threads(2)
+
+PAPER_COUNTS = {"msaff": 965_792, "unet32": 7_808_512, "unet_attention": 9_462_022, "mlp": 345_601}
+
+
+@pytest.mark.parametrize("name", sorted(PAPER_COUNTS))
+def test_parameter_counts(name):
+    assert models.count_parameters(models.create(name)) == PAPER_COUNTS[name]
+
+
+@pytest.mark.parametrize("name", ["msaff", "unet32", "unet_attention"])
+def test_odd_sizes_give_full_resolution_features(name):
+    net = models.create(name).eval()
+    x = torch.randn(1, 1, 37, 53)
+    xp, (h, w) = models.pad_to_multiple(x, net.multiple)
+    assert xp.shape[-2] % net.multiple == 0 and xp.shape[-1] % net.multiple == 0
+    with torch.no_grad():
+        y = net(xp)[..., :h, :w]
+    assert y.shape == (1, 64, 37, 53)
+
+
+def test_unknown_model_refused():
+    with pytest.raises(KeyError, match="unknown model"):
+        models.create("resnet")
+
+
+def _warp_back(s):
+    h, w = s.shape
+    yy = np.repeat(np.arange(h)[:, None], w, 1).astype(float)
+    x = np.arange(w)[None, :] - np.nan_to_num(s.disparity)
+    warped = map_coordinates(s.right.astype(np.float64), [yy, x], order=1)
+    inside = (x >= 1) & (x <= w - 2)
+    return warped, inside
+
+
+@pytest.mark.parametrize("kind", ["aerial", "warped"])
+def test_generator_disparity_passes_photometric_check(kind):
+    rng = np.random.default_rng(3)
+    if kind == "aerial":
+        s = aerial_scene(rng, AerialSceneConfig(size=(128, 160), radiometry=False))
+    else:
+        s = warped_scene(rng, (128, 160))
+    warped, inside = _warp_back(s)
+    diff = np.abs(warped - s.left)
+    ok = ~s.occluded & inside
+    assert ok.mean() > 0.5
+    print(f"{kind}: mean |warp - left| {diff[ok].mean():.4f} visible, {diff[s.occluded & inside].mean():.4f} occluded")
+    assert np.median(diff[ok]) < 0.01
+    assert diff[ok].mean() < 0.03
+    if (s.occluded & inside).sum() > 50:
+        assert diff[s.occluded & inside].mean() > 2 * diff[ok].mean()
+
+
+def test_skimage_stereo_pair_is_never_a_texture():
+    assert not any("motorcycle" in name or "stereo" in name for name in SKIMAGE_PHOTOS)
+
+
+def _one_hot_features(match_x: np.ndarray, wr: int, f: int = 64):
+    """Right feature at column c = one-hot(c mod f); left feature = that of its true match."""
+    b, h, w = match_x.shape
+    fr = torch.zeros(b, f, h, wr)
+    cols = torch.arange(wr) % f
+    fr[:, cols, :, torch.arange(wr)] = 1.0
+    fl = torch.zeros(b, f, h, w)
+    mx = torch.from_numpy(np.nan_to_num(match_x)).round().long() % f
+    fl.scatter_(1, mx.unsqueeze(1), 1.0)
+    return fl, fr
+
+
+def test_mining_picks_true_matches_as_positives_never_as_negatives():
+    rng = np.random.default_rng(0)
+    b, h, w, margin = 2, 16, 24, 10
+    d = rng.integers(-6, 7, (b, h, w)).astype(np.float32)
+    match = np.arange(w, dtype=np.float32)[None, None, :] - d + margin
+    occluded = rng.random((b, h, w)) < 0.2
+    real = np.ones((b, h, w + 2 * margin), bool)
+    fl, fr = _one_hot_features(match, w + 2 * margin)
+    s = mine(fl, fr, torch.from_numpy(match), torch.from_numpy(occluded), torch.from_numpy(real), Stage(0, 1, 4))
+    assert s.nocc.any()
+    assert torch.allclose(s.pos[s.nocc], torch.ones(()), atol=1e-5)
+    assert (s.neg[s.nocc] < 1e-5).all()  # offsets 1..4 never land on the true match
+    assert not (s.nocc & torch.from_numpy(occluded)).any()
+    assert s.occ.sum() > 0 and not (s.occ & ~torch.from_numpy(occluded)).any()
+    # occluded pixels only ever produce negatives: the occlusion loss pushes their similarity down
+    loss = triplet(s, 0.3, occlusion=True)
+    assert float(loss) >= 0
+
+
+def _tiny_config(name: str, steps: int) -> dict:
+    return {
+        "model": name, "seed": 0, "threads": 2, "bf16": True, "tile": [64, 64], "margin": 24, "batch": 2,
+        "lr": 2e-3, "lr_factors": [1.0, 1.0, 1.0], "checkpoint_every": 1000, "steps_per_stage": [steps],
+        "data": {"aerial": 0.5, "warped": 0.5, "pool": 2, "refresh": 0.0},
+    }
+
+
+def test_tiny_training_run_lowers_the_loss(tmp_path):
+    from training.loop import train
+
+    ckpt = train(_tiny_config("msaff", 20), tmp_path / "run", log=lambda *_: None)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    first = np.mean([r["loss"] for r in rows[:4]])
+    last = np.mean([r["loss"] for r in rows[-4:]])
+    print(f"triplet loss, first 4 steps {first:.4f}, last 4 {last:.4f}")
+    assert last < first
+    assert ckpt.is_file()
+    # resume: a second call continues from the checkpoint instead of starting again
+    cfg = _tiny_config("msaff", 22)
+    train(cfg, tmp_path / "run", log=lambda *_: None)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows][-3:] == [20, 21, 22]
+
+
+def test_bce_trains_the_mlp():
+    rng = np.random.default_rng(1)
+    sources = [(1.0, lambda r: warped_scene(r, (96, 128)))]
+    batch = make_batch(sources, rng, 2, (64, 64), 24)
+    net = models.create("msaff").eval()
+    mlp = models.create("mlp")
+    opt = torch.optim.Adam(mlp.parameters(), lr=1e-3)
+    with torch.no_grad():
+        fl, fr = net(torch.from_numpy(batch.left)), net(torch.from_numpy(batch.right))
+    s = mine(fl, fr, torch.from_numpy(batch.match_x), torch.from_numpy(batch.occluded),
+             torch.from_numpy(batch.right_real), Stage(0, 2, 8))
+    losses = []
+    for _ in range(30):
+        loss = bce(mlp, s, occlusion=True, generator=torch.Generator().manual_seed(0))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < losses[0]
+
+
+@pytest.mark.parametrize("name", ["msaff", "unet32", "unet_attention"])
+def test_training_and_export_parity(name, tmp_path, middlebury_root):
+    from training.data import middlebury
+    from training.data.tiles import INPUT_MEAN, INPUT_STD
+    from training.export import export_checkpoint
+    from training.loop import train
+
+    ckpt = train(_tiny_config(name, 2), tmp_path / "run", log=lambda *_: None)
+    cones = middlebury.load(str(middlebury_root), "cones").left[:101, :133]
+    real = (cones - INPUT_MEAN) / INPUT_STD
+    noise = np.random.default_rng(0).standard_normal((48, 80)).astype(np.float32)
+    images = [noise, real.astype(np.float32)] if name == "msaff" else [noise]
+    card = export_checkpoint(str(ckpt), str(tmp_path / "export"), images=images)
+    assert card["parity_max_abs"]["features"] <= 1e-4
+    assert card["parity_max_abs"]["mlp"] <= 1e-4
+    for fname, info in card["files"].items():
+        assert (tmp_path / "export" / fname).stat().st_size == info["bytes"]
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(tmp_path / "export" / f"{name}.onnx")).metadata_props}
+    assert meta["architecture"] == name and "input_mean" in meta and "commit" in meta
+
+
+def test_folder_layout_reader(tmp_path):
+    import imagecodecs
+
+    pair = tmp_path / "pair1"
+    pair.mkdir()
+    rng = np.random.default_rng(0)
+    img = (rng.random((20, 30)) * 255).astype(np.uint8)
+    imagecodecs.imwrite(str(pair / "left.png"), img)
+    imagecodecs.imwrite(str(pair / "right.png"), img)
+    disp = np.full((20, 30), 2.5, np.float32)
+    disp[0, 0] = np.inf
+    with open(pair / "disparity.pfm", "wb") as f:
+        f.write(b"Pf\n30 20\n-1.0\n")
+        f.write(np.flipud(disp).astype("<f4").tobytes())
+    (pair / "meta.json").write_text(json.dumps({"disparity_scale": 0.5, "sign": -1}))
+    assert folder_data.pairs(tmp_path) == [pair]
+    s = folder_data.load(pair)
+    assert s.disparity[5, 5] == pytest.approx(-5.0) and np.isnan(s.disparity[0, 0])
+    assert s.left.dtype == np.float32 and s.left.max() <= 1.0
+
+
+def test_similarity_metrics():
+    pos = np.array([0.9, 0.8, 0.7])
+    neg = np.array([0.1, 0.2, 0.3])
+    assert auc(pos, neg) == 1.0 and auc(neg, pos) == 0.0
+    assert auc(np.array([0.5]), np.array([0.5])) == 0.5
+    assert inter_area(pos, pos) == pytest.approx(1.0)
+    assert inter_area(pos, neg) == 0.0

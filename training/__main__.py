@@ -1,0 +1,48 @@
+"""``python -m training`` (also ``deepsim train``): train, export and evaluate similarity networks."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m training", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train (or resume) a run from a TOML config")
+    t.add_argument("--config", required=True)
+    t.add_argument("--out", required=True, help="run folder: checkpoints, metrics.jsonl")
+    t.add_argument("--no-resume", action="store_true")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a top-level config value (TOML syntax)")
+    e = sub.add_parser("export", help="export a checkpoint to ONNX with a parity check")
+    e.add_argument("checkpoint")
+    e.add_argument("--out", required=True, help="folder for <name>.onnx, <name>-mlp.onnx and the model card")
+    e.add_argument("--name", help="model name (default: the architecture)")
+    v = sub.add_parser("evaluate", help="JP / InterA / AUC of a checkpoint against NCC")
+    v.add_argument("checkpoint")
+    v.add_argument("--middlebury", help="Middlebury root (evaluates cones)")
+    v.add_argument("--out", help="folder for the JSON report and PNG plots")
+    args = ap.parse_args(argv)
+    if args.command == "train":
+        import tomllib
+
+        from training.loop import load_config, train
+
+        config = load_config(args.config)
+        for item in args.set:
+            key, _, value = item.partition("=")
+            config[key] = tomllib.loads(f"v = {value}")["v"]
+        train(config, args.out, resume=not args.no_resume)
+    elif args.command == "export":
+        from training.export import export_checkpoint
+
+        export_checkpoint(args.checkpoint, args.out, args.name)
+    elif args.command == "evaluate":
+        from training.evaluation import evaluate_checkpoint
+
+        evaluate_checkpoint(args.checkpoint, args.middlebury, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,154 @@
+"""Export to ONNX: the feature extractor (dynamic height and width, L2-normalised features) and
+the MLP, with metadata in each graph, a parity check against PyTorch and a model card.
+
+Input of the feature graph: ``image`` (N, 1, H, W) float32, the grey image scaled to 0..1
+(8-bit: x / 255; 16-bit: robust percentiles, as the service does) then (x - input_mean) /
+input_std. H and W should be multiples of ``multiple`` (the service pads by reflection and
+crops). Output ``features`` (N, 64, H, W), unit length along the channels, so the cosine is a
+dot product. The MLP graph maps ``pairs`` (N, 128) = [left, right] normalised features to
+``logits`` (N); similarity = sigmoid(logit).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from training import models
+from training.data.tiles import INPUT_MEAN, INPUT_STD
+from training.evaluation import load_checkpoint
+
+OPSET = 17
+RECEPTIVE_FIELD = {"msaff": 170, "unet32": 140, "unet_attention": 140}
+
+
+class NormalisedFeatures(torch.nn.Module):
+    def __init__(self, backbone: torch.nn.Module) -> None:
+        super().__init__()
+        self.backbone = backbone
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.backbone(image), dim=1)
+
+
+def sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+def _set_metadata(path: Path, meta: dict) -> None:
+    import onnx
+
+    m = onnx.load(str(path))
+    del m.metadata_props[:]
+    for k, v in meta.items():
+        entry = m.metadata_props.add()
+        entry.key, entry.value = k, v if isinstance(v, str) else json.dumps(v)
+    onnx.save(m, str(path))
+
+
+def export_features(backbone: torch.nn.Module, name: str, path: Path, meta: dict) -> None:
+    net = NormalisedFeatures(backbone).eval()
+    dummy = torch.zeros(1, 1, 64, 96)
+    torch.onnx.export(
+        net, (dummy,), str(path), input_names=["image"], output_names=["features"], opset_version=OPSET,
+        dynamic_axes={"image": {0: "n", 2: "height", 3: "width"}, "features": {0: "n", 2: "height", 3: "width"}},
+        dynamo=False,
+    )
+    _set_metadata(path, meta)
+
+
+def export_mlp(mlp: torch.nn.Module, path: Path, meta: dict) -> None:
+    torch.onnx.export(
+        mlp.eval(), (torch.zeros(8, 128),), str(path), input_names=["pairs"], output_names=["logits"],
+        opset_version=OPSET, dynamic_axes={"pairs": {0: "n"}, "logits": {0: "n"}}, dynamo=False,
+    )
+    _set_metadata(path, meta)
+
+
+def parity(backbone: torch.nn.Module, path: Path, images: list[np.ndarray]) -> float:
+    """Largest |onnxruntime - PyTorch| over the given network-normalised images (odd sizes allowed)."""
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    net = NormalisedFeatures(backbone).eval()
+    worst = 0.0
+    with torch.no_grad():
+        for img in images:
+            x = img[None, None].astype(np.float32)
+            ref = net(torch.from_numpy(x)).numpy()
+            got = sess.run(None, {"image": x})[0]
+            worst = max(worst, float(np.abs(ref - got).max()))
+    return worst
+
+
+def mlp_parity(mlp: torch.nn.Module, path: Path) -> float:
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(0).standard_normal((1000, 128)).astype(np.float32)
+    with torch.no_grad():
+        ref = mlp.eval()(torch.from_numpy(x)).numpy()
+    return float(np.abs(ref - sess.run(None, {"pairs": x})[0]).max())
+
+
+def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images: list[np.ndarray] | None = None) -> dict:
+    """Export a checkpoint's backbone and MLP to ``out``; returns the card written beside them."""
+    backbone, mlp, state = load_checkpoint(checkpoint)
+    arch = state["name"]
+    name = name or arch
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = state.get("config", {})
+    common = {
+        "architecture": arch,
+        "features": 64,
+        "multiple": int(getattr(backbone, "multiple", 8)),
+        "receptive_field_px": RECEPTIVE_FIELD.get(arch, 170),
+        "input": "grey float32 (N, 1, H, W): 0..1 (8-bit x/255; 16-bit percentiles 0.1/99.9 of valid pixels), then (x - input_mean) / input_std",
+        "input_mean": INPUT_MEAN,
+        "input_std": INPUT_STD,
+        "output": "features (N, 64, H, W), L2-normalised along channels",
+        "training_data": cfg.get("data", {}),
+        "training_steps": int(state["step"]),
+        "commit": _commit(),
+        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "parameters": models.count_parameters(backbone),
+        "disparity_sign": "left (x, y) matches right (x - d, y)",
+    }
+    feat_path = out_dir / f"{name}.onnx"
+    mlp_path = out_dir / f"{name}-mlp.onnx"
+    export_features(backbone, arch, feat_path, common)
+    export_mlp(mlp, mlp_path, {**common, "architecture": "mlp", "parameters": models.count_parameters(mlp),
+                               "input": "pairs (N, 128): [left, right] L2-normalised features", "output": "logits (N); similarity = sigmoid"})
+    rng = np.random.default_rng(0)
+    tests = images or [rng.standard_normal((61, 83)).astype(np.float32), rng.standard_normal((64, 128)).astype(np.float32)]
+    card = {
+        "name": name,
+        "architecture": arch,
+        "files": {
+            feat_path.name: {"sha256": sha256(feat_path), "bytes": feat_path.stat().st_size},
+            mlp_path.name: {"sha256": sha256(mlp_path), "bytes": mlp_path.stat().st_size},
+        },
+        "parity_max_abs": {"features": parity(backbone, feat_path, tests), "mlp": mlp_parity(mlp, mlp_path)},
+        "metadata": common,
+    }
+    (out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=2) + "\n")
+    return card

@@ -1,0 +1,150 @@
+"""The training loop: curriculum of sample-mining stages, triplet loss for the backbone and BCE
+for the MLP alternated on every batch, differential learning rates, bf16 autocast on the CPU,
+checkpoints with resume, a JSON-lines metrics log and a validation JP per stage."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import tomllib
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from training import models
+from training.data.tiles import make_batch
+from training.losses import bce, triplet
+from training.mining import CURRICULUM, Stage, mine
+from training.sources import build_sources
+
+#: name prefixes of each architecture's parameter groups, for the differential learning rates
+LR_GROUPS = {
+    "msaff": {"encoder": ("stem", "branches"), "bottleneck": ("fusions",), "decoder": ("head",)},
+    "unet32": {"encoder": tuple(f"encoder.blocks.{i}" for i in range(4)), "bottleneck": ("encoder.blocks.4",),
+               "decoder": ("ups", "decoders", "head")},
+    "unet_attention": {"encoder": tuple(f"encoder.blocks.{i}" for i in range(4)), "bottleneck": ("encoder.blocks.4", "gating"),
+                       "decoder": ("attention", "ups", "decoders", "sides", "head")},
+}
+
+
+def load_config(path: str | Path) -> dict:
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def param_groups(name: str, model: torch.nn.Module, lr: float, factors: list[float]) -> list[dict]:
+    """decoder lr * factors[0], bottleneck lr * factors[1], encoder lr * factors[2]."""
+    groups = LR_GROUPS[name]
+    buckets: dict[str, list] = {"decoder": [], "bottleneck": [], "encoder": []}
+    for pname, p in model.named_parameters():
+        for g, prefixes in groups.items():
+            if pname.startswith(prefixes):
+                buckets[g].append(p)
+                break
+        else:
+            raise RuntimeError(f"parameter {pname} is in no learning-rate group")
+    return [{"params": buckets[g], "lr": lr * f, "name": g} for g, f in zip(("decoder", "bottleneck", "encoder"), factors)]
+
+
+def stage_at(step: int, steps_per_stage: list[int]) -> tuple[int, Stage]:
+    total = 0
+    for i, n in enumerate(steps_per_stage):
+        total += n
+        if step < total:
+            return i, CURRICULUM[i]
+    return len(steps_per_stage) - 1, CURRICULUM[len(steps_per_stage) - 1]
+
+
+def _save(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> Path:
+    """Run (or resume) a training run; returns the path of the last checkpoint."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    name = config["model"]
+    torch.set_num_threads(int(config.get("threads", os.cpu_count() or 1)))
+    seed = int(config.get("seed", 0))
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = models.create(name)
+    mlp = models.create("mlp")
+    lr = float(config.get("lr", 1e-3))
+    opt = torch.optim.Adam(param_groups(name, model, lr, config.get("lr_factors", [1.0, 0.1, 0.01])))
+    opt_mlp = torch.optim.Adam(mlp.parameters(), lr=float(config.get("mlp_lr", 1e-3)))
+    steps_per_stage = list(config["steps_per_stage"])
+    total = sum(steps_per_stage)
+    step = 0
+    ckpt = out / "last.pt"
+    if resume and ckpt.is_file():
+        state = torch.load(ckpt, weights_only=False)
+        model.load_state_dict(state["model"])
+        mlp.load_state_dict(state["mlp"])
+        opt.load_state_dict(state["opt"])
+        opt_mlp.load_state_dict(state["opt_mlp"])
+        step = int(state["step"])
+        rng.bit_generator.state = state["numpy_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        log(f"resumed {ckpt} at step {step}")
+    (out / "config.json").write_text(json.dumps(config, indent=2))
+    tile = tuple(config.get("tile", (128, 128)))
+    margin = int(config.get("margin", 64))
+    bf16 = bool(config.get("bf16", True))
+    sources = build_sources(config["data"], rng, tile)
+    if bf16:
+        model = model.to(memory_format=torch.channels_last)
+    metrics = open(out / "metrics.jsonl", "a")
+    every = int(config.get("checkpoint_every", 50))
+    model.train()
+    mlp.train()
+    while step < total:
+        si, stage = stage_at(step, steps_per_stage)
+        t0 = time.perf_counter()
+        batch = make_batch(sources, rng, int(config.get("batch", 4)), tile, margin, float(config.get("augment", 1.0)))
+        t_data = time.perf_counter() - t0
+        left = torch.from_numpy(batch.left)
+        right = torch.from_numpy(batch.right)
+        if bf16:
+            left, right = left.to(memory_format=torch.channels_last), right.to(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            fl = model(left)
+            fr = model(right)
+        s = mine(fl.float(), fr.float(), torch.from_numpy(batch.match_x), torch.from_numpy(batch.occluded),
+                 torch.from_numpy(batch.right_real), stage)
+        loss = triplet(s, float(config.get("margin_triplet", 0.3)), stage.occlusion)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        mlp_loss = bce(mlp, s, stage.occlusion)
+        opt_mlp.zero_grad(set_to_none=True)
+        mlp_loss.backward()
+        opt_mlp.step()
+        step += 1
+        with torch.no_grad():
+            m = s.nocc
+            jp = float(((s.pos > s.neg) & m).sum() / m.sum().clamp(min=1))
+            rec = {
+                "step": step, "stage": si, **asdict(stage), "loss": float(loss), "mlp_loss": float(mlp_loss),
+                "jp": jp, "pos": float(s.pos[m].mean()) if m.any() else None, "neg": float(s.neg[m].mean()) if m.any() else None,
+                "occ_sim": float(((s.occ_a + s.occ_b) / 2)[s.occ].mean()) if s.occ.any() else None,
+                "seconds": round(time.perf_counter() - t0, 3), "data_seconds": round(t_data, 3),
+            }
+        metrics.write(json.dumps(rec) + "\n")
+        metrics.flush()
+        if step % 10 == 0 or step == total:
+            log(f"step {step}/{total} stage {si} a={stage.alpha} b=({stage.b1},{stage.b2}) occ={stage.occlusion} "
+                f"loss {rec['loss']:.4f} mlp {rec['mlp_loss']:.4f} jp {jp:.3f} {rec['seconds']:.2f}s/step")
+        if step % every == 0 or step == total or stage_at(step, steps_per_stage)[0] != si:
+            _save(ckpt, {
+                "model": model.state_dict(), "mlp": mlp.state_dict(), "opt": opt.state_dict(),
+                "opt_mlp": opt_mlp.state_dict(), "step": step, "config": config, "name": name,
+                "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            })
+    metrics.close()
+    return ckpt

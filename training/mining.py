@@ -1,0 +1,94 @@
+"""Ensemble sample mining (DeepSim-Nets): whole tiles, positives at D + U[-a, a], negatives at
+D +- U[b1, b2] along the epipolar line, gathered from the right feature map by linear
+interpolation; samples outside the right image are masked; occluded pixels give negatives only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One curriculum stage: positive jitter ``alpha``, negative interval [b1, b2], occlusion term."""
+
+    alpha: float
+    b1: float
+    b2: float
+    occlusion: bool = False
+
+
+CURRICULUM = (
+    Stage(1, 2, 8), Stage(1, 2, 6), Stage(1, 1, 5), Stage(1, 1, 4),
+    Stage(0, 2, 8), Stage(0, 2, 6), Stage(0, 1, 5), Stage(0, 1, 4),
+    Stage(0, 1, 4, occlusion=True),
+)
+
+
+def gather_columns(fr: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Right features (B, F, H, Wr) at fractional columns x (B, H, W) -> (B, F, H, W)."""
+    b, f, h, wr = fr.shape
+    x = x.clamp(0, wr - 1)
+    x0 = x.floor().long().clamp(0, wr - 1)
+    x1 = (x0 + 1).clamp(max=wr - 1)
+    t = (x - x0.to(x.dtype)).unsqueeze(1)
+    idx0 = x0.unsqueeze(1).expand(b, f, h, -1)
+    idx1 = x1.unsqueeze(1).expand(b, f, h, -1)
+    return torch.gather(fr, 3, idx0) * (1 - t) + torch.gather(fr, 3, idx1) * t
+
+
+@dataclass
+class Samples:
+    """Cosine similarities and features of the mined pairs, with their masks (B, H, W)."""
+
+    pos: torch.Tensor
+    neg: torch.Tensor
+    nocc: torch.Tensor  # mask of usable non-occluded pixels
+    occ_a: torch.Tensor  # occluded pixels: two negatives
+    occ_b: torch.Tensor
+    occ: torch.Tensor
+    left_feat: torch.Tensor  # normalised (B, F, H, W)
+    pos_feat: torch.Tensor
+    neg_feat: torch.Tensor
+    occ_feat_a: torch.Tensor
+    occ_feat_b: torch.Tensor
+
+
+def mine(
+    fl: torch.Tensor,
+    fr: torch.Tensor,
+    match_x: torch.Tensor,
+    occluded: torch.Tensor,
+    right_real: torch.Tensor,
+    stage: Stage,
+    generator: torch.Generator | None = None,
+) -> Samples:
+    """Mine positives and negatives for every pixel of the left tiles."""
+    fl = F.normalize(fl.float(), dim=1)
+    fr = F.normalize(fr.float(), dim=1)
+    b, _, h, w = fl.shape
+    wr = fr.shape[-1]
+    known = torch.isfinite(match_x)
+    mx = torch.where(known, match_x, torch.zeros_like(match_x))
+    rnd = lambda: torch.rand(mx.shape, generator=generator, device=mx.device)  # noqa: E731
+    sign = torch.where(rnd() < 0.5, -1.0, 1.0)
+    pos_x = mx + (2 * rnd() - 1) * stage.alpha
+    neg_x = mx + sign * (stage.b1 + rnd() * (stage.b2 - stage.b1))
+
+    def inside(x):
+        xi = x.round().long().clamp(0, wr - 1)
+        real = torch.gather(right_real, 2, xi)
+        return (x >= 0) & (x <= wr - 1) & real
+
+    pos_f, neg_f = gather_columns(fr, pos_x), gather_columns(fr, neg_x)
+    nocc = known & ~occluded & inside(pos_x) & inside(neg_x)
+    # occluded pixels: one negative near the (hidden) match, one further along the line
+    occ_ax = mx + (2 * rnd() - 1) * (stage.b1 + 1)
+    occ_bx = mx + sign * (stage.b1 + rnd() * (stage.b2 - stage.b1))
+    occ_fa, occ_fb = gather_columns(fr, occ_ax), gather_columns(fr, occ_bx)
+    occ = known & occluded & inside(occ_ax) & inside(occ_bx)
+    cos = lambda a: (fl * a).sum(1)  # noqa: E731
+    return Samples(cos(pos_f), cos(neg_f), nocc, cos(occ_fa), cos(occ_fb), occ, fl, pos_f, neg_f, occ_fa, occ_fb)

@@ -1,0 +1,52 @@
+"""Training data sources from a config: generated scenes (kept in a slowly refreshed pool, since
+a scene feeds many tiles), Middlebury pairs and user folders."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from training.data import folder as folder_data
+from training.data import middlebury as middlebury_data
+from training.data.procedural import AerialSceneConfig, aerial_scene
+from training.data.sample import StereoSample
+from training.data.warping import warped_scene
+
+Source = Callable[[np.random.Generator], StereoSample]
+
+
+class ScenePool:
+    """Draws from a pool of generated scenes, regenerating one with probability ``refresh``."""
+
+    def __init__(self, make: Source, size: int, refresh: float, rng: np.random.Generator) -> None:
+        self.make, self.refresh = make, refresh
+        self.pool = [make(rng) for _ in range(size)]
+
+    def __call__(self, rng: np.random.Generator) -> StereoSample:
+        if rng.random() < self.refresh:
+            self.pool[int(rng.integers(len(self.pool)))] = self.make(rng)
+        return self.pool[int(rng.integers(len(self.pool)))]
+
+
+def build_sources(data: dict, rng: np.random.Generator, tile: tuple[int, int]) -> list[tuple[float, Source]]:
+    """[(weight, source)] from the ``[data]`` table of a training config."""
+    size = (max(tile[0] + 32, 160), max(tile[1] + 96, 256))
+    out: list[tuple[float, Source]] = []
+    pool, refresh = int(data.get("pool", 12)), float(data.get("refresh", 0.25))
+    if data.get("aerial", 0) > 0:
+        cfg = AerialSceneConfig(size=size)
+        out.append((float(data["aerial"]), ScenePool(lambda r: aerial_scene(r, cfg), pool, refresh, rng)))
+    if data.get("warped", 0) > 0:
+        out.append((float(data["warped"]), ScenePool(lambda r: warped_scene(r, size), pool, refresh, rng)))
+    if data.get("middlebury", 0) > 0:
+        scenes = [middlebury_data.load(data["middlebury_root"], n) for n in data.get("middlebury_scenes", [])]
+        if scenes:
+            out.append((float(data["middlebury"]), lambda r, s=scenes: s[int(r.integers(len(s)))]))
+    if data.get("folder"):
+        samples = [folder_data.load(p) for p in folder_data.pairs(data["folder"])]
+        if samples:
+            out.append((float(data.get("folder_weight", 1.0)), lambda r, s=samples: s[int(r.integers(len(s)))]))
+    if not out:
+        raise ValueError("the [data] table selects no source")
+    return out
