@@ -32,6 +32,7 @@ bench: venv
 	$(PY) -m benchmarks.memory_large
 
 train-msaff: venv
+	mkdir -p runs
 	nohup $(PY) -m training train --config training/configs/msaff.toml --out runs/msaff-cpu > runs/msaff-cpu.log 2>&1 &
 	@echo "training in the background: tail -f runs/msaff-cpu.log (rerun to resume)"
 
