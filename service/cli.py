@@ -10,7 +10,7 @@ import time
 from service import __version__
 from service.errors import InputError
 from service.pipeline.matcher import MatchConfig
-from service.run import KNOWN_MODELS, SIMILARITIES, MatchRequest, run_match
+from service.run import SIMILARITIES, MatchRequest, run_match
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,7 +27,7 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--out", required=True, help="output folder (created)")
     m.add_argument("--disp-min", type=int, help="smallest disparity, pixels (default -width/8)")
     m.add_argument("--disp-max", type=int, help="largest disparity, pixels (default +width/8)")
-    m.add_argument("--model", default="ncc", help=f"matching model ({', '.join(KNOWN_MODELS)})")
+    m.add_argument("--model", default="ncc", help="ncc, or a model shipped in models/ (DEEPSIM_MODELS_DIR)")
     m.add_argument("--similarity", default="cosine", choices=SIMILARITIES, help="learned similarity head")
     m.add_argument("--left-mask", help="left validity mask, non-zero = valid")
     m.add_argument("--right-mask", help="right validity mask, non-zero = valid")

@@ -12,6 +12,7 @@ import numpy as np
 
 from service import __version__
 from service.errors import InputError
+from service.inference import registry
 from service.io import images, outputs
 from service.pipeline.matcher import MatchConfig, MatchResult, Progress, default_range, match
 
@@ -19,7 +20,6 @@ SIGN_CONVENTION = (
     "left pixel (x, y) matches right pixel (x - d, y), as Middlebury and OpenCV; "
     "Pandora's disparity and MicMac's Px are -d"
 )
-KNOWN_MODELS = ("ncc",)
 SIMILARITIES = ("cosine", "mlp")
 
 
@@ -48,12 +48,14 @@ def resolve_range(width: int, disp_min: int | None, disp_max: int | None) -> tup
 
 def run_match(req: MatchRequest, config: MatchConfig | None = None, progress: Progress | None = None) -> dict:
     """Read the pair, match it, write the outputs; returns the metadata written."""
-    if req.model not in KNOWN_MODELS:
-        raise InputError(f"unknown model {req.model!r}; available: {', '.join(KNOWN_MODELS)}")
     if req.similarity not in SIMILARITIES:
         raise InputError(f"unknown similarity {req.similarity!r}; choose one of {', '.join(SIMILARITIES)}")
+    card = None if req.model == "ncc" else registry.get(req.model)  # unknown or corrupt: ModelError
+    if card is not None and req.similarity == "mlp" and card.mlp is None:
+        raise InputError(f"model {req.model!r} ships no MLP; use --similarity cosine")
     config = config or MatchConfig()
     config.model = req.model
+    config.similarity = req.similarity
     t0 = time.perf_counter()
     left = images.read_image(req.left)
     right = images.read_image(req.right)
@@ -72,7 +74,7 @@ def run_match(req: MatchRequest, config: MatchConfig | None = None, progress: Pr
     r_img = images.normalise(right.data, rv)
     t_read = time.perf_counter() - t0
     result = match(l_img, r_img, disp_min, disp_max, lv, rv, config, progress)
-    meta = metadata(req, config, result, left, disp_min, disp_max)
+    meta = metadata(req, config, result, left, disp_min, disp_max, card)
     meta["timings_s"]["read"] = round(t_read, 4)
     t = time.perf_counter()
     outputs.write_outputs(req.out_dir, result.disparity, result.similarity, result.occlusion, meta, left.geo_tags)
@@ -83,7 +85,8 @@ def run_match(req: MatchRequest, config: MatchConfig | None = None, progress: Pr
 
 
 def metadata(
-    req: MatchRequest, config: MatchConfig, result: MatchResult, left: images.Image, disp_min: int, disp_max: int
+    req: MatchRequest, config: MatchConfig, result: MatchResult, left: images.Image, disp_min: int, disp_max: int,
+    card: registry.ModelCard | None = None,
 ) -> dict:
     valid = np.isfinite(result.disparity)
     return {
@@ -98,7 +101,12 @@ def metadata(
             "size": {"width": left.shape[1], "height": left.shape[0]},
             "dtype": str(left.data.dtype),
         },
-        "model": {"name": req.model, "sha256": None, "similarity": None if req.model == "ncc" else req.similarity},
+        "model": {
+            "name": req.model,
+            "sha256": card.sha256 if card else None,
+            "similarity": None if card is None else req.similarity,
+            "architecture": card.architecture if card else "zero-mean NCC",
+        },
         "disparity_range": {"min": disp_min, "max": disp_max},
         "sign_convention": SIGN_CONVENTION,
         "levels": [lv.as_dict() for lv in result.levels],

@@ -30,6 +30,10 @@ class MatchConfig:
     """Parameters of the matcher (disparities in pixels of the level they apply to)."""
 
     model: str = "ncc"
+    #: learned similarity head: cosine (default) or mlp
+    similarity: str = "cosine"
+    #: onnxruntime threads (None: DEEPSIM_THREADS or the CPUs this process may use)
+    threads: int | None = None
     #: NCC window at the coarse levels (index > ``fine_from``: 1/8 and coarser, the paper's NCC
     #: levels) and at the fine ones (where the learned cost goes; with SGM on top a 3 x 3 NCC
     #: measured best there on Middlebury: D1 teddy 5.8% against 9.6% for 7 x 7)
@@ -114,12 +118,11 @@ def match(
         raise InputError("the left image has no valid pixel (all nodata)")
     if not rv.any():
         raise InputError("the right image has no valid pixel (all nodata)")
+    # NCC at 1/8 and coarser (the paper's split), the model from 1/4 to full resolution
+    matchers = {k: ("ncc" if config.model == "ncc" or k > config.fine_from else config.model) for k in range(32)}
     plan = pyramid.plan_levels(
-        shape, disp_min, disp_max, config.model, config.levels, config.max_coarse_range, config.min_coarse_size
+        shape, disp_min, disp_max, matchers, config.levels, config.max_coarse_range, config.min_coarse_size
     )
-    for lvl in plan:
-        if lvl.matcher not in matching_cost.available():
-            raise InputError(f"unknown matcher {lvl.matcher!r}; available: {', '.join(matching_cost.available())}")
     timings: dict[str, float] = defaultdict(float)
     t0 = time.perf_counter()
     top = plan[0].index
@@ -148,9 +151,9 @@ def match(
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
         window = config.window if lvl.index > config.fine_from else config.fine_window
-        cost = matching_cost.create(lvl.matcher, window=window)
+        cost = matching_cost.create(lvl.matcher, window, config.similarity, config.threads)
         cost.prepare(img_l, img_r, ok_l, ok_r)
-        cost_r = matching_cost.create(lvl.matcher, window=window)
+        cost_r = cost.mirror()
         cost_r.prepare(img_r[:, ::-1].copy(), img_l[:, ::-1].copy(), ok_r[:, ::-1].copy(), ok_l[:, ::-1].copy())
 
         def level_progress(f: float, stage: str, _i=i, _done=done) -> None:

@@ -13,13 +13,15 @@ def available() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def create(name: str, **kwargs) -> MatchingCost:
-    """A matching cost by name; unknown names raise ``KeyError`` listing the known ones."""
-    try:
-        cls = _REGISTRY[name]
-    except KeyError:
-        raise KeyError(f"unknown matching cost {name!r}; known: {', '.join(available())}") from None
-    return cls(**kwargs)
+def create(name: str, window: int = 7, similarity: str = "cosine", threads: int | None = None) -> MatchingCost:
+    """A matching cost by name: ``ncc`` (with ``window``) or a shipped model of ``models/``
+    (with ``similarity`` cosine or mlp). Unknown names raise ``ModelError`` listing the known."""
+    if name in _REGISTRY:
+        return _REGISTRY[name](window=window)
+    from service.inference import registry
+    from service.pipeline.matching_cost.learned import LearnedCost
+
+    return LearnedCost(registry.get(name), similarity, threads=threads)
 
 
 __all__ = ["MatchingCost", "ZeroMeanNCC", "available", "create"]

@@ -26,6 +26,11 @@ class MatchingCost(ABC):
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """Costs for image rows ``rows``; ``lo``/``hi`` (n_rows, W) int32, inclusive."""
 
+    @abstractmethod
+    def mirror(self) -> "MatchingCost":
+        """An unprepared cost for the right view, which the matcher prepares with the mirrored
+        pair (mirrored right as left, mirrored left as right)."""
+
     @staticmethod
     def similarity(cost: np.ndarray) -> np.ndarray:
         """Similarity in [0, 1] for a cost of this matcher (default 1 - cost)."""

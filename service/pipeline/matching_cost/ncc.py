@@ -22,6 +22,9 @@ class ZeroMeanNCC(MatchingCost):
         self.window = window
         self.eps = np.float32(eps)
 
+    def mirror(self) -> "ZeroMeanNCC":
+        return ZeroMeanNCC(self.window, float(self.eps))
+
     def prepare(self, left, right, left_valid, right_valid) -> None:
         w, half = self.window, self.window // 2
         left = left.astype(np.float32, copy=False)

@@ -1,0 +1,105 @@
+"""The models shipped in ``models/``: one ``<name>.card.json`` per model, naming its ONNX graphs
+and their SHA-256. A graph whose checksum differs from its card is refused."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+from service.errors import InputError
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "models"
+
+
+class ModelError(InputError):
+    """A model that cannot be used: unknown name, missing file, checksum mismatch."""
+
+
+@dataclass
+class ModelCard:
+    name: str
+    architecture: str
+    features: Path
+    mlp: Path | None
+    sha256: dict[str, str]
+    metadata: dict = field(default_factory=dict)
+    card: dict = field(default_factory=dict)
+
+    @property
+    def multiple(self) -> int:
+        return int(self.metadata.get("multiple", 8))
+
+    @property
+    def receptive_field(self) -> int:
+        return int(self.metadata.get("receptive_field_px", 170))
+
+
+def models_dir() -> Path:
+    return Path(os.environ.get("DEEPSIM_MODELS_DIR", DEFAULT_DIR))
+
+
+def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
+    """All model cards in ``directory`` (default ``DEEPSIM_MODELS_DIR`` or the repository's models/)."""
+    root = Path(directory) if directory else models_dir()
+    out: dict[str, ModelCard] = {}
+    for path in sorted(root.glob("*.card.json")) if root.is_dir() else []:
+        card = json.loads(path.read_text())
+        files = card["files"]
+        feats = [f for f in files if not f.endswith("-mlp.onnx")]
+        mlps = [f for f in files if f.endswith("-mlp.onnx")]
+        out[card["name"]] = ModelCard(
+            name=card["name"],
+            architecture=card.get("architecture", card["name"]),
+            features=root / feats[0],
+            mlp=root / mlps[0] if mlps else None,
+            sha256={f: v["sha256"] for f, v in files.items()},
+            metadata=card.get("metadata", {}),
+            card=card,
+        )
+    return out
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@lru_cache(maxsize=16)
+def _verified(path: str, size: int, mtime: float, expected: str) -> bool:
+    return _sha256(Path(path)) == expected
+
+
+def verify(card: ModelCard) -> None:
+    """Check every graph of the card against its SHA-256; raise ModelError on any mismatch."""
+    for path in [card.features] + ([card.mlp] if card.mlp else []):
+        if not path.is_file():
+            raise ModelError(f"model {card.name!r}: file {path.name} is missing")
+        st = path.stat()
+        if not _verified(str(path), st.st_size, st.st_mtime, card.sha256[path.name]):
+            raise ModelError(f"model {card.name!r}: {path.name} does not match the SHA-256 of its card; refusing to load it")
+
+
+def get(name: str, directory: str | Path | None = None) -> ModelCard:
+    cards = discover(directory)
+    if name not in cards:
+        known = ", ".join(["ncc", *sorted(cards)])
+        raise ModelError(f"unknown model {name!r}; available: {known}")
+    card = cards[name]
+    verify(card)
+    return card
+
+
+def default_model(directory: str | Path | None = None) -> str:
+    """The shipped model marked ``"default": true`` in its card, else the first, else ``ncc``."""
+    cards = discover(directory)
+    for name, card in cards.items():
+        if card.card.get("default"):
+            return name
+    return next(iter(cards), "ncc")

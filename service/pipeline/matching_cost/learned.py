@@ -1,0 +1,132 @@
+"""Learned similarity from a shipped ONNX feature extractor: cosine of L2-normalised features
+(cost (1 - cos) / 2) or the MLP decision network (cost 1 - sigmoid(logit)), evaluated only
+inside each pixel's interval.
+
+Features are computed per row strip on fixed-size tiles (``service.inference.features``) and
+shared by the two views: the right view's mirrored matcher reuses the same feature maps,
+mirrored, instead of running the network on mirrored images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.inference import sessions
+from service.inference.features import TiledFeatures
+from service.inference.registry import ModelCard
+from service.pipeline.matching_cost.base import MatchingCost
+from service.pipeline.volume import INVALID, BandedVolume
+
+CHUNK = 64  # left columns per matrix product
+
+
+def band_cells(lo: np.ndarray, hi: np.ndarray, offset: np.ndarray, k: int, c0: int, c1: int, w: int):
+    """For left columns [c0, c1): disparities (n, B, K), right columns of the needed window
+    [a, b), the cells' right column inside it and whether each cell is a candidate."""
+    d = offset[:, c0:c1, None] + np.arange(k, dtype=np.int32)
+    x = np.arange(c0, c1, dtype=np.int32)[None, :, None]
+    have = hi[:, c0:c1] >= lo[:, c0:c1]
+    dlo = int(lo[:, c0:c1][have].min())
+    dhi = int(hi[:, c0:c1][have].max())
+    a, b = max(0, c0 - dhi), min(w, c1 - dlo)
+    rc = x - d
+    ok = (rc >= a) & (rc < b) & (d >= lo[:, c0:c1, None]) & (d <= hi[:, c0:c1, None])
+    return d, rc - a, ok, a, b
+
+
+class _Features:
+    """Per-strip features of a pair, cached for the strip being matched."""
+
+    def __init__(self, extractor: TiledFeatures) -> None:
+        self.extractor = extractor
+        self.key = None
+        self.value = None
+
+    def get(self, left: np.ndarray, right: np.ndarray, rows: slice):
+        key = (id(left), id(right), rows.start, rows.stop)
+        if key != self.key:
+            self.value = (self.extractor(left, rows), self.extractor(right, rows))
+            self.key = key
+        return self.value
+
+
+class LearnedCost(MatchingCost):
+    """Cosine or MLP similarity of a shipped model."""
+
+    def __init__(self, card: ModelCard, similarity: str = "cosine", threads: int | None = None,
+                 core: int = 256, margin: int = 96, mirrored_of: "LearnedCost | None" = None) -> None:
+        if similarity not in ("cosine", "mlp"):
+            raise ValueError(f"unknown similarity {similarity!r}")
+        if similarity == "mlp" and card.mlp is None:
+            raise ValueError(f"model {card.name!r} ships no MLP")
+        self.card, self.similarity_kind = card, similarity
+        self.name = f"{card.name}/{similarity}"
+        self.threads = threads
+        meta = card.metadata
+        if mirrored_of is None:
+            extractor = TiledFeatures(card.features, meta.get("input_mean", 0.4346), meta.get("input_std", 0.1949),
+                                      core=core, margin=margin, multiple=card.multiple, threads=threads)
+            self.cache = _Features(extractor)
+        else:
+            self.cache = mirrored_of.cache
+        self.mirrored = mirrored_of is not None
+        self.mlp_sess = sessions.get_session(card.mlp, threads) if similarity == "mlp" else None
+
+    def prepare(self, left, right, left_valid, right_valid) -> None:
+        self.left, self.right = left, right
+        self.left_valid, self.right_valid = left_valid, right_valid
+
+    def mirror(self) -> "LearnedCost":
+        """The right view's cost: the same features, roles swapped and mirrored."""
+        m = LearnedCost(self.card, self.similarity_kind, self.threads, mirrored_of=self)
+        m.source = self
+        return m
+
+    def _strip_features(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
+        if not self.mirrored:
+            return self.cache.get(self.left, self.right, rows)
+        src = self.source
+        fl, fr = self.cache.get(src.left, src.right, rows)
+        return fr[:, ::-1], fl[:, ::-1]
+
+    def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
+        vol = BandedVolume.from_intervals(lo, hi)
+        n, w, k = vol.shape
+        if not (hi >= lo).any():
+            return vol
+        fl, fr = self._strip_features(rows)
+        left_ok = self.left_valid[rows]
+        right_ok = self.right_valid[rows]
+        for c0 in range(0, w, CHUNK):
+            c1 = min(w, c0 + CHUNK)
+            if not (hi[:, c0:c1] >= lo[:, c0:c1]).any():
+                continue
+            d, rc, ok, a, b = band_cells(lo, hi, vol.offset, k, c0, c1, w)
+            if a >= b:
+                continue
+            rcc = np.clip(rc, 0, b - a - 1)
+            ok &= left_ok[:, c0:c1, None] & np.take_along_axis(right_ok[:, a:b], rcc.reshape(n, -1), axis=1).reshape(rcc.shape)
+            if self.similarity_kind == "cosine":
+                sims = np.matmul(fl[:, c0:c1], fr[:, a:b].transpose(0, 2, 1))  # (n, B, R) cosines
+                vals = np.take_along_axis(sims, rcc, axis=2)
+                cost = (1.0 - vals) * np.float32(0.5)
+            else:
+                cost = 1.0 - self._mlp(fl[:, c0:c1], fr[:, a:b], rcc, ok)
+            vol.cost[:, c0:c1] = np.where(ok, cost, INVALID).astype(np.float32)
+        return vol
+
+    def _mlp(self, fl: np.ndarray, fr: np.ndarray, rcc: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """sigmoid(MLP([left, right])) for the candidate cells, by batches through onnxruntime."""
+        n, bw, k = rcc.shape
+        out = np.zeros((n, bw, k), np.float32)
+        rows, cols, ks = np.nonzero(ok)
+        step = 65536
+        for s in range(0, rows.size, step):
+            r, c, kk = rows[s : s + step], cols[s : s + step], ks[s : s + step]
+            pairs = np.concatenate([fl[r, c], fr[r, rcc[r, c, kk]]], axis=1).astype(np.float32)
+            logits = sessions.run(self.mlp_sess, {"pairs": pairs})[0]
+            out[r, c, kk] = 1.0 / (1.0 + np.exp(-logits))
+        return out
+
+    def similarity(self, cost: np.ndarray) -> np.ndarray:
+        return 1.0 - cost

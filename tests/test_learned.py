@@ -1,0 +1,156 @@
+"""Learned similarity in the pipeline: shipped models, tiled features, cosine and MLP costs."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from service.cli import main
+from service.inference import registry
+from service.inference.features import TiledFeatures
+from service.inference.registry import ModelError
+from service.pipeline.matching_cost.learned import LearnedCost
+from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.volume import INVALID_THRESHOLD
+
+
+@pytest.fixture(scope="module")
+def card():
+    name = registry.default_model()
+    assert name != "ncc", "no model shipped in models/"
+    return registry.get(name)
+
+
+def _texture(h, w, seed=0):
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    return np.clip(0.5 + 0.2 * gaussian_filter(rng.standard_normal((h, w)), 1.2) / 0.25, 0, 1).astype(np.float32)
+
+
+def test_shipped_model_loads_and_verifies(card):
+    assert card.features.is_file() and card.mlp is not None
+    assert set(card.sha256) == {card.features.name, card.mlp.name}
+    assert card.metadata["architecture"] == card.architecture
+
+
+def test_checksum_mismatch_is_refused(card, tmp_path, capsys):
+    bad = tmp_path / "models"
+    shutil.copytree(card.features.parent, bad)
+    data = bytearray((bad / card.features.name).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (bad / card.features.name).write_bytes(bytes(data))
+    with pytest.raises(ModelError, match="does not match the SHA-256"):
+        registry.get(card.name, bad)
+
+
+def test_unknown_model_is_refused():
+    with pytest.raises(ModelError, match="unknown model 'nope'; available: ncc"):
+        registry.get("nope")
+
+
+def test_tiled_features_equal_whole_image_away_from_the_border(card):
+    img = _texture(232, 272)
+    whole = TiledFeatures(card.features, 0.4346, 0.1949, multiple=card.multiple, whole_limit=10_000)(img, slice(0, 232))
+    tiled = TiledFeatures(card.features, 0.4346, 0.1949, core=64, margin=96, multiple=card.multiple, whole_limit=0)
+    part = tiled(img, slice(90, 150))
+    b = 96
+    diff = np.abs(part[:, b:-b] - whole[90:150, b:-b]).max()
+    print(f"max |tiled - whole| away from the border: {diff:.2e}")
+    assert diff < 1e-4
+
+
+def _prepared(card, similarity, h=48, w=64, seed=1):
+    left = _texture(h, w, seed)
+    right = np.roll(left, -3, axis=1)
+    cost = LearnedCost(card, similarity)
+    ok = np.ones((h, w), bool)
+    cost.prepare(left, right, ok, ok)
+    rng = np.random.default_rng(seed)
+    lo = rng.integers(-6, 4, (h, w)).astype(np.int32)
+    hi = (lo + rng.integers(0, 8, (h, w))).astype(np.int32)
+    return cost, left, right, lo, hi
+
+
+def test_cosine_cost_matches_slow_reference(card):
+    cost, left, right, lo, hi = _prepared(card, "cosine")
+    vol = cost.volume(slice(0, 48), lo, hi)
+    fl, fr = cost._strip_features(slice(0, 48))
+    h, w, k = vol.shape
+    checked = 0
+    for y in range(0, h, 5):
+        for x in range(w):
+            for j in range(k):
+                d = int(vol.offset[y, x]) + j
+                c = vol.cost[y, x, j]
+                if d > hi[y, x] or not (0 <= x - d < w):
+                    assert c >= INVALID_THRESHOLD
+                    continue
+                ref = (1 - float(np.dot(fl[y, x], fr[y, x - d]))) / 2
+                assert c == pytest.approx(ref, abs=1e-5)
+                checked += 1
+    assert checked > 500
+
+
+def test_mlp_cost_matches_slow_reference(card):
+    from service.inference import sessions
+
+    cost, left, right, lo, hi = _prepared(card, "mlp", h=16, w=40)
+    vol = cost.volume(slice(0, 16), lo, hi)
+    fl, fr = cost._strip_features(slice(0, 16))
+    sess = sessions.get_session(card.mlp)
+    h, w, k = vol.shape
+    for y in range(0, h, 3):
+        for x in range(0, w, 3):
+            for j in range(k):
+                d = int(vol.offset[y, x]) + j
+                if d > hi[y, x] or not (0 <= x - d < w):
+                    continue
+                pair = np.concatenate([fl[y, x], fr[y, x - d]])[None].astype(np.float32)
+                ref = 1 - 1 / (1 + np.exp(-sess.run(None, {"pairs": pair})[0][0]))
+                assert vol.cost[y, x, j] == pytest.approx(ref, abs=1e-5)
+
+
+def test_right_view_reuses_the_left_features(card):
+    cost, left, right, lo, hi = _prepared(card, "cosine")
+    mirrored = cost.mirror()
+    ok = np.ones(left.shape, bool)
+    mirrored.prepare(right[:, ::-1].copy(), left[:, ::-1].copy(), ok, ok)
+    fl, fr = cost._strip_features(slice(0, 48))
+    ml, mr = mirrored._strip_features(slice(0, 48))
+    np.testing.assert_array_equal(ml, fr[:, ::-1])
+    np.testing.assert_array_equal(mr, fl[:, ::-1])
+
+
+def test_learned_pipeline_recovers_a_synthetic_aerial_pair(card):
+    from training.data.procedural import AerialSceneConfig, aerial_scene
+
+    s = aerial_scene(np.random.default_rng(2024), AerialSceneConfig(size=(192, 256)))
+    dmin, dmax = int(np.floor(np.nanmin(s.disparity))) - 4, int(np.ceil(np.nanmax(s.disparity))) + 4
+    r = match(s.left, s.right, dmin, dmax, config=MatchConfig(model=card.name))
+    assert [lv.matcher for lv in r.levels][-1] == card.name
+    ok = ~s.occluded
+    d1 = float((np.abs(r.disparity - s.disparity)[ok] > 1).mean())
+    occ = r.occlusion.astype(bool)
+    recall = (occ & s.occluded).sum() / max(1, s.occluded.sum())
+    print(f"learned pipeline on a synthetic aerial pair: D1 {100 * d1:.2f}%, occlusion recall {100 * recall:.1f}%")
+    assert d1 < 0.05
+    assert recall > 0.5
+
+
+def test_cli_learned_model(card, tmp_path, capsys):
+    import imagecodecs
+
+    left = (_texture(64, 96) * 255).astype(np.uint8)
+    right = np.roll(left, -4, axis=1)
+    imagecodecs.imwrite(str(tmp_path / "l.png"), left)
+    imagecodecs.imwrite(str(tmp_path / "r.png"), right)
+    rc = main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o"),
+               "--disp-min", "-8", "--disp-max", "8", "--model", card.name, "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    import json
+
+    meta = json.loads((tmp_path / "o" / "metadata.json").read_text())
+    assert meta["model"]["sha256"] == card.sha256
+    rc = main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o"), "--model", "nope", "--quiet"])
+    assert rc == 2 and "unknown model 'nope'" in capsys.readouterr().err
