@@ -7,6 +7,7 @@ than n px; pixels without a value count as errors. Run: ``make eval``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -25,26 +26,26 @@ def errors(disp: np.ndarray, truth: np.ndarray, region: np.ndarray) -> dict[str,
     return {f"D{n}": round(100.0 * float((err > n).mean()), 2) for n in (1, 2, 3)}
 
 
-def evaluate(root: str, scenes: list[str], config: MatchConfig | None = None) -> list[dict]:
+def evaluate(root: str, scenes: list[str], config: MatchConfig | None = None, models: tuple[str, ...] = ("ncc",)) -> list[dict]:
+    """One row per scene: D1/D2/D3 of each of our ``models`` (key deepsim_<model>) and of SGBM."""
     rows = []
     for name in scenes:
         p = middlebury.load(root, name)
         gl, gr = _to_grey(p.left, name), _to_grey(p.right, name)
-        t = time.perf_counter()
-        ours = match(normalise(gl, None), normalise(gr, None), p.disp_min, p.disp_max, config=config)
-        t_ours = time.perf_counter() - t
+        row: dict = {"scene": name, "range": [p.disp_min, p.disp_max], "seconds": {}}
+        for model in models:
+            cfg = dataclasses.replace(config or MatchConfig(), model=model)
+            t = time.perf_counter()
+            ours = match(normalise(gl, None), normalise(gr, None), p.disp_min, p.disp_max, config=cfg)
+            row["seconds"][f"deepsim_{model}"] = round(time.perf_counter() - t, 3)
+            row[f"deepsim_{model}"] = errors(ours.disparity, p.disparity, p.nonocc)
+            row[f"deepsim_{model}_disc"] = errors(ours.disparity, p.disparity, p.disc)
         t = time.perf_counter()
         peer = sgbm(gl, gr, p.disp_min, p.disp_max)
-        t_peer = time.perf_counter() - t
-        rows.append({
-            "scene": name,
-            "range": [p.disp_min, p.disp_max],
-            "deepsim_ncc": errors(ours.disparity, p.disparity, p.nonocc),
-            "sgbm": errors(peer, p.disparity, p.nonocc),
-            "deepsim_ncc_disc": errors(ours.disparity, p.disparity, p.disc),
-            "sgbm_disc": errors(peer, p.disparity, p.disc),
-            "seconds": {"deepsim_ncc": round(t_ours, 3), "sgbm": round(t_peer, 3)},
-        })
+        row["seconds"]["sgbm"] = round(time.perf_counter() - t, 3)
+        row["sgbm"] = errors(peer, p.disparity, p.nonocc)
+        row["sgbm_disc"] = errors(peer, p.disparity, p.disc)
+        rows.append(row)
     return rows
 
 
@@ -52,18 +53,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", required=True, help="folder of the Middlebury scenes")
     ap.add_argument("--scenes", nargs="*", default=list(middlebury.SCENES))
+    ap.add_argument("--models", nargs="*", default=["ncc"], help="our models to run (ncc, shipped names)")
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
-    rows = evaluate(args.data, args.scenes)
-    print(f"{'scene':<9} {'range':<8} | {'DeepSim NCC D1/D2/D3':<22} | {'SGBM D1/D2/D3':<22} | seconds ours/SGBM")
+    rows = evaluate(args.data, args.scenes, models=tuple(args.models))
+    methods = [f"deepsim_{m}" for m in args.models] + ["sgbm"]
+    print("D1 / D2 / D3 (% of non-occluded pixels off by more than 1 / 2 / 3 px; holes count as errors)")
+    print(f"{'scene':<9} {'range':<7} | " + " | ".join(f"{m:<20}" for m in methods) + " | seconds")
     for r in rows:
-        a, b = r["deepsim_ncc"], r["sgbm"]
-        print(
-            f"{r['scene']:<9} {r['range'][0]}..{r['range'][1]:<5} | {a['D1']:6.2f} {a['D2']:6.2f} {a['D3']:6.2f}   "
-            f"| {b['D1']:6.2f} {b['D2']:6.2f} {b['D3']:6.2f}   | {r['seconds']['deepsim_ncc']:.2f} / {r['seconds']['sgbm']:.2f}"
-        )
-    print("non-occluded pixels; near discontinuities (disc.png) D1 ours/SGBM: "
-          + ", ".join(f"{r['scene']} {r['deepsim_ncc_disc']['D1']:.1f}/{r['sgbm_disc']['D1']:.1f}" for r in rows))
+        cells = " | ".join(f"{r[m]['D1']:6.2f} {r[m]['D2']:6.2f} {r[m]['D3']:6.2f}" for m in methods)
+        secs = " / ".join(f"{r['seconds'][m]:.2f}" for m in methods)
+        print(f"{r['scene']:<9} {r['range'][0]}..{r['range'][1]:<4} | {cells} | {secs}")
+    print("near discontinuities (disc.png), D1: " + "; ".join(
+        f"{r['scene']} " + "/".join(f"{r[m + '_disc']['D1']:.1f}" for m in methods) for r in rows))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=2)

@@ -18,6 +18,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("checkpoint")
     e.add_argument("--out", required=True, help="folder for <name>.onnx, <name>-mlp.onnx and the model card")
     e.add_argument("--name", help="model name (default: the architecture)")
+    e.add_argument("--report", help="similarity report JSON to copy into the model card")
+    e.add_argument("--default", action="store_true", help="mark as the service's default model")
+    e.add_argument("--hardware", help="what trained it (default: this machine)")
     v = sub.add_parser("evaluate", help="JP / InterA / AUC of a checkpoint against NCC")
     v.add_argument("checkpoint")
     v.add_argument("--middlebury", help="Middlebury root (evaluates cones)")
@@ -36,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "export":
         from training.export import export_checkpoint
 
-        export_checkpoint(args.checkpoint, args.out, args.name)
+        export_checkpoint(args.checkpoint, args.out, args.name, report=args.report, default=args.default, hardware=args.hardware)
     elif args.command == "evaluate":
         from training.evaluation import evaluate_checkpoint
 

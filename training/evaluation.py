@@ -154,12 +154,13 @@ def plot(result: dict, path: Path, title: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
     for key, block in result.items():
         scores = block["_scores"]
         fig, axes = plt.subplots(1, len(scores) + 1, figsize=(4 * (len(scores) + 1), 4))
         for ax, (name, (pos, neg)) in zip(axes, scores.items()):
-            ax.hist2d(neg, pos, bins=60, cmap="viridis")
+            ax.hist2d(neg, pos, bins=60, cmap="viridis", norm=LogNorm())
             lo, hi = min(neg.min(), pos.min()), max(neg.max(), pos.max())
             ax.plot([lo, hi], [lo, hi], "w--", lw=1)
             ax.set_xlabel("negative similarity")

@@ -46,6 +46,13 @@ def sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def platform_description() -> str:
+    import os
+    import platform
+
+    return f"{platform.machine()} CPU, {os.cpu_count()} cores, torch {torch.__version__} (bf16 autocast)"
+
+
 def _commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
@@ -109,8 +116,13 @@ def mlp_parity(mlp: torch.nn.Module, path: Path) -> float:
     return float(np.abs(ref - sess.run(None, {"pairs": x})[0]).max())
 
 
-def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images: list[np.ndarray] | None = None) -> dict:
-    """Export a checkpoint's backbone and MLP to ``out``; returns the card written beside them."""
+def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images: list[np.ndarray] | None = None,
+                      report: str | None = None, default: bool = False, hardware: str | None = None) -> dict:
+    """Export a checkpoint's backbone and MLP to ``out``; returns the card written beside them.
+
+    ``report``: a similarity report (``python -m training evaluate``) to copy into the card;
+    ``default``: mark the model as the service's default; ``hardware``: what trained it.
+    """
     backbone, mlp, state = load_checkpoint(checkpoint)
     arch = state["name"]
     name = name or arch
@@ -149,6 +161,17 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
         },
         "parity_max_abs": {"features": parity(backbone, feat_path, tests), "mlp": mlp_parity(mlp, mlp_path)},
         "metadata": common,
+        "default": default,
+        "training": {
+            "checkpoint": Path(checkpoint).name,
+            "steps": int(state["step"]),
+            "steps_per_stage": cfg.get("steps_per_stage"),
+            "curriculum": "alpha 1 then 0 over (b1, b2) = (2,8) (2,6) (1,5) (1,4), then occlusion-aware (1,4)",
+            "config": cfg,
+            "hardware": hardware or platform_description(),
+        },
     }
+    if report:
+        card["evaluation"] = json.loads(Path(report).read_text())
     (out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=2) + "\n")
     return card

@@ -92,6 +92,10 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
         rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"])
         log(f"resumed {ckpt} at step {step}")
+        log_path = out / "metrics.jsonl"
+        if log_path.is_file():  # drop the steps done after the checkpoint: they are redone
+            keep = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+            log_path.write_text("".join(line + "\n" for line in keep))
     (out / "config.json").write_text(json.dumps(config, indent=2))
     tile = tuple(config.get("tile", (128, 128)))
     margin = int(config.get("margin", 64))

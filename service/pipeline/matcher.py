@@ -44,6 +44,10 @@ class MatchConfig:
     penalties: Penalties = field(
         default_factory=lambda: Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
     )
+    #: penalties at the levels that use a learned cost (cost (1 - cos) / 2)
+    learned_penalties: Penalties = field(
+        default_factory=lambda: Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
+    )
     directions: int = 8
     levels: int | None = None
     max_coarse_range: int = 32
@@ -160,9 +164,10 @@ def match(
             if progress:
                 progress(_done + weights[_i] * f, f"level {lvl.index} {stage}")
 
+        pen = config.penalties if lvl.matcher == "ncc" else config.learned_penalties
         views = (
-            _View(cost, img_l, ok_l, lo, hi),
-            _View(cost_r, img_r[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1]),
+            _View(cost, img_l, ok_l, lo, hi, pen),
+            _View(cost_r, img_r[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen),
         )
         out = _match_level(views, config, timings, level_progress)
         done += weights[i]
@@ -191,6 +196,7 @@ class _View:
     valid: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
+    penalties: Penalties
 
     def __post_init__(self) -> None:
         self.lo = np.where(self.valid, self.lo, 1).astype(np.int32)
@@ -208,7 +214,7 @@ def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float
     vol = view.cost.volume(rows, view.lo[rows], view.hi[rows])
     timings["cost"] += time.perf_counter() - t
     t = time.perf_counter()
-    agg = aggregate(vol, config.penalties, view.guide[rows], directions)
+    agg = aggregate(vol, view.penalties, view.guide[rows], directions)
     timings["sgm"] += time.perf_counter() - t
     t = time.perf_counter()
     d, _, has = winner_take_all(agg, vol.offset)
