@@ -45,12 +45,6 @@ class BandedVolume:
         return self.cost.shape[2]
 
     @classmethod
-    def empty(cls, offset: np.ndarray, band: int) -> "BandedVolume":
-        """A volume of the given offsets and band width, every cell INVALID."""
-        h, w = offset.shape
-        return cls(np.full((h, w, band), INVALID, np.float32), offset)
-
-    @classmethod
     def from_intervals(cls, lo: np.ndarray, hi: np.ndarray) -> "BandedVolume":
         """An INVALID volume whose band covers [lo, hi] (inclusive, pixels) at each pixel.
 
@@ -60,18 +54,4 @@ class BandedVolume:
         hi = hi.astype(np.int32)
         width = hi - lo + 1
         band = int(max(1, width.max(initial=1)))
-        return cls.empty(lo, band)
-
-    def valid(self) -> np.ndarray:
-        """Boolean (H, W, K): which cells are candidates."""
-        return self.cost < INVALID_THRESHOLD
-
-    def disparities(self) -> np.ndarray:
-        """int32 (H, W, K): the disparity each cell stands for."""
-        return self.offset[:, :, None] + np.arange(self.band, dtype=np.int32)
-
-    def restrict(self, lo: np.ndarray, hi: np.ndarray) -> None:
-        """Mark cells outside [lo, hi] (per pixel, inclusive) INVALID, in place."""
-        d = self.disparities()
-        outside = (d < lo[:, :, None]) | (d > hi[:, :, None])
-        self.cost[outside] = INVALID
+        return cls(np.full((*lo.shape, band), INVALID, np.float32), lo)
