@@ -116,6 +116,21 @@ def mlp_parity(mlp: torch.nn.Module, path: Path) -> float:
     return float(np.abs(ref - sess.run(None, {"pairs": x})[0]).max())
 
 
+def parity_images() -> list[np.ndarray]:
+    """Network-normalised test inputs: noise at odd and even sizes, and a real photograph
+    (scikit-image's camera) cropped to an odd size."""
+    rng = np.random.default_rng(0)
+    out = [rng.standard_normal((61, 83)).astype(np.float32), rng.standard_normal((64, 128)).astype(np.float32)]
+    try:
+        from skimage import data
+
+        photo = data.camera()[100:201, 150:283].astype(np.float32) / 255.0
+        out.append(((photo - INPUT_MEAN) / INPUT_STD).astype(np.float32))
+    except Exception:
+        pass
+    return out
+
+
 def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images: list[np.ndarray] | None = None,
                       report: str | None = None, default: bool = False, hardware: str | None = None) -> dict:
     """Export a checkpoint's backbone and MLP to ``out``; returns the card written beside them.
@@ -150,8 +165,7 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
     export_features(backbone, arch, feat_path, common)
     export_mlp(mlp, mlp_path, {**common, "architecture": "mlp", "parameters": models.count_parameters(mlp),
                                "input": "pairs (N, 128): [left, right] L2-normalised features", "output": "logits (N); similarity = sigmoid"})
-    rng = np.random.default_rng(0)
-    tests = images or [rng.standard_normal((61, 83)).astype(np.float32), rng.standard_normal((64, 128)).astype(np.float32)]
+    tests = images or parity_images()
     card = {
         "name": name,
         "architecture": arch,
