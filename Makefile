@@ -24,7 +24,7 @@ demo: venv
 	@echo "outputs in $(OUT)/demo/result"
 
 eval: venv
-	$(PY) -m benchmarks.eval_middlebury --data $(SHARED)/data/middlebury-v2
+	$(PY) -m benchmarks.eval_middlebury --data $(SHARED)/data/middlebury-v2 --models ncc msaff
 
 bench: venv
 	$(PY) -m benchmarks.sgm_throughput

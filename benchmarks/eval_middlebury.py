@@ -15,7 +15,7 @@ import numpy as np
 
 from benchmarks.peers import sgbm
 from service.io import middlebury
-from service.io.images import _to_grey, normalise
+from service.io.images import normalise, to_grey
 from service.pipeline.matcher import MatchConfig, match
 
 
@@ -31,7 +31,7 @@ def evaluate(root: str, scenes: list[str], config: MatchConfig | None = None, mo
     rows = []
     for name in scenes:
         p = middlebury.load(root, name)
-        gl, gr = _to_grey(p.left, name), _to_grey(p.right, name)
+        gl, gr = to_grey(p.left, name), to_grey(p.right, name)
         row: dict = {"scene": name, "range": [p.disp_min, p.disp_max], "seconds": {}}
         for model in models:
             cfg = dataclasses.replace(config or MatchConfig(), model=model)

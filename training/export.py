@@ -12,7 +12,6 @@ dot product. The MLP graph maps ``pairs`` (N, 128) = [left, right] normalised fe
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
 import json
 import subprocess
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from service.inference.registry import sha256_file
 from training import models
 from training.data.tiles import INPUT_MEAN, INPUT_STD
 from training.evaluation import load_checkpoint
@@ -36,14 +36,6 @@ class NormalisedFeatures(torch.nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.backbone(image), dim=1)
-
-
-def sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def platform_description() -> str:
@@ -170,8 +162,8 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
         "name": name,
         "architecture": arch,
         "files": {
-            feat_path.name: {"sha256": sha256(feat_path), "bytes": feat_path.stat().st_size},
-            mlp_path.name: {"sha256": sha256(mlp_path), "bytes": mlp_path.stat().st_size},
+            feat_path.name: {"sha256": sha256_file(feat_path), "bytes": feat_path.stat().st_size},
+            mlp_path.name: {"sha256": sha256_file(mlp_path), "bytes": mlp_path.stat().st_size},
         },
         "parity_max_abs": {"features": parity(backbone, feat_path, tests), "mlp": mlp_parity(mlp, mlp_path)},
         "metadata": common,

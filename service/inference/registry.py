@@ -63,7 +63,8 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
     return out
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -73,7 +74,7 @@ def _sha256(path: Path) -> str:
 
 @lru_cache(maxsize=16)
 def _verified(path: str, size: int, mtime: float, expected: str) -> bool:
-    return _sha256(Path(path)) == expected
+    return sha256_file(path) == expected
 
 
 def verify(card: ModelCard) -> None:

@@ -62,7 +62,8 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, list[tuple], float | None]:
     return data, tags, nodata
 
 
-def _to_grey(data: np.ndarray, path: str) -> np.ndarray:
+def to_grey(data: np.ndarray, path: str = "image") -> np.ndarray:
+    """One band as it is; RGB(A) to grey by Rec. 601 luma, rounded back to the input type."""
     if data.ndim == 2:
         return data
     if data.ndim == 3 and data.shape[2] == 1:
@@ -98,7 +99,7 @@ def read_image(path: str | Path) -> Image:
     data = np.asarray(data)
     if data.dtype == np.bool_ or data.dtype not in SUPPORTED_DTYPES:
         raise InputError(f"{p}: unsupported sample type {data.dtype}; use 8-bit or 16-bit integer images")
-    data = _to_grey(data, str(p))
+    data = to_grey(data, str(p))
     if data.size == 0 or min(data.shape) == 0:
         raise InputError(f"{p}: image has no pixels")
     return Image(np.ascontiguousarray(data), str(p), tags, nodata)

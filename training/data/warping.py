@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import map_coordinates
 
+from service.io.images import to_grey
 from training.data.render import SUB, render_pair
 from training.data.sample import StereoSample
 
@@ -51,7 +52,7 @@ def photo_bank(folder: str | None = None) -> tuple[np.ndarray, ...]:
 def _grey(a: np.ndarray) -> np.ndarray:
     a = np.asarray(a)
     if a.ndim == 3:
-        a = a[..., :3].astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+        a = to_grey(a) if np.issubdtype(a.dtype, np.integer) else a[..., :3].mean(axis=2)
     a = a.astype(np.float32)
     lo, hi = np.percentile(a, [0.5, 99.5])
     return np.clip((a - lo) / max(hi - lo, 1e-6), 0, 1).astype(np.float32)
