@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=4096)
     ap.add_argument("--disp-min", type=int, default=-64)
     ap.add_argument("--disp-max", type=int, default=64)
+    ap.add_argument("--model", default="ncc", help="ncc or a shipped model (learned levels)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -47,7 +48,8 @@ def main() -> None:
         )
         res = subprocess.run(
             [sys.executable, "-c", wrapper, "match", str(folder / "left.tif"), str(folder / "right.tif"),
-             "--out", str(out), "--disp-min", str(args.disp_min), "--disp-max", str(args.disp_max), "--quiet"],
+             "--out", str(out), "--disp-min", str(args.disp_min), "--disp-max", str(args.disp_max), "--quiet",
+             "--model", args.model],
             check=True, capture_output=True, text=True,
         )
         wall = time.perf_counter() - t
@@ -57,7 +59,7 @@ def main() -> None:
         ok = tifffile.imread(folder / "occ.tif") == 0
         d1 = 100.0 * float((np.abs(disp - truth)[ok] > 1).mean())
         meta = json.loads((out / "metadata.json").read_text())
-    print(f"{args.size}x{args.size}, range {args.disp_min}..{args.disp_max}: peak RSS of deepsim match {peak:.2f} GiB, "
+    print(f"{args.model}, {args.size}x{args.size}, range {args.disp_min}..{args.disp_max}: peak RSS of deepsim match {peak:.2f} GiB, "
           f"{wall:.1f} s, {wall / (args.size**2 / 1e6):.2f} s/MP, D1 {d1:.2f}%")
     print("  stages: " + ", ".join(f"{k} {v:.1f}s" for k, v in meta["timings_s"].items()))
 

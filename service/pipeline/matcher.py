@@ -181,9 +181,9 @@ def match(
     return MatchResult(disp, sim, occ.astype(np.uint8), mism, plan, dict(timings))
 
 
-def _strip_rows(width: int, band: int, budget_mb: float) -> int:
-    # left cost + right cost + aggregate, float32 each, plus per-pixel work arrays
-    per_row = width * (band * 4 * 3 + 96)
+def _strip_rows(width: int, band: int, budget_mb: float, extra_per_pixel: int = 0) -> int:
+    # left cost + right cost + aggregate, float32 each, per-pixel work arrays, the cost's own
+    per_row = width * (band * 4 * 3 + 96 + extra_per_pixel)
     return max(16, int(budget_mb * 2**20 // per_row))
 
 
@@ -235,7 +235,7 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
     disparity of one level, computed in row strips."""
     left, right = views
     h, w = left.guide.shape
-    rows = _strip_rows(w, max(left.band, right.band), config.memory_budget_mb)
+    rows = _strip_rows(w, max(left.band, right.band), config.memory_budget_mb, left.cost.bytes_per_pixel)
     margin = config.strip_margin if rows < h else 0
     disp = np.empty((h, w), np.float32)
     disp_r = np.empty((h, w), np.float32)

@@ -17,6 +17,8 @@ class MatchingCost(ABC):
     """
 
     name: str = "abstract"
+    #: memory the cost holds per image row and column while a strip is matched (bytes)
+    bytes_per_pixel: int = 0
 
     @abstractmethod
     def prepare(self, left: np.ndarray, right: np.ndarray, left_valid: np.ndarray, right_valid: np.ndarray) -> None:

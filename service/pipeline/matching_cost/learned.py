@@ -60,6 +60,7 @@ class LearnedCost(MatchingCost):
         if similarity == "mlp" and card.mlp is None:
             raise ValueError(f"model {card.name!r} ships no MLP")
         self.card, self.similarity_kind = card, similarity
+        self.bytes_per_pixel = 2 * 64 * 4  # left and right float32 features of the strip
         self.name = f"{card.name}/{similarity}"
         self.threads = threads
         meta = card.metadata
