@@ -29,6 +29,7 @@ class TiledFeatures:
         self.tile = core + 2 * margin
         self.multiple = multiple
         self.whole_limit = whole_limit
+        self._whole_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         if self.tile % multiple:
             raise ValueError(f"tile {self.tile} is not a multiple of {multiple}")
 
@@ -70,15 +71,18 @@ class TiledFeatures:
 
 
     def _whole(self, image: np.ndarray) -> np.ndarray:
+        """Whole-level features, kept for the last two images (a level's left and right), so
+        that every row strip of the level reuses them."""
         key = (id(image), image.shape)
-        if getattr(self, "_whole_key", None) != key:
+        if key not in self._whole_cache:
             h, w = image.shape
             ext = _reflect(image, 0, (-h) % self.multiple, 0, (-w) % self.multiple)
             x = ((ext - self.mean) / self.std).astype(np.float32)[None, None]
             feats = sessions.run(self.sess, {INPUT_NAME: x})[0][0]
-            self._whole_value = np.ascontiguousarray(np.moveaxis(feats[:, :h, :w], 0, -1))
-            self._whole_key = key
-        return self._whole_value
+            if len(self._whole_cache) >= 2:
+                self._whole_cache.pop(next(iter(self._whole_cache)))
+            self._whole_cache[key] = (image, np.ascontiguousarray(np.moveaxis(feats[:, :h, :w], 0, -1)))
+        return self._whole_cache[key][1]
 
 
 def _reflect(img: np.ndarray, top: int, bottom: int, left: int, right: int) -> np.ndarray:

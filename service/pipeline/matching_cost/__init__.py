@@ -1,4 +1,4 @@
-"""Matching costs behind one interface, chosen by name (``ncc`` now; learned costs plug in here)."""
+"""Matching costs behind one interface, chosen by name: ``ncc`` or a model shipped in models/."""
 
 from __future__ import annotations
 
@@ -6,11 +6,6 @@ from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 
 _REGISTRY: dict[str, type[MatchingCost]] = {"ncc": ZeroMeanNCC}
-
-
-def available() -> list[str]:
-    """Names of the registered matching costs."""
-    return sorted(_REGISTRY)
 
 
 def create(name: str, window: int = 7, similarity: str = "cosine", threads: int | None = None) -> MatchingCost:
@@ -24,4 +19,4 @@ def create(name: str, window: int = 7, similarity: str = "cosine", threads: int 
     return LearnedCost(registry.get(name), similarity, threads=threads)
 
 
-__all__ = ["MatchingCost", "ZeroMeanNCC", "available", "create"]
+__all__ = ["MatchingCost", "ZeroMeanNCC", "create"]

@@ -64,13 +64,13 @@ class LearnedCost(MatchingCost):
         self.name = f"{card.name}/{similarity}"
         self.threads = threads
         meta = card.metadata
+        self.source = mirrored_of  # the left view's cost, whose features this one mirrors
         if mirrored_of is None:
             extractor = TiledFeatures(card.features, meta.get("input_mean", 0.4346), meta.get("input_std", 0.1949),
                                       core=core, margin=margin, multiple=card.multiple, threads=threads)
             self.cache = _Features(extractor)
         else:
             self.cache = mirrored_of.cache
-        self.mirrored = mirrored_of is not None
         self.mlp_sess = sessions.get_session(card.mlp, threads) if similarity == "mlp" else None
 
     def prepare(self, left, right, left_valid, right_valid) -> None:
@@ -79,15 +79,12 @@ class LearnedCost(MatchingCost):
 
     def mirror(self) -> "LearnedCost":
         """The right view's cost: the same features, roles swapped and mirrored."""
-        m = LearnedCost(self.card, self.similarity_kind, self.threads, mirrored_of=self)
-        m.source = self
-        return m
+        return LearnedCost(self.card, self.similarity_kind, self.threads, mirrored_of=self)
 
     def _strip_features(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
-        if not self.mirrored:
+        if self.source is None:
             return self.cache.get(self.left, self.right, rows)
-        src = self.source
-        fl, fr = self.cache.get(src.left, src.right, rows)
+        fl, fr = self.cache.get(self.source.left, self.source.right, rows)
         return fr[:, ::-1], fl[:, ::-1]
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
