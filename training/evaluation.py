@@ -24,7 +24,6 @@ import torch.nn.functional as F
 from training import models
 from training.data.sample import StereoSample
 from training.data.tiles import INPUT_MEAN, INPUT_STD
-from training.mining import gather_columns
 
 INTERVALS = ((1, 4), (2, 6), (2, 40))
 
@@ -34,12 +33,9 @@ def auc(pos: np.ndarray, neg: np.ndarray) -> float:
     scores = np.concatenate([pos, neg])
     order = scores.argsort(kind="mergesort")
     ranks = np.empty(scores.size)
-    ranks[order] = np.arange(1, scores.size + 1)
-    # average ranks of ties
-    sorted_scores = scores[order]
-    uniq, start, counts = np.unique(sorted_scores, return_index=True, return_counts=True)
-    avg = start + (counts + 1) / 2.0
-    ranks[order] = np.repeat(avg, counts)
+    # 1-based ranks, ties sharing their average rank
+    _, start, counts = np.unique(scores[order], return_index=True, return_counts=True)
+    ranks[order] = np.repeat(start + (counts + 1) / 2.0, counts)
     r_pos = ranks[: pos.size].sum()
     return float((r_pos - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))
 
