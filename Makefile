@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 SHARED ?= ../shared
 OUT ?= out
 
-.PHONY: venv test demo eval bench train-msaff clean
+.PHONY: venv test demo eval bench serve train-msaff clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,17 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 venv: $(VENV)/.installed
+
+# the service alone needs no torch: its own small environment
+SERVE_VENV ?= .venv-serve
+$(SERVE_VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(SERVE_VENV)
+	$(SERVE_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(SERVE_VENV)/bin/python -m pip install --quiet -e .
+	touch $@
+
+serve: $(SERVE_VENV)/.installed
+	$(SERVE_VENV)/bin/deepsim serve
 
 test: venv
 	$(PY) -m pytest -q tests

@@ -41,7 +41,36 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--memory-mb", type=float, help="memory budget per row strip, MiB")
     m.add_argument("--quiet", action="store_true", help="no progress on stderr")
     m.add_argument("--debug", action="store_true", help="show tracebacks")
+    s = sub.add_parser(
+        "serve", help="start the HTTP service",
+        description="Start the HTTP service. Every setting also reads DEEPSIM_<NAME> (see README).",
+    )
+    s.add_argument("--host", help="interface to listen on (DEEPSIM_HOST, default 127.0.0.1)")
+    s.add_argument("--port", type=int, help="TCP port (DEEPSIM_PORT, default 8000)")
+    s.add_argument("--data-dir", help="job store and results (DEEPSIM_DATA_DIR)")
+    s.add_argument("--workers", type=int, help="worker processes (DEEPSIM_WORKERS)")
     return p
+
+
+def _serve(args) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from service.api.app import create_app
+    from service.api.settings import Settings
+
+    overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir,
+                                    "workers": args.workers}.items() if v is not None}
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        for err in exc.errors():
+            name = "DEEPSIM_" + "_".join(str(p) for p in err["loc"]).upper()
+            print(f"deepsim: error: {name}: {err['msg']}", file=sys.stderr)
+        return 2
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
+                access_log=False, timeout_graceful_shutdown=int(settings.shutdown_grace_s) + 5)
+    return 0
 
 
 def _progress_printer(quiet: bool):
@@ -83,6 +112,8 @@ def _config(args) -> MatchConfig:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "serve":
+        return _serve(args)
     try:
         if args.command == "match":
             req = MatchRequest(

@@ -46,8 +46,14 @@ def resolve_range(width: int, disp_min: int | None, disp_max: int | None) -> tup
     return int(disp_min), int(disp_max)  # type: ignore[arg-type]
 
 
-def run_match(req: MatchRequest, config: MatchConfig | None = None, progress: Progress | None = None) -> dict:
-    """Read the pair, match it, write the outputs; returns the metadata written."""
+def run_match(
+    req: MatchRequest, config: MatchConfig | None = None, progress: Progress | None = None,
+    max_pixels: int | None = None,
+) -> dict:
+    """Read the pair, match it, write the outputs; returns the metadata written.
+
+    ``max_pixels`` refuses larger images from their header, before decoding.
+    """
     if req.similarity not in SIMILARITIES:
         raise InputError(f"unknown similarity {req.similarity!r}; choose one of {', '.join(SIMILARITIES)}")
     card = None if req.model == "ncc" else registry.get(req.model)  # unknown or corrupt: ModelError
@@ -57,8 +63,8 @@ def run_match(req: MatchRequest, config: MatchConfig | None = None, progress: Pr
     config.model = req.model
     config.similarity = req.similarity
     t0 = time.perf_counter()
-    left = images.read_image(req.left)
-    right = images.read_image(req.right)
+    left = images.read_image(req.left, max_pixels)
+    right = images.read_image(req.right, max_pixels)
     if left.shape != right.shape:
         raise InputError(
             f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"

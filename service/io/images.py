@@ -13,6 +13,9 @@ from pathlib import Path
 import imagecodecs
 import numpy as np
 import tifffile
+from PIL import Image as _PILImage
+
+_PILImage.MAX_IMAGE_PIXELS = None  # probe() applies our own limit; PIL's would refuse large aerial frames
 
 from service.errors import InputError
 
@@ -78,13 +81,54 @@ def to_grey(data: np.ndarray, path: str = "image") -> np.ndarray:
     raise InputError(f"{path}: unsupported image layout {data.shape}; expected one band or RGB")
 
 
-def read_image(path: str | Path) -> Image:
-    """Read an image as grey in its native type; raises InputError with a one-line reason."""
-    p = Path(path)
+def _check_file(p: Path) -> None:
     if not p.is_file():
         raise InputError(f"{p}: no such file")
     if p.stat().st_size == 0:
         raise InputError(f"{p}: empty file")
+
+
+def probe(path: str | Path, max_pixels: int | None = None) -> tuple[int, int]:
+    """(height, width) read from the file's header only, nothing decoded.
+
+    Refuses files that are not images and, with ``max_pixels``, headers claiming more pixels
+    (decompression bombs) before any decoding is attempted.
+    """
+    p = Path(path)
+    _check_file(p)
+    try:
+        with open(p, "rb") as fh:
+            magic = fh.read(4)
+        if magic[:2] in (b"II", b"MM"):
+            with tifffile.TiffFile(p) as tif:
+                if not tif.pages:
+                    raise InputError(f"{p}: TIFF without images")
+                page = tif.pages.first
+                h, w = int(page.imagelength), int(page.imagewidth)
+        else:
+            with _PILImage.open(p) as im:  # PNG, JPEG...: header only
+                w, h = im.size
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"{p}: not a readable image ({type(exc).__name__})") from None
+    if h <= 0 or w <= 0:
+        raise InputError(f"{p}: image has no pixels")
+    if max_pixels is not None and h * w > max_pixels:
+        raise InputError(f"{p}: {w}x{h} is {h * w / 1e6:.1f} MP, over the limit of {max_pixels / 1e6:.1f} MP")
+    return h, w
+
+
+def read_image(path: str | Path, max_pixels: int | None = None) -> Image:
+    """Read an image as grey in its native type; raises InputError with a one-line reason.
+
+    With ``max_pixels`` the header is checked first, so a decompression bomb is refused
+    before it is decoded.
+    """
+    p = Path(path)
+    _check_file(p)
+    if max_pixels is not None:
+        probe(p, max_pixels)
     tags: list[tuple] = []
     nodata = None
     try:
@@ -108,10 +152,10 @@ def read_image(path: str | Path) -> Image:
 def read_mask(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
     """A validity mask (non-zero = valid), boolean, checked against ``shape`` (H, W)."""
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such file")
-    if p.stat().st_size == 0:
-        raise InputError(f"{p}: empty file")
+    _check_file(p)
+    mh, mw = probe(p)
+    if (mh, mw) != tuple(shape):
+        raise InputError(f"{p}: mask is {mw}x{mh} but the image is {shape[1]}x{shape[0]}")
     try:
         data = tifffile.imread(p) if p.suffix.lower() in TIFF_SUFFIXES else imagecodecs.imread(str(p))
     except Exception as exc:

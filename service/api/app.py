@@ -1,0 +1,62 @@
+"""The FastAPI application: settings, logging, the worker pool and job store started in the
+lifespan, routers mounted with the API key dependency (health excepted)."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+
+from fastapi import Depends, FastAPI
+
+from service import __version__
+from service.api import deps, logs, problems
+from service.api.metrics import Metrics
+from service.api.middleware import RequestMiddleware
+from service.api.routers import health, jobs, match, models, ops
+from service.api.settings import Settings
+from service.jobs.pool import WorkerPool
+from service.jobs.runner import JobRunner
+
+log = logging.getLogger("deepsim.api")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    if settings.models_dir is not None:
+        os.environ["DEEPSIM_MODELS_DIR"] = str(settings.models_dir)
+    metrics = Metrics()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        logs.configure(settings.log_level)
+        pool = WorkerPool(int(settings.workers or 1), settings.threads_per_worker, settings.max_tasks_per_worker,
+                          settings.queue_size, str(settings.models_dir) if settings.models_dir else None,
+                          settings.log_level)
+        runner = JobRunner(settings.data_dir, pool, metrics, settings.max_pixels, settings.max_attempts)
+        pool.start()
+        runner.recover()
+        app.state.runner = runner
+        log.info("service started", extra={"workers": settings.workers, "threads_per_worker": settings.threads_per_worker,
+                                           "data_dir": str(settings.data_dir), "version": __version__})
+        try:
+            yield
+        finally:
+            log.info("service stopping", extra={"grace_s": settings.shutdown_grace_s})
+            pool.shutdown(settings.shutdown_grace_s)
+            runner.close()
+
+    app = FastAPI(
+        title="DeepSim", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None,
+        description="Dense stereo matching (NCC and learned similarity, SGM). Disparity d: left pixel (x, y) "
+                    "matches right pixel (x - d, y). Masks: non-zero = valid.",
+    )
+    app.state.settings = settings
+    app.state.metrics = metrics
+    problems.install(app)
+    guarded = [Depends(deps.require_api_key)]
+    app.include_router(health.router)
+    for r in (models.router, match.router, jobs.router, ops.router):
+        app.include_router(r, dependencies=guarded)
+    app.add_middleware(RequestMiddleware, max_body=settings.max_upload_bytes, metrics=metrics)
+    return app

@@ -1,0 +1,1 @@
+"""One router per resource: health, models, match (synchronous), jobs, metrics, docs."""

@@ -1,0 +1,169 @@
+"""Durable asynchronous jobs: submit, follow, list, download results, cancel."""
+
+from __future__ import annotations
+
+import shutil
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, File, Form, Header, Query, Request, UploadFile
+from fastapi.responses import FileResponse, JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from service.api import deps, inputs
+from service.api.problems import Problem
+from service.api.schemas import PROBLEM_RESPONSES, JobList, JobStatus, Link, Status
+from service.api.settings import Settings
+from service.io.bundle import FILES
+from service.jobs.pool import QueueFull
+from service.jobs.runner import JobRunner
+from service.jobs.store import IdempotencyConflict, Job
+
+router = APIRouter(tags=["jobs"])
+RESULT_FILES = (*FILES, "bundle.zip")
+_MEDIA = {".tif": "image/tiff", ".json": "application/json", ".zip": "application/zip"}
+
+
+def _status(job: Job) -> JobStatus:
+    base = f"/v1/jobs/{job.id}"
+    links = [Link(href=base, rel="self", type="application/json")]
+    if job.status == "successful":
+        links += [Link(href=f"{base}/results/{name}", rel="results", type=_MEDIA["." + name.rsplit(".", 1)[1]])
+                  for name in RESULT_FILES]
+    p = job.params
+    public = {k: v for k, v in p.get("parameters", {}).items()}
+    return JobStatus(
+        id=job.id, status=job.status, stage=job.stage, progress=job.progress, created=job.created,
+        started=job.started, finished=job.finished, error=job.error, attempts=job.attempts,
+        parameters=public, links=links,
+    )
+
+
+def _get(runner: JobRunner, job_id: str) -> Job:
+    job = runner.store.get(job_id)
+    if job is None:
+        raise Problem(404, f"no job {job_id!r}", field="job_id", slug="unknown-job")
+    return job
+
+
+@router.post("/v1/jobs", status_code=202, response_model=JobStatus, summary="submit a pair of any size",
+             responses={200: {"model": JobStatus, "description": "a retried POST: the job of this Idempotency-Key"},
+                        409: PROBLEM_RESPONSES[409], **{k: v for k, v in PROBLEM_RESPONSES.items() if k != 409}})
+async def submit_job(
+    left: UploadFile | None = File(None, description="left image upload (or left_path)"),
+    right: UploadFile | None = File(None, description="right image upload (or right_path)"),
+    left_mask: UploadFile | None = File(None),
+    right_mask: UploadFile | None = File(None),
+    left_path: str | None = Form(None, description="left image, relative to the server's data root"),
+    right_path: str | None = Form(None),
+    left_mask_path: str | None = Form(None),
+    right_mask_path: str | None = Form(None),
+    idempotency_key: Annotated[str | None, Header(max_length=200, description="a retried POST with the same key returns the same job")] = None,
+    params: inputs.MatchParams = Depends(inputs.match_params),
+    settings: Settings = Depends(deps.settings),
+    runner: JobRunner = Depends(deps.runner),
+):
+    uploads = {"left": left, "right": right, "left_mask": left_mask, "right_mask": right_mask}
+    path_fields = {"left": left_path, "right": right_path, "left_mask": left_mask_path, "right_mask": right_mask_path}
+    for field in inputs.IMAGE_FIELDS:
+        if uploads[field] is not None and path_fields[field] is not None:
+            raise Problem(422, f"give {field} as an upload or as {field}_path, not both", field=field)
+    for field in ("left", "right"):
+        if uploads[field] is None and path_fields[field] is None:
+            raise Problem(422, f"{field} is missing: upload it or give {field}_path", field=field)
+    if idempotency_key:
+        existing = runner.store.by_key(idempotency_key)
+        if existing is not None:
+            return _replay(existing)
+    try:
+        runner.check_capacity()
+    except QueueFull as exc:
+        raise Problem(429, "the job queue is full; retry later", slug="queue-full",
+                      headers={"Retry-After": str(exc.retry_after)}) from None
+    paths = {f: inputs.resolve_path(settings.input_root, p, f"{f}_path") for f, p in path_fields.items() if p}
+    job_id = runner.new_job_id()
+    job_dir = runner.job_dir(job_id)
+    try:
+        saved, content = await run_in_threadpool(
+            inputs.save_uploads, {f: u for f, u in uploads.items() if u is not None}, job_dir / "inputs")
+        paths.update(saved)
+        _, width = await run_in_threadpool(inputs.check_images, paths, settings.max_pixels)
+        inputs.check_range(params, width)
+        request = inputs.match_request(paths, params, runner.results_dir(job_id))
+        stored = {
+            "request": request,
+            "uploads": {f: str(p) for f, p in saved.items()},
+            "parameters": {**params.__dict__, "inputs": {f: (path_fields[f] or f"upload:{uploads[f].filename}")
+                                                         for f in inputs.IMAGE_FIELDS
+                                                         if path_fields[f] or uploads[f] is not None}},
+        }
+        fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
+        try:
+            job, created = runner.create(job_id, stored, idempotency_key, fp)
+        except IdempotencyConflict:
+            raise Problem(409, "this Idempotency-Key was used for a different request", field="Idempotency-Key",
+                          slug="idempotency-conflict") from None
+        except QueueFull as exc:
+            raise Problem(429, "the job queue is full; retry later", slug="queue-full",
+                          headers={"Retry-After": str(exc.retry_after)}) from None
+    except BaseException:
+        await run_in_threadpool(shutil.rmtree, job_dir, True)
+        raise
+    if not created:  # lost a race with the same key
+        await run_in_threadpool(shutil.rmtree, job_dir, True)
+        return _replay(job)
+    return JSONResponse(_status(job).model_dump(), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
+
+
+def _replay(job: Job) -> JSONResponse:
+    return JSONResponse(_status(job).model_dump(), status_code=200,
+                        headers={"Location": f"/v1/jobs/{job.id}", "Idempotent-Replayed": "true"})
+
+
+@router.get("/v1/jobs", response_model=JobList, summary="jobs, newest first", responses=PROBLEM_RESPONSES)
+def list_jobs(
+    request: Request,
+    limit: int = Query(20, ge=1, le=500),
+    offset: int = Query(0, ge=0, le=10**9),
+    status: Status | None = Query(None),
+    runner: JobRunner = Depends(deps.runner),
+) -> JobList:
+    jobs, total = runner.store.list(limit, offset, status)
+    links = []
+    extra = f"&status={status}" if status else ""
+    if offset + limit < total:
+        links.append(Link(href=f"/v1/jobs?limit={limit}&offset={offset + limit}{extra}", rel="next"))
+    if offset > 0:
+        links.append(Link(href=f"/v1/jobs?limit={limit}&offset={max(0, offset - limit)}{extra}", rel="prev"))
+    return JobList(jobs=[_status(j) for j in jobs], total=total, limit=limit, offset=offset, links=links)
+
+
+@router.get("/v1/jobs/{job_id}", response_model=JobStatus, summary="status and progress of a job",
+            responses=PROBLEM_RESPONSES)
+def get_job(job_id: str, runner: JobRunner = Depends(deps.runner)) -> JobStatus:
+    return _status(_get(runner, job_id))
+
+
+@router.get("/v1/jobs/{job_id}/results/{name}", summary="one result file, or bundle.zip (Range requests work)",
+            response_class=FileResponse,
+            responses={200: {"content": {"image/tiff": {}, "application/json": {}, "application/zip": {}}},
+                       **PROBLEM_RESPONSES})
+def get_result(job_id: str, name: str, runner: JobRunner = Depends(deps.runner)):
+    if name not in RESULT_FILES:
+        raise Problem(404, f"no result {name!r}; results are {', '.join(RESULT_FILES)}", field="name",
+                      slug="unknown-result")
+    job = _get(runner, job_id)
+    if job.status != "successful":
+        raise Problem(409, f"job {job_id} is {job.status}; results exist once it is successful",
+                      slug="results-not-ready", job_status=job.status)
+    path = runner.results_dir(job_id) / name
+    if not path.is_file():
+        raise Problem(404, f"result {name} of job {job_id} is missing on disk", field="name", slug="missing-result")
+    return FileResponse(path, media_type=_MEDIA[path.suffix], filename=f"{job_id}-{name}")
+
+
+@router.delete("/v1/jobs/{job_id}", response_model=JobStatus, summary="cancel a job and remove its files",
+               responses=PROBLEM_RESPONSES)
+async def delete_job(job_id: str, runner: JobRunner = Depends(deps.runner)) -> JobStatus:
+    _get(runner, job_id)
+    await run_in_threadpool(runner.dismiss, job_id)
+    return _status(_get(runner, job_id))

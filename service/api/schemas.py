@@ -1,0 +1,82 @@
+"""Response bodies of the HTTP API (the OpenAPI schema at /docs is built from them)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+Status = Literal["accepted", "running", "successful", "failed", "dismissed"]
+
+
+class Link(BaseModel):
+    href: str
+    rel: str
+    type: str | None = None
+
+
+class JobStatus(BaseModel):
+    id: str
+    status: Status
+    stage: str = Field(description="pipeline stage being run, e.g. 'level 2/4: sgm'")
+    progress: float = Field(ge=0, le=100, description="percent, by pipeline stage")
+    created: str
+    started: str | None = None
+    finished: str | None = None
+    error: str | None = Field(None, description="why the job failed (or was run again)")
+    attempts: int = 0
+    parameters: dict
+    links: list[Link] = []
+
+
+class JobList(BaseModel):
+    jobs: list[JobStatus]
+    total: int
+    limit: int
+    offset: int
+    links: list[Link] = []
+
+
+class ModelInfo(BaseModel):
+    name: str
+    architecture: str
+    default: bool
+    similarities: list[str]
+    sha256: dict[str, str] = {}
+    metadata: dict = {}
+
+
+class ModelList(BaseModel):
+    models: list[ModelInfo]
+    default: str
+
+
+class Health(BaseModel):
+    status: str
+    version: str
+
+
+class Readiness(BaseModel):
+    ready: bool
+    reason: str | None = None
+    workers: dict
+    models: list[str]
+
+
+class ProblemDetails(BaseModel):
+    type: str
+    title: str
+    status: int
+    detail: str
+    field: str | None = None
+    instance: str | None = None
+
+
+PROBLEM_RESPONSES = {
+    code: {"model": ProblemDetails, "content": {"application/problem+json": {}}, "description": text}
+    for code, text in {
+        401: "missing or wrong API key", 404: "unknown job or file", 409: "results not ready",
+        413: "upload or image too large", 422: "invalid field", 429: "queue full (see Retry-After)",
+        503: "not ready or timed out (see Retry-After)",
+    }.items()
+}

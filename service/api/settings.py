@@ -1,0 +1,73 @@
+"""Service settings from the environment (prefix ``DEEPSIM_``), with embedded defaults so that
+``deepsim serve`` runs with no configuration at all."""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def _cpus() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+class Settings(BaseSettings):
+    """Every field reads ``DEEPSIM_<NAME>``, e.g. ``DEEPSIM_PORT=8080``."""
+
+    model_config = SettingsConfigDict(env_prefix="DEEPSIM_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    #: service state: jobs.sqlite, job inputs and results
+    data_dir: Path = Path("deepsim-data")
+    #: root under which jobs may name input files by path; none: path inputs refused
+    input_root: Path | None = None
+    #: shipped ONNX models and their cards (default: the repository's models/)
+    models_dir: Path | None = None
+    #: CPU threads the whole service may use; split among the workers
+    cpu_budget: int = Field(default_factory=_cpus, ge=1)
+    #: worker processes (default: one per two CPUs of the budget, at least one)
+    workers: int | None = Field(None, ge=1)
+    #: a worker is replaced by a fresh process after this many tasks
+    max_tasks_per_worker: int = Field(50, ge=1)
+    #: tasks waiting for a worker (jobs and synchronous matches); beyond it 429
+    queue_size: int = Field(32, ge=1)
+    #: largest synchronous pair, pixels per image; larger ones are sent to /v1/jobs (413)
+    sync_max_pixels: int = Field(4_000_000, ge=1)
+    #: largest job pair, pixels per image (checked from the header, before decoding)
+    max_pixels: int = Field(400_000_000, ge=1)
+    #: largest request body, bytes, counted while streaming
+    max_upload_bytes: int = Field(2 * 1024**3, ge=1)
+    #: a synchronous match taking longer is cancelled (503, retry as a job)
+    sync_timeout_s: float = Field(300.0, gt=0)
+    #: runs of a job interrupted by a crash or restart before it is marked failed
+    max_attempts: int = Field(2, ge=1)
+    #: when set, every route except /healthz and /readyz needs the header X-API-Key
+    api_key: SecretStr | None = None
+    #: seconds a stopping server waits for running tasks before killing them
+    shutdown_grace_s: float = Field(30.0, ge=0)
+    log_level: str = "INFO"
+
+    @model_validator(mode="after")
+    def _derived(self) -> "Settings":
+        if self.workers is None:
+            self.workers = max(1, self.cpu_budget // 2)
+        if self.api_key is not None and not self.api_key.get_secret_value():
+            self.api_key = None
+        return self
+
+    @property
+    def threads_per_worker(self) -> int:
+        return max(1, self.cpu_budget // int(self.workers or 1))
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()

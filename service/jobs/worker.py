@@ -1,0 +1,95 @@
+"""The worker process: loads the models once, then runs matches sent by the pool.
+
+Started with the spawn method, so onnxruntime and the thread pools are created here and never
+inherited across a fork. Heavy imports happen inside ``main`` after the thread limits are set.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+
+
+def _die_with_parent() -> None:
+    """Linux: the kernel kills this process when the server process dies (even by SIGKILL)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+
+
+def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: int) -> None:
+    """Serve tasks from ``conn`` until told to stop (None) or ``max_tasks`` are done."""
+    _die_with_parent()
+    parent = os.getppid()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server handles Ctrl-C and stops us itself
+    for var in ("DEEPSIM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    if models_dir:
+        os.environ["DEEPSIM_MODELS_DIR"] = models_dir
+
+    import logging
+
+    from service.api import logs
+
+    logs.configure(log_level)
+    log = logging.getLogger("deepsim.worker")
+    from service.errors import InputError
+    from service.inference import registry, sessions
+    from service.io.bundle import write_zip
+    from service.run import MatchRequest, run_match
+
+    models = []
+    try:
+        for name, card in registry.discover().items():
+            registry.verify(card)
+            for path in [card.features] + ([card.mlp] if card.mlp else []):
+                sessions.get_session(path, threads)
+            models.append({"name": name, "sha256": card.sha256})
+    except Exception as exc:  # a broken model must make the worker not ready, not crash silently
+        conn.send(("broken", os.getpid(), f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready", os.getpid(), models))
+    log.info("worker ready", extra={"pid": os.getpid(), "threads": threads})
+
+    for _ in range(max_tasks):
+        try:
+            task = conn.recv()
+        except EOFError:
+            return
+        if task is None:
+            return
+        tid = task["id"]
+        token = logs.job_id.set(task.get("job_id"))
+        last = [0.0, ""]
+
+        def progress(fraction: float, stage: str) -> None:
+            now = time.monotonic()
+            if stage != last[1] or now - last[0] > 0.25 or fraction >= 1.0:
+                last[0], last[1] = now, stage
+                if os.getppid() != parent:
+                    os._exit(1)
+                try:
+                    conn.send(("progress", tid, float(fraction), stage))
+                except OSError:
+                    os._exit(1)
+
+        try:
+            meta = run_match(MatchRequest(**task["request"]), progress=progress, max_pixels=task.get("max_pixels"))
+            if task.get("bundle"):
+                write_zip(task["request"]["out_dir"])
+            conn.send(("done", tid, meta))
+        except InputError as exc:
+            conn.send(("failed", tid, "input", str(exc)))
+        except MemoryError:
+            conn.send(("failed", tid, "internal", "out of memory; lower the disparity range or the image size"))
+        except Exception as exc:
+            log.exception("task failed")
+            conn.send(("failed", tid, "internal", f"internal error: {type(exc).__name__}: {exc}"))
+        finally:
+            logs.job_id.reset(token)
