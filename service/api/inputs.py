@@ -95,6 +95,19 @@ def save_uploads(uploads: dict[str, UploadFile | None], directory: Path) -> tupl
     return paths, h.hexdigest()
 
 
+def hash_uploads(uploads: dict[str, UploadFile | None]) -> str:
+    """The content SHA-256 that ``save_uploads`` would return, without writing anything."""
+    h = hashlib.sha256()
+    for field in IMAGE_FIELDS:
+        up = uploads.get(field)
+        if up is not None:
+            up.file.seek(0)
+            h.update(field.encode())
+            while block := up.file.read(_CHUNK):
+                h.update(block)
+    return h.hexdigest()
+
+
 def resolve_path(root: Path | None, given: str, field: str) -> Path:
     """A path input, relative to the data root; anything resolving outside it is refused."""
     if root is None:

@@ -66,6 +66,7 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
             return
         tid = task["id"]
         token = logs.job_id.set(task.get("job_id"))
+        log.info("match started", extra={"task": tid})
         last = [0.0, ""]
 
         def progress(fraction: float, stage: str) -> None:
@@ -83,6 +84,7 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
             meta = run_match(MatchRequest(**task["request"]), progress=progress, max_pixels=task.get("max_pixels"))
             if task.get("bundle"):
                 write_zip(task["request"]["out_dir"])
+            log.info("match done", extra={"task": tid, "seconds": meta["timings_s"].get("total")})
             conn.send(("done", tid, meta))
         except InputError as exc:
             conn.send(("failed", tid, "input", str(exc)))

@@ -73,6 +73,11 @@ async def submit_job(
     if idempotency_key:
         existing = runner.store.by_key(idempotency_key)
         if existing is not None:
+            content = await run_in_threadpool(inputs.hash_uploads, uploads)
+            fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
+            if existing.fingerprint not in (None, fp):
+                raise Problem(409, "this Idempotency-Key was used for a different request",
+                              field="Idempotency-Key", slug="idempotency-conflict")
             return _replay(existing)
     try:
         runner.check_capacity()

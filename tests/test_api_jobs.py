@@ -1,0 +1,142 @@
+"""Durable jobs through a real server: lifecycle, Range downloads, cancellation, idempotency, paging."""
+
+import io
+import json
+import shutil
+import time
+import uuid
+import zipfile
+
+import numpy as np
+import tifffile
+
+FORM = {"disp_min": "-12", "disp_max": "16"}
+
+
+def _files(pair, *names):
+    return {n: (pair[n].name, pair[n].read_bytes()) for n in names}
+
+
+def wait_for(c, jid, statuses=("successful", "failed", "dismissed"), timeout=120.0, seen=None):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        body = c.get(f"/v1/jobs/{jid}").json()
+        if seen is not None:
+            seen.append((body["status"], body["progress"], body["stage"]))
+        if body["status"] in statuses:
+            return body
+        time.sleep(0.05)
+    raise AssertionError(f"job {jid} still {body['status']} after {timeout} s")
+
+
+def test_job_lifecycle_to_success(server, small_pair):
+    with server.client() as c:
+        r = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM)
+        assert r.status_code == 202, r.text
+        jid = r.json()["id"]
+        assert r.headers["location"] == f"/v1/jobs/{jid}"
+        assert r.json()["status"] in ("accepted", "running")
+        seen = []
+        body = wait_for(c, jid, seen=seen)
+        assert body["status"] == "successful", body
+        assert body["progress"] == 100 and body["started"] and body["finished"] and body["attempts"] == 1
+        progress = [p for _, p, _ in seen]
+        assert progress == sorted(progress)
+        hrefs = {link["href"].rsplit("/", 1)[1] for link in body["links"] if link["rel"] == "results"}
+        assert hrefs == {"disparity.tif", "similarity.tif", "occlusion.tif", "metadata.json", "bundle.zip"}
+        disp = tifffile.imread(io.BytesIO(c.get(f"/v1/jobs/{jid}/results/disparity.tif").content))
+        assert disp.shape == (96, 96) and disp.dtype == np.float32
+        meta = c.get(f"/v1/jobs/{jid}/results/metadata.json").json()
+        assert meta["disparity_range"] == {"min": -12, "max": 16}
+
+        full = c.get(f"/v1/jobs/{jid}/results/bundle.zip")
+        assert full.status_code == 200 and full.headers["accept-ranges"] == "bytes"
+        half = len(full.content) // 2
+        first = c.get(f"/v1/jobs/{jid}/results/bundle.zip", headers={"Range": f"bytes=0-{half - 1}"})
+        rest = c.get(f"/v1/jobs/{jid}/results/bundle.zip", headers={"Range": f"bytes={half}-"})
+        assert first.status_code == rest.status_code == 206
+        assert first.content + rest.content == full.content
+        zf = zipfile.ZipFile(io.BytesIO(full.content))
+        np.testing.assert_array_equal(tifffile.imread(io.BytesIO(zf.read("disparity.tif"))), disp)
+
+
+def test_job_from_paths_under_data_root(server, small_pair):
+    for name in ("left", "right"):
+        shutil.copy(small_pair[name], server.input_root / f"p-{name}.png")
+    with server.client() as c:
+        r = c.post("/v1/jobs", data={**FORM, "left_path": "p-left.png", "right_path": "p-right.png"})
+        assert r.status_code == 202, r.text
+        body = wait_for(c, r.json()["id"])
+        assert body["status"] == "successful", body
+        assert body["parameters"]["inputs"] == {"left": "p-left.png", "right": "p-right.png"}
+
+
+def test_cancel_running_job_removes_files(server, slow_pair, small_pair):
+    with server.client() as c:
+        r = c.post("/v1/jobs", files=_files(slow_pair, "left", "right"), data={"disp_min": "-40", "disp_max": "48"})
+        jid = r.json()["id"]
+        wait_for(c, jid, statuses=("running",))
+        job_dir = server.data_dir / "jobs" / jid
+        assert job_dir.is_dir()
+        d = c.delete(f"/v1/jobs/{jid}")
+        assert d.status_code == 200 and d.json()["status"] == "dismissed"
+        assert not job_dir.exists()
+        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "dismissed"
+        assert c.get(f"/v1/jobs/{jid}/results/bundle.zip").status_code == 409
+        # the killed worker is replaced: the next job runs
+        r2 = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM)
+        assert wait_for(c, r2.json()["id"])["status"] == "successful"
+        time.sleep(0.5)
+        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "dismissed"  # no late overwrite
+
+
+def test_cancel_queued_job(server, slow_pair, small_pair):
+    with server.client() as c:
+        busy = c.post("/v1/jobs", files=_files(slow_pair, "left", "right"), data={"disp_min": "-40", "disp_max": "48"})
+        queued = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM)
+        qid = queued.json()["id"]
+        assert c.get(f"/v1/jobs/{qid}").json()["status"] == "accepted"
+        assert c.delete(f"/v1/jobs/{qid}").json()["status"] == "dismissed"
+        c.delete(f"/v1/jobs/{busy.json()['id']}")
+        time.sleep(1.0)
+        body = c.get(f"/v1/jobs/{qid}").json()
+        assert body["status"] == "dismissed" and body["started"] is None
+
+
+def test_idempotent_retry_returns_the_same_job(server, small_pair):
+    key = uuid.uuid4().hex
+    with server.client() as c:
+        before = c.get("/v1/jobs").json()["total"]
+        first = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM, headers={"Idempotency-Key": key})
+        again = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM, headers={"Idempotency-Key": key})
+        assert first.status_code == 202 and again.status_code == 200
+        assert again.headers["idempotent-replayed"] == "true"
+        assert first.json()["id"] == again.json()["id"]
+        assert again.headers["location"] == first.headers["location"]
+        assert c.get("/v1/jobs").json()["total"] == before + 1
+        other = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data={**FORM, "disp_max": "20"},
+                       headers={"Idempotency-Key": key})
+        assert other.status_code == 409 and other.json()["field"] == "Idempotency-Key"
+        assert c.get("/v1/jobs").json()["total"] == before + 1
+        wait_for(c, first.json()["id"])
+
+
+def test_paging(server, small_pair):
+    with server.client() as c:
+        ids = {c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM).json()["id"] for _ in range(5)}
+        total = c.get("/v1/jobs").json()["total"]
+        seen, url = [], "/v1/jobs?limit=2"
+        while url:
+            page = c.get(url).json()
+            assert page["total"] == total and len(page["jobs"]) <= 2
+            seen += [j["id"] for j in page["jobs"]]
+            url = next((link["href"] for link in page["links"] if link["rel"] == "next"), None)
+        assert len(seen) == len(set(seen)) == total and ids <= set(seen)
+        newest = c.get("/v1/jobs?limit=5").json()["jobs"]
+        assert {j["id"] for j in newest} == ids  # newest first
+        assert all(j["status"] in ("accepted", "running", "successful") for j in newest)
+        filtered = c.get("/v1/jobs?status=dismissed&limit=500").json()
+        assert all(j["status"] == "dismissed" for j in filtered["jobs"])
+        for jid in ids:
+            wait_for(c, jid)
+        assert json.loads(c.get(f"/v1/jobs/{jid}/results/metadata.json").text)["inputs"]["size"]["width"] == 96

@@ -1,0 +1,94 @@
+"""POST /v1/match through a real server: the bundle's contents equal the command line's."""
+
+import io
+import json
+import time
+import zipfile
+
+import numpy as np
+import tifffile
+
+from service.cli import main
+
+FORM = {"disp_min": "-12", "disp_max": "16"}
+
+
+def _files(pair, *names):
+    return {n: (pair[n].name, pair[n].read_bytes()) for n in names}
+
+
+def test_sync_match_bundle_equals_command_line(server, small_pair, tmp_path):
+    with server.client() as c:
+        r = c.post("/v1/match", files=_files(small_pair, "left", "right", "left_mask"), data=FORM)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/zip"
+    zf = zipfile.ZipFile(io.BytesIO(r.content))
+    assert sorted(zf.namelist()) == ["disparity.tif", "metadata.json", "occlusion.tif", "similarity.tif"]
+    disp = tifffile.imread(io.BytesIO(zf.read("disparity.tif")))
+    sim = tifffile.imread(io.BytesIO(zf.read("similarity.tif")))
+    occ = tifffile.imread(io.BytesIO(zf.read("occlusion.tif")))
+    meta = json.loads(zf.read("metadata.json"))
+    assert disp.dtype == np.float32 and sim.dtype == np.float32 and occ.dtype == np.uint8
+    assert disp.shape == sim.shape == occ.shape == (96, 96)
+    assert meta["disparity_range"] == {"min": -12, "max": 16}
+    assert set(np.unique(occ)) <= {0, 1}
+
+    out = tmp_path / "cli"
+    rc = main(["match", str(small_pair["left"]), str(small_pair["right"]), "--out", str(out), "--quiet",
+               "--disp-min", "-12", "--disp-max", "16", "--left-mask", str(small_pair["left_mask"])])
+    assert rc == 0
+    np.testing.assert_array_equal(tifffile.imread(out / "disparity.tif"), disp)
+    np.testing.assert_array_equal(tifffile.imread(out / "occlusion.tif"), occ)
+
+
+def test_sync_match_npz(server, small_pair):
+    with server.client() as c:
+        r = c.post("/v1/match", files=_files(small_pair, "left", "right"), data={**FORM, "format": "npz"})
+    assert r.status_code == 200, r.text
+    z = np.load(io.BytesIO(r.content))
+    assert z["disparity"].shape == (96, 96) and z["disparity"].dtype == np.float32
+    assert z["occlusion"].dtype == np.uint8
+    assert json.loads(str(z["metadata"]))["model"]["name"] == "ncc"
+
+
+def test_sync_match_learned_model(server, small_pair):
+    with server.client() as c:
+        r = c.post("/v1/match", files=_files(small_pair, "left", "right"), data={**FORM, "model": "msaff"})
+    assert r.status_code == 200, r.text
+    meta = json.loads(zipfile.ZipFile(io.BytesIO(r.content)).read("metadata.json"))
+    assert meta["model"]["name"] == "msaff" and len(meta["model"]["sha256"]["msaff.onnx"]) == 64
+
+
+def test_health_models_metrics(server, small_pair):
+    with server.client() as c:
+        assert c.get("/healthz").json()["status"] == "ok"
+        ready = c.get("/readyz").json()
+        assert ready["ready"] and ready["workers"]["ready"] == 1 and "msaff" in ready["models"]
+        models = c.get("/v1/models").json()
+        assert {m["name"] for m in models["models"]} >= {"ncc", "msaff"}
+        msaff = next(m for m in models["models"] if m["name"] == "msaff")
+        assert set(msaff["similarities"]) == {"cosine", "mlp"} and len(msaff["sha256"]["msaff.onnx"]) == 64
+        c.post("/v1/match", files=_files(small_pair, "left", "right"), data=FORM).raise_for_status()
+        text = c.get("/metrics").text
+        assert 'deepsim_http_requests_total{method="POST",route="/v1/match",status="200"}' in text
+        assert "deepsim_megapixels_total" in text and "deepsim_queue_depth" in text
+        assert 'deepsim_stage_duration_seconds_count{stage="sgm"}' in text
+        assert c.get("/docs").status_code == 200
+        assert "/v1/jobs" in c.get("/openapi.json").json()["paths"]
+        r = c.get("/healthz", headers={"X-Request-ID": "abc-123"})
+        assert r.headers["x-request-id"] == "abc-123"
+
+
+def test_json_logs_carry_request_and_job_ids(server, small_pair):
+    with server.client() as c:
+        r = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM,
+                   headers={"X-Request-ID": "logtest-1"})
+        jid = r.json()["id"]
+        for _ in range(300):
+            if c.get(f"/v1/jobs/{jid}").json()["status"] == "successful":
+                break
+            time.sleep(0.1)
+    lines = [json.loads(line) for line in server.log.read_text().splitlines() if line.startswith("{")]
+    assert any(rec.get("request_id") == "logtest-1" and rec.get("path") == "/v1/jobs" for rec in lines)
+    assert any(rec.get("job_id") == jid and rec["logger"] == "deepsim.worker" and rec["message"] == "match done"
+               for rec in lines)
