@@ -1,0 +1,98 @@
+"""Crash safety: SIGKILL the server while a job runs; after a restart nothing is lost or stuck."""
+
+import time
+
+import psutil
+
+from tests.server import Server
+from tests.test_api_jobs import wait_for
+
+SMALL = {"disp_min": "-12", "disp_max": "16"}
+SLOW = {"disp_min": "-40", "disp_max": "48"}
+
+
+def _post(c, pair, data):
+    files = {n: (pair[n].name, pair[n].read_bytes()) for n in ("left", "right")}
+    r = c.post("/v1/jobs", files=files, data=data)
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def _kill_while_running(srv: Server, jid: str) -> None:
+    with srv.client() as c:
+        wait_for(c, jid, statuses=("running",), timeout=60)
+    workers = psutil.Process(srv.proc.pid).children(recursive=True)
+    assert workers, "no worker process"
+    srv.kill()
+    gone, alive = psutil.wait_procs(workers, timeout=10)
+    assert not alive, f"workers outlived the killed server: {alive}"
+
+
+def test_sigkill_restart_recovers_jobs(tmp_path, small_pair, slow_pair):
+    data = tmp_path / "data"
+    a = Server(data).start()
+    try:
+        with a.client() as c:
+            done = _post(c, small_pair, SMALL)
+            assert wait_for(c, done)["status"] == "successful"
+            before = c.get(f"/v1/jobs/{done}/results/bundle.zip").content
+            slow = _post(c, slow_pair, SLOW)
+            queued = _post(c, small_pair, SMALL)
+        _kill_while_running(a, slow)
+    finally:
+        a.stop()
+
+    b = Server(data).start()
+    try:
+        with b.client() as c:
+            body = c.get(f"/v1/jobs/{slow}").json()
+            assert body["status"] in ("accepted", "running"), body  # queued again, not stuck
+            assert "restart" in (body["error"] or "")
+        _kill_while_running(b, slow)  # interrupted a second time
+    finally:
+        b.stop()
+
+    c_srv = Server(data).start()
+    try:
+        with c_srv.client() as c:
+            body = wait_for(c, slow, timeout=120)
+            assert body["status"] == "failed" and "interrupted 2 time(s)" in body["error"], body
+            assert wait_for(c, queued, timeout=120)["status"] == "successful"
+            assert c.get(f"/v1/jobs/{done}").json()["status"] == "successful"
+            assert c.get(f"/v1/jobs/{done}/results/bundle.zip").content == before
+            assert c.get("/v1/jobs").json()["total"] == 3
+            assert all(j["status"] != "running" for j in c.get("/v1/jobs").json()["jobs"])
+    finally:
+        c_srv.stop()
+
+
+def test_restart_reruns_an_interrupted_job_to_success(tmp_path, small_pair, slow_pair):
+    data = tmp_path / "data"
+    a = Server(data).start()
+    try:
+        with a.client() as c:
+            slow = _post(c, slow_pair, SLOW)
+        _kill_while_running(a, slow)
+    finally:
+        a.stop()
+    b = Server(data).start()
+    try:
+        with b.client() as c:
+            body = wait_for(c, slow, timeout=180)
+            assert body["status"] == "successful" and body["attempts"] == 2, body
+            assert c.get(f"/v1/jobs/{slow}/results/disparity.tif").status_code == 200
+            assert not list((data / "jobs" / slow / "results").glob(".*.part"))
+    finally:
+        b.stop()
+
+
+def test_sigterm_stops_cleanly(tmp_path, small_pair):
+    srv = Server(tmp_path / "data").start()
+    workers = psutil.Process(srv.proc.pid).children(recursive=True)
+    t0 = time.monotonic()
+    srv.stop()
+    # uvicorn re-raises SIGTERM after its graceful shutdown: -15 is a clean stop too
+    assert srv.proc.returncode in (0, -15), srv.log.read_text()[-2000:]
+    assert "Application shutdown complete" in srv.log.read_text()
+    assert time.monotonic() - t0 < 20
+    assert not [p for p in workers if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
