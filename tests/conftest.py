@@ -48,7 +48,7 @@ def slow_pair(tmp_path_factory) -> dict[str, Path]:
 @pytest.fixture(scope="session")
 def server(tmp_path_factory):
     """One service for the tests that do not need their own settings."""
-    from tests.server import Server
+    from benchmarks.server_process import Server
 
     root = tmp_path_factory.mktemp("service")
     (root / "inputs").mkdir()

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import tifffile
 
-from tests.server import Server
+from benchmarks.server_process import Server
 from tests.test_api_jobs import wait_for
 
 FORM = {"disp_min": "-12", "disp_max": "16"}

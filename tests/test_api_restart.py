@@ -4,7 +4,7 @@ import time
 
 import psutil
 
-from tests.server import Server
+from benchmarks.server_process import Server
 from tests.test_api_jobs import wait_for
 
 SMALL = {"disp_min": "-12", "disp_max": "16"}

@@ -72,8 +72,8 @@ class JobRunner:
         if created:
             try:
                 self._submit(job)
-            except QueueFull:
-                self.store.dismiss(job.id)
+            except QueueFull:  # lost a race for the last place: not admitted, the key stays free
+                self.store.delete(job.id)
                 shutil.rmtree(self.job_dir(job.id), ignore_errors=True)
                 raise
             log.info("job accepted", extra={"job": job.id})

@@ -182,6 +182,10 @@ class JobStore:
             "WHERE id=? AND status != 'dismissed'", (now(), job_id),
         ) == 1
 
+    def delete(self, job_id: str) -> None:
+        """Forget a job that was never admitted (its key may be used again)."""
+        self._exec("DELETE FROM jobs WHERE id=?", (job_id,))
+
     def recover(self, max_attempts: int) -> tuple[list[str], list[str]]:
         """After a crash or restart: jobs left running are queued again, or failed once they have
         used ``max_attempts`` runs. Returns (ids to run, in submission order; ids failed)."""

@@ -1,4 +1,4 @@
-"""A real ``deepsim serve`` process on a loopback port, for the HTTP tests."""
+"""A real ``deepsim serve`` process on a loopback port, for the HTTP tests and benchmarks."""
 
 from __future__ import annotations
 
@@ -57,6 +57,23 @@ class Server:
         if self.proc and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGKILL)
             self.proc.wait(10)
+
+    def rss_bytes(self) -> int:
+        """Resident memory of the server and its worker processes together."""
+        import psutil
+
+        try:
+            root = psutil.Process(self.proc.pid)
+            procs = [root, *root.children(recursive=True)]
+        except psutil.NoSuchProcess:
+            return 0
+        total = 0
+        for p in procs:
+            try:
+                total += p.memory_info().rss
+            except psutil.NoSuchProcess:
+                pass
+        return total
 
     def stop(self) -> None:
         if self.proc and self.proc.poll() is None:
