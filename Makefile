@@ -41,6 +41,7 @@ bench: venv
 	$(PY) -m benchmarks.sgm_throughput
 	$(PY) -m benchmarks.end_to_end
 	$(PY) -m benchmarks.memory_large
+	$(PY) -m benchmarks.http_load
 
 train-msaff: venv
 	mkdir -p runs
