@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 
@@ -49,7 +50,46 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, help="TCP port (DEEPSIM_PORT, default 8000)")
     s.add_argument("--data-dir", help="job store and results (DEEPSIM_DATA_DIR)")
     s.add_argument("--workers", type=int, help="worker processes (DEEPSIM_WORKERS)")
+    b = sub.add_parser(
+        "batch", help="send the pairs of a manifest to a service",
+        description="Send every row of MANIFEST (CSV or JSON Lines: id, left, right, optional left_mask, right_mask, "
+                    "disp_min, disp_max, model, similarity, output; paths relative to the manifest) to a DeepSim "
+                    "service and download the results. A rerun skips finished rows and resumes submitted ones.",
+    )
+    b.add_argument("manifest")
+    b.add_argument("--url", required=True, help="service address, e.g. http://127.0.0.1:8000")
+    b.add_argument("--out", required=True, help="output folder (one sub-folder per row, and the ledger)")
+    b.add_argument("--concurrency", type=int, default=4, help="rows in flight at once (default 4)")
+    b.add_argument("--api-key", default=os.environ.get("DEEPSIM_API_KEY"), help="X-API-Key (or DEEPSIM_API_KEY)")
+    b.add_argument("--force", action="store_true", help="redo every row, finished ones too")
+    b.add_argument("--server-root", help="send paths relative to this folder (the server's DEEPSIM_INPUT_ROOT, "
+                                         "shared storage) instead of uploading the files")
+    b.add_argument("--json", action="store_true", help="JSON lines on stdout instead of progress")
     return p
+
+
+def _batch(args) -> int:
+    from pathlib import Path
+
+    from service.client import manifest, report
+    from service.client.batch import BatchRunner, Options
+
+    if args.concurrency < 1:
+        print("deepsim: error: --concurrency must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        rows = manifest.load(args.manifest)
+    except manifest.ManifestError as exc:
+        print(f"deepsim: error: {exc}", file=sys.stderr)
+        return 2
+    opts = Options(url=args.url, out=Path(args.out), concurrency=args.concurrency, api_key=args.api_key,
+                   force=args.force, server_root=Path(args.server_root) if args.server_root else None)
+    runner = BatchRunner(opts, report.choose(args.json))
+    try:
+        summary = runner.run(rows)
+    finally:
+        runner.close()
+    return 1 if summary.failed else 0
 
 
 def _serve(args) -> int:
@@ -114,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "serve":
         return _serve(args)
+    if args.command == "batch":
+        return _batch(args)
     try:
         if args.command == "match":
             req = MatchRequest(
