@@ -10,7 +10,7 @@ OUT ?= out
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev,bench,training]'
+	$(PY) -m pip install --quiet -e '.[dev,bench,training,scale]'
 	touch $@
 
 venv: $(VENV)/.installed

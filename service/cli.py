@@ -99,6 +99,9 @@ def _serve(args) -> int:
     from service.api.app import create_app
     from service.api.settings import Settings
 
+    from service.errors import InputError
+    from service.inference import registry
+
     overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir,
                                     "workers": args.workers}.items() if v is not None}
     try:
@@ -107,6 +110,14 @@ def _serve(args) -> int:
         for err in exc.errors():
             name = "DEEPSIM_" + "_".join(str(p) for p in err["loc"]).upper()
             print(f"deepsim: error: {name}: {err['msg']}", file=sys.stderr)
+        return 2
+    if settings.models_dir is not None:
+        os.environ["DEEPSIM_MODELS_DIR"] = str(settings.models_dir)
+    try:  # refuse to start on a model whose checksum differs from its card
+        for card in registry.discover().values():
+            registry.verify(card)
+    except InputError as exc:
+        print(f"deepsim: error: {exc}", file=sys.stderr)
         return 2
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
                 access_log=False, timeout_graceful_shutdown=int(settings.shutdown_grace_s) + 5)

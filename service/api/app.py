@@ -15,8 +15,7 @@ from service.api.metrics import Metrics
 from service.api.middleware import RequestMiddleware
 from service.api.routers import health, jobs, match, models, ops
 from service.api.settings import Settings
-from service.jobs.pool import WorkerPool
-from service.jobs.runner import JobRunner
+from service.jobs.backend import create_backend
 
 log = logging.getLogger("deepsim.api")
 
@@ -30,21 +29,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         logs.configure(settings.log_level)
-        pool = WorkerPool(int(settings.workers or 1), settings.threads_per_worker, settings.max_tasks_per_worker,
-                          settings.queue_size, str(settings.models_dir) if settings.models_dir else None,
-                          settings.log_level)
-        runner = JobRunner(settings.data_dir, pool, metrics, settings.max_pixels, settings.max_attempts)
-        pool.start()
-        runner.recover()
-        app.state.runner = runner
-        log.info("service started", extra={"workers": settings.workers, "threads_per_worker": settings.threads_per_worker,
+        backend = create_backend(settings, metrics)
+        backend.start()
+        app.state.backend = backend
+        log.info("service started", extra={"backend": settings.backend, "workers": settings.workers,
+                                           "threads_per_worker": settings.threads_per_worker,
                                            "data_dir": str(settings.data_dir), "version": __version__})
         try:
             yield
         finally:
             log.info("service stopping", extra={"grace_s": settings.shutdown_grace_s})
-            pool.shutdown(settings.shutdown_grace_s)
-            runner.close()
+            backend.close(settings.shutdown_grace_s)
 
     app = FastAPI(
         title="DeepSim", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None,

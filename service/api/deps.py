@@ -1,4 +1,4 @@
-"""Dependencies shared by the routers: settings, the job runner, the API key check."""
+"""Dependencies shared by the routers: settings, the job backend, the API key check."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from fastapi.security import APIKeyHeader
 
 from service.api.problems import Problem
 from service.api.settings import Settings
-from service.jobs.runner import JobRunner
+from service.jobs.backend import JobBackend
 
 _api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="needed when DEEPSIM_API_KEY is set")
 
@@ -18,8 +18,8 @@ def settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def runner(request: Request) -> JobRunner:
-    return request.app.state.runner
+def backend(request: Request) -> JobBackend:
+    return request.app.state.backend
 
 
 def require_api_key(request: Request, key: str | None = Depends(_api_key_header)) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -55,12 +56,27 @@ class Settings(BaseSettings):
     shutdown_grace_s: float = Field(30.0, ge=0)
     log_level: str = "INFO"
 
+    #: job backend: local (SQLite + worker processes here) or celery (Redis + Celery workers anywhere)
+    backend: Literal["local", "celery"] = "local"
+    #: Redis for the celery backend: broker, job state, synchronous results
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    #: key prefix in Redis, to share one Redis between installations
+    redis_prefix: str = "deepsim:"
+    #: a job running longer is stopped and failed (celery backend)
+    job_time_limit_s: float = Field(3 * 3600.0, gt=0)
+    #: seconds before an unacknowledged job is given to another worker; must exceed the longest job
+    visibility_timeout_s: float | None = Field(None, gt=0)
+    #: a Celery worker process is replaced once its resident memory passes this (MiB)
+    worker_max_memory_mb: int = Field(6144, ge=64)
+
     @model_validator(mode="after")
     def _derived(self) -> "Settings":
         if self.workers is None:
             self.workers = max(1, self.cpu_budget // 2)
         if self.api_key is not None and not self.api_key.get_secret_value():
             self.api_key = None
+        if self.visibility_timeout_s is None:
+            self.visibility_timeout_s = self.job_time_limit_s + 600.0
         return self
 
     @property

@@ -8,7 +8,7 @@ from fastapi.responses import JSONResponse
 from service import __version__
 from service.api import deps
 from service.api.schemas import Health, Readiness
-from service.jobs.runner import JobRunner
+from service.jobs.backend import JobBackend
 
 router = APIRouter(tags=["health"])
 
@@ -20,14 +20,8 @@ def healthz() -> Health:
 
 @router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}},
             summary="models loaded and workers up")
-def readyz(runner: JobRunner = Depends(deps.runner)):
-    stats = runner.pool.stats()
-    reason = None
-    if runner.pool.broken:
-        reason = f"models cannot be loaded: {runner.pool.broken}"
-    elif stats["ready"] == 0:
-        reason = "no worker has loaded the models yet" if stats["alive"] else "no worker process is running"
-    body = Readiness(ready=reason is None, reason=reason, workers=stats,
-                     models=[m["name"] for m in runner.pool.models])
+def readyz(backend: JobBackend = Depends(deps.backend)):
+    reason, models = backend.readiness()
+    body = Readiness(ready=reason is None, reason=reason, workers=backend.stats(), models=models)
     return JSONResponse(body.model_dump(), status_code=200 if reason is None else 503,
                         headers=None if reason is None else {"Retry-After": "5"})

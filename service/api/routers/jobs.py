@@ -15,7 +15,7 @@ from service.api.schemas import PROBLEM_RESPONSES, JobList, JobStatus, Link, Sta
 from service.api.settings import Settings
 from service.io.bundle import FILES
 from service.jobs.pool import QueueFull
-from service.jobs.runner import JobRunner
+from service.jobs.backend import JobBackend
 from service.jobs.store import IdempotencyConflict, Job
 
 router = APIRouter(tags=["jobs"])
@@ -38,8 +38,8 @@ def _status(job: Job) -> JobStatus:
     )
 
 
-def _get(runner: JobRunner, job_id: str) -> Job:
-    job = runner.store.get(job_id)
+def _get(backend: JobBackend, job_id: str) -> Job:
+    job = backend.store.get(job_id)
     if job is None:
         raise Problem(404, f"no job {job_id!r}", field="job_id", slug="unknown-job")
     return job
@@ -60,7 +60,7 @@ async def submit_job(
     idempotency_key: Annotated[str | None, Header(max_length=200, description="a retried POST with the same key returns the same job")] = None,
     params: inputs.MatchParams = Depends(inputs.match_params),
     settings: Settings = Depends(deps.settings),
-    runner: JobRunner = Depends(deps.runner),
+    backend: JobBackend = Depends(deps.backend),
 ):
     uploads = {"left": left, "right": right, "left_mask": left_mask, "right_mask": right_mask}
     path_fields = {"left": left_path, "right": right_path, "left_mask": left_mask_path, "right_mask": right_mask_path}
@@ -71,7 +71,7 @@ async def submit_job(
         if uploads[field] is None and path_fields[field] is None:
             raise Problem(422, f"{field} is missing: upload it or give {field}_path", field=field)
     if idempotency_key:
-        existing = runner.store.by_key(idempotency_key)
+        existing = backend.store.by_key(idempotency_key)
         if existing is not None:
             content = await run_in_threadpool(inputs.hash_uploads, uploads)
             fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
@@ -80,20 +80,20 @@ async def submit_job(
                               field="Idempotency-Key", slug="idempotency-conflict")
             return _replay(existing)
     try:
-        runner.check_capacity()
+        backend.check_capacity()
     except QueueFull as exc:
         raise Problem(429, "the job queue is full; retry later", slug="queue-full",
                       headers={"Retry-After": str(exc.retry_after)}) from None
     paths = {f: inputs.resolve_path(settings.input_root, p, f"{f}_path") for f, p in path_fields.items() if p}
-    job_id = runner.new_job_id()
-    job_dir = runner.job_dir(job_id)
+    job_id = backend.new_job_id()
+    job_dir = backend.job_dir(job_id)
     try:
         saved, content = await run_in_threadpool(
             inputs.save_uploads, {f: u for f, u in uploads.items() if u is not None}, job_dir / "inputs")
         paths.update(saved)
         _, width = await run_in_threadpool(inputs.check_images, paths, settings.max_pixels)
         inputs.check_range(params, width)
-        request = inputs.match_request(paths, params, runner.results_dir(job_id))
+        request = inputs.match_request(paths, params, backend.results_dir(job_id))
         stored = {
             "request": request,
             "uploads": {f: str(p) for f, p in saved.items()},
@@ -103,7 +103,7 @@ async def submit_job(
         }
         fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
         try:
-            job, created = runner.create(job_id, stored, idempotency_key, fp)
+            job, created = backend.create(job_id, stored, idempotency_key, fp)
         except IdempotencyConflict:
             raise Problem(409, "this Idempotency-Key was used for a different request", field="Idempotency-Key",
                           slug="idempotency-conflict") from None
@@ -130,9 +130,9 @@ def list_jobs(
     limit: int = Query(20, ge=1, le=500),
     offset: int = Query(0, ge=0, le=10**9),
     status: Status | None = Query(None),
-    runner: JobRunner = Depends(deps.runner),
+    backend: JobBackend = Depends(deps.backend),
 ) -> JobList:
-    jobs, total = runner.store.list(limit, offset, status)
+    jobs, total = backend.store.list(limit, offset, status)
     links = []
     extra = f"&status={status}" if status else ""
     if offset + limit < total:
@@ -144,23 +144,23 @@ def list_jobs(
 
 @router.get("/v1/jobs/{job_id}", response_model=JobStatus, summary="status and progress of a job",
             responses=PROBLEM_RESPONSES)
-def get_job(job_id: str, runner: JobRunner = Depends(deps.runner)) -> JobStatus:
-    return _status(_get(runner, job_id))
+def get_job(job_id: str, backend: JobBackend = Depends(deps.backend)) -> JobStatus:
+    return _status(_get(backend, job_id))
 
 
 @router.get("/v1/jobs/{job_id}/results/{name}", summary="one result file, or bundle.zip (Range requests work)",
             response_class=FileResponse,
             responses={200: {"content": {"image/tiff": {}, "application/json": {}, "application/zip": {}}},
                        **PROBLEM_RESPONSES})
-def get_result(job_id: str, name: str, runner: JobRunner = Depends(deps.runner)):
+def get_result(job_id: str, name: str, backend: JobBackend = Depends(deps.backend)):
     if name not in RESULT_FILES:
         raise Problem(404, f"no result {name!r}; results are {', '.join(RESULT_FILES)}", field="name",
                       slug="unknown-result")
-    job = _get(runner, job_id)
+    job = _get(backend, job_id)
     if job.status != "successful":
         raise Problem(409, f"job {job_id} is {job.status}; results exist once it is successful",
                       slug="results-not-ready", job_status=job.status)
-    path = runner.results_dir(job_id) / name
+    path = backend.results_dir(job_id) / name
     if not path.is_file():
         raise Problem(404, f"result {name} of job {job_id} is missing on disk", field="name", slug="missing-result")
     return FileResponse(path, media_type=_MEDIA[path.suffix], filename=f"{job_id}-{name}")
@@ -168,7 +168,7 @@ def get_result(job_id: str, name: str, runner: JobRunner = Depends(deps.runner))
 
 @router.delete("/v1/jobs/{job_id}", response_model=JobStatus, summary="cancel a job and remove its files",
                responses=PROBLEM_RESPONSES)
-async def delete_job(job_id: str, runner: JobRunner = Depends(deps.runner)) -> JobStatus:
-    _get(runner, job_id)
-    await run_in_threadpool(runner.dismiss, job_id)
-    return _status(_get(runner, job_id))
+async def delete_job(job_id: str, backend: JobBackend = Depends(deps.backend)) -> JobStatus:
+    _get(backend, job_id)
+    await run_in_threadpool(backend.dismiss, job_id)
+    return _status(_get(backend, job_id))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
-import concurrent.futures as cf
 import shutil
 from typing import Literal
 
@@ -17,7 +15,7 @@ from service.api.schemas import PROBLEM_RESPONSES
 from service.api.settings import Settings
 from service.io import bundle
 from service.jobs.pool import QueueFull, TaskFailed
-from service.jobs.runner import JobRunner
+from service.jobs.backend import JobBackend
 
 router = APIRouter(tags=["match"])
 
@@ -38,9 +36,9 @@ async def match_now(
     format: Literal["zip", "npz"] = Form("zip", description="zip: the four files; npz: arrays + metadata"),
     params: inputs.MatchParams = Depends(inputs.match_params),
     settings: Settings = Depends(deps.settings),
-    runner: JobRunner = Depends(deps.runner),
+    backend: JobBackend = Depends(deps.backend),
 ):
-    work = runner.sync_dir()
+    work = backend.sync_dir()
     try:
         uploads = {"left": left, "right": right, "left_mask": left_mask, "right_mask": right_mask}
         paths, _ = await run_in_threadpool(inputs.save_uploads, uploads, work / "inputs")
@@ -49,22 +47,15 @@ async def match_now(
         inputs.check_range(params, width)
         request = inputs.match_request(paths, params, work / "results")
         try:
-            task = runner.submit_sync(request, settings.sync_max_pixels)
+            meta = await backend.run_sync(request, settings.sync_max_pixels, settings.sync_timeout_s)
         except QueueFull as exc:
             raise Problem(429, "all workers are busy and the queue is full; retry later", slug="queue-full",
                           headers={"Retry-After": str(exc.retry_after)}) from None
-        try:
-            meta = await asyncio.wait_for(asyncio.wrap_future(task.future), settings.sync_timeout_s)
-        except (asyncio.TimeoutError, TimeoutError):
-            runner.pool.cancel(task.id)
+        except TimeoutError:
             raise Problem(503, f"the match took over {settings.sync_timeout_s:.0f} s; send it to POST /v1/jobs",
                           slug="timeout", headers={"Retry-After": "1"}) from None
-        except (asyncio.CancelledError, cf.CancelledError):
-            if not task.future.cancelled():
-                raise
-            raise Problem(503, "the server is stopping; retry", slug="stopping", headers={"Retry-After": "5"}) from None
         except TaskFailed as exc:
-            runner.metrics.task_done("sync", "failed", None)
+            backend.metrics.task_done("sync", "failed", None)
             message = str(exc)
             for field, path in paths.items():
                 message = message.replace(str(path), field)
@@ -73,7 +64,7 @@ async def match_now(
                 raise Problem(422, message, field=field, slug="invalid-input") from None
             raise Problem(503, f"the match could not run: {message}", slug="worker-failure",
                           headers={"Retry-After": "5"}) from None
-        runner.metrics.task_done("sync", "successful", meta.get("timings_s", {}).get("total"), meta)
+        backend.metrics.task_done("sync", "successful", meta.get("timings_s", {}).get("total"), meta)
         if format == "npz":
             body = await run_in_threadpool(bundle.npz_bytes, work / "results")
             return Response(body, media_type="application/x-npz",

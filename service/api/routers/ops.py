@@ -8,14 +8,14 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from service.api import deps
-from service.jobs.runner import JobRunner
+from service.jobs.backend import JobBackend
 
 router = APIRouter()
 
 
 @router.get("/metrics", tags=["ops"], summary="Prometheus metrics", response_class=Response)
-def metrics(request: Request, runner: JobRunner = Depends(deps.runner)) -> Response:
-    body = request.app.state.metrics.render(runner.pool.stats(), runner.store.counts())
+def metrics(request: Request, backend: JobBackend = Depends(deps.backend)) -> Response:
+    body = request.app.state.metrics.render(backend.stats(), backend.store.counts())
     return Response(body, media_type=CONTENT_TYPE_LATEST)
 
 

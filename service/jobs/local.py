@@ -1,47 +1,36 @@
-"""The job runner: durable jobs from the store to the worker pool and back.
-
-On disk, under the data directory::
-
-    jobs.sqlite             job state
-    jobs/<id>/inputs/       uploaded files (path inputs stay where they are)
-    jobs/<id>/results/      disparity.tif, similarity.tif, occlusion.tif, metadata.json, bundle.zip
-    tmp/                    synchronous matches, removed after the answer
-"""
+"""The local job backend (default): job state in SQLite, matches in a pool of worker processes
+on this machine. Nothing else to run: no broker, no database server."""
 
 from __future__ import annotations
 
+import asyncio
 import concurrent.futures as cf
 import logging
 import shutil
-import time
 import uuid
-from pathlib import Path
 
 from service.api.metrics import Metrics
+from service.jobs.backend import JobBackend
 from service.jobs.pool import QueueFull, Task, TaskFailed, WorkerPool
 from service.jobs.store import Job, JobStore
 
 log = logging.getLogger("deepsim.jobs")
 
 
-class JobRunner:
-    def __init__(self, data_dir: Path, pool: WorkerPool, metrics: Metrics, max_pixels: int, max_attempts: int):
-        self.data_dir = Path(data_dir)
-        (self.data_dir / "jobs").mkdir(parents=True, exist_ok=True)
-        self.tmp_dir = self.data_dir / "tmp"
-        shutil.rmtree(self.tmp_dir, ignore_errors=True)  # leftovers of synchronous requests
-        self.tmp_dir.mkdir(parents=True)
+class LocalBackend(JobBackend):
+    def __init__(self, settings, metrics: Metrics):
+        super().__init__(settings.data_dir, metrics, settings.max_pixels)
+        self.max_attempts = settings.max_attempts
         self.store = JobStore(self.data_dir / "jobs.sqlite")
-        self.pool, self.metrics = pool, metrics
-        self.max_pixels, self.max_attempts = max_pixels, max_attempts
-
-    def job_dir(self, job_id: str) -> Path:
-        return self.data_dir / "jobs" / job_id
-
-    def results_dir(self, job_id: str) -> Path:
-        return self.job_dir(job_id) / "results"
+        self.pool = WorkerPool(int(settings.workers or 1), settings.threads_per_worker, settings.max_tasks_per_worker,
+                               settings.queue_size, str(settings.models_dir) if settings.models_dir else None,
+                               settings.log_level)
 
     # -- lifecycle ----------------------------------------------------------
+    def start(self) -> None:
+        self.pool.start()
+        self.recover()
+
     def recover(self) -> None:
         """Queue again what a crash or restart interrupted; never leave a job running forever."""
         queued, failed = self.store.recover(self.max_attempts)
@@ -54,15 +43,12 @@ class JobRunner:
         if queued:
             log.info("jobs queued again after a restart", extra={"count": len(queued)})
 
-    def close(self) -> None:
+    def close(self, grace_s: float) -> None:
+        self.pool.shutdown(grace_s)
         self.store.close()
 
     # -- jobs ---------------------------------------------------------------
-    def new_job_id(self) -> str:
-        return uuid.uuid4().hex
-
     def check_capacity(self) -> None:
-        """Raise QueueFull now rather than after the uploads are stored."""
         s = self.pool.stats()
         if s["pending"] >= s["queue_size"]:
             raise QueueFull(self.pool.retry_after())
@@ -74,7 +60,7 @@ class JobRunner:
                 self._submit(job)
             except QueueFull:  # lost a race for the last place: not admitted, the key stays free
                 self.store.delete(job.id)
-                shutil.rmtree(self.job_dir(job.id), ignore_errors=True)
+                self.remove_files(job.id)
                 raise
             log.info("job accepted", extra={"job": job.id})
         return job, created
@@ -95,10 +81,9 @@ class JobRunner:
             id=jid, request=request, max_pixels=self.max_pixels, job_id=jid, bundle=True, on_start=on_start,
             on_progress=lambda f, stage: self.store.set_progress(jid, 100.0 * f, stage),
         )
-        started = time.monotonic()
-        self.pool.submit(task, force=force).add_done_callback(lambda fut: self._finished(jid, fut, started))
+        self.pool.submit(task, force=force).add_done_callback(lambda fut: self._finished(jid, fut))
 
-    def _finished(self, jid: str, fut: cf.Future, submitted: float) -> None:
+    def _finished(self, jid: str, fut: cf.Future) -> None:
         if fut.cancelled():
             return  # dismissed, or the server is stopping (recovered at the next start)
         exc = fut.exception()
@@ -114,42 +99,60 @@ class JobRunner:
         job = self.store.get(jid)
         if job is None or job.status == "dismissed":
             return
-        if kind == "died" and job.attempts < self.max_attempts and "stopped" not in str(exc):
+        if kind == "died" and "stopped" in str(exc):
+            return  # left running: the next start queues it again
+        if kind == "died" and job.attempts < self.max_attempts:
             self.store.requeue(jid, f"{exc}; run again")
             self._submit(self.store.get(jid), force=True)  # type: ignore[arg-type]
             log.warning("job interrupted, queued again", extra={"job": jid, "reason": str(exc)})
             return
-        if kind == "died" and "stopped" in str(exc):
-            return  # left running: the next start queues it again
-        message = _public(str(exc), job)
+        message = public_error(str(exc), job)
         self.store.finish(jid, "failed", error=message)
         self.metrics.task_done("job", "failed", None)
         log.info("job failed", extra={"job": jid, "reason": message})
 
     def dismiss(self, job_id: str) -> bool:
-        """Cancel a queued or running job and remove its files; False if unknown."""
         job = self.store.get(job_id)
         if job is None:
             return False
         self.store.dismiss(job_id)
         self.pool.cancel(job_id)
-        shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+        self.remove_files(job_id)
         log.info("job dismissed", extra={"job": job_id})
         return True
 
     # -- synchronous --------------------------------------------------------
-    def sync_dir(self) -> Path:
-        d = self.tmp_dir / uuid.uuid4().hex
-        d.mkdir(parents=True)
-        return d
-
-    def submit_sync(self, request: dict, max_pixels: int) -> Task:
+    async def run_sync(self, request: dict, max_pixels: int, timeout_s: float) -> dict:
         task = Task(id="sync-" + uuid.uuid4().hex, request=request, max_pixels=max_pixels)
         self.pool.submit(task)
-        return task
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(task.future), timeout_s)
+        except (asyncio.TimeoutError, TimeoutError):
+            self.pool.cancel(task.id)
+            raise TimeoutError from None
+        except (asyncio.CancelledError, cf.CancelledError):
+            if not task.future.cancelled():
+                raise
+            raise TaskFailed("died", "the server is stopping") from None
+
+    # -- health -------------------------------------------------------------
+    def stats(self) -> dict:
+        return self.pool.stats()
+
+    def readiness(self) -> tuple[str | None, list[str]]:
+        stats = self.pool.stats()
+        reason = None
+        if self.pool.broken:
+            reason = f"models cannot be loaded: {self.pool.broken}"
+        elif stats["ready"] == 0:
+            reason = "no worker has loaded the models yet" if stats["alive"] else "no worker process is running"
+        return reason, [m["name"] for m in self.pool.models]
+
+    def retry_after(self) -> int:
+        return self.pool.retry_after()
 
 
-def _public(message: str, job: Job) -> str:
+def public_error(message: str, job: Job) -> str:
     """Error text with server paths of uploaded files replaced by the form field's name."""
     for fieldname, path in job.params.get("uploads", {}).items():
         message = message.replace(path, fieldname)
