@@ -50,6 +50,13 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, help="TCP port (DEEPSIM_PORT, default 8000)")
     s.add_argument("--data-dir", help="job store and results (DEEPSIM_DATA_DIR)")
     s.add_argument("--workers", type=int, help="worker processes (DEEPSIM_WORKERS)")
+    w = sub.add_parser(
+        "worker", help="run a Celery worker (DEEPSIM_BACKEND=celery scale-out)",
+        description="Run a Celery worker taking jobs from DEEPSIM_REDIS_URL. Same settings as the API; the data "
+                    "directory must be the same shared storage, mounted at the same path.",
+    )
+    w.add_argument("--workers", type=int, help="worker processes (DEEPSIM_WORKERS)")
+    w.add_argument("--name", help="Celery node name (default deepsim-<pid>@<host>)")
     b = sub.add_parser(
         "batch", help="send the pairs of a manifest to a service",
         description="Send every row of MANIFEST (CSV or JSON Lines: id, left, right, optional left_mask, right_mask, "
@@ -90,6 +97,41 @@ def _batch(args) -> int:
     finally:
         runner.close()
     return 1 if summary.failed else 0
+
+
+def _worker(args) -> int:
+    from pydantic import ValidationError
+
+    from service.api.settings import Settings, get_settings
+    from service.errors import InputError
+    from service.inference import registry
+
+    if args.workers is not None:
+        os.environ["DEEPSIM_WORKERS"] = str(args.workers)
+    try:
+        settings = Settings()
+    except ValidationError as exc:
+        for err in exc.errors():
+            print(f"deepsim: error: DEEPSIM_{'_'.join(map(str, err['loc'])).upper()}: {err['msg']}", file=sys.stderr)
+        return 2
+    get_settings.cache_clear()
+    threads = str(settings.threads_per_worker)
+    for var in ("DEEPSIM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = threads  # before NumPy and onnxruntime load; inherited by the forked children
+    if settings.models_dir is not None:
+        os.environ["DEEPSIM_MODELS_DIR"] = str(settings.models_dir)
+    try:
+        for card in registry.discover().values():
+            registry.verify(card)
+    except InputError as exc:
+        print(f"deepsim: error: {exc}", file=sys.stderr)
+        return 2
+    from service.jobs.celery_app import QUEUE, app
+
+    name = args.name or f"deepsim-{os.getpid()}@%h"
+    app.worker_main(["worker", f"--concurrency={settings.workers}", "--pool=prefork", f"--queues={QUEUE}",
+                     f"--hostname={name}", f"--loglevel={settings.log_level}", "--without-gossip", "--without-mingle"])
+    return 0
 
 
 def _serve(args) -> int:
@@ -167,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         return _serve(args)
     if args.command == "batch":
         return _batch(args)
+    if args.command == "worker":
+        return _worker(args)
     try:
         if args.command == "match":
             req = MatchRequest(

@@ -23,7 +23,7 @@ class JobStatus(BaseModel):
     created: str
     started: str | None = None
     finished: str | None = None
-    error: str | None = Field(None, description="why the job failed (or was run again)")
+    error: str | None = Field(None, description="why the job failed, or why it is being run again")
     attempts: int = 0
     parameters: dict
     links: list[Link] = []

@@ -1,0 +1,191 @@
+"""Scale-out on Celery and a real Redis server on loopback: two workers, ten jobs, a worker
+killed in the middle of a job, an API replica started afterwards."""
+
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+
+import httpx
+import psutil
+import pytest
+
+from benchmarks.server_process import Server, free_port
+from tests.test_api_jobs import wait_for
+
+FORM = {"disp_min": "-12", "disp_max": "16"}
+VISIBILITY_S = 10
+
+
+@pytest.fixture(scope="module")
+def redis_url(tmp_path_factory):
+    """The Redis that .ci/run started (DEEPSIM_TEST_REDIS_URL), else a private one."""
+    import redis
+
+    given = os.environ.get("DEEPSIM_TEST_REDIS_URL")
+    if given:
+        r = redis.Redis.from_url(given)
+        r.flushdb()
+        yield given
+        return
+    exe = shutil.which("redis-server")
+    if exe is None:
+        pytest.fail("redis-server not found: install it (Debian: apt-get install redis-server); .ci/run does")
+    port = free_port()
+    d = tmp_path_factory.mktemp("redis")
+    proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
+                             "--dir", str(d)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"redis://127.0.0.1:{port}/0"
+    for _ in range(100):
+        try:
+            redis.Redis.from_url(url).ping()
+            break
+        except redis.ConnectionError:
+            time.sleep(0.1)
+    yield url
+    proc.terminate()
+    proc.wait(10)
+
+
+class Cluster:
+    def __init__(self, root, redis_url):
+        self.root = root
+        self.env = {"backend": "celery", "redis_url": redis_url, "visibility_timeout_s": VISIBILITY_S,
+                    "job_time_limit_s": 120}
+        self.data = root / "shared"
+        self.workers: dict[str, subprocess.Popen] = {}
+        self.apis: list[Server] = []
+
+    def start_worker(self, name: str) -> None:
+        env = dict(os.environ)
+        env.update({f"DEEPSIM_{k.upper()}": str(v) for k, v in self.env.items()})
+        env.update({"DEEPSIM_DATA_DIR": str(self.data), "DEEPSIM_WORKERS": "1", "DEEPSIM_CPU_BUDGET": "1"})
+        log = open(self.root / f"{name}.log", "ab")
+        self.workers[name] = subprocess.Popen([sys.executable, "-m", "service.cli", "worker", "--name", f"{name}@test"],
+                                              env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def start_api(self) -> Server:
+        srv = Server(self.data, **self.env)
+        srv.log = self.root / f"api-{srv.port}.log"
+        srv.start()
+        self.apis.append(srv)
+        return srv
+
+    def worker_jobs(self, name: str, message: str = "match done") -> set[str]:
+        out = set()
+        for line in (self.root / f"{name}.log").read_text().splitlines():
+            if line.startswith("{"):
+                rec = json.loads(line)
+                if rec.get("message") == message and rec.get("job_id"):
+                    out.add(rec["job_id"])
+        return out
+
+    def kill_worker(self, name: str) -> None:
+        proc = self.workers.pop(name)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+
+    def stop(self) -> None:
+        for srv in self.apis:
+            srv.stop()
+        for proc in self.workers.values():
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(20)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                os.killpg(proc.pid, signal.SIGKILL)
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory, redis_url):
+    c = Cluster(tmp_path_factory.mktemp("cluster"), redis_url)
+    c.start_worker("w1")
+    c.start_worker("w2")
+    api = c.start_api()
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        ready = httpx.get(api.url + "/readyz").json()
+        if ready["workers"]["workers"] == 2:
+            break
+        time.sleep(0.5)
+    else:
+        pytest.fail(f"two Celery workers not seen: {ready}")
+    yield c
+    c.stop()
+
+
+def _post(c, pair, data=FORM):
+    files = {n: (pair[n].name, pair[n].read_bytes()) for n in ("left", "right")}
+    r = c.post("/v1/jobs", files=files, data=data)
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
+
+
+def test_ten_jobs_on_two_workers(cluster, small_pair):
+    api = cluster.apis[0]
+    with api.client() as c:
+        ids = [_post(c, small_pair) for _ in range(10)]
+        for jid in ids:
+            assert wait_for(c, jid, timeout=120)["status"] == "successful"
+        disp = c.get(f"/v1/jobs/{ids[0]}/results/bundle.zip")
+        assert "disparity.tif" in zipfile.ZipFile(io.BytesIO(disp.content)).namelist()
+        metrics = c.get("/metrics").text
+        assert 'deepsim_jobs{status="successful"}' in metrics
+    done1, done2 = cluster.worker_jobs("w1"), cluster.worker_jobs("w2")
+    assert set(ids) <= done1 | done2 and not (done1 & done2)
+    assert done1 and done2, "both workers should take jobs"
+
+
+def test_sync_match_and_cancel_through_celery(cluster, small_pair, slow_pair):
+    api = cluster.apis[0]
+    with api.client() as c:
+        files = {n: (small_pair[n].name, small_pair[n].read_bytes()) for n in ("left", "right")}
+        r = c.post("/v1/match", files=files, data=FORM)
+        assert r.status_code == 200, r.text
+        assert len(zipfile.ZipFile(io.BytesIO(r.content)).namelist()) == 4
+        bad = c.post("/v1/match", files={"left": ("l.png", files["left"][1][:300]), "right": files["right"]}, data=FORM)
+        assert bad.status_code == 422 and bad.json()["field"] == "left"
+        jid = _post(c, slow_pair, {"disp_min": "-40", "disp_max": "48"})
+        wait_for(c, jid, statuses=("running",), timeout=60)
+        assert c.delete(f"/v1/jobs/{jid}").json()["status"] == "dismissed"
+        assert not (cluster.data / "jobs" / jid).exists()
+        time.sleep(1.0)
+        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "dismissed"
+        after = _post(c, small_pair)  # the workers still serve
+        assert wait_for(c, after, timeout=60)["status"] == "successful"
+
+
+def test_killed_worker_loses_no_job_and_a_new_replica_sees_all(cluster, tmp_path):
+    import tifffile
+
+    from service.synthetic import random_dot_scene
+
+    left, right = random_dot_scene(448, seed=9, depth=2.0).as_uint(8)
+    pair = {"left": tmp_path / "l.tif", "right": tmp_path / "r.tif"}
+    tifffile.imwrite(pair["left"], left)
+    tifffile.imwrite(pair["right"], right)
+    api = cluster.apis[0]
+    with api.client() as c:
+        jid = _post(c, pair, {"disp_min": "-24", "disp_max": "32"})
+        wait_for(c, jid, statuses=("running",), timeout=60)
+        time.sleep(0.3)
+        runner = next(n for n in ("w1", "w2") if jid in cluster.worker_jobs(n, "match started"))
+        other = "w2" if runner == "w1" else "w1"
+        cluster.kill_worker(runner)
+        body = wait_for(c, jid, timeout=VISIBILITY_S + 120)
+        assert body["status"] == "successful", body
+        assert body["attempts"] == 2, body  # run again after the lost worker
+    assert jid in cluster.worker_jobs(other)
+
+    replica = cluster.start_api()  # started after everything above: sees the same jobs
+    with api.client() as c1, replica.client() as c2:
+        first, second = c1.get("/v1/jobs?limit=500").json(), c2.get("/v1/jobs?limit=500").json()
+        assert first["total"] == second["total"] >= 13
+        assert [(j["id"], j["status"]) for j in first["jobs"]] == [(j["id"], j["status"]) for j in second["jobs"]]
+        assert c2.get(f"/v1/jobs/{jid}/results/disparity.tif").status_code == 200
+    assert not [p for p in psutil.process_iter(["cmdline"]) if p.info["cmdline"] and f"{runner}@test" in p.info["cmdline"]]
