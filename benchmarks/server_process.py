@@ -30,13 +30,16 @@ class Server:
                          "DEEPSIM_WORKERS": "1", "DEEPSIM_SHUTDOWN_GRACE_S": "2"})
         self.env.update({f"DEEPSIM_{k.upper()}": str(v) for k, v in settings.items()})
         self.proc: subprocess.Popen | None = None
+        #: the command that serves (default: this interpreter's ``service.cli serve``)
+        self.command = [sys.executable, "-m", "service.cli", "serve"]
+        self.cwd: Path | None = None
         self.log = self.data_dir.parent / f"server-{self.port}.log"
 
     def start(self, ready_timeout: float = 90.0) -> "Server":
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log, "ab")
-        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=self.env,
-                                     stdout=self._log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(self.command, env=self.env, cwd=self.cwd, stdout=self._log,
+                                     stderr=subprocess.STDOUT)
         deadline = time.monotonic() + ready_timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
