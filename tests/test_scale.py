@@ -2,20 +2,14 @@
 killed in the middle of a job, an API replica started afterwards."""
 
 import io
-import json
 import os
-import shutil
-import signal
-import subprocess
-import sys
 import time
 import zipfile
 
-import httpx
 import psutil
 import pytest
 
-from benchmarks.server_process import Server, free_port
+from benchmarks.server_process import CeleryCluster, RedisProcess
 from tests.test_api_jobs import wait_for
 
 FORM = {"disp_min": "-12", "disp_max": "16"}
@@ -29,92 +23,29 @@ def redis_url(tmp_path_factory):
 
     given = os.environ.get("DEEPSIM_TEST_REDIS_URL")
     if given:
-        r = redis.Redis.from_url(given)
-        r.flushdb()
+        redis.Redis.from_url(given).flushdb()
         yield given
         return
-    exe = shutil.which("redis-server")
-    if exe is None:
-        pytest.fail("redis-server not found: install it (Debian: apt-get install redis-server); .ci/run does")
-    port = free_port()
-    d = tmp_path_factory.mktemp("redis")
-    proc = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no",
-                             "--dir", str(d)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"redis://127.0.0.1:{port}/0"
-    for _ in range(100):
-        try:
-            redis.Redis.from_url(url).ping()
-            break
-        except redis.ConnectionError:
-            time.sleep(0.1)
-    yield url
-    proc.terminate()
-    proc.wait(10)
-
-
-class Cluster:
-    def __init__(self, root, redis_url):
-        self.root = root
-        self.env = {"backend": "celery", "redis_url": redis_url, "visibility_timeout_s": VISIBILITY_S,
-                    "job_time_limit_s": 120}
-        self.data = root / "shared"
-        self.workers: dict[str, subprocess.Popen] = {}
-        self.apis: list[Server] = []
-
-    def start_worker(self, name: str) -> None:
-        env = dict(os.environ)
-        env.update({f"DEEPSIM_{k.upper()}": str(v) for k, v in self.env.items()})
-        env.update({"DEEPSIM_DATA_DIR": str(self.data), "DEEPSIM_WORKERS": "1", "DEEPSIM_CPU_BUDGET": "1"})
-        log = open(self.root / f"{name}.log", "ab")
-        self.workers[name] = subprocess.Popen([sys.executable, "-m", "service.cli", "worker", "--name", f"{name}@test"],
-                                              env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-
-    def start_api(self) -> Server:
-        srv = Server(self.data, **self.env)
-        srv.log = self.root / f"api-{srv.port}.log"
-        srv.start()
-        self.apis.append(srv)
-        return srv
-
-    def worker_jobs(self, name: str, message: str = "match done") -> set[str]:
-        out = set()
-        for line in (self.root / f"{name}.log").read_text().splitlines():
-            if line.startswith("{"):
-                rec = json.loads(line)
-                if rec.get("message") == message and rec.get("job_id"):
-                    out.add(rec["job_id"])
-        return out
-
-    def kill_worker(self, name: str) -> None:
-        proc = self.workers.pop(name)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-
-    def stop(self) -> None:
-        for srv in self.apis:
-            srv.stop()
-        for proc in self.workers.values():
-            try:
-                os.killpg(proc.pid, signal.SIGTERM)
-                proc.wait(20)
-            except (ProcessLookupError, subprocess.TimeoutExpired):
-                os.killpg(proc.pid, signal.SIGKILL)
+    try:
+        proc = RedisProcess(tmp_path_factory.mktemp("redis"))
+    except RuntimeError as exc:
+        pytest.fail(f"{exc}; .ci/run installs it")
+    yield proc.url
+    proc.stop()
 
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory, redis_url):
-    c = Cluster(tmp_path_factory.mktemp("cluster"), redis_url)
+    c = CeleryCluster(tmp_path_factory.mktemp("cluster"), redis_url, visibility_timeout_s=VISIBILITY_S,
+                      job_time_limit_s=120)
     c.start_worker("w1")
     c.start_worker("w2")
-    api = c.start_api()
-    deadline = time.monotonic() + 90
-    while time.monotonic() < deadline:
-        ready = httpx.get(api.url + "/readyz").json()
-        if ready["workers"]["workers"] == 2:
-            break
-        time.sleep(0.5)
-    else:
-        pytest.fail(f"two Celery workers not seen: {ready}")
+    try:
+        c.start_api()
+        c.wait_workers(2)
+    except RuntimeError as exc:
+        c.stop()
+        pytest.fail(str(exc))
     yield c
     c.stop()
 
