@@ -123,6 +123,7 @@ class CeleryCluster:
 
     def __init__(self, root: Path, redis_url: str, **settings):
         self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
         self.env = {"backend": "celery", "redis_url": redis_url, **settings}
         self.data = self.root / "shared"
         self.workers: dict[str, subprocess.Popen] = {}

@@ -9,6 +9,9 @@ from typing import Callable
 
 import httpx
 import stamina
+from stamina.instrumentation import set_on_retry_hooks
+
+set_on_retry_hooks([])  # retries are counted and reported by the batch client, not logged one by one
 
 MAX_RETRY_AFTER_S = 120.0
 
