@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 SHARED ?= ../shared
 OUT ?= out
 
-.PHONY: venv test demo eval bench serve train-msaff clean
+.PHONY: venv test demo eval bench bench-scale serve train-msaff clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,9 @@ bench: venv
 	$(PY) -m benchmarks.end_to_end
 	$(PY) -m benchmarks.memory_large
 	$(PY) -m benchmarks.http_load
+
+bench-scale: venv   # needs redis-server on PATH
+	$(PY) -m benchmarks.batch_scale
 
 train-msaff: venv
 	mkdir -p runs
