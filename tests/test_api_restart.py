@@ -1,8 +1,10 @@
 """Crash safety: SIGKILL the server while a job runs; after a restart nothing is lost or stuck."""
 
 import time
+from pathlib import Path
 
 import psutil
+import pytest
 
 from benchmarks.server_process import Server
 from tests.test_api_jobs import wait_for
@@ -96,3 +98,56 @@ def test_sigterm_stops_cleanly(tmp_path, small_pair):
     assert "Application shutdown complete" in srv.log.read_text()
     assert time.monotonic() - t0 < 20
     assert not [p for p in workers if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+
+def test_sigterm_drains_a_running_job(tmp_path, slow_pair):
+    """SIGTERM (docker stop) lets a running match finish within the grace period."""
+    srv = Server(tmp_path / "data", shutdown_grace_s=60).start()
+    with srv.client() as c:
+        jid = _post(c, slow_pair, {"disp_min": "-24", "disp_max": "32"})
+        wait_for(c, jid, statuses=("running",), timeout=60)
+    srv.stop()  # SIGTERM, then waits
+    assert srv.proc.returncode in (0, -15)
+    srv2 = Server(tmp_path / "data").start()
+    try:
+        with srv2.client() as c:
+            body = c.get(f"/v1/jobs/{jid}").json()
+        assert body["status"] == "successful" and body["attempts"] == 1, body
+    finally:
+        srv2.stop()
+
+
+def test_readiness_false_while_no_worker(tmp_path):
+    srv = Server(tmp_path / "data").start()
+    try:
+        worker = next(p for p in psutil.Process(srv.proc.pid).children()
+                      if "resource_tracker" not in " ".join(p.cmdline()))
+        worker.kill()
+        seen = set()
+        deadline = time.monotonic() + 30
+        with srv.client() as c:
+            while time.monotonic() < deadline:
+                r = c.get("/readyz")
+                seen.add(r.status_code)
+                if 503 in seen and r.status_code == 200:
+                    break
+                if r.status_code == 503:
+                    assert r.json()["ready"] is False and r.json()["reason"] and r.headers["retry-after"]
+                time.sleep(0.01)
+        assert seen == {200, 503}, seen  # not ready while the worker is replaced, ready again after
+    finally:
+        srv.stop()
+
+
+def test_corrupt_model_refused_at_start(tmp_path):
+    import shutil
+
+    models = tmp_path / "models"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "models", models)
+    data = bytearray((models / "msaff.onnx").read_bytes())
+    data[-100] ^= 0xFF
+    (models / "msaff.onnx").write_bytes(bytes(data))
+    srv = Server(tmp_path / "data", models_dir=models)
+    with pytest.raises(RuntimeError, match="does not match the SHA-256"):
+        srv.start(ready_timeout=30)
+    assert srv.proc.returncode == 2

@@ -178,3 +178,24 @@ def test_server_killed_and_restarted_mid_batch(tmp_path):
         assert jobs["total"] == 6 and all(j["status"] == "successful" for j in jobs["jobs"])
     finally:
         srv.stop()
+
+
+def test_by_reference_paths_under_the_server_root(server, capsys, tmp_path):
+    """--server-root: the files are on storage the server shares; paths are sent, not uploads."""
+    shared = server.input_root / "batch-ref"
+    shared.mkdir()
+    rows = _write_pairs(shared, 2, seed0=60)
+    m = _csv(shared / "m.csv", rows)
+    rc, stdout, _ = _batch([m, "--url", server.url, "--out", tmp_path / "o", "--server-root", server.input_root,
+                            "--json"], capsys)
+    assert rc == 0, stdout
+    side = json.loads((tmp_path / "o" / "pair-0" / "job.json").read_text())
+    with server.client() as c:
+        job = c.get(f"/v1/jobs/{side['job']}").json()
+    assert job["parameters"]["inputs"] == {"left": "batch-ref/l0.png", "right": "batch-ref/r0.png"}
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    m2 = _csv(outside / "m.csv", _write_pairs(outside, 1))
+    rc, _, err = _batch([m2, "--url", server.url, "--out", tmp_path / "o2", "--server-root", server.input_root],
+                        capsys)
+    assert rc == 1 and "is not under --server-root" in err

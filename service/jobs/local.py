@@ -58,7 +58,7 @@ class LocalBackend(JobBackend):
         if created:
             try:
                 self._submit(job)
-            except QueueFull:  # lost a race for the last place: not admitted, the key stays free
+            except (QueueFull, TaskFailed):  # queue full or server stopping: not admitted, the key stays free
                 self.store.delete(job.id)
                 self.remove_files(job.id)
                 raise

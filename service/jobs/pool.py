@@ -89,6 +89,7 @@ class WorkerPool:
         self._lock = threading.Lock()
         self._wake_r, self._wake_w = _ctx.Pipe(duplex=False)
         self._stopping = False
+        self._draining = False
         self._thread = threading.Thread(target=self._loop, name="deepsim-dispatcher", daemon=True)
         self.models: list[dict] = []
         self.broken: str | None = None
@@ -103,6 +104,8 @@ class WorkerPool:
     def submit(self, task: Task, force: bool = False) -> cf.Future:
         """Queue a task; raises QueueFull when ``queue_size`` tasks already wait (unless ``force``)."""
         with self._lock:
+            if self._draining:
+                raise TaskFailed("died", "the server is stopping")
             if not force and len(self._pending) >= self.queue_size:
                 raise QueueFull(self.retry_after())
             self._pending.append(task)
@@ -147,7 +150,7 @@ class WorkerPool:
     def shutdown(self, grace_s: float = 30.0) -> None:
         """Stop taking tasks, let running ones finish for ``grace_s`` seconds, then kill."""
         with self._lock:
-            self._stopping = True
+            self._draining = True  # the dispatcher still collects results, but starts nothing new
             pending = list(self._pending)
             self._pending.clear()
         for t in pending:
@@ -155,6 +158,7 @@ class WorkerPool:
         deadline = time.monotonic() + grace_s
         while time.monotonic() < deadline and any(w.task for w in self._workers):
             time.sleep(0.1)
+        self._stopping = True
         self._wake()
         self._thread.join(timeout=5)
         for w in self._workers:
@@ -204,7 +208,7 @@ class WorkerPool:
                 if w is not None:
                     self._receive(w)
             self._reap()
-            if not self._stopping:
+            if not self._stopping and not self._draining:
                 self._assign()
 
     def _receive(self, w: _Worker) -> None:
@@ -276,7 +280,7 @@ class WorkerPool:
                 pass
             if self.broken and not w.ready:
                 time.sleep(1.0)  # do not spin on a model that cannot load
-            if not self._stopping:
+            if not self._stopping and not self._draining:
                 self._spawn()
 
     def _assign(self) -> None:

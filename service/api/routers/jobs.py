@@ -14,7 +14,7 @@ from service.api.problems import Problem
 from service.api.schemas import PROBLEM_RESPONSES, JobList, JobStatus, Link, Status
 from service.api.settings import Settings
 from service.io.bundle import FILES
-from service.jobs.pool import QueueFull
+from service.jobs.pool import QueueFull, TaskFailed
 from service.jobs.backend import JobBackend
 from service.jobs.store import IdempotencyConflict, Job
 
@@ -110,6 +110,8 @@ async def submit_job(
         except QueueFull as exc:
             raise Problem(429, "the job queue is full; retry later", slug="queue-full",
                           headers={"Retry-After": str(exc.retry_after)}) from None
+        except TaskFailed:
+            raise Problem(503, "the server is stopping; retry", slug="stopping", headers={"Retry-After": "5"}) from None
     except BaseException:
         await run_in_threadpool(shutil.rmtree, job_dir, True)
         raise
