@@ -99,25 +99,20 @@ def _batch(args) -> int:
     return 1 if summary.failed else 0
 
 
-def _worker(args) -> int:
+def _service_settings(**overrides):
+    """Settings from DEEPSIM_* and the options given, with the shipped models checked against
+    their cards' SHA-256; None (after a one-line error) when either is wrong."""
     from pydantic import ValidationError
 
-    from service.api.settings import Settings, get_settings
-    from service.errors import InputError
+    from service.api.settings import Settings
     from service.inference import registry
 
-    if args.workers is not None:
-        os.environ["DEEPSIM_WORKERS"] = str(args.workers)
     try:
-        settings = Settings()
+        settings = Settings(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:
         for err in exc.errors():
             print(f"deepsim: error: DEEPSIM_{'_'.join(map(str, err['loc'])).upper()}: {err['msg']}", file=sys.stderr)
-        return 2
-    get_settings.cache_clear()
-    threads = str(settings.threads_per_worker)
-    for var in ("DEEPSIM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = threads  # before NumPy and onnxruntime load; inherited by the forked children
+        return None
     if settings.models_dir is not None:
         os.environ["DEEPSIM_MODELS_DIR"] = str(settings.models_dir)
     try:
@@ -125,7 +120,22 @@ def _worker(args) -> int:
             registry.verify(card)
     except InputError as exc:
         print(f"deepsim: error: {exc}", file=sys.stderr)
+        return None
+    return settings
+
+
+def _worker(args) -> int:
+    from service.api.settings import get_settings
+
+    if args.workers is not None:
+        os.environ["DEEPSIM_WORKERS"] = str(args.workers)  # the Celery app reads the environment too
+    settings = _service_settings()
+    if settings is None:
         return 2
+    get_settings.cache_clear()
+    threads = str(settings.threads_per_worker)
+    for var in ("DEEPSIM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = threads  # before NumPy and onnxruntime load; inherited by the forked children
     from service.jobs.celery_app import QUEUE, app
 
     name = args.name or f"deepsim-{os.getpid()}@%h"
@@ -136,30 +146,11 @@ def _worker(args) -> int:
 
 def _serve(args) -> int:
     import uvicorn
-    from pydantic import ValidationError
 
     from service.api.app import create_app
-    from service.api.settings import Settings
 
-    from service.errors import InputError
-    from service.inference import registry
-
-    overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir,
-                                    "workers": args.workers}.items() if v is not None}
-    try:
-        settings = Settings(**overrides)
-    except ValidationError as exc:
-        for err in exc.errors():
-            name = "DEEPSIM_" + "_".join(str(p) for p in err["loc"]).upper()
-            print(f"deepsim: error: {name}: {err['msg']}", file=sys.stderr)
-        return 2
-    if settings.models_dir is not None:
-        os.environ["DEEPSIM_MODELS_DIR"] = str(settings.models_dir)
-    try:  # refuse to start on a model whose checksum differs from its card
-        for card in registry.discover().values():
-            registry.verify(card)
-    except InputError as exc:
-        print(f"deepsim: error: {exc}", file=sys.stderr)
+    settings = _service_settings(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers)
+    if settings is None:
         return 2
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
                 access_log=False, timeout_graceful_shutdown=int(settings.shutdown_grace_s) + 5)
