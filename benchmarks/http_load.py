@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import os
 import statistics
 import subprocess
 import sys
@@ -44,6 +45,11 @@ def main() -> None:
     form = {"disp_min": "-12", "disp_max": "16", "model": args.model}
     files = {n: (f"{n}.png", (tmp / f"{n}.png").read_bytes()) for n in ("left", "right")}
 
+    # the in-process and command-line references use the threads one server worker gets
+    cpus = len(os.sched_getaffinity(0))
+    default_workers = max(1, cpus // 2)
+    threads = max(1, cpus // (args.workers or default_workers))
+    os.environ["DEEPSIM_THREADS"] = str(threads)
     req = MatchRequest(str(tmp / "left.png"), str(tmp / "right.png"), str(tmp / "inproc"), -12, 16, args.model)
     run_match(req)
     inproc = statistics.median(run_match(req)["timings_s"]["total"] for _ in range(5))
@@ -75,8 +81,8 @@ def main() -> None:
             workers = c.get("/readyz").json()["workers"]
         print(f"pair {args.size}x{args.size}, model {args.model}, server workers {workers['workers']} x "
               f"{workers['threads_per_worker']} threads, queue {workers['queue_size']}")
-        print(f"in-process run_match: {inproc * 1000:.0f} ms; `deepsim match` command: {statistics.median(cli) * 1000:.0f} ms "
-              "(includes interpreter start)")
+        print(f"in-process run_match ({threads} thread(s), as a worker): {inproc * 1000:.0f} ms; `deepsim match` "
+              f"command: {statistics.median(cli) * 1000:.0f} ms (includes interpreter start)")
         print(f"{'clients':>7} {'req/s':>7} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'429s':>5}")
         for clients in (1, 4, 16):
             lat: list[float] = []
