@@ -90,6 +90,10 @@ class RequestMiddleware:
             self.metrics.requests.labels(scope["method"], path_t, str(state["status"])).inc()
             self.metrics.latency.labels(scope["method"], path_t).observe(dt)
             if path_t not in ("/healthz", "/readyz", "/metrics"):
-                log.info("request", extra={"method": scope["method"], "path": scope["path"],
-                                           "status": state["status"], "duration_ms": round(1000 * dt, 1)})
+                extra = {"method": scope["method"], "path": scope["path"], "status": state["status"],
+                         "duration_ms": round(1000 * dt, 1)}
+                jid = (scope.get("path_params") or {}).get("job_id")
+                if jid:
+                    extra["job_id"] = jid
+                log.info("request", extra=extra)
             logs.request_id.reset(token)

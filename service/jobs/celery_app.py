@@ -115,10 +115,10 @@ def run_job(self, job_id: str) -> None:
     if job.status == "running":  # re-delivered: the worker running it died
         if job.attempts >= settings.max_attempts:
             store.finish(job_id, "failed", error=f"its worker was lost {job.attempts} time(s); not retried")
-            log.warning("job failed after lost workers", extra={"job": job_id})
+            log.warning("job failed after lost workers", extra={"job_id": job_id})
             return
         store.requeue(job_id, "its worker was lost; run again")
-        log.warning("job re-delivered after a lost worker", extra={"job": job_id})
+        log.warning("job re-delivered after a lost worker", extra={"job_id": job_id})
     if not store.mark_running(job_id):
         return
     out = Path(settings.data_dir) / "jobs" / job_id / "results"

@@ -64,7 +64,7 @@ class CeleryBackend(JobBackend):
             except Exception:
                 self.store.delete(job.id)  # not queued: not admitted, the key stays free
                 raise
-            log.info("job accepted", extra={"job": job.id})
+            log.info("job accepted", extra={"job_id": job.id})
         return job, created
 
     def dismiss(self, job_id: str) -> bool:
@@ -73,7 +73,7 @@ class CeleryBackend(JobBackend):
         self.store.dismiss(job_id)  # a queued task sees it and does nothing
         self.app.control.revoke(job_id, terminate=True, signal="SIGKILL")
         self.remove_files(job_id)
-        log.info("job dismissed", extra={"job": job_id})
+        log.info("job dismissed", extra={"job_id": job_id})
         return True
 
     async def run_sync(self, request: dict, max_pixels: int, timeout_s: float) -> dict:

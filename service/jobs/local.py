@@ -35,7 +35,7 @@ class LocalBackend(JobBackend):
         """Queue again what a crash or restart interrupted; never leave a job running forever."""
         queued, failed = self.store.recover(self.max_attempts)
         for jid in failed:
-            log.warning("job failed after repeated interruptions", extra={"job": jid})
+            log.warning("job failed after repeated interruptions", extra={"job_id": jid})
         for jid in queued:
             job = self.store.get(jid)
             if job is not None:
@@ -62,7 +62,7 @@ class LocalBackend(JobBackend):
                 self.store.delete(job.id)
                 self.remove_files(job.id)
                 raise
-            log.info("job accepted", extra={"job": job.id})
+            log.info("job accepted", extra={"job_id": job.id})
         return job, created
 
     def _submit(self, job: Job, force: bool = False) -> None:
@@ -91,7 +91,7 @@ class LocalBackend(JobBackend):
             meta = fut.result()
             self.store.finish(jid, "successful", result={"metadata": meta})
             self.metrics.task_done("job", "successful", meta.get("timings_s", {}).get("total"), meta)
-            log.info("job successful", extra={"job": jid})
+            log.info("job successful", extra={"job_id": jid})
             return
         kind = exc.kind if isinstance(exc, TaskFailed) else "internal"
         if kind == "cancelled":
@@ -104,12 +104,12 @@ class LocalBackend(JobBackend):
         if kind == "died" and job.attempts < self.max_attempts:
             self.store.requeue(jid, f"{exc}; run again")
             self._submit(self.store.get(jid), force=True)  # type: ignore[arg-type]
-            log.warning("job interrupted, queued again", extra={"job": jid, "reason": str(exc)})
+            log.warning("job interrupted, queued again", extra={"job_id": jid, "reason": str(exc)})
             return
         message = public_error(str(exc), job)
         self.store.finish(jid, "failed", error=message)
         self.metrics.task_done("job", "failed", None)
-        log.info("job failed", extra={"job": jid, "reason": message})
+        log.info("job failed", extra={"job_id": jid, "reason": message})
 
     def dismiss(self, job_id: str) -> bool:
         job = self.store.get(job_id)
@@ -118,7 +118,7 @@ class LocalBackend(JobBackend):
         self.store.dismiss(job_id)
         self.pool.cancel(job_id)
         self.remove_files(job_id)
-        log.info("job dismissed", extra={"job": job_id})
+        log.info("job dismissed", extra={"job_id": job_id})
         return True
 
     # -- synchronous --------------------------------------------------------
