@@ -34,7 +34,8 @@ def evaluate(root: str, scenes: list[str], config: MatchConfig | None = None, mo
         gl, gr = to_grey(p.left, name), to_grey(p.right, name)
         row: dict = {"scene": name, "range": [p.disp_min, p.disp_max], "seconds": {}}
         for model in models:
-            cfg = dataclasses.replace(config or MatchConfig(), model=model)
+            name_, _, precision = model.partition("@")  # "msaff@int8": the quantised feature graph
+            cfg = dataclasses.replace(config or MatchConfig(), model=name_, precision=precision or "fp32")
             t = time.perf_counter()
             ours = match(normalise(gl, None), normalise(gr, None), p.disp_min, p.disp_max, config=cfg)
             row["seconds"][f"deepsim_{model}"] = round(time.perf_counter() - t, 3)
@@ -53,7 +54,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", required=True, help="folder of the Middlebury scenes")
     ap.add_argument("--scenes", nargs="*", default=list(middlebury.SCENES))
-    ap.add_argument("--models", nargs="*", default=["ncc"], help="our models to run (ncc, shipped names)")
+    ap.add_argument("--models", nargs="*", default=["ncc"], help="our models to run (ncc, shipped names; NAME@int8 for the quantised graph)")
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
     rows = evaluate(args.data, args.scenes, models=tuple(args.models))

@@ -11,7 +11,7 @@ import time
 from service import __version__
 from service.errors import InputError
 from service.pipeline.matcher import MatchConfig
-from service.run import SIMILARITIES, MatchRequest, run_match
+from service.run import PRECISIONS, SIMILARITIES, MatchRequest, run_match
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -30,6 +30,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--disp-max", type=int, help="largest disparity, pixels (default +width/8)")
     m.add_argument("--model", default="ncc", help="ncc, or a model shipped in models/ (DEEPSIM_MODELS_DIR)")
     m.add_argument("--similarity", default="cosine", choices=SIMILARITIES, help="learned similarity head")
+    m.add_argument("--precision", default="fp32", choices=PRECISIONS,
+                   help="learned feature graph: fp32, or int8 (statically quantised; faster)")
     m.add_argument("--left-mask", help="left validity mask, non-zero = valid")
     m.add_argument("--right-mask", help="right validity mask, non-zero = valid")
     m.add_argument("--levels", type=int, help="number of pyramid levels (default: from the range and size)")
@@ -206,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "match":
             req = MatchRequest(
                 args.left, args.right, args.out, args.disp_min, args.disp_max, args.model,
-                args.similarity, args.left_mask, args.right_mask,
+                args.similarity, args.left_mask, args.right_mask, args.precision,
             )
             meta = run_match(req, _config(args), _progress_printer(args.quiet))
             if not args.quiet:

@@ -21,6 +21,7 @@ SIGN_CONVENTION = (
     "Pandora's disparity and MicMac's Px are -d"
 )
 SIMILARITIES = ("cosine", "mlp")
+PRECISIONS = ("fp32", "int8")
 
 
 @dataclass
@@ -36,6 +37,7 @@ class MatchRequest:
     similarity: str = "cosine"
     left_mask: str | None = None
     right_mask: str | None = None
+    precision: str = "fp32"
 
 
 def resolve_range(width: int, disp_min: int | None, disp_max: int | None) -> tuple[int, int]:
@@ -59,9 +61,14 @@ def run_match(
     card = None if req.model == "ncc" else registry.get(req.model)  # unknown or corrupt: ModelError
     if card is not None and req.similarity == "mlp" and card.mlp is None:
         raise InputError(f"model {req.model!r} ships no MLP; use --similarity cosine")
+    if req.precision not in PRECISIONS:
+        raise InputError(f"unknown precision {req.precision!r}; choose one of {', '.join(PRECISIONS)}")
+    if card is not None:
+        card.features_for(req.precision)  # int8 asked of a model that ships none: ModelError
     config = config or MatchConfig()
     config.model = req.model
     config.similarity = req.similarity
+    config.precision = req.precision
     t0 = time.perf_counter()
     left = images.read_image(req.left, max_pixels)
     right = images.read_image(req.right, max_pixels)
@@ -111,6 +118,7 @@ def metadata(
             "name": req.model,
             "sha256": card.sha256 if card else None,
             "similarity": None if card is None else req.similarity,
+            "precision": None if card is None else req.precision,
             "architecture": card.architecture if card else "zero-mean NCC",
         },
         "disparity_range": {"min": disp_min, "max": disp_max},

@@ -133,6 +133,8 @@ def test_mask_wrong_size(server, blobs):
     ({**FORM, "model": "nope"}, "model", "unknown model"),
     ({**FORM, "similarity": "l2"}, "similarity", "unknown similarity"),
     ({**FORM, "format": "tar"}, "format", None),
+    ({**FORM, "model": "msaff", "precision": "int4"}, "precision", "unknown precision"),
+    ({**FORM, "precision": "fp16"}, "precision", "unknown precision"),
 ])
 def test_bad_parameters(server, blobs, data, field, fragment):
     problem(post_match(server, {"left": blobs["left"], "right": blobs["right"]}, data), 422, field, fragment)

@@ -1,5 +1,6 @@
 """Learned similarity in the pipeline: shipped models, tiled features, cosine and MLP costs."""
 
+import json
 import shutil
 
 import numpy as np
@@ -29,9 +30,62 @@ def _texture(h, w, seed=0):
 
 
 def test_shipped_model_loads_and_verifies(card):
-    assert card.features.is_file() and card.mlp is not None
-    assert set(card.sha256) == {card.features.name, card.mlp.name}
+    assert card.features.is_file() and card.mlp is not None and card.int8 is not None
+    assert set(card.sha256) == {card.features.name, card.mlp.name, card.int8.name}
     assert card.metadata["architecture"] == card.architecture
+    assert card.features_for("int8") == card.int8 and card.features_for("fp32") == card.features
+
+
+def test_int8_checksum_mismatch_is_refused(card, tmp_path):
+    bad = tmp_path / "models"
+    shutil.copytree(card.features.parent, bad)
+    data = bytearray((bad / card.int8.name).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (bad / card.int8.name).write_bytes(bytes(data))
+    with pytest.raises(ModelError, match="msaff-int8.onnx does not match the SHA-256"):
+        registry.get(card.name, bad)
+
+
+def test_int8_features_agree_with_fp32(card, middlebury_root):
+    """The quantised graph, on a real image it was not calibrated on: near-identical unit features."""
+    from service.inference import sessions
+    from training.data import middlebury
+
+    cones = middlebury.load(str(middlebury_root), "cones").left[:200, :256]
+    x = ((cones - card.metadata["input_mean"]) / card.metadata["input_std"])[None, None].astype(np.float32)
+    f32, i8 = (sessions.get_session(p, 2) for p in (card.features, card.int8))
+    a = sessions.run(f32, {f32.get_inputs()[0].name: x})[0]
+    b = sessions.run(i8, {i8.get_inputs()[0].name: x})[0]
+    cos = (a * b).sum(1)
+    assert float(cos.mean()) > 0.99 and float(np.percentile(cos, 1)) > 0.95
+
+
+def test_int8_pipeline_matches_like_fp32(tmp_path):
+    """--precision int8 through the command line: its accuracy against the truth is that of fp32."""
+    import imagecodecs
+    import tifffile
+
+    from service.cli import main
+    from service.synthetic import random_dot_scene
+
+    s = random_dot_scene(128, seed=4)
+    left, right = s.as_uint(8)
+    imagecodecs.imwrite(str(tmp_path / "l.png"), left)
+    imagecodecs.imwrite(str(tmp_path / "r.png"), right)
+    out = {}
+    for precision in ("fp32", "int8"):
+        rc = main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / precision),
+                   "--model", "msaff", "--precision", precision, "--disp-min", "-12", "--disp-max", "16", "--quiet"])
+        assert rc == 0
+        out[precision] = tifffile.imread(tmp_path / precision / "disparity.tif")
+    meta = json.loads((tmp_path / "int8" / "metadata.json").read_text())
+    assert meta["model"]["precision"] == "int8" and "features" in meta["timings_s"]
+    ok = ~s.occluded
+
+    def d1(d):
+        return 100.0 * float((np.abs(d - s.disparity)[ok] > 1).mean())
+
+    assert abs(d1(out["int8"]) - d1(out["fp32"])) < 1.0, (d1(out["int8"]), d1(out["fp32"]))
 
 
 def test_checksum_mismatch_is_refused(card, tmp_path, capsys):

@@ -203,3 +203,27 @@ def test_similarity_metrics():
     assert auc(np.array([0.5]), np.array([0.5])) == 0.5
     assert inter_area(pos, pos) == pytest.approx(1.0)
     assert inter_area(pos, neg) == 0.0
+
+
+def test_int8_quantisation_of_an_export(tmp_path):
+    """Static QDQ int8 of an exported graph: recorded in the card, found by the registry, close to fp32."""
+    import onnxruntime as ort
+
+    from service.inference import registry
+    from training.export import export_checkpoint
+    from training.loop import train
+    from training.quantize import quantize
+
+    ckpt = train(_tiny_config("msaff", 2), tmp_path / "run", log=lambda *_: None)
+    export_checkpoint(str(ckpt), str(tmp_path / "export"))
+    out = quantize(tmp_path / "export" / "msaff.onnx", None, count=4)
+    card = json.loads((tmp_path / "export" / "msaff.card.json").read_text())
+    assert card["int8"] == out.name and card["files"][out.name]["sha256"] == registry.sha256_file(out)
+    found = registry.discover(tmp_path / "export")["msaff"]
+    assert found.int8 == out and found.features.name == "msaff.onnx"
+    registry.verify(found)
+    x = np.random.default_rng(3).standard_normal((1, 1, 64, 96)).astype(np.float32)
+    f32, i8 = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (found.features, out))
+    a = f32.run(None, {f32.get_inputs()[0].name: x})[0]
+    b = i8.run(None, {i8.get_inputs()[0].name: x})[0]
+    assert float((a * b).sum(1).mean()) > 0.95  # unit feature vectors: mean cosine

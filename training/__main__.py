@@ -25,6 +25,10 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("checkpoint")
     v.add_argument("--middlebury", help="Middlebury root (evaluates cones)")
     v.add_argument("--out", help="folder for the JSON report and PNG plots")
+    q = sub.add_parser("quantize", help="static int8 (QDQ, per-channel) feature graph, calibrated on our data")
+    q.add_argument("model", help="an exported feature graph, e.g. models/msaff.onnx (its card is updated)")
+    q.add_argument("--middlebury", help="Middlebury root: adds tsukuba, venus, teddy to the calibration tiles")
+    q.add_argument("--tiles", type=int, default=32, help="calibration tiles of 192 px (default 32)")
     args = ap.parse_args(argv)
     if args.command == "train":
         import tomllib
@@ -44,6 +48,12 @@ def main(argv: list[str] | None = None) -> int:
         from training.evaluation import evaluate_checkpoint
 
         evaluate_checkpoint(args.checkpoint, args.middlebury, args.out)
+    elif args.command == "quantize":
+        from pathlib import Path
+
+        from training.quantize import quantize
+
+        print(quantize(Path(args.model), args.middlebury, args.tiles))
     return 0
 
 

@@ -15,7 +15,7 @@ from service.api.problems import Problem
 from service.errors import InputError
 from service.inference import registry
 from service.io import images
-from service.run import SIMILARITIES
+from service.run import PRECISIONS, SIMILARITIES
 
 IMAGE_FIELDS = ("left", "right", "left_mask", "right_mask")
 _MAGIC = ((b"II*\x00", ".tif"), (b"MM\x00*", ".tif"), (b"II+\x00", ".tif"), (b"MM\x00+", ".tif"),
@@ -29,6 +29,7 @@ class MatchParams:
     disp_max: int | None
     model: str
     similarity: str
+    precision: str = "fp32"
 
 
 def match_params(
@@ -36,6 +37,7 @@ def match_params(
     disp_max: int | None = Form(None, description="largest disparity, pixels"),
     model: str = Form("ncc", description="ncc or a shipped model (GET /v1/models)"),
     similarity: str = Form("cosine", description="learned similarity head: cosine or mlp"),
+    precision: str = Form("fp32", description="learned feature graph: fp32 or int8 (quantised, faster)"),
 ) -> MatchParams:
     """Form fields checked up front (the range again once the image width is known)."""
     if similarity not in SIMILARITIES:
@@ -48,12 +50,18 @@ def match_params(
             raise Problem(422, str(exc), field="model") from None
         if similarity == "mlp" and card.mlp is None:
             raise Problem(422, f"model {model!r} ships no MLP; use similarity=cosine", field="similarity")
+        try:
+            card.features_for(precision)
+        except InputError as exc:
+            raise Problem(422, str(exc), field="precision") from None
+    elif precision not in PRECISIONS:
+        raise Problem(422, f"unknown precision {precision!r}; choose fp32 or int8", field="precision")
     if (disp_min is None) != (disp_max is None):
         raise Problem(422, "give both disp_min and disp_max, or neither for the default range",
                       field="disp_min" if disp_min is None else "disp_max")
     if disp_min is not None and disp_max is not None and disp_min > disp_max:
         raise Problem(422, f"disp_min {disp_min} is greater than disp_max {disp_max}", field="disp_min")
-    return MatchParams(disp_min, disp_max, model, similarity)
+    return MatchParams(disp_min, disp_max, model, similarity, precision)
 
 
 def check_range(params: MatchParams, width: int) -> None:
@@ -151,7 +159,7 @@ def match_request(paths: dict[str, Path], params: MatchParams, out_dir: Path) ->
     return {
         "left": str(paths["left"]), "right": str(paths["right"]), "out_dir": str(out_dir),
         "disp_min": params.disp_min, "disp_max": params.disp_max, "model": params.model,
-        "similarity": params.similarity,
+        "similarity": params.similarity, "precision": params.precision,
         "left_mask": str(paths["left_mask"]) if "left_mask" in paths else None,
         "right_mask": str(paths["right_mask"]) if "right_mask" in paths else None,
     }

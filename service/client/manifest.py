@@ -3,7 +3,7 @@
 Columns: ``id`` (letters, digits, ``._-``; unique), ``left``, ``right`` (paths relative to the
 manifest), optional ``left_mask``, ``right_mask``, ``disp_min``, ``disp_max`` (both or neither,
 pixels; left x matches right x - d), ``model``, ``similarity``, ``output`` (folder under --out,
-default the id). Every row is checked before anything is sent.
+default the id), ``precision`` (fp32 or int8). Every row is checked before anything is sent.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-COLUMNS = ("id", "left", "right", "left_mask", "right_mask", "disp_min", "disp_max", "model", "similarity", "output")
+COLUMNS = ("id", "left", "right", "left_mask", "right_mask", "disp_min", "disp_max", "model", "similarity",
+           "precision", "output")
 _ID = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
 
 
@@ -33,13 +34,14 @@ class Row:
     disp_max: int | None = None
     model: str | None = None
     similarity: str | None = None
+    precision: str | None = None
     output: str = ""
     line: int = 0
 
     def form(self) -> dict[str, str]:
         """The form fields sent with the job."""
         out = {}
-        for name in ("disp_min", "disp_max", "model", "similarity"):
+        for name in ("disp_min", "disp_max", "model", "similarity", "precision"):
             v = getattr(self, name)
             if v is not None:
                 out[name] = str(v)
@@ -131,9 +133,12 @@ def load(path: str | Path, check_files: bool = True) -> list[Row]:
         similarity = str(rec.get("similarity") or "").strip() or None
         if similarity is not None and similarity not in ("cosine", "mlp"):
             errors.append(f"{where}: similarity {similarity!r} must be cosine or mlp")
+        precision = str(rec.get("precision") or "").strip() or None
+        if precision is not None and precision not in ("fp32", "int8"):
+            errors.append(f"{where}: precision {precision!r} must be fp32 or int8")
         if "left" in files and "right" in files:
             rows.append(Row(rid, files["left"], files["right"], files.get("left_mask"), files.get("right_mask"),
-                            dmin, dmax, model, similarity, output, line))
+                            dmin, dmax, model, similarity, precision, output, line))
     if errors:
         shown = errors[:50] + ([f"... and {len(errors) - 50} more"] if len(errors) > 50 else [])
         raise ManifestError(f"{path}: {len(errors)} problem(s), nothing was sent:\n  " + "\n  ".join(shown))

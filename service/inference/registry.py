@@ -28,6 +28,18 @@ class ModelCard:
     sha256: dict[str, str]
     metadata: dict = field(default_factory=dict)
     card: dict = field(default_factory=dict)
+    #: the statically quantised feature extractor (QDQ int8), when shipped
+    int8: Path | None = None
+
+    def features_for(self, precision: str) -> Path:
+        """The feature graph for ``precision`` fp32 or int8; ModelError if not shipped."""
+        if precision == "fp32":
+            return self.features
+        if precision == "int8":
+            if self.int8 is None:
+                raise ModelError(f"model {self.name!r} ships no int8 graph; use precision fp32")
+            return self.int8
+        raise ModelError(f"unknown precision {precision!r}; choose fp32 or int8")
 
     @property
     def multiple(self) -> int:
@@ -49,7 +61,8 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
     for path in sorted(root.glob("*.card.json")) if root.is_dir() else []:
         card = json.loads(path.read_text())
         files = card["files"]
-        feats = [f for f in files if not f.endswith("-mlp.onnx")]
+        int8 = card.get("int8")
+        feats = [f for f in files if not f.endswith("-mlp.onnx") and f != int8]
         mlps = [f for f in files if f.endswith("-mlp.onnx")]
         out[card["name"]] = ModelCard(
             name=card["name"],
@@ -59,6 +72,7 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
             sha256={f: v["sha256"] for f, v in files.items()},
             metadata=card.get("metadata", {}),
             card=card,
+            int8=root / int8 if int8 else None,
         )
     return out
 
@@ -79,7 +93,7 @@ def _verified(path: str, size: int, mtime: float, expected: str) -> bool:
 
 def verify(card: ModelCard) -> None:
     """Check every graph of the card against its SHA-256; raise ModelError on any mismatch."""
-    for path in [card.features] + ([card.mlp] if card.mlp else []):
+    for path in [card.features] + [p for p in (card.mlp, card.int8) if p]:
         if not path.is_file():
             raise ModelError(f"model {card.name!r}: file {path.name} is missing")
         st = path.stat()

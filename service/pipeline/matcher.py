@@ -32,6 +32,8 @@ class MatchConfig:
     model: str = "ncc"
     #: learned similarity head: cosine (default) or mlp
     similarity: str = "cosine"
+    #: learned feature graph: fp32 (default) or int8 (static QDQ quantisation)
+    precision: str = "fp32"
     #: onnxruntime threads (None: DEEPSIM_THREADS or the CPUs this process may use)
     threads: int | None = None
     #: NCC window at the coarse levels (index > ``fine_from``: 1/8 and coarser, the paper's NCC
@@ -155,7 +157,7 @@ def match(
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
         window = config.window if lvl.index > config.fine_from else config.fine_window
-        cost = matching_cost.create(lvl.matcher, window, config.similarity, config.threads)
+        cost = matching_cost.create(lvl.matcher, window, config.similarity, config.threads, config.precision)
         cost.prepare(img_l, img_r, ok_l, ok_r)
         cost_r = cost.mirror()
         cost_r.prepare(img_r[:, ::-1].copy(), img_l[:, ::-1].copy(), ok_r[:, ::-1].copy(), ok_l[:, ::-1].copy())
@@ -211,8 +213,12 @@ def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float
     """Cost volume, SGM and winner-take-all of one view over ``rows``."""
     directions = DIRECTIONS_8 if config.directions == 8 else DIRECTIONS_4
     t = time.perf_counter()
+    f0 = view.cost.feature_seconds
     vol = view.cost.volume(rows, view.lo[rows], view.hi[rows])
-    timings["cost"] += time.perf_counter() - t
+    features = view.cost.feature_seconds - f0  # learned costs: network inference, apart from similarity
+    if features:
+        timings["features"] += features
+    timings["cost"] += time.perf_counter() - t - features
     t = time.perf_counter()
     agg = aggregate(vol, view.penalties, view.guide[rows], directions)
     timings["sgm"] += time.perf_counter() - t

@@ -8,15 +8,17 @@ from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 _REGISTRY: dict[str, type[MatchingCost]] = {"ncc": ZeroMeanNCC}
 
 
-def create(name: str, window: int = 7, similarity: str = "cosine", threads: int | None = None) -> MatchingCost:
+def create(name: str, window: int = 7, similarity: str = "cosine", threads: int | None = None,
+           precision: str = "fp32") -> MatchingCost:
     """A matching cost by name: ``ncc`` (with ``window``) or a shipped model of ``models/``
-    (with ``similarity`` cosine or mlp). Unknown names raise ``ModelError`` listing the known."""
+    (with ``similarity`` cosine or mlp, feature graph ``precision`` fp32 or int8). Unknown names
+    raise ``ModelError`` listing the known."""
     if name in _REGISTRY:
         return _REGISTRY[name](window=window)
     from service.inference import registry
     from service.pipeline.matching_cost.learned import LearnedCost
 
-    return LearnedCost(registry.get(name), similarity, threads=threads)
+    return LearnedCost(registry.get(name), similarity, threads=threads, precision=precision)
 
 
 __all__ = ["MatchingCost", "ZeroMeanNCC", "create"]

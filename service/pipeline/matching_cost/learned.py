@@ -9,6 +9,8 @@ mirrored, instead of running the network on mirrored images.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from service.inference import sessions
@@ -41,11 +43,14 @@ class _Features:
         self.extractor = extractor
         self.key = None
         self.value = None
+        self.seconds = 0.0  # spent in the feature extractor
 
     def get(self, left: np.ndarray, right: np.ndarray, rows: slice):
         key = (id(left), id(right), rows.start, rows.stop)
         if key != self.key:
+            t = time.perf_counter()
             self.value = (self.extractor(left, rows), self.extractor(right, rows))
+            self.seconds += time.perf_counter() - t
             self.key = key
         return self.value
 
@@ -54,24 +59,30 @@ class LearnedCost(MatchingCost):
     """Cosine or MLP similarity of a shipped model."""
 
     def __init__(self, card: ModelCard, similarity: str = "cosine", threads: int | None = None,
-                 core: int = 256, margin: int = 96, mirrored_of: "LearnedCost | None" = None) -> None:
+                 core: int = 256, margin: int = 96, mirrored_of: "LearnedCost | None" = None,
+                 precision: str = "fp32") -> None:
         if similarity not in ("cosine", "mlp"):
             raise ValueError(f"unknown similarity {similarity!r}")
         if similarity == "mlp" and card.mlp is None:
             raise ValueError(f"model {card.name!r} ships no MLP")
         self.card, self.similarity_kind = card, similarity
         self.bytes_per_pixel = 2 * 64 * 4  # left and right float32 features of the strip
-        self.name = f"{card.name}/{similarity}"
+        self.name = f"{card.name}/{similarity}" + ("/int8" if precision == "int8" else "")
+        self.precision = precision
         self.threads = threads
         meta = card.metadata
         self.source = mirrored_of  # the left view's cost, whose features this one mirrors
         if mirrored_of is None:
-            extractor = TiledFeatures(card.features, meta.get("input_mean", 0.4346), meta.get("input_std", 0.1949),
+            extractor = TiledFeatures(card.features_for(precision), meta.get("input_mean", 0.4346), meta.get("input_std", 0.1949),
                                       core=core, margin=margin, multiple=card.multiple, threads=threads)
             self.cache = _Features(extractor)
         else:
             self.cache = mirrored_of.cache
         self.mlp_sess = sessions.get_session(card.mlp, threads) if similarity == "mlp" else None
+
+    @property
+    def feature_seconds(self) -> float:
+        return self.cache.seconds
 
     def prepare(self, left, right, left_valid, right_valid) -> None:
         self.left, self.right = left, right
@@ -79,7 +90,7 @@ class LearnedCost(MatchingCost):
 
     def mirror(self) -> "LearnedCost":
         """The right view's cost: the same features, roles swapped and mirrored."""
-        return LearnedCost(self.card, self.similarity_kind, self.threads, mirrored_of=self)
+        return LearnedCost(self.card, self.similarity_kind, self.threads, mirrored_of=self, precision=self.precision)
 
     def _strip_features(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
         if self.source is None:
