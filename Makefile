@@ -40,6 +40,7 @@ eval: venv
 bench: venv
 	$(PY) -m benchmarks.sgm_throughput
 	$(PY) -m benchmarks.end_to_end
+	$(PY) -m benchmarks.learned_speed
 	$(PY) -m benchmarks.memory_large
 	$(PY) -m benchmarks.http_load
 
