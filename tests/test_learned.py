@@ -210,3 +210,20 @@ def test_cli_learned_model(card, tmp_path, capsys):
     assert meta["model"]["sha256"] == card.sha256
     rc = main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o"), "--model", "nope", "--quiet"])
     assert rc == 2 and "unknown model 'nope'" in capsys.readouterr().err
+
+
+def test_tile_rows_are_computed_once_across_strips(card, monkeypatch):
+    """Row strips moving down a large level reuse the cached tile rows: no tile runs twice."""
+    from service.inference import features, sessions
+
+    img = _texture(200, 160, seed=5)
+    calls = []
+    real_run = sessions.run
+    monkeypatch.setattr(features.sessions, "run", lambda s, feeds: calls.append(1) or real_run(s, feeds))
+    tiled = TiledFeatures(card.features, 0.4346, 0.1949, core=64, margin=96, multiple=card.multiple, whole_limit=0)
+    parts = [tiled(img, slice(a, b)) for a, b in ((0, 50), (40, 110), (100, 200))]
+    assert len(calls) == 4 * 3  # 4 tile rows (64 px cores over 200 rows) x 3 tiles across 160 columns
+    fresh = TiledFeatures(card.features, 0.4346, 0.1949, core=64, margin=96, multiple=card.multiple, whole_limit=0)
+    whole = fresh(img, slice(0, 200))
+    np.testing.assert_array_equal(parts[1], whole[40:110])
+    np.testing.assert_array_equal(parts[2], whole[100:200])

@@ -9,6 +9,8 @@ whole-image inference. The image is extended by reflection to cover whole tiles.
 
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 
 from service.inference import sessions
@@ -20,7 +22,8 @@ class TiledFeatures:
     """Compute (rows, W, F) channels-last features of a band of image rows."""
 
     def __init__(self, model_path, mean: float, std: float, core: int = 256, margin: int = 96,
-                 multiple: int = 8, threads: int | None = None, whole_limit: int = 1024) -> None:
+                 multiple: int = 8, threads: int | None = None, whole_limit: int = 1024,
+                 cache_rows: int = 4) -> None:
         if margin % 8 or core % 8:
             raise ValueError("core and margin must be multiples of 8")
         self.sess = sessions.get_session(model_path, threads)
@@ -30,6 +33,8 @@ class TiledFeatures:
         self.multiple = multiple
         self.whole_limit = whole_limit
         self._whole_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._rows: collections.OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = collections.OrderedDict()
+        self.cache_rows = cache_rows
         if self.tile % multiple:
             raise ValueError(f"tile {self.tile} is not a multiple of {multiple}")
 
@@ -37,38 +42,50 @@ class TiledFeatures:
         """Features of ``image[rows]`` (image: float32 0..1, whole level), float32 (n, W, F).
 
         A level whose sides are both within ``whole_limit`` runs whole (padded by reflection to
-        the network's multiple): that is whole-image inference, and cheaper than tiles.
+        the network's multiple): that is whole-image inference, and cheaper than tiles. Larger
+        levels run by rows of tiles on a fixed lattice; the last ``cache_rows`` tile rows are
+        kept, so the row strips of a level (which move down the image) compute each once.
         """
         h, w = image.shape
         if max(h, w) <= self.whole_limit:
             return self._whole(image)[rows]
         r0, r1 = rows.start, rows.stop
-        c, m, t = self.core, self.margin, self.tile
-        # tile grid: cores on a lattice of multiples of 8 starting at the first needed row
-        y_start = (r0 // 8) * 8
-        ys = range(y_start, r1, c)
-        xs = range(0, w, c)
-        # reflect-extend the image so that every tile (core plus margins) lies inside
-        top = m
-        bottom = max(0, (ys[-1] + c + m) - h)
-        left_pad = m
-        right_pad = max(0, (xs[-1] + c + m) - w)
-        ext = _reflect(image, top, bottom, left_pad, right_pad)
-        ext = (ext - self.mean) / self.std
+        c = self.core
         out = None
-        for y in ys:
-            for x in xs:
-                tile = ext[y - m + top : y - m + top + t, x - m + left_pad : x - m + left_pad + t]
-                feats = sessions.run(self.sess, {INPUT_NAME: np.ascontiguousarray(tile[None, None], dtype=np.float32)})[0][0]
-                if out is None:
-                    out = np.empty((r1 - r0, w, feats.shape[0]), np.float32)
-                ya, yb = max(y, r0), min(y + c, r1)
-                xa, xb = x, min(x + c, w)
-                if ya >= yb:
-                    continue
-                out[ya - r0 : yb - r0, xa:xb] = np.moveaxis(feats[:, m + ya - y : m + yb - y, m : m + xb - xa], 0, -1)
+        for k in range(r0 // c, (r1 - 1) // c + 1):
+            band = self._tile_row(image, k)
+            if out is None:
+                out = np.empty((r1 - r0, w, band.shape[2]), np.float32)
+            ya, yb = max(k * c, r0), min((k + 1) * c, r1)
+            out[ya - r0 : yb - r0] = band[ya - k * c : yb - k * c]
         return out
 
+    def _tile_row(self, image: np.ndarray, k: int) -> np.ndarray:
+        """Features of image rows [k * core, (k + 1) * core), float32 (rows, W, F), cached."""
+        key = (id(image), image.shape, k)
+        if key in self._rows:
+            self._rows.move_to_end(key)
+            return self._rows[key][1]
+        h, w = image.shape
+        c, m, t = self.core, self.margin, self.tile
+        y = k * c
+        xs = range(0, w, c)
+        row_idx = _reflect_index(np.arange(y - m, y - m + t), h)
+        col_idx = _reflect_index(np.arange(-m, xs[-1] + c + m), w)
+        ext = (image[np.ix_(row_idx, col_idx)] - self.mean) / self.std
+        n = min(c, h - y)
+        band = None
+        for x in xs:
+            tile = np.ascontiguousarray(ext[None, None, :, x : x + t], dtype=np.float32)
+            feats = sessions.run(self.sess, {INPUT_NAME: tile})[0][0]
+            if band is None:
+                band = np.empty((n, w, feats.shape[0]), np.float32)
+            xb = min(x + c, w)
+            band[:, x:xb] = np.moveaxis(feats[:, m : m + n, m : m + xb - x], 0, -1)
+        self._rows[key] = (image, band)  # the image is held so that its id stays unique
+        while len(self._rows) > self.cache_rows:
+            self._rows.popitem(last=False)
+        return band
 
     def _whole(self, image: np.ndarray) -> np.ndarray:
         """Whole-level features, kept for the last two images (a level's left and right), so
@@ -83,6 +100,16 @@ class TiledFeatures:
                 self._whole_cache.pop(next(iter(self._whole_cache)))
             self._whole_cache[key] = (image, np.ascontiguousarray(np.moveaxis(feats[:, :h, :w], 0, -1)))
         return self._whole_cache[key][1]
+
+
+def _reflect_index(idx: np.ndarray, n: int) -> np.ndarray:
+    """Indices folded into [0, n) by reflection without repeating the edge (as np.pad "reflect",
+    repeated when the pad exceeds the image)."""
+    if n == 1:
+        return np.zeros_like(idx)
+    period = 2 * (n - 1)
+    i = np.mod(idx, period)
+    return np.where(i >= n, period - i, i)
 
 
 def _reflect(img: np.ndarray, top: int, bottom: int, left: int, right: int) -> np.ndarray:
