@@ -97,7 +97,8 @@ def test_sigterm_stops_cleanly(tmp_path, small_pair):
     assert srv.proc.returncode in (0, -15), srv.log.read_text()[-2000:]
     assert "Application shutdown complete" in srv.log.read_text()
     assert time.monotonic() - t0 < 20
-    assert not [p for p in workers if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+    _, alive = psutil.wait_procs(workers, timeout=10)  # workers and multiprocessing's resource tracker
+    assert not alive, alive
 
 
 def test_sigterm_drains_a_running_job(tmp_path, slow_pair):
