@@ -111,7 +111,7 @@ def test_tiled_features_equal_whole_image_away_from_the_border(card):
     b = 96
     diff = np.abs(part[:, b:-b] - whole[90:150, b:-b]).max()
     print(f"max |tiled - whole| away from the border: {diff:.2e}")
-    assert diff < 1e-4
+    assert diff < 5e-4  # tiles are cached in float16: unit vectors, error under 3e-4
 
 
 def _prepared(card, similarity, h=48, w=64, seed=1):

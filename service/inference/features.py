@@ -44,7 +44,8 @@ class TiledFeatures:
         A level whose sides are both within ``whole_limit`` runs whole (padded by reflection to
         the network's multiple): that is whole-image inference, and cheaper than tiles. Larger
         levels run by rows of tiles on a fixed lattice; the last ``cache_rows`` tile rows are
-        kept, so the row strips of a level (which move down the image) compute each once.
+        kept (in float16), so the row strips of a level (which move down the image) compute
+        each once.
         """
         h, w = image.shape
         if max(h, w) <= self.whole_limit:
@@ -61,7 +62,10 @@ class TiledFeatures:
         return out
 
     def _tile_row(self, image: np.ndarray, k: int) -> np.ndarray:
-        """Features of image rows [k * core, (k + 1) * core), float32 (rows, W, F), cached."""
+        """Features of image rows [k * core, (k + 1) * core), float16 (rows, W, F), cached.
+
+        Stored in float16 (unit feature vectors: absolute error under 3e-4), returned to float32
+        by ``__call__``."""
         key = (id(image), image.shape, k)
         if key in self._rows:
             self._rows.move_to_end(key)
@@ -78,8 +82,8 @@ class TiledFeatures:
         for x in xs:
             tile = np.ascontiguousarray(ext[None, None, :, x : x + t], dtype=np.float32)
             feats = sessions.run(self.sess, {INPUT_NAME: tile})[0][0]
-            if band is None:
-                band = np.empty((n, w, feats.shape[0]), np.float32)
+            if band is None:  # float16: the cache holds 4 tile rows of a level up to 4096+ px wide
+                band = np.empty((n, w, feats.shape[0]), np.float16)
             xb = min(x + c, w)
             band[:, x:xb] = np.moveaxis(feats[:, m : m + n, m : m + xb - x], 0, -1)
         self._rows[key] = (image, band)  # the image is held so that its id stays unique
