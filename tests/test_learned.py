@@ -31,7 +31,8 @@ def _texture(h, w, seed=0):
 
 def test_shipped_model_loads_and_verifies(card):
     assert card.features.is_file() and card.mlp is not None and card.int8 is not None
-    assert set(card.sha256) == {card.features.name, card.mlp.name, card.int8.name}
+    assert set(card.sha256) == {card.features.name, card.mlp.name, card.int8.name, card.mlp_embed.name,
+                                card.mlp_head.name}
     assert card.metadata["architecture"] == card.architecture
     assert card.features_for("int8") == card.int8 and card.features_for("fp32") == card.features
 
@@ -150,6 +151,7 @@ def test_mlp_cost_matches_slow_reference(card):
     from service.inference import sessions
 
     cost, left, right, lo, hi = _prepared(card, "mlp", h=16, w=40)
+    assert cost.split, "the shipped card carries the split MLP: first layer once per pixel"
     vol = cost.volume(slice(0, 16), lo, hi)
     fl, fr = cost._strip_features(slice(0, 16))
     sess = sessions.get_session(card.mlp)
@@ -163,6 +165,12 @@ def test_mlp_cost_matches_slow_reference(card):
                 pair = np.concatenate([fl[y, x], fr[y, x - d]])[None].astype(np.float32)
                 ref = 1 - 1 / (1 + np.exp(-sess.run(None, {"pairs": pair})[0][0]))
                 assert vol.cost[y, x, j] == pytest.approx(ref, abs=1e-5)
+    import dataclasses
+
+    whole = LearnedCost(dataclasses.replace(card, mlp_embed=None, mlp_head=None), "mlp")
+    whole.prepare(left, right, np.ones(left.shape, bool), np.ones(left.shape, bool))
+    assert not whole.split
+    np.testing.assert_allclose(whole.volume(slice(0, 16), lo, hi).cost, vol.cost, atol=1e-5)
 
 
 def test_right_view_reuses_the_left_features(card):

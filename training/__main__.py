@@ -29,6 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("model", help="an exported feature graph, e.g. models/msaff.onnx (its card is updated)")
     q.add_argument("--middlebury", help="Middlebury root: adds tsukuba, venus, teddy to the calibration tiles")
     q.add_argument("--tiles", type=int, default=32, help="calibration tiles of 192 px (default 32)")
+    sp = sub.add_parser("split-mlp", help="add the split MLP (first layer per pixel) of a checkpoint to a card")
+    sp.add_argument("checkpoint")
+    sp.add_argument("--card", required=True, help="the model card to extend, e.g. models/msaff.card.json")
     args = ap.parse_args(argv)
     if args.command == "train":
         import tomllib
@@ -48,6 +51,11 @@ def main(argv: list[str] | None = None) -> int:
         from training.evaluation import evaluate_checkpoint
 
         evaluate_checkpoint(args.checkpoint, args.middlebury, args.out)
+    elif args.command == "split-mlp":
+        from training.export import add_mlp_split
+
+        card = add_mlp_split(args.checkpoint, args.card)
+        print(f"split MLP parity {card['parity_max_abs']['mlp_split']:.2e}")
     elif args.command == "quantize":
         from pathlib import Path
 

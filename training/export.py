@@ -82,6 +82,79 @@ def export_mlp(mlp: torch.nn.Module, path: Path, meta: dict) -> None:
     _set_metadata(path, meta)
 
 
+class MlpEmbed(torch.nn.Module):
+    """The MLP's first layer split by input half: features (N, F) -> (N, H) for the left role
+    and (N, H) for the right role, without bias. Applied once per pixel, not per candidate."""
+
+    def __init__(self, mlp: torch.nn.Module) -> None:
+        super().__init__()
+        first = mlp.net[0]
+        f = first.in_features // 2
+        self.register_buffer("wl", first.weight.detach()[:, :f].T.contiguous().clone())
+        self.register_buffer("wr", first.weight.detach()[:, f:].T.contiguous().clone())
+
+    def forward(self, features: torch.Tensor):
+        return features @ self.wl, features @ self.wr
+
+
+class MlpHead(torch.nn.Module):
+    """The rest of the MLP: (left + right) first-layer sums (N, H) -> logits (N)."""
+
+    def __init__(self, mlp: torch.nn.Module) -> None:
+        super().__init__()
+        self.register_buffer("bias", mlp.net[0].bias.detach().clone())
+        self.rest = mlp.net[1:]
+
+    def forward(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.rest(hidden + self.bias).squeeze(-1)
+
+
+def export_mlp_split(mlp: torch.nn.Module, out_dir: Path, name: str, meta: dict) -> tuple[Path, Path, float]:
+    """``<name>-mlp-embed.onnx`` and ``<name>-mlp-head.onnx``; returns their paths and the largest
+    |split - whole MLP| on random unit features."""
+    import onnxruntime as ort
+
+    mlp = mlp.eval()
+    embed_path, head_path = out_dir / f"{name}-mlp-embed.onnx", out_dir / f"{name}-mlp-head.onnx"
+    f, h = mlp.net[0].in_features // 2, mlp.net[0].out_features
+    torch.onnx.export(MlpEmbed(mlp).eval(), (torch.zeros(8, f),), str(embed_path), input_names=["features"],
+                      output_names=["left", "right"], opset_version=OPSET,
+                      dynamic_axes={"features": {0: "n"}, "left": {0: "n"}, "right": {0: "n"}}, dynamo=False)
+    torch.onnx.export(MlpHead(mlp).eval(), (torch.zeros(8, h),), str(head_path), input_names=["hidden"],
+                      output_names=["logits"], opset_version=OPSET,
+                      dynamic_axes={"hidden": {0: "n"}, "logits": {0: "n"}}, dynamo=False)
+    _set_metadata(embed_path, {**meta, "architecture": "mlp-embed",
+                               "input": f"features (N, {f}): L2-normalised", "output": f"left, right (N, {h})"})
+    _set_metadata(head_path, {**meta, "architecture": "mlp-head",
+                              "input": f"hidden (N, {h}): left(fl) + right(fr)", "output": "logits (N)"})
+    rng = np.random.default_rng(0)
+    a, b = (rng.standard_normal((1000, f)).astype(np.float32) for _ in range(2))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    emb = ort.InferenceSession(str(embed_path), providers=["CPUExecutionProvider"])
+    head = ort.InferenceSession(str(head_path), providers=["CPUExecutionProvider"])
+    hidden = emb.run(None, {"features": a})[0] + emb.run(None, {"features": b})[1]
+    got = head.run(None, {"hidden": hidden})[0]
+    with torch.no_grad():
+        ref = mlp(torch.from_numpy(np.concatenate([a, b], axis=1))).numpy()
+    return embed_path, head_path, float(np.abs(got - ref).max())
+
+
+def add_mlp_split(checkpoint: str, card_path: str) -> dict:
+    """Export the split MLP of ``checkpoint`` next to an existing card and record it there."""
+    _, mlp, _ = load_checkpoint(checkpoint)
+    card_file = Path(card_path)
+    card = json.loads(card_file.read_text())
+    meta = {k: v for k, v in card.get("metadata", {}).items() if k not in ("input", "output")}
+    embed, head, worst = export_mlp_split(mlp, card_file.parent, card["name"], meta)
+    for p in (embed, head):
+        card["files"][p.name] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
+    card["mlp_split"] = {"embed": embed.name, "head": head.name}
+    card.setdefault("parity_max_abs", {})["mlp_split"] = worst
+    card_file.write_text(json.dumps(card, indent=2) + "\n")
+    return card
+
+
 def parity(backbone: torch.nn.Module, path: Path, images: list[np.ndarray]) -> float:
     """Largest |onnxruntime - PyTorch| over the given network-normalised images (odd sizes allowed)."""
     import onnxruntime as ort
@@ -157,6 +230,7 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
     export_features(backbone, arch, feat_path, common)
     export_mlp(mlp, mlp_path, {**common, "architecture": "mlp", "parameters": models.count_parameters(mlp),
                                "input": "pairs (N, 128): [left, right] L2-normalised features", "output": "logits (N); similarity = sigmoid"})
+    embed_path, head_path, split_worst = export_mlp_split(mlp, out_dir, name, common)
     tests = images or parity_images()
     card = {
         "name": name,
@@ -164,8 +238,12 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
         "files": {
             feat_path.name: {"sha256": sha256_file(feat_path), "bytes": feat_path.stat().st_size},
             mlp_path.name: {"sha256": sha256_file(mlp_path), "bytes": mlp_path.stat().st_size},
+            embed_path.name: {"sha256": sha256_file(embed_path), "bytes": embed_path.stat().st_size},
+            head_path.name: {"sha256": sha256_file(head_path), "bytes": head_path.stat().st_size},
         },
-        "parity_max_abs": {"features": parity(backbone, feat_path, tests), "mlp": mlp_parity(mlp, mlp_path)},
+        "mlp_split": {"embed": embed_path.name, "head": head_path.name},
+        "parity_max_abs": {"features": parity(backbone, feat_path, tests), "mlp": mlp_parity(mlp, mlp_path),
+                           "mlp_split": split_worst},
         "metadata": common,
         "default": default,
         "training": {

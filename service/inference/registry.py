@@ -30,6 +30,13 @@ class ModelCard:
     card: dict = field(default_factory=dict)
     #: the statically quantised feature extractor (QDQ int8), when shipped
     int8: Path | None = None
+    #: the MLP split at its first layer: per-pixel embedding (left and right halves) and the rest
+    mlp_embed: Path | None = None
+    mlp_head: Path | None = None
+
+    def graphs(self) -> list[Path]:
+        """Every ONNX graph of the model."""
+        return [self.features] + [p for p in (self.mlp, self.int8, self.mlp_embed, self.mlp_head) if p]
 
     def features_for(self, precision: str) -> Path:
         """The feature graph for ``precision`` fp32 or int8; ModelError if not shipped."""
@@ -62,7 +69,8 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
         card = json.loads(path.read_text())
         files = card["files"]
         int8 = card.get("int8")
-        feats = [f for f in files if not f.endswith("-mlp.onnx") and f != int8]
+        split = card.get("mlp_split") or {}
+        feats = [f for f in files if not f.endswith("-mlp.onnx") and f not in (int8, *split.values())]
         mlps = [f for f in files if f.endswith("-mlp.onnx")]
         out[card["name"]] = ModelCard(
             name=card["name"],
@@ -73,6 +81,8 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
             metadata=card.get("metadata", {}),
             card=card,
             int8=root / int8 if int8 else None,
+            mlp_embed=root / split["embed"] if split else None,
+            mlp_head=root / split["head"] if split else None,
         )
     return out
 
@@ -93,7 +103,7 @@ def _verified(path: str, size: int, mtime: float, expected: str) -> bool:
 
 def verify(card: ModelCard) -> None:
     """Check every graph of the card against its SHA-256; raise ModelError on any mismatch."""
-    for path in [card.features] + [p for p in (card.mlp, card.int8) if p]:
+    for path in card.graphs():
         if not path.is_file():
             raise ModelError(f"model {card.name!r}: file {path.name} is missing")
         st = path.stat()

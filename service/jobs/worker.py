@@ -48,7 +48,7 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
     try:
         for name, card in registry.discover().items():
             registry.verify(card)
-            for path in [card.features] + [p for p in (card.mlp, card.int8) if p]:
+            for path in card.graphs():
                 sessions.get_session(path, threads)
             models.append({"name": name, "sha256": card.sha256})
     except Exception as exc:  # a broken model must make the worker not ready, not crash silently

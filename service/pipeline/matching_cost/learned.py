@@ -79,6 +79,12 @@ class LearnedCost(MatchingCost):
         else:
             self.cache = mirrored_of.cache
         self.mlp_sess = sessions.get_session(card.mlp, threads) if similarity == "mlp" else None
+        #: the MLP's first layer applied once per pixel (left and right halves), then the rest per
+        #: candidate: 128x384 multiply-adds per candidate fewer (about 14% of the MLP)
+        self.split = similarity == "mlp" and card.mlp_embed is not None and card.mlp_head is not None
+        if self.split:
+            self.embed_sess = sessions.get_session(card.mlp_embed, threads)
+            self.head_sess = sessions.get_session(card.mlp_head, threads)
 
     @property
     def feature_seconds(self) -> float:
@@ -119,6 +125,8 @@ class LearnedCost(MatchingCost):
                 sims = np.matmul(fl[:, c0:c1], fr[:, a:b].transpose(0, 2, 1))  # (n, B, R) cosines
                 vals = np.take_along_axis(sims, rcc, axis=2)
                 cost = (1.0 - vals) * np.float32(0.5)
+            elif self.split:
+                cost = 1.0 - self._mlp_split(fl[:, c0:c1], fr[:, a:b], rcc, ok)
             else:
                 cost = 1.0 - self._mlp(fl[:, c0:c1], fr[:, a:b], rcc, ok)
             vol.cost[:, c0:c1] = np.where(ok, cost, INVALID).astype(np.float32)
@@ -134,6 +142,24 @@ class LearnedCost(MatchingCost):
             r, c, kk = rows[s : s + step], cols[s : s + step], ks[s : s + step]
             pairs = np.concatenate([fl[r, c], fr[r, rcc[r, c, kk]]], axis=1).astype(np.float32)
             logits = sessions.run(self.mlp_sess, {"pairs": pairs})[0]
+            out[r, c, kk] = 1.0 / (1.0 + np.exp(-logits))
+        return out
+
+    def _mlp_split(self, fl: np.ndarray, fr: np.ndarray, rcc: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """The same as ``_mlp`` with the first layer computed once per pixel of each view."""
+        n, bw, k = rcc.shape
+        f = fl.shape[2]
+        el = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fl.reshape(-1, f))})[0]
+        er = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fr.reshape(-1, f))})[1]
+        el = el.reshape(n, bw, -1)
+        er = er.reshape(n, fr.shape[1], -1)
+        out = np.zeros((n, bw, k), np.float32)
+        rows, cols, ks = np.nonzero(ok)
+        step = 65536
+        for s in range(0, rows.size, step):
+            r, c, kk = rows[s : s + step], cols[s : s + step], ks[s : s + step]
+            hidden = el[r, c] + er[r, rcc[r, c, kk]]
+            logits = sessions.run(self.head_sess, {"hidden": hidden})[0]
             out[r, c, kk] = 1.0 / (1.0 + np.exp(-logits))
         return out
 
