@@ -57,6 +57,10 @@ class MatchConfig:
     dilate_disp: int = 7
     dilate_plane: int = 3
     lr_threshold: float = 1.0
+    #: at learned levels, a pixel that passes the left-right check but whose similarity at the
+    #: chosen disparity is under this is marked occluded too (0 turns it off); calibrated with
+    #: ``python -m benchmarks.calibrate_occlusion`` (see README)
+    learned_occlusion_similarity: float = 0.0
     median_size: int = 5
     fill_occlusions: bool = True
     fill_mismatches: bool = True
@@ -167,9 +171,10 @@ def match(
                 progress(_done + weights[_i] * f, f"level {lvl.index} {stage}")
 
         pen = config.penalties if lvl.matcher == "ncc" else config.learned_penalties
+        tau = 0.0 if lvl.matcher == "ncc" else config.learned_occlusion_similarity
         views = (
-            _View(cost, img_l, ok_l, lo, hi, pen),
-            _View(cost_r, img_r[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen),
+            _View(cost, img_l, ok_l, lo, hi, pen, tau),
+            _View(cost_r, img_r[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau),
         )
         out = _match_level(views, config, timings, level_progress)
         done += weights[i]
@@ -199,6 +204,8 @@ class _View:
     lo: np.ndarray
     hi: np.ndarray
     penalties: Penalties
+    #: similarity under which a matched pixel counts as occluded (0: left-right check only)
+    occlusion_similarity: float = 0.0
 
     def __post_init__(self) -> None:
         self.lo = np.where(self.valid, self.lo, 1).astype(np.int32)
@@ -236,6 +243,15 @@ def _finish(d: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, ok: np.
     return d
 
 
+def _similarity_at(vol, d: np.ndarray, cost) -> np.ndarray:
+    """Similarity at the (rounded) disparity ``d`` where it lies in the band, else 0."""
+    k = np.rint(np.nan_to_num(d, nan=-1e6)).astype(np.int64) - vol.offset
+    inband = (k >= 0) & (k < vol.band)
+    raw = np.take_along_axis(vol.cost, np.clip(k, 0, vol.band - 1)[:, :, None], axis=2)[:, :, 0]
+    usable = inband & (raw < INVALID_THRESHOLD)
+    return np.where(usable, cost.similarity(np.where(usable, raw, 1.0)), 0.0)
+
+
 def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[str, float], progress: Progress):
     """Disparity, similarity, occlusion, mismatch of the left view and the (mirrored) right
     disparity of one level, computed in row strips."""
@@ -255,7 +271,7 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
         core = slice(r0 - e0, r0 - e0 + (r1 - r0))
         vol, d, has = _wta(left, ext, config, timings)
         progress((r0 + 0.5 * (r1 - r0)) / h, "left view")
-        _, dm, has_m = _wta(right, ext, config, timings)
+        vol_r, dm, has_m = _wta(right, ext, config, timings)
         progress((r0 + 0.9 * (r1 - r0)) / h, "right view")
         t = time.perf_counter()
         dr, has_r = dm[:, ::-1], has_m[:, ::-1]
@@ -264,14 +280,13 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
         o |= ok & ~has
         o_r, m_r = left_right_check(dm, d[:, ::-1], config.lr_threshold)
         o_r = o_r[:, ::-1] | (ok_r & ~has_r)
+        if left.occlusion_similarity > 0:  # learned levels: no convincing match is an occlusion too
+            tau = left.occlusion_similarity
+            o |= ok & has & ~m & (_similarity_at(vol, d, left.cost) < tau)
+            o_r |= ok_r & has_r & ~m_r[:, ::-1] & (_similarity_at(vol_r, dm, right.cost) < tau)[:, ::-1]
         d = _finish(d, o, m, ok, config)
         dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, config)
-        # similarity at the final (rounded) disparity where it lies in the band
-        k = np.rint(np.nan_to_num(d, nan=-1e6)).astype(np.int64) - vol.offset
-        inband = (k >= 0) & (k < vol.band)
-        raw = np.take_along_axis(vol.cost, np.clip(k, 0, vol.band - 1)[:, :, None], axis=2)[:, :, 0]
-        usable = inband & (raw < INVALID_THRESHOLD)
-        s = np.where(usable, left.cost.similarity(np.where(usable, raw, 1.0)), 0.0)
+        s = _similarity_at(vol, d, left.cost)
         disp[r0:r1] = d[core]
         disp_r[r0:r1] = dr[core]
         sim[r0:r1] = np.clip(s[core], 0.0, 1.0)

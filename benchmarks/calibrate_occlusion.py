@@ -1,0 +1,71 @@
+"""Calibrate the learned-similarity occlusion threshold (MatchConfig.learned_occlusion_similarity).
+
+A matched pixel whose learned similarity at the chosen disparity is under the threshold is
+flagged occluded, besides the left-right check. The threshold is chosen on a validation set
+that no training run and no reported evaluation uses: procedural aerial scenes (seed 777) and
+warped photographs (seed 778), by the F1 of the occlusion mask against the truth; D1 on
+non-occluded pixels is reported alongside. Cones and the held-out aerial set (seed 12345) stay
+out of the choice.
+
+Run: ``python -m benchmarks.calibrate_occlusion [--model msaff]`` (needs the training extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from service.pipeline.matcher import MatchConfig, match
+
+THRESHOLDS = (0.0, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8)
+
+
+def validation_set(count: int = 6) -> list:
+    from training.data.procedural import AerialSceneConfig, aerial_scene
+    from training.data.warping import warped_scene
+
+    rng_a, rng_w = np.random.default_rng(777), np.random.default_rng(778)
+    return ([aerial_scene(rng_a, AerialSceneConfig(size=(256, 320))) for _ in range(count)]
+            + [warped_scene(rng_w, (256, 320)) for _ in range(count)])
+
+
+def scores(samples, config: MatchConfig) -> dict:
+    tp = fp = fn = 0
+    bad = total = 0
+    for s in samples:
+        known = np.isfinite(s.disparity)
+        lo = int(np.floor(np.nanmin(s.disparity))) - 2
+        hi = int(np.ceil(np.nanmax(s.disparity))) + 2
+        r = match(s.left, s.right, lo, hi, config=config)
+        occ, truth = r.occlusion & known, s.occluded & known
+        tp += int((occ & truth).sum())
+        fp += int((occ & ~truth).sum())
+        fn += int((~occ & truth).sum())
+        ok = known & ~s.occluded
+        bad += int((np.abs(r.disparity - s.disparity)[ok] > 1).sum())
+        total += int(ok.sum())
+    precision = tp / max(1, tp + fp)
+    recall = tp / max(1, tp + fn)
+    return {"precision": 100 * precision, "recall": 100 * recall,
+            "f1": 100 * 2 * precision * recall / max(1e-9, precision + recall), "d1": 100 * bad / max(1, total)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--model", default="msaff")
+    args = ap.parse_args()
+    samples = validation_set()
+    print(f"validation: {len(samples)} scenes (6 procedural aerial seed 777, 6 warped seed 778), model {args.model}")
+    print(f"{'threshold':>9} {'occ precision':>13} {'recall':>7} {'F1':>6} {'D1 non-occ':>10}")
+    best = None
+    for tau in THRESHOLDS:
+        sc = scores(samples, MatchConfig(model=args.model, learned_occlusion_similarity=tau))
+        print(f"{tau:9.2f} {sc['precision']:13.1f} {sc['recall']:7.1f} {sc['f1']:6.1f} {sc['d1']:10.2f}")
+        if best is None or sc["f1"] > best[1]["f1"]:
+            best = (tau, sc)
+    print(f"best F1 at threshold {best[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
