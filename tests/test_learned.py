@@ -235,3 +235,21 @@ def test_tile_rows_are_computed_once_across_strips(card, monkeypatch):
     whole = fresh(img, slice(0, 200))
     np.testing.assert_array_equal(parts[1], whole[40:110])
     np.testing.assert_array_equal(parts[2], whole[100:200])
+
+
+def test_learned_similarity_marks_occlusions_the_lr_check_misses():
+    """The calibrated threshold finds more of the true occlusions than the left-right check alone,
+    on a generated aerial scene outside the calibration set."""
+    from training.data.procedural import AerialSceneConfig, aerial_scene
+
+    s = aerial_scene(np.random.default_rng(4242), AerialSceneConfig(size=(192, 256)))
+    lo, hi = int(np.nanmin(s.disparity)) - 2, int(np.nanmax(s.disparity)) + 2
+    known = np.isfinite(s.disparity)
+    truth = s.occluded & known
+    found = {}
+    for tau in (0.0, MatchConfig().learned_occlusion_similarity):
+        occ = match(s.left, s.right, lo, hi, config=MatchConfig(model="msaff", learned_occlusion_similarity=tau)).occlusion
+        found[tau] = (int((occ & truth).sum()), int((occ & known).sum()))
+    (tp0, n0), (tp1, n1) = found.values()
+    assert tp1 > tp0, found  # more true occlusions flagged
+    assert tp1 / max(1, n1) > 0.5, found  # and most flags are true
