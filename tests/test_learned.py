@@ -150,7 +150,9 @@ def test_cosine_cost_matches_slow_reference(card):
 def test_mlp_cost_matches_slow_reference(card):
     from service.inference import sessions
 
-    cost, left, right, lo, hi = _prepared(card, "mlp", h=16, w=40)
+    _, left, right, lo, hi = _prepared(card, "mlp", h=16, w=40)
+    cost = LearnedCost(card, "mlp", mlp_split=True)
+    cost.prepare(left, right, np.ones(left.shape, bool), np.ones(left.shape, bool))
     assert cost.split, "the shipped card carries the split MLP: first layer once per pixel"
     vol = cost.volume(slice(0, 16), lo, hi)
     fl, fr = cost._strip_features(slice(0, 16))
@@ -167,7 +169,7 @@ def test_mlp_cost_matches_slow_reference(card):
                 assert vol.cost[y, x, j] == pytest.approx(ref, abs=1e-5)
     import dataclasses
 
-    whole = LearnedCost(dataclasses.replace(card, mlp_embed=None, mlp_head=None), "mlp")
+    whole = LearnedCost(dataclasses.replace(card, mlp_embed=None, mlp_head=None), "mlp", mlp_split=True)
     whole.prepare(left, right, np.ones(left.shape, bool), np.ones(left.shape, bool))
     assert not whole.split
     np.testing.assert_allclose(whole.volume(slice(0, 16), lo, hi).cost, vol.cost, atol=1e-5)

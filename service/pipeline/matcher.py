@@ -34,6 +34,8 @@ class MatchConfig:
     similarity: str = "cosine"
     #: learned feature graph: fp32 (default) or int8 (static QDQ quantisation)
     precision: str = "fp32"
+    #: MLP similarity through its split graphs (first layer once per pixel); measured no faster
+    mlp_split: bool = False
     #: onnxruntime threads (None: DEEPSIM_THREADS or the CPUs this process may use)
     threads: int | None = None
     #: NCC window at the coarse levels (index > ``fine_from``: 1/8 and coarser, the paper's NCC
@@ -162,7 +164,8 @@ def match(
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
         window = config.window if lvl.index > config.fine_from else config.fine_window
-        cost = matching_cost.create(lvl.matcher, window, config.similarity, config.threads, config.precision)
+        cost = matching_cost.create(lvl.matcher, window, config.similarity, config.threads, config.precision,
+                                    config.mlp_split)
         cost.prepare(img_l, img_r, ok_l, ok_r)
         cost_r = cost.mirror()
         cost_r.prepare(img_r[:, ::-1].copy(), img_l[:, ::-1].copy(), ok_r[:, ::-1].copy(), ok_l[:, ::-1].copy())

@@ -9,7 +9,7 @@ _REGISTRY: dict[str, type[MatchingCost]] = {"ncc": ZeroMeanNCC}
 
 
 def create(name: str, window: int = 7, similarity: str = "cosine", threads: int | None = None,
-           precision: str = "fp32") -> MatchingCost:
+           precision: str = "fp32", mlp_split: bool = False) -> MatchingCost:
     """A matching cost by name: ``ncc`` (with ``window``) or a shipped model of ``models/``
     (with ``similarity`` cosine or mlp, feature graph ``precision`` fp32 or int8). Unknown names
     raise ``ModelError`` listing the known."""
@@ -18,7 +18,7 @@ def create(name: str, window: int = 7, similarity: str = "cosine", threads: int 
     from service.inference import registry
     from service.pipeline.matching_cost.learned import LearnedCost
 
-    return LearnedCost(registry.get(name), similarity, threads=threads, precision=precision)
+    return LearnedCost(registry.get(name), similarity, threads=threads, precision=precision, mlp_split=mlp_split)
 
 
 __all__ = ["MatchingCost", "ZeroMeanNCC", "create"]

@@ -60,7 +60,7 @@ class LearnedCost(MatchingCost):
 
     def __init__(self, card: ModelCard, similarity: str = "cosine", threads: int | None = None,
                  core: int = 256, margin: int = 96, mirrored_of: "LearnedCost | None" = None,
-                 precision: str = "fp32") -> None:
+                 precision: str = "fp32", mlp_split: bool = False) -> None:
         if similarity not in ("cosine", "mlp"):
             raise ValueError(f"unknown similarity {similarity!r}")
         if similarity == "mlp" and card.mlp is None:
@@ -80,8 +80,11 @@ class LearnedCost(MatchingCost):
             self.cache = mirrored_of.cache
         self.mlp_sess = sessions.get_session(card.mlp, threads) if similarity == "mlp" else None
         #: the MLP's first layer applied once per pixel (left and right halves), then the rest per
-        #: candidate: 128x384 multiply-adds per candidate fewer (about 14% of the MLP)
-        self.split = similarity == "mlp" and card.mlp_embed is not None and card.mlp_head is not None
+        #: candidate: 128x384 multiply-adds per candidate fewer (about 14% of the MLP). Off by
+        #: default: gathering the 384-wide sums per candidate cost as much as the layer it saves
+        #: (0.96x on this machine's CPU)
+        self.split = (mlp_split and similarity == "mlp" and card.mlp_embed is not None
+                      and card.mlp_head is not None)
         if self.split:
             self.embed_sess = sessions.get_session(card.mlp_embed, threads)
             self.head_sess = sessions.get_session(card.mlp_head, threads)
@@ -96,7 +99,8 @@ class LearnedCost(MatchingCost):
 
     def mirror(self) -> "LearnedCost":
         """The right view's cost: the same features, roles swapped and mirrored."""
-        return LearnedCost(self.card, self.similarity_kind, self.threads, mirrored_of=self, precision=self.precision)
+        return LearnedCost(self.card, self.similarity_kind, self.threads, mirrored_of=self, precision=self.precision,
+                           mlp_split=self.split)
 
     def _strip_features(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
         if self.source is None:
