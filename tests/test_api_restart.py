@@ -1,5 +1,6 @@
 """Crash safety: SIGKILL the server while a job runs; after a restart nothing is lost or stuck."""
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -20,6 +21,16 @@ def _post(c, pair, data):
     return r.json()["id"]
 
 
+@contextlib.contextmanager
+def serving(data, **settings):
+    """A server on ``data`` for the block; stopped (if still alive) after it."""
+    srv = Server(data, **settings).start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
 def _kill_while_running(srv: Server, jid: str) -> None:
     with srv.client() as c:
         wait_for(c, jid, statuses=("running",), timeout=60)
@@ -32,30 +43,21 @@ def _kill_while_running(srv: Server, jid: str) -> None:
 
 def test_sigkill_restart_recovers_jobs(tmp_path, small_pair, slow_pair):
     data = tmp_path / "data"
-    a = Server(data).start()
-    try:
-        with a.client() as c:
-            done = _post(c, small_pair, SMALL)
-            assert wait_for(c, done)["status"] == "successful"
-            before = c.get(f"/v1/jobs/{done}/results/bundle.zip").content
-            slow = _post(c, slow_pair, SLOW)
-            queued = _post(c, small_pair, SMALL)
+    with serving(data) as a, a.client() as c:
+        done = _post(c, small_pair, SMALL)
+        assert wait_for(c, done)["status"] == "successful"
+        before = c.get(f"/v1/jobs/{done}/results/bundle.zip").content
+        slow = _post(c, slow_pair, SLOW)
+        queued = _post(c, small_pair, SMALL)
         _kill_while_running(a, slow)
-    finally:
-        a.stop()
 
-    b = Server(data).start()
-    try:
-        with b.client() as c:
-            body = c.get(f"/v1/jobs/{slow}").json()
-            assert body["status"] in ("accepted", "running"), body  # queued again, not stuck
-            assert "restart" in (body["error"] or "")
+    with serving(data) as b, b.client() as c:
+        body = c.get(f"/v1/jobs/{slow}").json()
+        assert body["status"] in ("accepted", "running"), body  # queued again, not stuck
+        assert "restart" in (body["error"] or "")
         _kill_while_running(b, slow)  # interrupted a second time
-    finally:
-        b.stop()
 
-    c_srv = Server(data).start()
-    try:
+    with serving(data) as c_srv:
         with c_srv.client() as c:
             body = wait_for(c, slow, timeout=120)
             assert body["status"] == "failed" and "interrupted 2 time(s)" in body["error"], body
@@ -64,28 +66,18 @@ def test_sigkill_restart_recovers_jobs(tmp_path, small_pair, slow_pair):
             assert c.get(f"/v1/jobs/{done}/results/bundle.zip").content == before
             assert c.get("/v1/jobs").json()["total"] == 3
             assert all(j["status"] != "running" for j in c.get("/v1/jobs").json()["jobs"])
-    finally:
-        c_srv.stop()
 
 
 def test_restart_reruns_an_interrupted_job_to_success(tmp_path, small_pair, slow_pair):
     data = tmp_path / "data"
-    a = Server(data).start()
-    try:
-        with a.client() as c:
-            slow = _post(c, slow_pair, SLOW)
+    with serving(data) as a, a.client() as c:
+        slow = _post(c, slow_pair, SLOW)
         _kill_while_running(a, slow)
-    finally:
-        a.stop()
-    b = Server(data).start()
-    try:
-        with b.client() as c:
-            body = wait_for(c, slow, timeout=180)
-            assert body["status"] == "successful" and body["attempts"] == 2, body
-            assert c.get(f"/v1/jobs/{slow}/results/disparity.tif").status_code == 200
-            assert not list((data / "jobs" / slow / "results").glob(".*.part"))
-    finally:
-        b.stop()
+    with serving(data) as b, b.client() as c:
+        body = wait_for(c, slow, timeout=180)
+        assert body["status"] == "successful" and body["attempts"] == 2, body
+        assert c.get(f"/v1/jobs/{slow}/results/disparity.tif").status_code == 200
+        assert not list((data / "jobs" / slow / "results").glob(".*.part"))
 
 
 def test_sigterm_stops_cleanly(tmp_path, small_pair):
