@@ -35,6 +35,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--left-mask", help="left validity mask, non-zero = valid")
     m.add_argument("--right-mask", help="right validity mask, non-zero = valid")
     m.add_argument("--levels", type=int, help="number of pyramid levels (default: from the range and size)")
+    m.add_argument("--learned-levels", help="levels that use the learned model, e.g. 0,1,2 (0 = full resolution, "
+                                            "k = 1/2^k; default: 1/4 to full resolution, the paper's split)")
     m.add_argument("--p1", type=float, help="SGM penalty P1 (cost units)")
     m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units)")
     m.add_argument(
@@ -191,6 +193,13 @@ def _config(args) -> MatchConfig:
     config.penalties = dataclasses.replace(pen, **changes)
     if args.levels is not None:
         config.levels = args.levels
+    if args.learned_levels is not None:
+        try:
+            config.learned_levels = tuple(sorted({int(v) for v in args.learned_levels.split(",") if v.strip()}))
+        except ValueError:
+            raise InputError(f"--learned-levels {args.learned_levels!r}: give level numbers like 0,1,2") from None
+        if any(v < 0 for v in config.learned_levels):
+            raise InputError("--learned-levels: levels are 0 (full resolution) or more")
     if args.memory_mb is not None:
         config.memory_budget_mb = args.memory_mb
     return config

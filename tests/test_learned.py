@@ -255,3 +255,22 @@ def test_learned_similarity_marks_occlusions_the_lr_check_misses():
     (tp0, n0), (tp1, n1) = found.values()
     assert tp1 > tp0, found  # more true occlusions flagged
     assert tp1 / max(1, n1) > 0.5, found  # and most flags are true
+
+
+def test_learned_levels_are_configurable(tmp_path):
+    """--learned-levels picks which pyramid levels use the network; metadata records each level's matcher."""
+    import imagecodecs
+
+    from service.synthetic import random_dot_scene
+
+    left, right = random_dot_scene(128, seed=6).as_uint(8)
+    imagecodecs.imwrite(str(tmp_path / "l.png"), left)
+    imagecodecs.imwrite(str(tmp_path / "r.png"), right)
+    base = ["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "msaff", "--levels", "3",
+            "--disp-min", "-12", "--disp-max", "16", "--quiet"]
+    assert main([*base, "--out", str(tmp_path / "a"), "--learned-levels", "1"]) == 0
+    meta = json.loads((tmp_path / "a" / "metadata.json").read_text())
+    matchers = {lv["index"]: lv["matcher"] for lv in meta["levels"]}
+    assert matchers == {2: "ncc", 1: "msaff", 0: "ncc"}, matchers
+    assert meta["parameters"]["learned_levels"] == [1]
+    assert main([*base, "--out", str(tmp_path / "b"), "--learned-levels", "x"]) == 2

@@ -36,6 +36,9 @@ class MatchConfig:
     precision: str = "fp32"
     #: MLP similarity through its split graphs (first layer once per pixel); measured no faster
     mlp_split: bool = False
+    #: pyramid levels (0 = full resolution, k = 1/2^k) that use the learned model; None: the
+    #: paper's split, 0 .. fine_from (1/4 to full resolution), NCC above
+    learned_levels: tuple[int, ...] | None = None
     #: onnxruntime threads (None: DEEPSIM_THREADS or the CPUs this process may use)
     threads: int | None = None
     #: NCC window at the coarse levels (index > ``fine_from``: 1/8 and coarser, the paper's NCC
@@ -132,7 +135,8 @@ def match(
     if not rv.any():
         raise InputError("the right image has no valid pixel (all nodata)")
     # NCC at 1/8 and coarser (the paper's split), the model from 1/4 to full resolution
-    matchers = {k: ("ncc" if config.model == "ncc" or k > config.fine_from else config.model) for k in range(32)}
+    learned = set(config.learned_levels) if config.learned_levels is not None else set(range(config.fine_from + 1))
+    matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
     plan = pyramid.plan_levels(
         shape, disp_min, disp_max, matchers, config.levels, config.max_coarse_range, config.min_coarse_size
     )
