@@ -12,7 +12,7 @@ from pathlib import Path
 from fastapi import Form, UploadFile
 
 from service.api.problems import Problem
-from service.errors import InputError
+from service.errors import InputError, with_field_names
 from service.inference import registry
 from service.io import images
 from service.run import PRECISIONS, SIMILARITIES
@@ -137,7 +137,7 @@ def check_images(paths: dict[str, Path], max_pixels: int, too_big_hint: str = ""
         try:
             shapes[field] = images.probe(path, None)
         except InputError as exc:
-            raise Problem(422, str(exc).replace(str(path), field), field=field, slug="not-an-image") from None
+            raise Problem(422, with_field_names(str(exc), {field: path}), field=field, slug="not-an-image") from None
     h, w = shapes["left"]
     for field in ("left", "right"):
         fh, fw = shapes[field]

@@ -101,9 +101,8 @@ def _progress(job_id: str | None):
           max_retries=20)
 def run_job(self, job_id: str) -> None:
     """Run one durable job; a re-delivered job (its worker died) runs again until max_attempts."""
-    from service.errors import InputError
+    from service.errors import InputError, with_field_names
     from service.io.bundle import write_zip
-    from service.jobs.local import public_error
     from service.run import MatchRequest, run_match
 
     settings, store = get_settings(), _store()
@@ -130,7 +129,7 @@ def run_job(self, job_id: str) -> None:
         meta = run_match(MatchRequest(**request), progress=_progress(job_id), max_pixels=settings.max_pixels)
         write_zip(out)
     except InputError as exc:
-        store.finish(job_id, "failed", error=public_error(str(exc), job))
+        store.finish(job_id, "failed", error=with_field_names(str(exc), job.params.get("uploads", {})))
         return
     except SoftTimeLimitExceeded:
         store.finish(job_id, "failed", error=f"took longer than DEEPSIM_JOB_TIME_LIMIT_S={settings.job_time_limit_s:.0f} s")

@@ -10,6 +10,7 @@ import shutil
 import uuid
 
 from service.api.metrics import Metrics
+from service.errors import with_field_names
 from service.jobs.backend import JobBackend
 from service.jobs.pool import QueueFull, Task, TaskFailed, WorkerPool
 from service.jobs.store import Job, JobStore
@@ -106,7 +107,7 @@ class LocalBackend(JobBackend):
             self._submit(self.store.get(jid), force=True)  # type: ignore[arg-type]
             log.warning("job interrupted, queued again", extra={"job_id": jid, "reason": str(exc)})
             return
-        message = public_error(str(exc), job)
+        message = with_field_names(str(exc), job.params.get("uploads", {}))
         self.store.finish(jid, "failed", error=message)
         self.metrics.task_done("job", "failed", None)
         log.info("job failed", extra={"job_id": jid, "reason": message})
@@ -147,13 +148,3 @@ class LocalBackend(JobBackend):
         elif stats["ready"] == 0:
             reason = "no worker has loaded the models yet" if stats["alive"] else "no worker process is running"
         return reason, [m["name"] for m in self.pool.models]
-
-    def retry_after(self) -> int:
-        return self.pool.retry_after()
-
-
-def public_error(message: str, job: Job) -> str:
-    """Error text with server paths of uploaded files replaced by the form field's name."""
-    for fieldname, path in job.params.get("uploads", {}).items():
-        message = message.replace(path, fieldname)
-    return message

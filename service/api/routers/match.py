@@ -13,6 +13,7 @@ from service.api import deps, inputs
 from service.api.problems import Problem
 from service.api.schemas import PROBLEM_RESPONSES
 from service.api.settings import Settings
+from service.errors import with_field_names
 from service.io import bundle
 from service.jobs.pool import QueueFull, TaskFailed
 from service.jobs.backend import JobBackend
@@ -56,9 +57,7 @@ async def match_now(
                           slug="timeout", headers={"Retry-After": "1"}) from None
         except TaskFailed as exc:
             backend.metrics.task_done("sync", "failed", None)
-            message = str(exc)
-            for field, path in paths.items():
-                message = message.replace(str(path), field)
+            message = with_field_names(str(exc), paths)
             if exc.kind == "input":
                 field = next((f for f in paths if message.startswith(f + ":")), None)
                 raise Problem(422, message, field=field, slug="invalid-input") from None
