@@ -23,6 +23,7 @@ import imagecodecs
 import numpy as np
 
 from benchmarks.server_process import Server
+from service.api.settings import Settings
 from service.run import MatchRequest, run_match
 from service.synthetic import random_dot_scene
 
@@ -46,9 +47,7 @@ def main() -> None:
     files = {n: (f"{n}.png", (tmp / f"{n}.png").read_bytes()) for n in ("left", "right")}
 
     # the in-process and command-line references use the threads one server worker gets
-    cpus = len(os.sched_getaffinity(0))
-    default_workers = max(1, cpus // 2)
-    threads = max(1, cpus // (args.workers or default_workers))
+    threads = Settings(**({"workers": args.workers} if args.workers else {})).threads_per_worker
     os.environ["DEEPSIM_THREADS"] = str(threads)
     req = MatchRequest(str(tmp / "left.png"), str(tmp / "right.png"), str(tmp / "inproc"), -12, 16, args.model)
     run_match(req)

@@ -137,9 +137,9 @@ def _worker(args) -> int:
     if settings is None:
         return 2
     get_settings.cache_clear()
-    threads = str(settings.threads_per_worker)
-    for var in ("DEEPSIM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = threads  # before NumPy and onnxruntime load; inherited by the forked children
+    from service.jobs.worker import limit_threads
+
+    limit_threads(settings.threads_per_worker)  # inherited by the Celery pool's forked children
     from service.jobs.celery_app import QUEUE, app
 
     name = args.name or f"deepsim-{os.getpid()}@%h"

@@ -23,6 +23,12 @@ def _die_with_parent() -> None:
             pass
 
 
+def limit_threads(threads: int) -> None:
+    """Thread counts for onnxruntime (DEEPSIM_THREADS) and the BLAS and OpenMP pools; call before
+    NumPy and onnxruntime load (children started afterwards inherit them)."""
+    limit_threads(threads)
+
+
 def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: int) -> None:
     """Serve tasks from ``conn`` until told to stop (None) or ``max_tasks`` are done."""
     _die_with_parent()
