@@ -26,7 +26,8 @@ def _die_with_parent() -> None:
 def limit_threads(threads: int) -> None:
     """Thread counts for onnxruntime (DEEPSIM_THREADS) and the BLAS and OpenMP pools; call before
     NumPy and onnxruntime load (children started afterwards inherit them)."""
-    limit_threads(threads)
+    for var in ("DEEPSIM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(threads)
 
 
 def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: int) -> None:
@@ -34,8 +35,7 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
     _die_with_parent()
     parent = os.getppid()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server handles Ctrl-C and stops us itself
-    for var in ("DEEPSIM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(threads)
+    limit_threads(threads)
     if models_dir:
         os.environ["DEEPSIM_MODELS_DIR"] = models_dir
 
