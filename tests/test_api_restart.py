@@ -8,6 +8,7 @@ import psutil
 import pytest
 
 from benchmarks.server_process import Server
+from tests.conftest import corrupted_models
 from tests.test_api_jobs import wait_for
 
 SMALL = {"disp_min": "-12", "disp_max": "16"}
@@ -133,13 +134,7 @@ def test_readiness_false_while_no_worker(tmp_path):
 
 
 def test_corrupt_model_refused_at_start(tmp_path):
-    import shutil
-
-    models = tmp_path / "models"
-    shutil.copytree(Path(__file__).resolve().parents[1] / "models", models)
-    data = bytearray((models / "msaff.onnx").read_bytes())
-    data[-100] ^= 0xFF
-    (models / "msaff.onnx").write_bytes(bytes(data))
+    models = corrupted_models(Path(__file__).resolve().parents[1] / "models", tmp_path / "models", "msaff.onnx")
     srv = Server(tmp_path / "data", models_dir=models)
     with pytest.raises(RuntimeError, match="does not match the SHA-256"):
         srv.start(ready_timeout=30)

@@ -1,12 +1,12 @@
 """Learned similarity in the pipeline: shipped models, tiled features, cosine and MLP costs."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
 
 from service.cli import main
+from tests.conftest import corrupted_models
 from service.inference import registry
 from service.inference.features import TiledFeatures
 from service.inference.registry import ModelError
@@ -35,16 +35,6 @@ def test_shipped_model_loads_and_verifies(card):
                                 card.mlp_head.name}
     assert card.metadata["architecture"] == card.architecture
     assert card.features_for("int8") == card.int8 and card.features_for("fp32") == card.features
-
-
-def test_int8_checksum_mismatch_is_refused(card, tmp_path):
-    bad = tmp_path / "models"
-    shutil.copytree(card.features.parent, bad)
-    data = bytearray((bad / card.int8.name).read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    (bad / card.int8.name).write_bytes(bytes(data))
-    with pytest.raises(ModelError, match="msaff-int8.onnx does not match the SHA-256"):
-        registry.get(card.name, bad)
 
 
 def test_int8_features_agree_with_fp32(card, middlebury_root):
@@ -89,13 +79,11 @@ def test_int8_pipeline_matches_like_fp32(tmp_path):
     assert abs(d1(out["int8"]) - d1(out["fp32"])) < 1.0, (d1(out["int8"]), d1(out["fp32"]))
 
 
-def test_checksum_mismatch_is_refused(card, tmp_path, capsys):
-    bad = tmp_path / "models"
-    shutil.copytree(card.features.parent, bad)
-    data = bytearray((bad / card.features.name).read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    (bad / card.features.name).write_bytes(bytes(data))
-    with pytest.raises(ModelError, match="does not match the SHA-256"):
+@pytest.mark.parametrize("graph", ["features", "int8"])
+def test_checksum_mismatch_is_refused(card, tmp_path, graph):
+    name = getattr(card, graph).name
+    bad = corrupted_models(card.features.parent, tmp_path / "models", name)
+    with pytest.raises(ModelError, match=f"{name} does not match the SHA-256"):
         registry.get(card.name, bad)
 
 

@@ -40,8 +40,12 @@ class JobBackend(ABC):
         now = time.time()
         for child in self.tmp_dir.iterdir():  # other replicas may share tmp/: only stale leftovers go
             try:
-                if now - child.stat().st_mtime > _STALE_TMP_S:
-                    shutil.rmtree(child, ignore_errors=True) if child.is_dir() else child.unlink()
+                if now - child.stat().st_mtime <= _STALE_TMP_S:
+                    continue
+                if child.is_dir():
+                    shutil.rmtree(child, ignore_errors=True)
+                else:
+                    child.unlink()
             except FileNotFoundError:
                 pass
         self.metrics, self.max_pixels = metrics, max_pixels

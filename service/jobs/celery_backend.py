@@ -10,6 +10,7 @@ import logging
 import threading
 import time
 
+from celery.exceptions import TimeoutError as CeleryTimeoutError
 from starlette.concurrency import run_in_threadpool
 
 from service.api.metrics import Metrics
@@ -50,7 +51,7 @@ class CeleryBackend(JobBackend):
         return int(self.store.r.llen(self.queue))
 
     def retry_after(self) -> int:
-        return max(1, min(60, self._depth() // max(1, len(self._workers) or 1) + 1))
+        return max(1, min(60, self._depth() // max(1, len(self._workers)) + 1))
 
     def check_capacity(self) -> None:
         if self._depth() >= self.settings.queue_size:
@@ -83,7 +84,7 @@ class CeleryBackend(JobBackend):
             answer = await run_in_threadpool(result.get, timeout=timeout_s, propagate=False)
         except Exception as exc:
             self.app.control.revoke(result.id, terminate=True, signal="SIGKILL")
-            if type(exc).__name__ == "TimeoutError" or isinstance(exc, TimeoutError):
+            if isinstance(exc, (CeleryTimeoutError, TimeoutError)):
                 raise TimeoutError from None
             raise TaskFailed("died", f"{type(exc).__name__}: {exc}") from None
         finally:

@@ -29,12 +29,10 @@ def _status(job: Job) -> JobStatus:
     if job.status == "successful":
         links += [Link(href=f"{base}/results/{name}", rel="results", type=_MEDIA["." + name.rsplit(".", 1)[1]])
                   for name in RESULT_FILES]
-    p = job.params
-    public = {k: v for k, v in p.get("parameters", {}).items()}
     return JobStatus(
         id=job.id, status=job.status, stage=job.stage, progress=job.progress, created=job.created,
         started=job.started, finished=job.finished, error=job.error, attempts=job.attempts,
-        parameters=public, links=links,
+        parameters=dict(job.params.get("parameters", {})), links=links,
     )
 
 

@@ -136,36 +136,37 @@ class LearnedCost(MatchingCost):
             vol.cost[:, c0:c1] = np.where(ok, cost, INVALID).astype(np.float32)
         return vol
 
-    def _mlp(self, fl: np.ndarray, fr: np.ndarray, rcc: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """sigmoid(MLP([left, right])) for the candidate cells, by batches through onnxruntime."""
-        n, bw, k = rcc.shape
-        out = np.zeros((n, bw, k), np.float32)
+    @staticmethod
+    def _by_batches(rcc: np.ndarray, ok: np.ndarray, logits_of) -> np.ndarray:
+        """sigmoid(logits_of(r, c, kk)) for the candidate cells where ``ok``, 65536 at a time."""
+        out = np.zeros(rcc.shape, np.float32)
         rows, cols, ks = np.nonzero(ok)
         step = 65536
         for s in range(0, rows.size, step):
             r, c, kk = rows[s : s + step], cols[s : s + step], ks[s : s + step]
-            pairs = np.concatenate([fl[r, c], fr[r, rcc[r, c, kk]]], axis=1).astype(np.float32)
-            logits = sessions.run(self.mlp_sess, {"pairs": pairs})[0]
-            out[r, c, kk] = 1.0 / (1.0 + np.exp(-logits))
+            out[r, c, kk] = 1.0 / (1.0 + np.exp(-logits_of(r, c, kk)))
         return out
+
+    def _mlp(self, fl: np.ndarray, fr: np.ndarray, rcc: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """sigmoid(MLP([left, right])) for the candidate cells, by batches through onnxruntime."""
+        def logits(r, c, kk):
+            pairs = np.concatenate([fl[r, c], fr[r, rcc[r, c, kk]]], axis=1).astype(np.float32)
+            return sessions.run(self.mlp_sess, {"pairs": pairs})[0]
+
+        return self._by_batches(rcc, ok, logits)
 
     def _mlp_split(self, fl: np.ndarray, fr: np.ndarray, rcc: np.ndarray, ok: np.ndarray) -> np.ndarray:
         """The same as ``_mlp`` with the first layer computed once per pixel of each view."""
-        n, bw, k = rcc.shape
+        n, bw, _ = rcc.shape
         f = fl.shape[2]
-        el = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fl.reshape(-1, f))})[0]
+        el = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fl.reshape(-1, f))})[0].reshape(n, bw, -1)
         er = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fr.reshape(-1, f))})[1]
-        el = el.reshape(n, bw, -1)
         er = er.reshape(n, fr.shape[1], -1)
-        out = np.zeros((n, bw, k), np.float32)
-        rows, cols, ks = np.nonzero(ok)
-        step = 65536
-        for s in range(0, rows.size, step):
-            r, c, kk = rows[s : s + step], cols[s : s + step], ks[s : s + step]
-            hidden = el[r, c] + er[r, rcc[r, c, kk]]
-            logits = sessions.run(self.head_sess, {"hidden": hidden})[0]
-            out[r, c, kk] = 1.0 / (1.0 + np.exp(-logits))
-        return out
+
+        def logits(r, c, kk):
+            return sessions.run(self.head_sess, {"hidden": el[r, c] + er[r, rcc[r, c, kk]]})[0]
+
+        return self._by_batches(rcc, ok, logits)
 
     def similarity(self, cost: np.ndarray) -> np.ndarray:
         return 1.0 - cost
