@@ -106,6 +106,43 @@ def test_mining_picks_true_matches_as_positives_never_as_negatives():
     assert float(loss) >= 0
 
 
+def _mined(match, wr, fl, fr, stage, **kw):
+    b, h, w = match.shape
+    none = torch.zeros(b, h, w, dtype=torch.bool)
+    real = torch.ones(b, h, wr, dtype=torch.bool)
+    return mine(fl, fr, torch.from_numpy(match), none, real, stage, generator=torch.Generator().manual_seed(0), **kw)
+
+
+def test_hard_negatives_keep_the_most_similar_candidate():
+    b, h, w, margin = 2, 16, 24, 32
+    wr = w + 2 * margin
+    match = np.broadcast_to(np.arange(w, dtype=np.float32) + margin, (b, h, w)).copy()
+    # smooth features: cosine at offset o from the match is cos(o * pi / 16), falling over 0..16
+    theta = torch.arange(wr, dtype=torch.float32) * np.pi / 16
+    fr = torch.stack([theta.cos(), theta.sin()]).view(1, 2, 1, wr).expand(b, 2, h, wr).contiguous()
+    tl = torch.from_numpy(match) * np.pi / 16
+    fl = torch.stack([tl.cos(), tl.sin()], dim=1)
+    one = _mined(match, wr, fl, fr, Stage(0, 1, 4))
+    four = _mined(match, wr, fl, fr, Stage(0, 1, 4), negatives=4)
+    assert one.nocc.all() and four.nocc.all()
+    # hardest of 4 uniform offsets in [1, 4] lies near 1.6 px on average, one alone near 2.5 px
+    assert float(four.neg.mean()) > float(one.neg.mean()) + 0.03
+    assert (four.neg < np.cos(np.pi / 16) + 1e-5).all()  # never closer than b1 = 1 px
+    assert torch.allclose(four.pos, torch.ones(()), atol=1e-5)
+
+
+def test_far_negatives_reach_distant_look_alikes():
+    b, h, w, margin = 2, 16, 24, 32
+    wr = w + 2 * margin
+    match = np.broadcast_to(np.arange(w, dtype=np.float32) + margin, (b, h, w)).copy()
+    fl, fr = _one_hot_features(match, wr, f=12)  # a repeated texture: columns 12 px apart look alike
+    near = _mined(match, wr, fl, fr, Stage(0, 1, 4), negatives=8)
+    far = _mined(match, wr, fl, fr, Stage(0, 1, 4), negatives=8, far=24.0)
+    assert near.nocc.all() and far.nocc.all()
+    assert (near.neg < 1e-5).all()  # offsets 1..4 never meet the look-alike
+    assert float((far.neg[far.nocc] > 0).float().mean()) > 0.2
+
+
 def _tiny_config(name: str, steps: int) -> dict:
     return {
         "model": name, "seed": 0, "threads": 2, "bf16": True, "tile": [64, 64], "margin": 24, "batch": 2,
@@ -129,6 +166,15 @@ def test_tiny_training_run_lowers_the_loss(tmp_path):
     train(cfg, tmp_path / "run", log=lambda *_: None)
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows][-3:] == [20, 21, 22]
+    # fine-tuning: "init" starts a new run from that checkpoint's weights (learning rate 0 here,
+    # so they must come out unchanged), with its own step count
+    ft = {**_tiny_config("msaff", 2), "init": str(ckpt), "lr": 0.0, "mlp_lr": 0.0, "negatives": 4, "far_negatives": 12.0}
+    out = train(ft, tmp_path / "ft", log=lambda *_: None)
+    a, b = torch.load(ckpt, weights_only=False), torch.load(out, weights_only=False)
+    assert b["step"] == 2
+    weights = [name for name, _ in models.create("msaff").named_parameters()]  # not the batch-norm statistics
+    for k in weights:
+        assert torch.equal(a["model"][k], b["model"][k]), k
 
 
 def test_bce_trains_the_mlp():

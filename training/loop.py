@@ -82,6 +82,12 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     total = sum(steps_per_stage)
     step = 0
     ckpt = out / "last.pt"
+    if config.get("init") and not (resume and ckpt.is_file()):
+        # fine-tuning: weights from another run's checkpoint, fresh optimisers and step count
+        state = torch.load(config["init"], weights_only=False)
+        model.load_state_dict(state["model"])
+        mlp.load_state_dict(state["mlp"])
+        log(f"initialised from {config['init']} (its step {state['step']})")
     if resume and ckpt.is_file():
         state = torch.load(ckpt, weights_only=False)
         model.load_state_dict(state["model"])
@@ -120,7 +126,8 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
             fl = model(left)
             fr = model(right)
         s = mine(fl.float(), fr.float(), torch.from_numpy(batch.match_x), torch.from_numpy(batch.occluded),
-                 torch.from_numpy(batch.right_real), stage)
+                 torch.from_numpy(batch.right_real), stage,
+                 negatives=int(config.get("negatives", 1)), far=config.get("far_negatives"))
         loss = triplet(s, float(config.get("margin_triplet", 0.3)), stage.occlusion)
         opt.zero_grad(set_to_none=True)
         loss.backward()

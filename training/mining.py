@@ -1,6 +1,11 @@
 """Ensemble sample mining (DeepSim-Nets): whole tiles, positives at D + U[-a, a], negatives at
 D +- U[b1, b2] along the epipolar line, gathered from the right feature map by linear
 interpolation; samples outside the right image are masked; occluded pixels give negatives only.
+
+Hard-negative option (ours, for short CPU runs where the single random negative soon stops
+giving gradient): ``negatives`` candidates per pixel, half at D +- U[b1, b2] and half at
+D +- U[b1, far] (distant look-alikes along the line, which the cost volume sees but the
+curriculum's intervals never reach); the one the network scores highest is the negative.
 """
 
 from __future__ import annotations
@@ -65,8 +70,11 @@ def mine(
     right_real: torch.Tensor,
     stage: Stage,
     generator: torch.Generator | None = None,
+    negatives: int = 1,
+    far: float | None = None,
 ) -> Samples:
-    """Mine positives and negatives for every pixel of the left tiles."""
+    """Mine positives and negatives for every pixel of the left tiles; with ``negatives`` > 1
+    the hardest of that many candidates (odd ones drawn up to ``far`` pixels away) is kept."""
     fl = F.normalize(fl.float(), dim=1)
     fr = F.normalize(fr.float(), dim=1)
     b, _, h, w = fl.shape
@@ -84,7 +92,23 @@ def mine(
         return (x >= 0) & (x <= wr - 1) & real
 
     pos_f, neg_f = gather_columns(fr, pos_x), gather_columns(fr, neg_x)
-    nocc = known & ~occluded & inside(pos_x) & inside(neg_x)
+    neg_ok = inside(neg_x)
+    if negatives > 1:
+        with torch.no_grad():
+            best = torch.where(neg_ok, (fl * neg_f).sum(1), torch.full_like(mx, -2.0))
+        for k in range(1, negatives):
+            b2 = far if (far is not None and k % 2 == 1) else stage.b2
+            s_k = torch.where(rnd() < 0.5, -1.0, 1.0)
+            x_k = mx + s_k * (stage.b1 + rnd() * (b2 - stage.b1))
+            ok_k = inside(x_k)
+            with torch.no_grad():
+                c_k = torch.where(ok_k, (fl * gather_columns(fr, x_k)).sum(1), torch.full_like(mx, -2.0))
+                harder = c_k > best
+            best = torch.where(harder, c_k, best)
+            neg_x = torch.where(harder, x_k, neg_x)
+            neg_ok = neg_ok | harder
+        neg_f = gather_columns(fr, neg_x)
+    nocc = known & ~occluded & inside(pos_x) & neg_ok
     # occluded pixels: one negative near the (hidden) match, one further along the line
     occ_ax = mx + (2 * rnd() - 1) * (stage.b1 + 1)
     occ_bx = mx + sign * (stage.b1 + rnd() * (stage.b2 - stage.b1))
