@@ -143,6 +143,26 @@ def test_far_negatives_reach_distant_look_alikes():
     assert float((far.neg[far.nocc] > 0).float().mean()) > 0.2
 
 
+def test_boundary_negatives_offer_the_surface_across_a_jump():
+    b, h, w, margin = 1, 8, 40, 16
+    wr = w + 2 * margin
+    d = np.where(np.arange(w) < 20, 0.0, 6.0).astype(np.float32)  # a depth jump at column 20
+    match = np.broadcast_to(np.arange(w, dtype=np.float32) - d + margin, (b, h, w)).copy()
+    fr = torch.zeros(b, wr, h, wr)
+    fr[:, torch.arange(wr), :, torch.arange(wr)] = 1.0  # one-hot: every right column is distinct
+    # a fattening network: each left pixel looks like the right pixel of the *other* surface
+    decoy = torch.from_numpy(np.arange(w, dtype=np.float32) - (6.0 - d) + margin).round().long()
+    fl = torch.zeros(b, wr, h, w)
+    fl[:, decoy, :, torch.arange(w)] = 1.0
+    plain = _mined(match, wr, fl, fr, Stage(0, 1, 4))
+    s = _mined(match, wr, fl, fr, Stage(0, 1, 4), boundary=8, boundary_weight=2.0)
+    near = torch.from_numpy((np.abs(np.arange(w) - 19.5) < 8)[None, None, :].repeat(h, 1))
+    assert (s.neg[near & s.nocc] > 0.999).all()  # the other surface is found and kept as the negative
+    assert (s.neg[~near & s.nocc] < 1e-5).all() and (plain.neg[plain.nocc] < 0.999).all()
+    assert torch.equal(s.weight[near], torch.full_like(s.weight[near], 3.0))
+    assert torch.equal(s.weight[~near], torch.ones_like(s.weight[~near]))
+
+
 def _tiny_config(name: str, steps: int) -> dict:
     return {
         "model": name, "seed": 0, "threads": 2, "bf16": True, "tile": [64, 64], "margin": 24, "batch": 2,

@@ -24,6 +24,7 @@ from service.inference.registry import sha256_file
 from training import models
 from training.data.tiles import INPUT_MEAN, INPUT_STD
 from training.evaluation import load_checkpoint
+from training.mining import CURRICULUM
 
 OPSET = 17
 RECEPTIVE_FIELD = {"msaff": 170, "unet32": 140, "unet_attention": 140}
@@ -196,6 +197,20 @@ def parity_images() -> list[np.ndarray]:
     return out
 
 
+def curriculum_text(steps_per_stage: list[int]) -> str:
+    """The stages a run went through: "steps x (alpha, b1, b2[, occlusion])", in order."""
+    parts = [f"{n} x (alpha {s.alpha}, b {s.b1}-{s.b2}{', occlusion' if s.occlusion else ''})"
+             for n, s in zip(steps_per_stage, CURRICULUM) if n]
+    return "; ".join(parts)
+
+
+def _steps_of(checkpoint: str) -> int | None:
+    try:
+        return int(torch.load(checkpoint, weights_only=False, map_location="cpu")["step"])
+    except (OSError, KeyError, RuntimeError):
+        return None
+
+
 def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images: list[np.ndarray] | None = None,
                       report: str | None = None, default: bool = False, hardware: str | None = None) -> dict:
     """Export a checkpoint's backbone and MLP to ``out``; returns the card written beside them.
@@ -250,11 +265,14 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
             "checkpoint": Path(checkpoint).name,
             "steps": int(state["step"]),
             "steps_per_stage": cfg.get("steps_per_stage"),
-            "curriculum": "alpha 1 then 0 over (b1, b2) = (2,8) (2,6) (1,5) (1,4), then occlusion-aware (1,4)",
+            "curriculum": curriculum_text(cfg.get("steps_per_stage") or []),
+            "negatives": {"candidates": int(cfg.get("negatives", 1)), "far_px": cfg.get("far_negatives")},
             "config": cfg,
             "hardware": hardware or platform_description(),
         },
     }
+    if cfg.get("init"):
+        card["training"]["initialised_from"] = {"checkpoint": cfg["init"], "steps": _steps_of(cfg["init"])}
     if report:
         card["evaluation"] = json.loads(Path(report).read_text())
     (out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=2) + "\n")

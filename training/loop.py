@@ -127,7 +127,8 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
             fr = model(right)
         s = mine(fl.float(), fr.float(), torch.from_numpy(batch.match_x), torch.from_numpy(batch.occluded),
                  torch.from_numpy(batch.right_real), stage,
-                 negatives=int(config.get("negatives", 1)), far=config.get("far_negatives"))
+                 negatives=int(config.get("negatives", 1)), far=config.get("far_negatives"),
+                 boundary=int(config.get("boundary_negatives", 0)), boundary_weight=float(config.get("boundary_weight", 0.0)))
         loss = triplet(s, float(config.get("margin_triplet", 0.3)), stage.occlusion)
         opt.zero_grad(set_to_none=True)
         loss.backward()

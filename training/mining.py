@@ -6,6 +6,12 @@ Hard-negative option (ours, for short CPU runs where the single random negative 
 giving gradient): ``negatives`` candidates per pixel, half at D +- U[b1, b2] and half at
 D +- U[b1, far] (distant look-alikes along the line, which the cost volume sees but the
 curriculum's intervals never reach); the one the network scores highest is the negative.
+
+Boundary option (ours, against foreground fattening, which the shipped CPU model showed: on
+cones nearly all its errors lie within 8 px of a depth jump, too large): two more candidates
+per pixel, the largest and the smallest true disparity within ``boundary`` px (the surfaces on
+either side of a nearby jump), and a loss weight ``1 + boundary_weight`` on pixels that have a
+jump of more than 2 px that close.
 """
 
 from __future__ import annotations
@@ -60,6 +66,20 @@ class Samples:
     neg_feat: torch.Tensor
     occ_feat_a: torch.Tensor
     occ_feat_b: torch.Tensor
+    #: per-pixel loss weight (B, H, W); None: uniform
+    weight: torch.Tensor | None = None
+
+
+def neighbour_disparities(match_x: torch.Tensor, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Largest and smallest known disparity (left column - match_x) within ``radius`` px of each
+    pixel, (B, H, W) each; -inf / +inf where none is known."""
+    cols = torch.arange(match_x.shape[-1], dtype=match_x.dtype, device=match_x.device)
+    d = cols - match_x
+    known = torch.isfinite(d)
+    k = 2 * radius + 1
+    hi = F.max_pool2d(torch.where(known, d, -torch.inf).unsqueeze(1), k, 1, radius).squeeze(1)
+    lo = -F.max_pool2d(torch.where(known, -d, -torch.inf).unsqueeze(1), k, 1, radius).squeeze(1)
+    return hi, lo
 
 
 def mine(
@@ -72,9 +92,12 @@ def mine(
     generator: torch.Generator | None = None,
     negatives: int = 1,
     far: float | None = None,
+    boundary: int = 0,
+    boundary_weight: float = 0.0,
 ) -> Samples:
     """Mine positives and negatives for every pixel of the left tiles; with ``negatives`` > 1
-    the hardest of that many candidates (odd ones drawn up to ``far`` pixels away) is kept."""
+    the hardest of that many candidates (odd ones drawn up to ``far`` pixels away) is kept, and
+    with ``boundary`` > 0 the disparities of the surfaces within that many px compete too."""
     fl = F.normalize(fl.float(), dim=1)
     fr = F.normalize(fr.float(), dim=1)
     b, _, h, w = fl.shape
@@ -93,14 +116,29 @@ def mine(
 
     pos_f, neg_f = gather_columns(fr, pos_x), gather_columns(fr, neg_x)
     neg_ok = inside(neg_x)
-    if negatives > 1:
+    weight = None
+    extra: list[tuple[torch.Tensor, torch.Tensor]] = []
+    if boundary > 0:
+        cols = torch.arange(w, dtype=mx.dtype, device=mx.device)
+        hi, lo = neighbour_disparities(match_x, boundary)
+        for dn in (hi, lo):
+            x_n = cols - torch.where(torch.isfinite(dn), dn, torch.zeros_like(dn))
+            ok_n = known & torch.isfinite(dn) & ((x_n - mx).abs() >= stage.b1)
+            extra.append((x_n, ok_n))
+        near = known & torch.isfinite(hi) & torch.isfinite(lo) & (hi - lo > 2)
+        weight = 1.0 + boundary_weight * near.float()
+    if negatives > 1 or extra:
         with torch.no_grad():
             best = torch.where(neg_ok, (fl * neg_f).sum(1), torch.full_like(mx, -2.0))
-        for k in range(1, negatives):
-            b2 = far if (far is not None and k % 2 == 1) else stage.b2
-            s_k = torch.where(rnd() < 0.5, -1.0, 1.0)
-            x_k = mx + s_k * (stage.b1 + rnd() * (b2 - stage.b1))
-            ok_k = inside(x_k)
+        draws = [None] * (negatives - 1) + extra
+        for k, draw in enumerate(draws, start=1):
+            if draw is None:
+                b2 = far if (far is not None and k % 2 == 1) else stage.b2
+                s_k = torch.where(rnd() < 0.5, -1.0, 1.0)
+                x_k = mx + s_k * (stage.b1 + rnd() * (b2 - stage.b1))
+                ok_k = inside(x_k)
+            else:
+                x_k, ok_k = draw[0], draw[1] & inside(draw[0])
             with torch.no_grad():
                 c_k = torch.where(ok_k, (fl * gather_columns(fr, x_k)).sum(1), torch.full_like(mx, -2.0))
                 harder = c_k > best
@@ -115,4 +153,4 @@ def mine(
     occ_fa, occ_fb = gather_columns(fr, occ_ax), gather_columns(fr, occ_bx)
     occ = known & occluded & inside(occ_ax) & inside(occ_bx)
     cos = lambda a: (fl * a).sum(1)  # noqa: E731
-    return Samples(cos(pos_f), cos(neg_f), nocc, cos(occ_fa), cos(occ_fb), occ, fl, pos_f, neg_f, occ_fa, occ_fb)
+    return Samples(cos(pos_f), cos(neg_f), nocc, cos(occ_fa), cos(occ_fb), occ, fl, pos_f, neg_f, occ_fa, occ_fb, weight)
