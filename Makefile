@@ -49,8 +49,11 @@ bench-scale: venv   # needs redis-server on PATH
 
 train-msaff: venv
 	mkdir -p runs
-	nohup $(PY) -m training train --config training/configs/msaff.toml --out runs/msaff-cpu > runs/msaff-cpu.log 2>&1 &
-	@echo "training in the background: tail -f runs/msaff-cpu.log (rerun to resume)"
+	nohup sh -c '$(PY) -m training train --config training/configs/msaff.toml --out runs/msaff-cpu && \
+	  $(PY) -m training train --config training/configs/msaff-finetune.toml --out runs/msaff-ft --set "init=\"runs/msaff-cpu/last.pt\"" && \
+	  $(PY) -m training train --config training/configs/msaff-boundary.toml --out runs/msaff-bd --set "init=\"runs/msaff-ft/last.pt\""' \
+	  > runs/msaff.log 2>&1 &
+	@echo "training in the background, three runs in a row (base, hard negatives, boundary negatives): tail -f runs/msaff.log (rerun to resume)"
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -175,7 +175,7 @@ def test_right_view_reuses_the_left_features(card):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 4 open: on generated aerial pairs the learned pipeline, like the NCC "
-                   "one, still leaves about 10% of non-occluded pixels off by more than 1 px")
+                   "one, still leaves about 9% of non-occluded pixels off by more than 1 px (NCC 11%)")
 def test_learned_pipeline_recovers_a_synthetic_aerial_pair(card):
     from training.data.procedural import AerialSceneConfig, aerial_scene
 

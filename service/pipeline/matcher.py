@@ -64,7 +64,7 @@ class MatchConfig:
     lr_threshold: float = 1.0
     #: at learned levels, a pixel that passes the left-right check but whose similarity at the
     #: chosen disparity is under this is marked occluded too (0 turns it off). 0.65 maximised
-    #: the occlusion F1 (62.8 -> 65.5) on a validation set of 12 generated scenes that neither
+    #: the occlusion F1 (69.1 -> 72.2 for the shipped msaff) on a validation set of 12 generated scenes that neither
     #: training nor evaluation uses (``python -m benchmarks.calibrate_occlusion``)
     learned_occlusion_similarity: float = 0.65
     median_size: int = 5
