@@ -17,12 +17,8 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 def triplet(s: Samples, margin: float = 0.3, occlusion: bool = False) -> torch.Tensor:
     """mean over non-occluded pixels of max(S- - S+ + m, 0), plus (occlusion stage) the mean over
     occluded pixels of max(S1- + S2-, 0)."""
-    hinge = F.relu(s.neg - s.pos + margin)
-    if s.weight is None:
-        loss = _masked_mean(hinge, s.nocc)
-    else:  # weighted mean over the non-occluded pixels
-        wm = s.weight * s.nocc
-        loss = (hinge * wm).sum() / wm.sum().clamp(min=1e-6)
+    mask = s.nocc if s.weight is None else s.weight * s.nocc  # weighted mean with boundary weights
+    loss = _masked_mean(F.relu(s.neg - s.pos + margin), mask)
     if occlusion:
         loss = loss + _masked_mean(F.relu(s.occ_a + s.occ_b), s.occ)
     return loss

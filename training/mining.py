@@ -114,7 +114,7 @@ def mine(
         real = torch.gather(right_real, 2, xi)
         return (x >= 0) & (x <= wr - 1) & real
 
-    pos_f, neg_f = gather_columns(fr, pos_x), gather_columns(fr, neg_x)
+    pos_f = gather_columns(fr, pos_x)
     neg_ok = inside(neg_x)
     weight = None
     extra: list[tuple[torch.Tensor, torch.Tensor]] = []
@@ -129,7 +129,7 @@ def mine(
         weight = 1.0 + boundary_weight * near.float()
     if negatives > 1 or extra:
         with torch.no_grad():
-            best = torch.where(neg_ok, (fl * neg_f).sum(1), torch.full_like(mx, -2.0))
+            best = torch.where(neg_ok, (fl * gather_columns(fr, neg_x)).sum(1), torch.full_like(mx, -2.0))
         draws = [None] * (negatives - 1) + extra
         for k, draw in enumerate(draws, start=1):
             if draw is None:
@@ -145,7 +145,7 @@ def mine(
             best = torch.where(harder, c_k, best)
             neg_x = torch.where(harder, x_k, neg_x)
             neg_ok = neg_ok | harder
-        neg_f = gather_columns(fr, neg_x)
+    neg_f = gather_columns(fr, neg_x)  # the chosen negatives, gathered once with gradients
     nocc = known & ~occluded & inside(pos_x) & neg_ok
     # occluded pixels: one negative near the (hidden) match, one further along the line
     occ_ax = mx + (2 * rnd() - 1) * (stage.b1 + 1)
