@@ -34,34 +34,41 @@ def float32_floor(n: int = 2048, repeats: int = 5) -> float:
 
 
 def macs_per_pixel(path, size: int = 256) -> float:
-    """Multiply-adds of the graph's Conv, MatMul and Gemm nodes per input pixel, by shape inference."""
+    """Multiply-adds of the graph's Conv, MatMul and Gemm nodes per input pixel.
+
+    The shapes are those of a real run on a ``size`` x ``size`` input (every operand of those
+    nodes made a graph output, optimisations off), not of ONNX shape inference: the graph's
+    Resize nodes take their sizes from Shape arithmetic, which inference leaves unknown, and a
+    count based on it silently dropped every node after a Resize (the coarse scales and the head:
+    223.5 instead of 412.8 kMAC per pixel for MS-AFF).
+    """
     import onnx
-    from onnx import numpy_helper, shape_inference
+    import onnxruntime as ort
 
     model = onnx.load(str(path))
-    inp = model.graph.input[0].type.tensor_type.shape
-    for dim, value in zip(inp.dim, (1, 1, size, size)):
-        dim.ClearField("dim_param")
-        dim.dim_value = value
-    model = shape_inference.infer_shapes(model)
-    shapes = {}
-    for vi in list(model.graph.value_info) + list(model.graph.output) + list(model.graph.input):
-        shapes[vi.name] = [d.dim_value for d in vi.type.tensor_type.shape.dim]
-    for w in model.graph.initializer:
-        shapes[w.name] = list(w.dims)
-    for node in model.graph.node:
-        if node.op_type == "Constant":
-            shapes[node.output[0]] = list(numpy_helper.to_array(node.attribute[0].t).shape)
+    graph = model.graph
+    nodes = [n for n in graph.node if n.op_type in ("Conv", "MatMul", "Gemm")]
+    known = {w.name: list(w.dims) for w in graph.initializer}
+    wanted = {name for n in nodes for name in list(n.input[:2]) + [n.output[0]] if name not in known}
+    present = {o.name for o in graph.output}
+    for name in sorted(wanted - present):
+        graph.output.append(onnx.ValueInfoProto(name=name))
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    sess = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    x = np.zeros((1, 1, size, size), np.float32)
+    names = [o.name for o in sess.get_outputs()]
+    shapes = dict(known)
+    shapes.update({k: list(v.shape) for k, v in zip(names, sess.run(None, {sess.get_inputs()[0].name: x}))})
     total = 0
-    for node in model.graph.node:
+    for node in nodes:
         if node.op_type == "Conv":
             w = shapes[node.input[1]]  # (Cout, Cin / groups, kh, kw)
-            out = shapes[node.output[0]]
-            total += int(np.prod(out)) * int(np.prod(w[1:]))
-        elif node.op_type in ("MatMul", "Gemm"):
-            a, b = shapes.get(node.input[0]), shapes.get(node.input[1])
-            if a and b:
-                total += int(np.prod(a)) * int(b[-1])
+            total += int(np.prod(shapes[node.output[0]])) * int(np.prod(w[1:]))
+        else:  # (..., m, k) x (k, n): k multiply-adds per output element
+            a = shapes[node.input[0]]
+            trans_a = any(at.name == "transA" and at.i for at in node.attribute)
+            total += int(np.prod(shapes[node.output[0]])) * int(a[0] if trans_a else a[-1])
     return total / (size * size)
 
 

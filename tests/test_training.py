@@ -293,3 +293,27 @@ def test_int8_quantisation_of_an_export(tmp_path):
     a = f32.run(None, {f32.get_inputs()[0].name: x})[0]
     b = i8.run(None, {i8.get_inputs()[0].name: x})[0]
     assert float((a * b).sum(1).mean()) > 0.95  # unit feature vectors: mean cosine
+
+
+def test_speed_benchmark_counts_every_multiply_add_of_the_shipped_graph():
+    """benchmarks.learned_speed's count (on the ONNX graph) equals the PyTorch modules' count,
+    the coarse scales and the head included (shape inference once lost everything after a Resize)."""
+    from pathlib import Path
+
+    from benchmarks.learned_speed import macs_per_pixel
+
+    net = models.create("msaff").eval()
+    total = 0
+
+    def count(mod, inp, out):
+        nonlocal total
+        total += out.numel() * (mod.in_channels // mod.groups) * mod.kernel_size[0] * mod.kernel_size[1]
+
+    for mod in net.modules():
+        if isinstance(mod, torch.nn.Conv2d):
+            mod.register_forward_hook(count)
+    with torch.no_grad():
+        net(torch.zeros(1, 1, 128, 128))
+    graph = Path(__file__).resolve().parents[1] / "models" / "msaff.onnx"
+    assert macs_per_pixel(graph, size=128) == pytest.approx(total / 128**2, rel=1e-9)
+    assert total / 128**2 > 4e5
