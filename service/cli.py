@@ -37,8 +37,10 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--levels", type=int, help="number of pyramid levels (default: from the range and size)")
     m.add_argument("--learned-levels", help="levels that use the learned model, e.g. 0,1,2 (0 = full resolution, "
                                             "k = 1/2^k; default: 1/4 to full resolution, the paper's split)")
-    m.add_argument("--p1", type=float, help="SGM penalty P1 (cost units)")
-    m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units)")
+    m.add_argument("--p1", type=float, help="SGM penalty P1 (cost units), at every level (default: the NCC values, "
+                                            "and at learned levels those tuned in the model card)")
+    m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units), at every level; adaptive: alpha 0.1 P2, "
+                                            "gamma 0.3 P2")
     m.add_argument(
         "--p2-mode", choices=("adaptive", "constant"),
         help="adaptive (default): P2 from the image gradient, Pandora's inverseGradient; constant: P2 everywhere",
@@ -178,6 +180,16 @@ def _progress_printer(quiet: bool):
     return show
 
 
+def _learned_base(model: str, similarity: str):
+    """The learned levels' penalties that command-line overrides start from: the card's tuned ones."""
+    from service.inference import registry
+    from service.pipeline.matcher import UNTUNED_LEARNED_PENALTIES
+    from service.pipeline.sgm import Penalties
+
+    tuned = registry.get(model).sgm_penalties(similarity)
+    return Penalties(**tuned) if tuned else UNTUNED_LEARNED_PENALTIES
+
+
 def _config(args) -> MatchConfig:
     config = MatchConfig()
     pen = config.penalties
@@ -191,6 +203,8 @@ def _config(args) -> MatchConfig:
     if args.p2_mode is not None:
         changes["adaptive"] = args.p2_mode == "adaptive"
     config.penalties = dataclasses.replace(pen, **changes)
+    if changes and args.model != "ncc":
+        config.learned_penalties = dataclasses.replace(_learned_base(args.model, args.similarity), **changes)
     if args.levels is not None:
         config.levels = args.levels
     if args.learned_levels is not None:

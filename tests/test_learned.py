@@ -262,3 +262,54 @@ def test_learned_levels_are_configurable(tmp_path):
     assert matchers == {2: "ncc", 1: "msaff", 0: "ncc"}, matchers
     assert meta["parameters"]["learned_levels"] == [1]
     assert main([*base, "--out", str(tmp_path / "b"), "--learned-levels", "x"]) == 2
+
+
+def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatch):
+    """The card's sgm entry sets the learned levels' penalties (recorded per level in the result),
+    NCC levels keep the configured ones, a request's own learned_penalties win, a similarity the
+    card has not tuned falls back to the untuned default, and a malformed entry is refused."""
+    import dataclasses
+    import shutil
+
+    from service.pipeline.matcher import UNTUNED_LEARNED_PENALTIES
+    from service.pipeline.sgm import Penalties
+    from service.synthetic import random_dot_scene
+
+    src = registry.models_dir()
+    dest = tmp_path / "models"
+    shutil.copytree(src, dest)
+    card_path = dest / "msaff.card.json"
+    card = json.loads(card_path.read_text())
+    tuned = {"p1": 0.77, "p2": 1.9, "adaptive": True, "alpha": 0.19, "beta": 0.1, "gamma": 0.57}
+    card["sgm"] = {"cosine": {"penalties": tuned, "tuned_on": ["tsukuba"]}}
+    card_path.write_text(json.dumps(card))
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(dest))
+    s = random_dot_scene(96, seed=4)
+    base = MatchConfig(model="msaff", levels=3, learned_levels=(0,))
+
+    def used(config):
+        r = match(s.left, s.right, -8, 8, config=config)
+        return {lv.index: lv.penalties for lv in r.levels}
+
+    by_level = used(base)
+    assert by_level[0] == tuned
+    assert by_level[1] == by_level[2] == dataclasses.asdict(base.penalties)
+    own = Penalties(p1=0.3, p2=0.9)
+    assert used(dataclasses.replace(base, learned_penalties=own))[0] == dataclasses.asdict(own)
+    assert used(dataclasses.replace(base, similarity="mlp"))[0] == dataclasses.asdict(UNTUNED_LEARNED_PENALTIES)
+    # the command line's --p1 overrides the tuned P1 at learned levels and keeps the rest of them
+    import imagecodecs
+
+    l8, r8 = s.as_uint(8)
+    imagecodecs.imwrite(str(tmp_path / "l.png"), l8)
+    imagecodecs.imwrite(str(tmp_path / "r.png"), r8)
+    assert main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o"),
+                 "--model", "msaff", "--levels", "2", "--learned-levels", "0", "--disp-min", "-8",
+                 "--disp-max", "8", "--p1", "0.9", "--quiet"]) == 0
+    levels = {lv["index"]: lv for lv in json.loads((tmp_path / "o" / "metadata.json").read_text())["levels"]}
+    assert levels[0]["penalties"] == {**tuned, "p1": 0.9}
+    assert levels[1]["penalties"]["p1"] == 0.9 and levels[1]["penalties"]["p2"] == base.penalties.p2
+    card["sgm"] = {"cosine": {"penalties": {"p1": 0.5}}}
+    card_path.write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="p1 and p2"):
+        used(base)

@@ -56,6 +56,19 @@ class ModelCard:
     def receptive_field(self) -> int:
         return int(self.metadata.get("receptive_field_px", 170))
 
+    def sgm_penalties(self, similarity: str) -> dict | None:
+        """The SGM penalties tuned for this model's ``similarity`` (the card's ``sgm`` entry:
+        p1, p2, adaptive, alpha, beta, gamma in cost units), or None when the card has none."""
+        entry = (self.card.get("sgm") or {}).get(similarity)
+        if not entry:
+            return None
+        pen = entry.get("penalties") if isinstance(entry, dict) else None
+        keys = {"p1", "p2", "adaptive", "alpha", "beta", "gamma"}
+        if not isinstance(pen, dict) or not {"p1", "p2"} <= set(pen) <= keys:
+            raise ModelError(f"model {self.name!r}: its card's sgm.{similarity}.penalties must give p1 and p2 "
+                             f"(and optionally adaptive, alpha, beta, gamma), not {pen!r}")
+        return dict(pen)
+
 
 def models_dir() -> Path:
     return Path(os.environ.get("DEEPSIM_MODELS_DIR", DEFAULT_DIR))

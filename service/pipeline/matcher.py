@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -23,6 +23,9 @@ from service.pipeline.validation import fill_invalid, left_right_check
 from service.pipeline.volume import INVALID_THRESHOLD
 
 Progress = Callable[[float, str], None]
+
+#: learned levels' penalties for a model whose card records none (the NCC values)
+UNTUNED_LEARNED_PENALTIES = Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
 
 
 @dataclass
@@ -51,10 +54,9 @@ class MatchConfig:
     penalties: Penalties = field(
         default_factory=lambda: Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
     )
-    #: penalties at the levels that use a learned cost (cost (1 - cos) / 2)
-    learned_penalties: Penalties = field(
-        default_factory=lambda: Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
-    )
+    #: penalties at the levels that use a learned cost; None: those tuned for the model and its
+    #: similarity, recorded in its card (``sgm``), else ``UNTUNED_LEARNED_PENALTIES``
+    learned_penalties: Penalties | None = None
     directions: int = 8
     levels: int | None = None
     max_coarse_range: int = 32
@@ -178,7 +180,8 @@ def match(
             if progress:
                 progress(_done + weights[_i] * f, f"level {lvl.index} {stage}")
 
-        pen = config.penalties if lvl.matcher == "ncc" else config.learned_penalties
+        pen = _penalties(config, lvl.matcher, cost)
+        plan[i] = lvl = replace(lvl, penalties=asdict(pen))
         tau = 0.0 if lvl.matcher == "ncc" else config.learned_occlusion_similarity
         views = (
             _View(cost, img_l, ok_l, lo, hi, pen, tau),
@@ -194,6 +197,17 @@ def match(
     if progress:
         progress(1.0, "done")
     return MatchResult(disp, sim, occ.astype(np.uint8), mism, plan, dict(timings))
+
+
+def _penalties(config: MatchConfig, matcher: str, cost: matching_cost.MatchingCost) -> Penalties:
+    """The SGM penalties of a level: the configured NCC ones, or for a learned cost the configured
+    ones, else those tuned for the model (its card), else the untuned default."""
+    if matcher == "ncc":
+        return config.penalties
+    if config.learned_penalties is not None:
+        return config.learned_penalties
+    tuned = getattr(cost, "tuned_penalties", None)
+    return Penalties(**tuned) if tuned else UNTUNED_LEARNED_PENALTIES
 
 
 def _strip_rows(width: int, band: int, budget_mb: float, extra_per_pixel: int = 0) -> int:

@@ -22,6 +22,8 @@ class Level:
     matcher: str
     disp_min: int
     disp_max: int
+    #: the SGM penalties the matcher used at this level (set when the level is matched)
+    penalties: dict | None = None
 
     def as_dict(self) -> dict:
         d = asdict(self)

@@ -70,6 +70,8 @@ class LearnedCost(MatchingCost):
         self.name = f"{card.name}/{similarity}" + ("/int8" if precision == "int8" else "")
         self.precision = precision
         self.threads = threads
+        #: SGM penalties tuned for this model and similarity (from its card), None if untuned
+        self.tuned_penalties = card.sgm_penalties(similarity)
         meta = card.metadata
         self.source = mirrored_of  # the left view's cost, whose features this one mirrors
         if mirrored_of is None:
