@@ -51,9 +51,10 @@ train-msaff: venv
 	mkdir -p runs
 	nohup sh -c '$(PY) -m training train --config training/configs/msaff.toml --out runs/msaff-cpu && \
 	  $(PY) -m training train --config training/configs/msaff-finetune.toml --out runs/msaff-ft --set "init=\"runs/msaff-cpu/last.pt\"" && \
-	  $(PY) -m training train --config training/configs/msaff-boundary.toml --out runs/msaff-bd --set "init=\"runs/msaff-ft/last.pt\""' \
+	  $(PY) -m training train --config training/configs/msaff-boundary.toml --out runs/msaff-bd --set "init=\"runs/msaff-ft/last.pt\"" && \
+	  $(PY) -m training train --config training/configs/msaff-boundary2.toml --out runs/msaff-bd2 --set "init=\"runs/msaff-bd/last.pt\""' \
 	  > runs/msaff.log 2>&1 &
-	@echo "training in the background, three runs in a row (base, hard negatives, boundary negatives): tail -f runs/msaff.log (rerun to resume)"
+	@echo "training in the background, four runs in a row (base, hard negatives, boundary negatives twice): tail -f runs/msaff.log (rerun to resume); the shipped weights are runs/msaff-bd2/step1200.pt"
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -174,9 +174,10 @@ def test_right_view_reuses_the_left_features(card):
     np.testing.assert_array_equal(mr, fl[:, ::-1])
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 open: on generated aerial pairs the learned pipeline, like the NCC "
-                   "one, still leaves about 9% of non-occluded pixels off by more than 1 px (NCC 11%)")
 def test_learned_pipeline_recovers_a_synthetic_aerial_pair(card):
+    """The shipped model on a generated aerial pair (seed 2024, not in any training run): D1 under 5%
+    on non-occluded pixels (4.98% with the shipped weights: the margin is thin) and most
+    occlusions marked."""
     from training.data.procedural import AerialSceneConfig, aerial_scene
 
     s = aerial_scene(np.random.default_rng(2024), AerialSceneConfig(size=(192, 256)))

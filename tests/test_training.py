@@ -181,11 +181,13 @@ def test_tiny_training_run_lowers_the_loss(tmp_path):
     print(f"triplet loss, first 4 steps {first:.4f}, last 4 {last:.4f}")
     assert last < first
     assert ckpt.is_file()
-    # resume: a second call continues from the checkpoint instead of starting again
-    cfg = _tiny_config("msaff", 22)
+    # resume: a second call continues from the checkpoint instead of starting again; a step named
+    # in keep_checkpoints leaves its own checkpoint beside last.pt
+    cfg = {**_tiny_config("msaff", 22), "keep_checkpoints": [21]}
     train(cfg, tmp_path / "run", log=lambda *_: None)
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows][-3:] == [20, 21, 22]
+    assert torch.load(tmp_path / "run" / "step21.pt", weights_only=False)["step"] == 21
     # fine-tuning: "init" starts a new run from that checkpoint's weights (learning rate 0 here,
     # so they must come out unchanged), with its own step count
     ft = {**_tiny_config("msaff", 2), "init": str(ckpt), "lr": 0.0, "mlp_lr": 0.0, "negatives": 4, "far_negatives": 12.0}
@@ -317,3 +319,12 @@ def test_speed_benchmark_counts_every_multiply_add_of_the_shipped_graph():
     graph = Path(__file__).resolve().parents[1] / "models" / "msaff.onnx"
     assert macs_per_pixel(graph, size=128) == pytest.approx(total / 128**2, rel=1e-9)
     assert total / 128**2 > 4e5
+
+
+def test_card_curriculum_counts_only_the_steps_a_checkpoint_ran():
+    from training.export import curriculum_text
+
+    stages = [0, 0, 0, 0, 0, 0, 0, 1200, 400]
+    assert curriculum_text(stages) == "1200 x (alpha 0, b 1-4); 400 x (alpha 0, b 1-4, occlusion)"
+    assert curriculum_text(stages, 1200) == "1200 x (alpha 0, b 1-4)"
+    assert curriculum_text(stages, 1300) == "1200 x (alpha 0, b 1-4); 100 x (alpha 0, b 1-4, occlusion)"

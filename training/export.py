@@ -197,10 +197,16 @@ def parity_images() -> list[np.ndarray]:
     return out
 
 
-def curriculum_text(steps_per_stage: list[int]) -> str:
-    """The stages a run went through: "steps x (alpha, b1, b2[, occlusion])", in order."""
-    parts = [f"{n} x (alpha {s.alpha}, b {s.b1}-{s.b2}{', occlusion' if s.occlusion else ''})"
-             for n, s in zip(steps_per_stage, CURRICULUM) if n]
+def curriculum_text(steps_per_stage: list[int], done: int | None = None) -> str:
+    """The stages a run went through: "steps x (alpha, b1, b2[, occlusion])", in order; with
+    ``done`` (the checkpoint's step), only its first ``done`` steps (a checkpoint from mid-run)."""
+    parts = []
+    left = sum(steps_per_stage) if done is None else done
+    for n, s in zip(steps_per_stage, CURRICULUM):
+        n = min(n, left)
+        left -= n
+        if n:
+            parts.append(f"{n} x (alpha {s.alpha}, b {s.b1}-{s.b2}{', occlusion' if s.occlusion else ''})")
     return "; ".join(parts)
 
 
@@ -265,7 +271,7 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
             "checkpoint": Path(checkpoint).name,
             "steps": int(state["step"]),
             "steps_per_stage": cfg.get("steps_per_stage"),
-            "curriculum": curriculum_text(cfg.get("steps_per_stage") or []),
+            "curriculum": curriculum_text(cfg.get("steps_per_stage") or [], int(state["step"])),
             "negatives": {"candidates": int(cfg.get("negatives", 1)), "far_px": cfg.get("far_negatives")},
             "config": cfg,
             "hardware": hardware or platform_description(),

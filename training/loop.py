@@ -111,6 +111,7 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
         model = model.to(memory_format=torch.channels_last)
     metrics = open(out / "metrics.jsonl", "a")
     every = int(config.get("checkpoint_every", 50))
+    keep = {int(k) for k in config.get("keep_checkpoints", [])}
     model.train()
     mlp.train()
     while step < total:
@@ -152,11 +153,14 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
         if step % 10 == 0 or step == total:
             log(f"step {step}/{total} stage {si} a={stage.alpha} b=({stage.b1},{stage.b2}) occ={stage.occlusion} "
                 f"loss {rec['loss']:.4f} mlp {rec['mlp_loss']:.4f} jp {jp:.3f} {rec['seconds']:.2f}s/step")
-        if step % every == 0 or step == total or stage_at(step, steps_per_stage)[0] != si:
-            _save(ckpt, {
+        if step % every == 0 or step == total or stage_at(step, steps_per_stage)[0] != si or step in keep:
+            state = {
                 "model": model.state_dict(), "mlp": mlp.state_dict(), "opt": opt.state_dict(),
                 "opt_mlp": opt_mlp.state_dict(), "step": step, "config": config, "name": name,
                 "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-            })
+            }
+            _save(ckpt, state)
+            if step in keep:  # a checkpoint to compare or ship, kept beside last.pt
+                _save(out / f"step{step}.pt", state)
     metrics.close()
     return ckpt
