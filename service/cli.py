@@ -183,11 +183,9 @@ def _progress_printer(quiet: bool):
 def _learned_base(model: str, similarity: str):
     """The learned levels' penalties that command-line overrides start from: the card's tuned ones."""
     from service.inference import registry
-    from service.pipeline.matcher import UNTUNED_LEARNED_PENALTIES
-    from service.pipeline.sgm import Penalties
+    from service.pipeline.matcher import card_penalties
 
-    tuned = registry.get(model).sgm_penalties(similarity)
-    return Penalties(**tuned) if tuned else UNTUNED_LEARNED_PENALTIES
+    return card_penalties(registry.get(model).sgm_penalties(similarity))
 
 
 def _config(args) -> MatchConfig:

@@ -24,8 +24,10 @@ from service.pipeline.volume import INVALID_THRESHOLD
 
 Progress = Callable[[float, str], None]
 
+#: NCC levels' penalties, tuned on the four Middlebury pairs for the NCC cost
+NCC_PENALTIES = Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
 #: learned levels' penalties for a model whose card records none (the NCC values)
-UNTUNED_LEARNED_PENALTIES = Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
+UNTUNED_LEARNED_PENALTIES = NCC_PENALTIES
 
 
 @dataclass
@@ -50,10 +52,7 @@ class MatchConfig:
     window: int = 7
     fine_window: int = 3
     fine_from: int = 2
-    # tuned on the four Middlebury pairs for the NCC cost
-    penalties: Penalties = field(
-        default_factory=lambda: Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
-    )
+    penalties: Penalties = field(default_factory=lambda: NCC_PENALTIES)
     #: penalties at the levels that use a learned cost; None: those tuned for the model and its
     #: similarity, recorded in its card (``sgm``), else ``UNTUNED_LEARNED_PENALTIES``
     learned_penalties: Penalties | None = None
@@ -206,7 +205,12 @@ def _penalties(config: MatchConfig, matcher: str, cost: matching_cost.MatchingCo
         return config.penalties
     if config.learned_penalties is not None:
         return config.learned_penalties
-    tuned = getattr(cost, "tuned_penalties", None)
+    return card_penalties(getattr(cost, "tuned_penalties", None))
+
+
+def card_penalties(tuned: dict | None) -> Penalties:
+    """Learned levels' penalties from a card's tuned entry (``ModelCard.sgm_penalties``), or the
+    untuned default when it has none."""
     return Penalties(**tuned) if tuned else UNTUNED_LEARNED_PENALTIES
 
 
