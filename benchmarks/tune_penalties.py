@@ -1,7 +1,9 @@
 """Grid search of SGM penalties for one of our models on the Middlebury training scenes (never
 cones, which is held out) and on the generated validation set of ``benchmarks.calibrate_occlusion``
 (never the held-out aerial set): the score is the mean of the two sets' D1, so that the choice
-does not fit three Middlebury pairs alone. Run: ``python -m benchmarks.tune_penalties --model msaff
+does not fit three Middlebury pairs alone. The grid is over P1, the P2 scale and the adaptive P2's
+edge shape (``Penalties.edge_adaptive``: ``beta``, ``floor``); the defaults of the last two are the NCC
+shape. Run: ``python -m benchmarks.tune_penalties --model msaff
 [--similarity mlp] [--write-card]``; ``--write-card`` records the best in the model's card
 (``sgm``), where the matcher takes the learned levels' penalties from unless a request sets its own."""
 
@@ -18,11 +20,6 @@ from benchmarks.eval_middlebury import evaluate
 from service.inference import registry
 from service.pipeline.matcher import MatchConfig
 from service.pipeline.sgm import Penalties
-
-
-def grid_penalties(p1: float, p2: float) -> Penalties:
-    """Adaptive P2 scaled with p2: alpha / (|dI| + beta) + gamma with alpha 0.1 p2, gamma 0.3 p2."""
-    return Penalties(p1=p1, p2=p2, adaptive=True, alpha=0.1 * p2, beta=0.1, gamma=0.3 * p2)
 
 
 def write_card(model: str, similarity: str, best: Penalties, score: dict, scenes: list[str], command: str) -> None:
@@ -48,6 +45,8 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="*", default=["tsukuba", "venus", "teddy"])
     ap.add_argument("--p1", nargs="*", type=float, default=[0.2, 0.4, 0.8, 1.0, 1.2])
     ap.add_argument("--p2", nargs="*", type=float, default=[1.0, 2.0, 3.0])
+    ap.add_argument("--beta", nargs="*", type=float, default=[0.1], help="edge sharpness of the adaptive P2")
+    ap.add_argument("--floor", nargs="*", type=float, default=[0.3], help="P2 across strong edges, as a share of P2")
     ap.add_argument("--no-validation", action="store_true", help="score on the Middlebury scenes alone")
     ap.add_argument("--write-card", action="store_true", help="record the best penalties in the model's card")
     args = ap.parse_args()
@@ -57,10 +56,10 @@ def main() -> None:
     key = "learned_penalties" if learned else "penalties"
     samples = None if args.no_validation else validation_set()
     results = []
-    for p1, p2 in itertools.product(args.p1, args.p2):
+    for p1, p2, beta, floor in itertools.product(args.p1, args.p2, args.beta, args.floor):
         if p2 < p1:
             continue
-        pen = grid_penalties(p1, p2)
+        pen = Penalties.edge_adaptive(p1, p2, beta, floor)
         cfg = dataclasses.replace(MatchConfig(model=args.model, similarity=args.similarity), **{key: pen})
         rows = evaluate(args.data, args.scenes, cfg, models=(args.model,))
         d1 = [r[f"deepsim_{args.model}"]["D1"] for r in rows]
@@ -68,18 +67,19 @@ def main() -> None:
         if samples is not None:
             score["validation"] = round(scores(samples, cfg)["d1"], 3)
         mean = sum(score.values()) / len(score)
-        results.append((mean, p1, p2, score))
-        print(f"P1 {p1:<5} P2 {p2:<5} Middlebury D1 {d1} mean {score['middlebury']:.2f}"
+        results.append((mean, pen, score))
+        print(f"P1 {p1:<5} P2 {p2:<5} beta {beta:<5} floor {floor:<5} Middlebury D1 {d1} mean {score['middlebury']:.2f}"
               + (f", validation D1 {score['validation']:.2f}" if samples is not None else "")
               + f"; score {mean:.2f}", flush=True)
-    best = min(results)
-    print(f"best: P1 {best[1]} P2 {best[2]} score {best[0]:.2f} ({best[3]})")
+    best = min(results, key=lambda r: r[0])
+    print(f"best: {best[1]} score {best[0]:.2f} ({best[2]})")
     if args.write_card:
         if not learned:
             ap.error("--write-card is for learned models (NCC's penalties live in MatchConfig)")
         command = (f"python -m benchmarks.tune_penalties --model {args.model} --similarity {args.similarity} "
-                   f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} --write-card")
-        write_card(args.model, args.similarity, grid_penalties(best[1], best[2]), best[3], args.scenes, command)
+                   f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} "
+                   f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card")
+        write_card(args.model, args.similarity, best[1], best[2], args.scenes, command)
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ import time
 from service import __version__
 from service.errors import InputError
 from service.pipeline.matcher import MatchConfig
+from service.pipeline.sgm import Penalties
 from service.run import PRECISIONS, SIMILARITIES, MatchRequest, run_match
 
 
@@ -39,8 +40,8 @@ def _parser() -> argparse.ArgumentParser:
                                             "k = 1/2^k; default: 1/4 to full resolution, the paper's split)")
     m.add_argument("--p1", type=float, help="SGM penalty P1 (cost units), at every level (default: the NCC values, "
                                             "and at learned levels those tuned in the model card)")
-    m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units), at every level; adaptive: alpha 0.1 P2, "
-                                            "gamma 0.3 P2")
+    m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units), at every level; adaptive: its alpha and "
+                                            "gamma scale with it (the edge shape is kept)")
     m.add_argument(
         "--p2-mode", choices=("adaptive", "constant"),
         help="adaptive (default): P2 from the image gradient, Pandora's inverseGradient; constant: P2 everywhere",
@@ -188,21 +189,22 @@ def _learned_base(model: str, similarity: str):
     return card_penalties(registry.get(model).sgm_penalties(similarity))
 
 
+def _penalty_overrides(pen: Penalties, args) -> Penalties:
+    """``pen`` with the command line's --p1, --p2 (the edge shape kept) and --p2-mode."""
+    if args.p1 is not None:
+        pen = dataclasses.replace(pen, p1=args.p1)
+    if args.p2 is not None:
+        pen = pen.with_p2(args.p2)
+    if args.p2_mode is not None:
+        pen = dataclasses.replace(pen, adaptive=args.p2_mode == "adaptive")
+    return pen
+
+
 def _config(args) -> MatchConfig:
     config = MatchConfig()
-    pen = config.penalties
-    changes = {}
-    if args.p1 is not None:
-        changes["p1"] = args.p1
-    if args.p2 is not None:
-        changes["p2"] = args.p2
-        changes["alpha"] = 0.1 * args.p2
-        changes["gamma"] = 0.3 * args.p2
-    if args.p2_mode is not None:
-        changes["adaptive"] = args.p2_mode == "adaptive"
-    config.penalties = dataclasses.replace(pen, **changes)
-    if changes and args.model != "ncc":
-        config.learned_penalties = dataclasses.replace(_learned_base(args.model, args.similarity), **changes)
+    config.penalties = _penalty_overrides(config.penalties, args)
+    if (args.p1, args.p2, args.p2_mode) != (None, None, None) and args.model != "ncc":
+        config.learned_penalties = _penalty_overrides(_learned_base(args.model, args.similarity), args)
     if args.levels is not None:
         config.levels = args.levels
     if args.learned_levels is not None:

@@ -281,7 +281,8 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
     shutil.copytree(src, dest)
     card_path = dest / "msaff.card.json"
     card = json.loads(card_path.read_text())
-    tuned = {"p1": 0.77, "p2": 1.9, "adaptive": True, "alpha": 0.19, "beta": 0.1, "gamma": 0.57}
+    # an edge shape unlike the NCC one (alpha 0.05 P2, beta 0.05, gamma 0.1 P2)
+    tuned = {"p1": 0.77, "p2": 1.9, "adaptive": True, "alpha": 0.095, "beta": 0.05, "gamma": 0.19}
     card["sgm"] = {"cosine": {"penalties": tuned, "tuned_on": ["tsukuba"]}}
     card_path.write_text(json.dumps(card))
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(dest))
@@ -310,6 +311,13 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
     levels = {lv["index"]: lv for lv in json.loads((tmp_path / "o" / "metadata.json").read_text())["levels"]}
     assert levels[0]["penalties"] == {**tuned, "p1": 0.9}
     assert levels[1]["penalties"]["p1"] == 0.9 and levels[1]["penalties"]["p2"] == base.penalties.p2
+    # --p2 rescales the tuned penalties and keeps their edge shape (beta, alpha / P2, gamma / P2)
+    assert main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o2"),
+                 "--model", "msaff", "--levels", "2", "--learned-levels", "0", "--disp-min", "-8",
+                 "--disp-max", "8", "--p2", "3.8", "--quiet"]) == 0
+    levels = {lv["index"]: lv for lv in json.loads((tmp_path / "o2" / "metadata.json").read_text())["levels"]}
+    assert levels[0]["penalties"] == pytest.approx({**tuned, "p2": 3.8, "alpha": 0.19, "gamma": 0.38})
+    assert levels[1]["penalties"] == pytest.approx(dataclasses.asdict(base.penalties.with_p2(3.8)))
     card["sgm"] = {"cosine": {"penalties": {"p1": 0.5}}}
     card_path.write_text(json.dumps(card))
     with pytest.raises(ModelError, match="p1 and p2"):

@@ -72,6 +72,19 @@ def test_adaptive_p2_matches_reference():
         np.testing.assert_allclose(ours[valid], ref[valid], rtol=1e-5, atol=1e-5)
 
 
+def test_edge_adaptive_penalties_have_the_documented_shape():
+    from service.pipeline.matcher import NCC_PENALTIES
+
+    pen = Penalties.edge_adaptive(p1=0.4, p2=2.0, beta=0.05, floor=0.2)
+    flat = pen.alpha / (0.0 + pen.beta) + pen.gamma
+    edge = pen.alpha / (1.0 + pen.beta) + pen.gamma
+    assert flat == pytest.approx(1.2 * 2.0) and edge == pytest.approx(2.0 * (0.05 / 1.05 + 0.2))
+    assert pen.alpha / (pen.beta + pen.beta) + pen.gamma == pytest.approx(0.5 * 2.0 + 0.2 * 2.0)
+    # rescaling keeps the shape; the NCC penalties are the shape beta 0.1, floor 0.3
+    assert pen.with_p2(4.0) == Penalties.edge_adaptive(p1=0.4, p2=4.0, beta=0.05, floor=0.2)
+    assert NCC_PENALTIES == Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
+
+
 def test_eight_paths_sum_the_single_paths():
     rng = np.random.default_rng(3)
     vol = random_volume(rng, h=9, w=11, k=6)

@@ -25,7 +25,7 @@ from service.pipeline.volume import INVALID_THRESHOLD
 Progress = Callable[[float, str], None]
 
 #: NCC levels' penalties, tuned on the four Middlebury pairs for the NCC cost
-NCC_PENALTIES = Penalties(p1=0.4, p2=1.0, adaptive=True, alpha=0.1, beta=0.1, gamma=0.3)
+NCC_PENALTIES = Penalties.edge_adaptive(p1=0.4, p2=1.0, beta=0.1, floor=0.3)
 #: learned levels' penalties for a model whose card records none (the NCC values)
 UNTUNED_LEARNED_PENALTIES = NCC_PENALTIES
 
@@ -65,8 +65,9 @@ class MatchConfig:
     lr_threshold: float = 1.0
     #: at learned levels, a pixel that passes the left-right check but whose similarity at the
     #: chosen disparity is under this is marked occluded too (0 turns it off). 0.65 maximised
-    #: the occlusion F1 (69.1 -> 72.2 for the shipped msaff) on a validation set of 12 generated scenes that neither
-    #: training nor evaluation uses (``python -m benchmarks.calibrate_occlusion``)
+    #: the occlusion F1 (74.3 -> 76.3 for the shipped msaff and its card's penalties) on a
+    #: validation set of 12 generated scenes that neither training nor evaluation uses
+    #: (``python -m benchmarks.calibrate_occlusion``)
     learned_occlusion_similarity: float = 0.65
     median_size: int = 5
     fill_occlusions: bool = True

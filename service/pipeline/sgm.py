@@ -12,7 +12,7 @@ left-to-right and right-to-left) stacked and advanced together.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -38,6 +38,19 @@ class Penalties:
     alpha: float = 0.05
     beta: float = 0.1
     gamma: float = 0.2
+
+    @classmethod
+    def edge_adaptive(cls, p1: float, p2: float, beta: float = 0.1, floor: float = 0.3) -> Penalties:
+        """Adaptive P2 of scale ``p2``: ``p2 * beta / (|dI| + beta) + floor * p2``, so P2 is
+        ``(1 + floor) p2`` in flat areas and falls towards ``floor * p2`` across edges; a smaller
+        ``beta`` makes the fall sharper (grey steps of about ``beta`` already halve it)."""
+        return cls(p1=p1, p2=p2, adaptive=True, alpha=p2 * beta, beta=beta, gamma=floor * p2)
+
+    def with_p2(self, p2: float) -> Penalties:
+        """These penalties at P2 scale ``p2``: the adaptive form's alpha and gamma scale with it,
+        so its edge shape (beta, alpha / p2, gamma / p2) is kept."""
+        k = p2 / self.p2 if self.p2 else 1.0
+        return replace(self, p2=p2, alpha=self.alpha * k, gamma=self.gamma * k)
 
 
 def _scan_groups(directions: tuple[tuple[int, int], ...]):
