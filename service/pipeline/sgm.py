@@ -44,13 +44,13 @@ class Penalties:
         """Adaptive P2 of scale ``p2``: ``p2 * beta / (|dI| + beta) + floor * p2``, so P2 is
         ``(1 + floor) p2`` in flat areas and falls towards ``floor * p2`` across edges; a smaller
         ``beta`` makes the fall sharper (grey steps of about ``beta`` already halve it)."""
-        return cls(p1=p1, p2=p2, adaptive=True, alpha=p2 * beta, beta=beta, gamma=floor * p2)
+        return cls(p1=p1, p2=p2, adaptive=True, alpha=round(p2 * beta, 9), beta=beta, gamma=round(floor * p2, 9))
 
     def with_p2(self, p2: float) -> Penalties:
         """These penalties at P2 scale ``p2``: the adaptive form's alpha and gamma scale with it,
         so its edge shape (beta, alpha / p2, gamma / p2) is kept."""
         k = p2 / self.p2 if self.p2 else 1.0
-        return replace(self, p2=p2, alpha=self.alpha * k, gamma=self.gamma * k)
+        return replace(self, p2=p2, alpha=round(self.alpha * k, 9), gamma=round(self.gamma * k, 9))
 
 
 def _scan_groups(directions: tuple[tuple[int, int], ...]):
