@@ -53,6 +53,8 @@ def main() -> None:
     if "cones" in args.scenes:
         ap.error("cones is held out: tune on training scenes only")
     learned = args.model != "ncc"
+    if args.write_card and not learned:
+        ap.error("--write-card is for learned models (NCC's penalties live in MatchConfig)")
     key = "learned_penalties" if learned else "penalties"
     samples = None if args.no_validation else validation_set()
     results = []
@@ -74,8 +76,6 @@ def main() -> None:
     best = min(results, key=lambda r: r[0])
     print(f"best: {best[1]} score {best[0]:.2f} ({best[2]})")
     if args.write_card:
-        if not learned:
-            ap.error("--write-card is for learned models (NCC's penalties live in MatchConfig)")
         command = (f"python -m benchmarks.tune_penalties --model {args.model} --similarity {args.similarity} "
                    f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} "
                    f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card")

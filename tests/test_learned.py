@@ -176,7 +176,7 @@ def test_right_view_reuses_the_left_features(card):
 
 def test_learned_pipeline_recovers_a_synthetic_aerial_pair(card):
     """The shipped model on a generated aerial pair (seed 2024, not in any training run): D1 under 5%
-    on non-occluded pixels (4.98% with the shipped weights: the margin is thin) and most
+    on non-occluded pixels (4.54% with the shipped weights and card penalties) and most
     occlusions marked."""
     from training.data.procedural import AerialSceneConfig, aerial_scene
 
