@@ -35,7 +35,8 @@ demo: venv
 	@echo "outputs in $(OUT)/demo/result"
 
 eval: venv
-	$(PY) -m benchmarks.eval_middlebury --data $(SHARED)/data/middlebury-v2 --models ncc msaff
+	$(PY) -m benchmarks.eval_middlebury --data $(SHARED)/data/middlebury-v2 --validation \
+	  --models ncc msaff/cosine msaff/cosine:0 msaff/fused msaff/fused:0
 
 bench: venv
 	$(PY) -m benchmarks.sgm_throughput

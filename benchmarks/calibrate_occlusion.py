@@ -1,4 +1,4 @@
-"""Calibrate the learned-similarity occlusion threshold (MatchConfig.learned_occlusion_similarity).
+"""Calibrate the learned-similarity occlusion threshold of a model and similarity.
 
 A matched pixel whose learned similarity at the chosen disparity is under the threshold is
 flagged occluded, besides the left-right check. The threshold is chosen on a validation set
@@ -7,18 +7,23 @@ warped photographs (seed 778), by the F1 of the occlusion mask against the truth
 non-occluded pixels is reported alongside. Cones and the held-out aerial set (seed 12345) stay
 out of the choice.
 
-Run: ``python -m benchmarks.calibrate_occlusion [--model msaff]`` (needs the training extra).
+Run: ``python -m benchmarks.calibrate_occlusion [--model msaff] [--similarity fused] [--write-card]``
+(needs the training extra); ``--write-card`` records the best threshold in the model's card
+(``occlusion.<similarity>``), where the matcher takes it from unless a request sets its own.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import datetime as _dt
+import json
 
 import numpy as np
 
 from service.pipeline.matcher import MatchConfig, match
 
-THRESHOLDS = (0.0, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8)
+THRESHOLDS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8)
 
 
 def validation_set(count: int = 6) -> list:
@@ -52,19 +57,41 @@ def scores(samples, config: MatchConfig) -> dict:
 
 
 def main() -> None:
+    from benchmarks.eval_middlebury import parse_spec
+    from service.inference import registry
+
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--model", default="msaff")
+    ap.add_argument("--similarity", default="cosine", choices=["cosine", "mlp", "fused"])
+    ap.add_argument("--learned-levels", default="", help="learned levels, e.g. 0 (default: the card's)")
+    ap.add_argument("--thresholds", nargs="*", type=float, default=list(THRESHOLDS))
+    ap.add_argument("--write-card", action="store_true", help="record the best threshold in the model's card")
     args = ap.parse_args()
     samples = validation_set()
-    print(f"validation: {len(samples)} scenes (6 procedural aerial seed 777, 6 warped seed 778), model {args.model}")
+    base = parse_spec(f"{args.model}/{args.similarity}" + (f":{args.learned_levels}" if args.learned_levels else ""))
+    print(f"validation: {len(samples)} scenes (6 procedural aerial seed 777, 6 warped seed 778), "
+          f"model {args.model}, similarity {args.similarity}")
     print(f"{'threshold':>9} {'occ precision':>13} {'recall':>7} {'F1':>6} {'D1 non-occ':>10}")
-    best = None
-    for tau in THRESHOLDS:
-        sc = scores(samples, MatchConfig(model=args.model, learned_occlusion_similarity=tau))
-        print(f"{tau:9.2f} {sc['precision']:13.1f} {sc['recall']:7.1f} {sc['f1']:6.1f} {sc['d1']:10.2f}")
-        if best is None or sc["f1"] > best[1]["f1"]:
-            best = (tau, sc)
-    print(f"best F1 at threshold {best[0]:.2f}")
+    results = {}
+    for tau in args.thresholds:
+        sc = scores(samples, dataclasses.replace(base, learned_occlusion_similarity=tau))
+        results[tau] = sc
+        print(f"{tau:9.2f} {sc['precision']:13.1f} {sc['recall']:7.1f} {sc['f1']:6.1f} {sc['d1']:10.2f}", flush=True)
+    best = max(results, key=lambda t: results[t]["f1"])
+    print(f"best F1 at threshold {best:.2f}")
+    if args.write_card:
+        path = registry.models_dir() / f"{args.model}.card.json"
+        card = json.loads(path.read_text())
+        card.setdefault("occlusion", {})[args.similarity] = {
+            "threshold": best,
+            "f1": round(results[best]["f1"], 1),
+            "f1_without": round(results[0.0]["f1"], 1) if 0.0 in results else None,
+            "d1": round(results[best]["d1"], 2),
+            "command": f"python -m benchmarks.calibrate_occlusion --model {args.model} --similarity {args.similarity} --write-card",
+            "date": _dt.date.today().isoformat(),
+        }
+        path.write_text(json.dumps(card, indent=2) + "\n")
+        print(f"recorded in {path}")
 
 
 if __name__ == "__main__":

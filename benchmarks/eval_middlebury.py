@@ -1,4 +1,4 @@
-"""D1/D2/D3 on the Middlebury pairs: our NCC pipeline next to OpenCV SGBM, same pair and range.
+"""D1/D2/D3 on the Middlebury pairs: our pipelines next to OpenCV SGBM, same pair and range.
 
 D_n: % of non-occluded pixels (nonocc.png, with known truth) whose disparity is off by more
 than n px; pixels without a value count as errors. Run: ``make eval``.
@@ -26,6 +26,27 @@ def errors(disp: np.ndarray, truth: np.ndarray, region: np.ndarray) -> dict[str,
     return {f"D{n}": round(100.0 * float((err > n).mean()), 2) for n in (1, 2, 3)}
 
 
+def parse_spec(spec: str, base: MatchConfig | None = None) -> MatchConfig:
+    """The configuration of a method spec ``MODEL[/SIMILARITY][@PRECISION][:LEVELS]``: for example
+    ``ncc``, ``msaff`` (the card's defaults), ``msaff/cosine``, ``msaff/fused@int8``,
+    ``msaff/fused:0`` (learned at full resolution only; levels comma-separated, ``paper`` for the
+    paper's split 0,1,2)."""
+    from service.inference import registry
+
+    rest, _, levels = spec.partition(":")
+    rest, _, precision = rest.partition("@")
+    model, _, similarity = rest.partition("/")
+    cfg = dataclasses.replace(base or MatchConfig(), model=model, precision=precision or "fp32")
+    if model != "ncc":
+        card = registry.get(model)
+        cfg = dataclasses.replace(cfg, similarity=similarity or card.default_similarity,
+                                  learned_levels=card.default_learned_levels)
+    if levels:
+        cfg = dataclasses.replace(cfg, learned_levels=None if levels == "paper" else
+                                  tuple(int(v) for v in levels.split(",") if v != ""))
+    return cfg
+
+
 def evaluate(root: str, scenes: list[str], config: MatchConfig | None = None, models: tuple[str, ...] = ("ncc",)) -> list[dict]:
     """One row per scene: D1/D2/D3 of each of our ``models`` (key deepsim_<model>) and of SGBM."""
     rows = []
@@ -34,8 +55,7 @@ def evaluate(root: str, scenes: list[str], config: MatchConfig | None = None, mo
         gl, gr = to_grey(p.left, name), to_grey(p.right, name)
         row: dict = {"scene": name, "range": [p.disp_min, p.disp_max], "seconds": {}}
         for model in models:
-            name_, _, precision = model.partition("@")  # "msaff@int8": the quantised feature graph
-            cfg = dataclasses.replace(config or MatchConfig(), model=name_, precision=precision or "fp32")
+            cfg = parse_spec(model, config)
             t = time.perf_counter()
             ours = match(normalise(gl, None), normalise(gr, None), p.disp_min, p.disp_max, config=cfg)
             row["seconds"][f"deepsim_{model}"] = round(time.perf_counter() - t, 3)
@@ -54,7 +74,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", required=True, help="folder of the Middlebury scenes")
     ap.add_argument("--scenes", nargs="*", default=list(middlebury.SCENES))
-    ap.add_argument("--models", nargs="*", default=["ncc"], help="our models to run (ncc, shipped names; NAME@int8 for the quantised graph)")
+    ap.add_argument("--models", nargs="*", default=["ncc"], help="our methods: MODEL[/SIMILARITY][@PRECISION][:LEVELS], e.g. ncc msaff/cosine msaff/fused@int8 msaff/fused:0")
+    ap.add_argument("--validation", action="store_true",
+                    help="also the generated validation set (12 scenes of benchmarks.calibrate_occlusion): D1 per method")
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
     rows = evaluate(args.data, args.scenes, models=tuple(args.models))
@@ -67,6 +89,14 @@ def main() -> None:
         print(f"{r['scene']:<9} {r['range'][0]}..{r['range'][1]:<4} | {cells} | {secs}")
     print("near discontinuities (disc.png), D1: " + "; ".join(
         f"{r['scene']} " + "/".join(f"{r[m + '_disc']['D1']:.1f}" for m in methods) for r in rows))
+    if args.validation:
+        from benchmarks.calibrate_occlusion import scores, validation_set
+
+        samples = validation_set()
+        val = {m: round(scores(samples, parse_spec(m))["d1"], 2) for m in args.models}
+        print("generated validation set (6 aerial seed 777, 6 warped seed 778), D1 non-occluded: "
+              + "; ".join(f"{m} {v:.2f}" for m, v in val.items()))
+        rows.append({"scene": "validation", "D1": val})
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=2)

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from service.inference import registry, sessions
-from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.matcher import match
 from service.synthetic import random_dot_scene
 
 
@@ -91,6 +91,9 @@ def main() -> None:
     ap.add_argument("--model", default="msaff")
     ap.add_argument("--disp-min", type=int, default=-48)
     ap.add_argument("--disp-max", type=int, default=63)
+    ap.add_argument("--methods", nargs="*", default=None,
+                    help="end-to-end methods as MODEL[/SIMILARITY][@PRECISION][:LEVELS] (default: ncc, the model's "
+                         "cosine fp32 and int8, fused and fused:0 when it ships them); ratios are against MODEL/cosine")
     args = ap.parse_args()
     threads = len(os.sched_getaffinity(0))
     card = registry.get(args.model)
@@ -109,18 +112,26 @@ def main() -> None:
                  f" (fp32-equivalent), {rate / floor:.2f} of the float32 floor"))
     s = random_dot_scene(args.size, seed=3, depth=3.0)
     ok = ~s.occluded
+    from benchmarks.eval_middlebury import parse_spec
+
+    methods = args.methods or (["ncc", f"{args.model}/cosine", f"{args.model}/cosine@int8"]
+                               + ([f"{args.model}/fused", f"{args.model}/fused:0"] if card.fusion else []))
     print(f"end to end, {args.size}x{args.size} random-dot pair, range {args.disp_min}..{args.disp_max} "
-          "(features of both views and both matching directions):")
-    for model, precision in (("ncc", "fp32"), (args.model, "fp32"), (args.model, "int8")):
-        cfg = MatchConfig(model=model, precision=precision)
+          "(features of both views and both matching directions; stage times are summed over the two "
+          "views, which run in two threads):")
+    base = None
+    for spec in methods:
+        cfg = parse_spec(spec)
         t = time.perf_counter()
         r = match(s.left, s.right, args.disp_min, args.disp_max, config=cfg)
         total = time.perf_counter() - t
+        if spec == f"{args.model}/cosine":
+            base = total
         d1 = 100.0 * float((np.abs(r.disparity - s.disparity)[ok] > 1).mean())
         stages = {k: v / mp for k, v in r.timings.items() if v > 0.005}
-        label = model if model == "ncc" else f"{model} {precision}"
-        print(f"  {label:<12} {total / mp:6.2f} s/MP  D1 {d1:5.2f}%  per stage s/MP: "
-              + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+        ratio = f"  {total / base:4.2f}x {args.model}/cosine" if base else ""
+        print(f"  {spec:<20} {total / mp:6.2f} s/MP  D1 {d1:5.2f}%{ratio}  per stage s/MP: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()), flush=True)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import itertools
 import json
 
 from benchmarks.calibrate_occlusion import scores, validation_set
-from benchmarks.eval_middlebury import evaluate
+from benchmarks.eval_middlebury import evaluate, parse_spec
 from service.inference import registry
 from service.pipeline.matcher import MatchConfig
 from service.pipeline.sgm import Penalties
@@ -41,7 +41,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", default="../shared/data/middlebury-v2")
     ap.add_argument("--model", default="msaff")
-    ap.add_argument("--similarity", default="cosine", choices=["cosine", "mlp"])
+    ap.add_argument("--similarity", default="cosine", choices=["cosine", "mlp", "fused"])
+    ap.add_argument("--learned-levels", default="", help="learned levels while tuning, e.g. 0 (default: the card's)")
     ap.add_argument("--scenes", nargs="*", default=["tsukuba", "venus", "teddy"])
     ap.add_argument("--p1", nargs="*", type=float, default=[0.2, 0.4, 0.8, 1.0, 1.2])
     ap.add_argument("--p2", nargs="*", type=float, default=[1.0, 2.0, 3.0])
@@ -62,9 +63,12 @@ def main() -> None:
         if p2 < p1:
             continue
         pen = Penalties.edge_adaptive(p1, p2, beta, floor)
-        cfg = dataclasses.replace(MatchConfig(model=args.model, similarity=args.similarity), **{key: pen})
-        rows = evaluate(args.data, args.scenes, cfg, models=(args.model,))
-        d1 = [r[f"deepsim_{args.model}"]["D1"] for r in rows]
+        spec = args.model if not learned else f"{args.model}/{args.similarity}"
+        if learned and args.learned_levels:
+            spec += f":{args.learned_levels}"
+        cfg = dataclasses.replace(parse_spec(spec), **{key: pen})
+        rows = evaluate(args.data, args.scenes, cfg, models=(spec,))
+        d1 = [r[f"deepsim_{spec}"]["D1"] for r in rows]
         score = {"middlebury": round(sum(d1) / len(d1), 3)}
         if samples is not None:
             score["validation"] = round(scores(samples, cfg)["d1"], 3)
@@ -76,7 +80,8 @@ def main() -> None:
     best = min(results, key=lambda r: r[0])
     print(f"best: {best[1]} score {best[0]:.2f} ({best[2]})")
     if args.write_card:
-        command = (f"python -m benchmarks.tune_penalties --model {args.model} --similarity {args.similarity} "
+        levels = f"--learned-levels {args.learned_levels} " if args.learned_levels else ""
+        command = (f"python -m benchmarks.tune_penalties --model {args.model} --similarity {args.similarity} {levels}"
                    f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} "
                    f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card")
         write_card(args.model, args.similarity, best[1], best[2], args.scenes, command)

@@ -29,15 +29,19 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--out", required=True, help="output folder (created)")
     m.add_argument("--disp-min", type=int, help="smallest disparity, pixels (default -width/8)")
     m.add_argument("--disp-max", type=int, help="largest disparity, pixels (default +width/8)")
-    m.add_argument("--model", default="ncc", help="ncc, or a model shipped in models/ (DEEPSIM_MODELS_DIR)")
-    m.add_argument("--similarity", default="cosine", choices=SIMILARITIES, help="learned similarity head")
+    m.add_argument("--model", help="ncc, or a model shipped in models/ (DEEPSIM_MODELS_DIR); default: the model "
+                                   "whose card says default (deepsim models lists them), else ncc")
+    m.add_argument("--similarity", choices=SIMILARITIES,
+                   help="learned similarity: cosine, mlp, or fused (NCC and cosine fused by the model's "
+                        "classifier); default: the one the model's card names")
     m.add_argument("--precision", default="fp32", choices=PRECISIONS,
                    help="learned feature graph: fp32, or int8 (statically quantised; faster)")
     m.add_argument("--left-mask", help="left validity mask, non-zero = valid")
     m.add_argument("--right-mask", help="right validity mask, non-zero = valid")
     m.add_argument("--levels", type=int, help="number of pyramid levels (default: from the range and size)")
     m.add_argument("--learned-levels", help="levels that use the learned model, e.g. 0,1,2 (0 = full resolution, "
-                                            "k = 1/2^k; default: 1/4 to full resolution, the paper's split)")
+                                            "k = 1/2^k; default: the model card's, else 1/4 to full resolution, "
+                                            "the paper's split)")
     m.add_argument("--p1", type=float, help="SGM penalty P1 (cost units), at every level (default: the NCC values, "
                                             "and at learned levels those tuned in the model card)")
     m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units), at every level; adaptive: its alpha and "
@@ -203,8 +207,12 @@ def _penalty_overrides(pen: Penalties, args) -> Penalties:
 def _config(args) -> MatchConfig:
     config = MatchConfig()
     config.penalties = _penalty_overrides(config.penalties, args)
-    if (args.p1, args.p2, args.p2_mode) != (None, None, None) and args.model != "ncc":
-        config.learned_penalties = _penalty_overrides(_learned_base(args.model, args.similarity), args)
+    if (args.p1, args.p2, args.p2_mode) != (None, None, None):
+        from service.run import resolve_model
+
+        model, similarity, _ = resolve_model(args.model, args.similarity)
+        if model != "ncc":
+            config.learned_penalties = _penalty_overrides(_learned_base(model, similarity), args)
     if args.levels is not None:
         config.levels = args.levels
     if args.learned_levels is not None:

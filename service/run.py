@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import platform
 import time
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from service import __version__
+from service.core.choices import PRECISIONS, SIMILARITIES
 from service.errors import InputError
 from service.inference import registry
 from service.io import images, outputs
@@ -20,8 +22,6 @@ SIGN_CONVENTION = (
     "left pixel (x, y) matches right pixel (x - d, y), as Middlebury and OpenCV; "
     "Pandora's disparity and MicMac's Px are -d"
 )
-SIMILARITIES = ("cosine", "mlp")
-PRECISIONS = ("fp32", "int8")
 
 
 @dataclass
@@ -33,8 +33,10 @@ class MatchRequest:
     out_dir: str
     disp_min: int | None = None
     disp_max: int | None = None
-    model: str = "ncc"
-    similarity: str = "cosine"
+    #: None: the model whose card says ``default`` (``ncc`` when none does)
+    model: str | None = None
+    #: None: the similarity the model's card names as its default (cosine when it names none)
+    similarity: str | None = None
     left_mask: str | None = None
     right_mask: str | None = None
     precision: str = "fp32"
@@ -48,6 +50,24 @@ def resolve_range(width: int, disp_min: int | None, disp_max: int | None) -> tup
     return int(disp_min), int(disp_max)  # type: ignore[arg-type]
 
 
+def resolve_model(model: str | None, similarity: str | None) -> tuple[str, str, registry.ModelCard | None]:
+    """(model, similarity, card) of a request: unset fields take the defaults the cards name
+    (the default model, then its default similarity); unknown or corrupt models raise ModelError,
+    similarities a model does not ship raise InputError."""
+    name = model or registry.default_model()
+    if name == "ncc":
+        if similarity not in (None, "cosine") and similarity not in SIMILARITIES:
+            raise InputError(f"unknown similarity {similarity!r}; choose one of {', '.join(SIMILARITIES)}")
+        return name, similarity or "cosine", None
+    card = registry.get(name)
+    sim = similarity or card.default_similarity
+    if sim not in SIMILARITIES:
+        raise InputError(f"unknown similarity {sim!r}; choose one of {', '.join(SIMILARITIES)}")
+    if sim not in card.similarities:
+        raise InputError(f"model {name!r} does not ship the {sim} similarity; it offers {', '.join(card.similarities)}")
+    return name, sim, card
+
+
 def run_match(
     req: MatchRequest, config: MatchConfig | None = None, progress: Progress | None = None,
     max_pixels: int | None = None,
@@ -56,19 +76,16 @@ def run_match(
 
     ``max_pixels`` refuses larger images from their header, before decoding.
     """
-    if req.similarity not in SIMILARITIES:
-        raise InputError(f"unknown similarity {req.similarity!r}; choose one of {', '.join(SIMILARITIES)}")
-    card = None if req.model == "ncc" else registry.get(req.model)  # unknown or corrupt: ModelError
-    if card is not None and req.similarity == "mlp" and card.mlp is None:
-        raise InputError(f"model {req.model!r} ships no MLP; use --similarity cosine")
+    model, similarity, card = resolve_model(req.model, req.similarity)
+    req = dataclasses.replace(req, model=model, similarity=similarity)
     if req.precision not in PRECISIONS:
         raise InputError(f"unknown precision {req.precision!r}; choose one of {', '.join(PRECISIONS)}")
     if card is not None:
         card.features_for(req.precision)  # int8 asked of a model that ships none: ModelError
-    config = config or MatchConfig()
-    config.model = req.model
-    config.similarity = req.similarity
-    config.precision = req.precision
+    config = dataclasses.replace(config or MatchConfig(), model=req.model, similarity=req.similarity,
+                                 precision=req.precision)
+    if card is not None and config.learned_levels is None:
+        config.learned_levels = card.default_learned_levels
     t0 = time.perf_counter()
     left = images.read_image(req.left, max_pixels)
     right = images.read_image(req.right, max_pixels)

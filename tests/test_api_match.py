@@ -67,7 +67,7 @@ def test_health_models_metrics(server, small_pair):
         models = c.get("/v1/models").json()
         assert {m["name"] for m in models["models"]} >= {"ncc", "msaff"}
         msaff = next(m for m in models["models"] if m["name"] == "msaff")
-        assert set(msaff["similarities"]) == {"cosine", "mlp"} and len(msaff["sha256"]["msaff.onnx"]) == 64
+        assert set(msaff["similarities"]) == {"cosine", "mlp", "fused"} and len(msaff["sha256"]["msaff.onnx"]) == 64
         c.post("/v1/match", files=_files(small_pair, "left", "right"), data=FORM).raise_for_status()
         text = c.get("/metrics").text
         assert 'deepsim_http_requests_total{method="POST",route="/v1/match",status="200"}' in text

@@ -17,9 +17,7 @@ from service.pipeline.volume import INVALID_THRESHOLD
 
 @pytest.fixture(scope="module")
 def card():
-    name = registry.default_model()
-    assert name != "ncc", "no model shipped in models/"
-    return registry.get(name)
+    return registry.get("msaff")
 
 
 def _texture(h, w, seed=0):
@@ -32,7 +30,7 @@ def _texture(h, w, seed=0):
 def test_shipped_model_loads_and_verifies(card):
     assert card.features.is_file() and card.mlp is not None and card.int8 is not None
     assert set(card.sha256) == {card.features.name, card.mlp.name, card.int8.name, card.mlp_embed.name,
-                                card.mlp_head.name}
+                                card.mlp_head.name, card.fusion.name}
     assert card.metadata["architecture"] == card.architecture
     assert card.features_for("int8") == card.int8 and card.features_for("fp32") == card.features
 
@@ -79,7 +77,7 @@ def test_int8_pipeline_matches_like_fp32(tmp_path):
     assert abs(d1(out["int8"]) - d1(out["fp32"])) < 1.0, (d1(out["int8"]), d1(out["fp32"]))
 
 
-@pytest.mark.parametrize("graph", ["features", "int8"])
+@pytest.mark.parametrize("graph", ["features", "int8", "fusion"])
 def test_checksum_mismatch_is_refused(card, tmp_path, graph):
     name = getattr(card, graph).name
     bad = corrupted_models(card.features.parent, tmp_path / "models", name)

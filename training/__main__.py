@@ -32,6 +32,24 @@ def main(argv: list[str] | None = None) -> int:
     sp = sub.add_parser("split-mlp", help="add the split MLP (first layer per pixel) of a checkpoint to a card")
     sp.add_argument("checkpoint")
     sp.add_argument("--card", required=True, help="the model card to extend, e.g. models/msaff.card.json")
+    fu = sub.add_parser("fuse", help="train a model's cost-fusion classifier (similarity fused) into its card")
+    fu.add_argument("--model", default="msaff", help="a model of DEEPSIM_MODELS_DIR (default models/)")
+    fu.add_argument("--middlebury", default="../shared/data/middlebury-v2",
+                    help="Middlebury root: tsukuba, venus, teddy join the generated scenes ('' for none)")
+    fu.add_argument("--scenes", type=int, default=24, help="generated scenes (half aerial, half warped photographs)")
+    fu.add_argument("--minutes", type=float, default=3.0, help="training time of the classifier")
+    fu.add_argument("--hidden", type=int, default=16, help="width of its two hidden layers")
+    fu.add_argument("--pixels", type=int, default=20000, help="pixels sampled per scene and level")
+    fu.add_argument("--aggregated", type=int, nargs="*", default=[0],
+                    help="indices of the NCC windows whose SGM-aggregated volume is an input too")
+    fu.add_argument("--directions", type=int, default=8, choices=[4, 8], help="SGM paths of the aggregated inputs")
+    fu.add_argument("--prune", type=float, default=0.2,
+                    help="cells whose aggregated and cosine costs exceed their pixel's best by more than this skip "
+                         "the classifier (largest cost)")
+    fu.add_argument("--aggregate-cosine", action="store_true", help="the SGM-aggregated cosine is an input too")
+    fu.add_argument("--check-scenes", type=int, default=4, help="generated scenes of the winner-take-all check")
+    fu.add_argument("--cache", help="an .npz of collected samples: read when it exists, else written (a rerun that "
+                                    "changes only the classifier skips the collection)")
     args = ap.parse_args(argv)
     if args.command == "train":
         import tomllib
@@ -51,6 +69,12 @@ def main(argv: list[str] | None = None) -> int:
         from training.evaluation import evaluate_checkpoint
 
         evaluate_checkpoint(args.checkpoint, args.middlebury, args.out)
+    elif args.command == "fuse":
+        from training.fusion import fuse
+
+        fuse(args.model, args.middlebury or None, args.scenes, args.minutes, args.hidden, args.pixels,
+             aggregated=tuple(args.aggregated), cache=args.cache, directions=args.directions, prune=args.prune,
+             aggregate_cosine=args.aggregate_cosine, check_scenes=args.check_scenes)
     elif args.command == "split-mlp":
         from training.export import add_mlp_split
 

@@ -13,9 +13,9 @@ from fastapi import Form, UploadFile
 
 from service.api.problems import Problem
 from service.errors import InputError, with_field_names
-from service.inference import registry
+from service.inference.registry import ModelError
 from service.io import images
-from service.run import PRECISIONS, SIMILARITIES
+from service.run import PRECISIONS, SIMILARITIES, resolve_model
 
 IMAGE_FIELDS = ("left", "right", "left_mask", "right_mask")
 _MAGIC = ((b"II*\x00", ".tif"), (b"MM\x00*", ".tif"), (b"II+\x00", ".tif"), (b"MM\x00+", ".tif"),
@@ -35,21 +35,24 @@ class MatchParams:
 def match_params(
     disp_min: int | None = Form(None, description="smallest disparity, pixels (left x matches right x - d)"),
     disp_max: int | None = Form(None, description="largest disparity, pixels"),
-    model: str = Form("ncc", description="ncc or a shipped model (GET /v1/models)"),
-    similarity: str = Form("cosine", description="learned similarity head: cosine or mlp"),
+    model: str | None = Form(None, description="ncc or a shipped model (GET /v1/models); default: the model "
+                                               "whose card says default, else ncc"),
+    similarity: str | None = Form(None, description="learned similarity: cosine, mlp or fused; default: the "
+                                                    "model card's"),
     precision: str = Form("fp32", description="learned feature graph: fp32 or int8 (quantised, faster)"),
 ) -> MatchParams:
-    """Form fields checked up front (the range again once the image width is known)."""
-    if similarity not in SIMILARITIES:
+    """Form fields checked up front (the range again once the image width is known); the model
+    and similarity left out take the cards' defaults."""
+    if similarity is not None and similarity not in SIMILARITIES:
         raise Problem(422, f"unknown similarity {similarity!r}; choose one of {', '.join(SIMILARITIES)}",
                       field="similarity")
-    if model != "ncc":
-        try:
-            card = registry.get(model)
-        except InputError as exc:
-            raise Problem(422, str(exc), field="model") from None
-        if similarity == "mlp" and card.mlp is None:
-            raise Problem(422, f"model {model!r} ships no MLP; use similarity=cosine", field="similarity")
+    try:
+        model, similarity, card = resolve_model(model or None, similarity or None)
+    except ModelError as exc:
+        raise Problem(422, str(exc), field="model") from None
+    except InputError as exc:
+        raise Problem(422, str(exc), field="similarity") from None
+    if card is not None:
         try:
             card.features_for(precision)
         except InputError as exc:

@@ -42,6 +42,8 @@ class ModelInfo(BaseModel):
     architecture: str
     default: bool
     similarities: list[str]
+    #: the similarity a request that names none gets
+    default_similarity: str = "cosine"
     sha256: dict[str, str] = {}
     metadata: dict = {}
 

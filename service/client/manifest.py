@@ -14,6 +14,8 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from service.core.choices import PRECISIONS, SIMILARITIES
+
 COLUMNS = ("id", "left", "right", "left_mask", "right_mask", "disp_min", "disp_max", "model", "similarity",
            "precision", "output")
 _ID = re.compile(r"^[A-Za-z0-9._-]{1,128}$")
@@ -131,11 +133,11 @@ def load(path: str | Path, check_files: bool = True) -> list[Row]:
         seen_out.setdefault(output, line)
         model = str(rec.get("model") or "").strip() or None
         similarity = str(rec.get("similarity") or "").strip() or None
-        if similarity is not None and similarity not in ("cosine", "mlp"):
-            errors.append(f"{where}: similarity {similarity!r} must be cosine or mlp")
+        if similarity is not None and similarity not in SIMILARITIES:
+            errors.append(f"{where}: similarity {similarity!r} must be one of {', '.join(SIMILARITIES)}")
         precision = str(rec.get("precision") or "").strip() or None
-        if precision is not None and precision not in ("fp32", "int8"):
-            errors.append(f"{where}: precision {precision!r} must be fp32 or int8")
+        if precision is not None and precision not in PRECISIONS:
+            errors.append(f"{where}: precision {precision!r} must be one of {', '.join(PRECISIONS)}")
         if "left" in files and "right" in files:
             rows.append(Row(rid, files["left"], files["right"], files.get("left_mask"), files.get("right_mask"),
                             dmin, dmax, model, similarity, precision, output, line))

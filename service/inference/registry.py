@@ -33,10 +33,29 @@ class ModelCard:
     #: the MLP split at its first layer: per-pixel embedding (left and right halves) and the rest
     mlp_embed: Path | None = None
     mlp_head: Path | None = None
+    #: the cost-fusion classifier (``similarity fused``), when shipped
+    fusion: Path | None = None
 
     def graphs(self) -> list[Path]:
         """Every ONNX graph of the model."""
-        return [self.features] + [p for p in (self.mlp, self.int8, self.mlp_embed, self.mlp_head) if p]
+        return [self.features] + [p for p in (self.mlp, self.int8, self.mlp_embed, self.mlp_head, self.fusion) if p]
+
+    @property
+    def similarities(self) -> list[str]:
+        """The similarities this model offers: cosine, and mlp and fused when shipped."""
+        return ["cosine"] + (["mlp"] if self.mlp else []) + (["fused"] if self.fusion else [])
+
+    @property
+    def default_similarity(self) -> str:
+        """The similarity the card names as its default (``default_similarity``), else cosine."""
+        return str(self.card.get("default_similarity", "cosine"))
+
+    @property
+    def default_learned_levels(self) -> tuple[int, ...] | None:
+        """The learned levels the card names as its default (``default_learned_levels``), else
+        None (the paper's split)."""
+        levels = self.card.get("default_learned_levels")
+        return tuple(int(v) for v in levels) if levels is not None else None
 
     def features_for(self, precision: str) -> Path:
         """The feature graph for ``precision`` fp32 or int8; ModelError if not shipped."""
@@ -55,6 +74,12 @@ class ModelCard:
     @property
     def receptive_field(self) -> int:
         return int(self.metadata.get("receptive_field_px", 170))
+
+    def occlusion_similarity(self, similarity: str) -> float | None:
+        """The occlusion threshold calibrated for ``similarity`` (the card's ``occlusion`` entry),
+        or None when the card has none."""
+        entry = (self.card.get("occlusion") or {}).get(similarity)
+        return None if not entry else float(entry["threshold"])
 
     def sgm_penalties(self, similarity: str) -> dict | None:
         """The SGM penalties tuned for this model's ``similarity`` (the card's ``sgm`` entry:
@@ -83,7 +108,8 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
         files = card["files"]
         int8 = card.get("int8")
         split = card.get("mlp_split") or {}
-        feats = [f for f in files if not f.endswith("-mlp.onnx") and f not in (int8, *split.values())]
+        fusion = (card.get("fusion") or {}).get("file")
+        feats = [f for f in files if not f.endswith("-mlp.onnx") and f not in (int8, fusion, *split.values())]
         mlps = [f for f in files if f.endswith("-mlp.onnx")]
         out[card["name"]] = ModelCard(
             name=card["name"],
@@ -96,6 +122,7 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
             int8=root / int8 if int8 else None,
             mlp_embed=root / split["embed"] if split else None,
             mlp_head=root / split["head"] if split else None,
+            fusion=root / fusion if fusion else None,
         )
     return out
 
@@ -135,9 +162,10 @@ def get(name: str, directory: str | Path | None = None) -> ModelCard:
 
 
 def default_model(directory: str | Path | None = None) -> str:
-    """The shipped model marked ``"default": true`` in its card, else the first, else ``ncc``."""
+    """The shipped model marked ``"default": true`` in its card, else ``ncc`` (the hand-crafted
+    baseline). A card becomes the default only when its pipeline beats NCC on held-out pairs."""
     cards = discover(directory)
     for name, card in cards.items():
         if card.card.get("default"):
             return name
-    return next(iter(cards), "ncc")
+    return "ncc"

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -28,6 +29,8 @@ Progress = Callable[[float, str], None]
 NCC_PENALTIES = Penalties.edge_adaptive(p1=0.4, p2=1.0, beta=0.1, floor=0.3)
 #: learned levels' penalties for a model whose card records none (the NCC values)
 UNTUNED_LEARNED_PENALTIES = NCC_PENALTIES
+#: occlusion threshold of a learned similarity whose card records none
+UNCALIBRATED_OCCLUSION_SIMILARITY = 0.65
 
 
 @dataclass
@@ -64,11 +67,11 @@ class MatchConfig:
     dilate_plane: int = 3
     lr_threshold: float = 1.0
     #: at learned levels, a pixel that passes the left-right check but whose similarity at the
-    #: chosen disparity is under this is marked occluded too (0 turns it off). 0.65 maximised
-    #: the occlusion F1 (74.3 -> 76.3 for the shipped msaff and its card's penalties) on a
-    #: validation set of 12 generated scenes that neither training nor evaluation uses
-    #: (``python -m benchmarks.calibrate_occlusion``)
-    learned_occlusion_similarity: float = 0.65
+    #: chosen disparity is under this is marked occluded too (0 turns it off). None: the
+    #: threshold calibrated for the model and similarity (the card's ``occlusion`` entry, chosen
+    #: by the occlusion F1 on a generated validation set that neither training nor evaluation
+    #: uses: ``python -m benchmarks.calibrate_occlusion``), else ``UNCALIBRATED_OCCLUSION_SIMILARITY``
+    learned_occlusion_similarity: float | None = None
     median_size: int = 5
     fill_occlusions: bool = True
     fill_mismatches: bool = True
@@ -182,7 +185,7 @@ def match(
 
         pen = _penalties(config, lvl.matcher, cost)
         plan[i] = lvl = replace(lvl, penalties=asdict(pen))
-        tau = 0.0 if lvl.matcher == "ncc" else config.learned_occlusion_similarity
+        tau = 0.0 if lvl.matcher == "ncc" else _occlusion_similarity(config, cost)
         views = (
             _View(cost, img_l, ok_l, lo, hi, pen, tau),
             _View(cost_r, img_r[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau),
@@ -209,15 +212,24 @@ def _penalties(config: MatchConfig, matcher: str, cost: matching_cost.MatchingCo
     return card_penalties(getattr(cost, "tuned_penalties", None))
 
 
+def _occlusion_similarity(config: MatchConfig, cost: matching_cost.MatchingCost) -> float:
+    """The learned levels' occlusion threshold: the configured one, else the card's, else the
+    uncalibrated default."""
+    if config.learned_occlusion_similarity is not None:
+        return config.learned_occlusion_similarity
+    tau = getattr(cost, "occlusion_similarity", None)
+    return UNCALIBRATED_OCCLUSION_SIMILARITY if tau is None else float(tau)
+
+
 def card_penalties(tuned: dict | None) -> Penalties:
     """Learned levels' penalties from a card's tuned entry (``ModelCard.sgm_penalties``), or the
     untuned default when it has none."""
     return Penalties(**tuned) if tuned else UNTUNED_LEARNED_PENALTIES
 
 
-def _strip_rows(width: int, band: int, budget_mb: float, extra_per_pixel: int = 0) -> int:
+def _strip_rows(width: int, band: int, budget_mb: float, extra_per_pixel: int = 0, extra_per_cell: int = 0) -> int:
     # left cost + right cost + aggregate, float32 each, per-pixel work arrays, the cost's own
-    per_row = width * (band * 4 * 3 + 96 + extra_per_pixel)
+    per_row = width * (band * (4 * 3 + extra_per_cell) + 96 + extra_per_pixel)
     return max(16, int(budget_mb * 2**20 // per_row))
 
 
@@ -284,7 +296,8 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
     disparity of one level, computed in row strips."""
     left, right = views
     h, w = left.guide.shape
-    rows = _strip_rows(w, max(left.band, right.band), config.memory_budget_mb, left.cost.bytes_per_pixel)
+    rows = _strip_rows(w, max(left.band, right.band), config.memory_budget_mb, left.cost.bytes_per_pixel,
+                      left.cost.bytes_per_cell)
     margin = config.strip_margin if rows < h else 0
     disp = np.empty((h, w), np.float32)
     disp_r = np.empty((h, w), np.float32)
@@ -296,10 +309,17 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
         e0, e1 = max(0, r0 - margin), min(h, r1 + margin)
         ext = slice(e0, e1)
         core = slice(r0 - e0, r0 - e0 + (r1 - r0))
-        vol, d, has = _wta(left, ext, config, timings)
-        progress((r0 + 0.5 * (r1 - r0)) / h, "left view")
-        vol_r, dm, has_m = _wta(right, ext, config, timings)
-        progress((r0 + 0.9 * (r1 - r0)) / h, "right view")
+        # the two views in two threads: NumPy and onnxruntime release the GIL
+        t_left: dict[str, float] = defaultdict(float)
+        t_right: dict[str, float] = defaultdict(float)
+        with ThreadPoolExecutor(2) as pool:
+            job = pool.submit(_wta, right, ext, config, t_right)
+            vol, d, has = _wta(left, ext, config, t_left)
+            vol_r, dm, has_m = job.result()
+        for part in (t_left, t_right):
+            for key, v in part.items():
+                timings[key] += v
+        progress((r0 + 0.9 * (r1 - r0)) / h, "both views")
         t = time.perf_counter()
         dr, has_r = dm[:, ::-1], has_m[:, ::-1]
         ok, ok_r = left.valid[ext], right.valid[ext][:, ::-1]

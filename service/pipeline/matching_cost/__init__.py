@@ -11,13 +11,17 @@ _REGISTRY: dict[str, type[MatchingCost]] = {"ncc": ZeroMeanNCC}
 def create(name: str, window: int = 7, similarity: str = "cosine", threads: int | None = None,
            precision: str = "fp32", mlp_split: bool = False) -> MatchingCost:
     """A matching cost by name: ``ncc`` (with ``window``) or a shipped model of ``models/``
-    (with ``similarity`` cosine or mlp, feature graph ``precision`` fp32 or int8). Unknown names
+    (with ``similarity`` cosine, mlp or fused, feature graph ``precision`` fp32 or int8). Unknown names
     raise ``ModelError`` listing the known."""
     if name in _REGISTRY:
         return _REGISTRY[name](window=window)
     from service.inference import registry
     from service.pipeline.matching_cost.learned import LearnedCost
 
+    if similarity == "fused":
+        from service.pipeline.matching_cost.fused import FusedCost
+
+        return FusedCost(registry.get(name), threads=threads, precision=precision)
     return LearnedCost(registry.get(name), similarity, threads=threads, precision=precision, mlp_split=mlp_split)
 
 

@@ -19,6 +19,8 @@ class MatchingCost(ABC):
     name: str = "abstract"
     #: memory the cost holds per image row and column while a strip is matched (bytes)
     bytes_per_pixel: int = 0
+    #: memory the cost holds per candidate cell of a strip, besides the volume it returns (bytes)
+    bytes_per_cell: int = 0
     #: seconds spent so far in network inference (learned costs; reported as the "features" stage)
     feature_seconds: float = 0.0
 

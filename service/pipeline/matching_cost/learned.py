@@ -9,6 +9,7 @@ mirrored, instead of running the network on mirrored images.
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -44,15 +45,18 @@ class _Features:
         self.key = None
         self.value = None
         self.seconds = 0.0  # spent in the feature extractor
+        # the two views of a strip may ask at once (the matcher runs them in threads)
+        self.lock = threading.Lock()
 
     def get(self, left: np.ndarray, right: np.ndarray, rows: slice):
         key = (id(left), id(right), rows.start, rows.stop)
-        if key != self.key:
-            t = time.perf_counter()
-            self.value = (self.extractor(left, rows), self.extractor(right, rows))
-            self.seconds += time.perf_counter() - t
-            self.key = key
-        return self.value
+        with self.lock:
+            if key != self.key:
+                t = time.perf_counter()
+                self.value = (self.extractor(left, rows), self.extractor(right, rows))
+                self.seconds += time.perf_counter() - t
+                self.key = key
+            return self.value
 
 
 class LearnedCost(MatchingCost):
@@ -72,6 +76,8 @@ class LearnedCost(MatchingCost):
         self.threads = threads
         #: SGM penalties tuned for this model and similarity (from its card), None if untuned
         self.tuned_penalties = card.sgm_penalties(similarity)
+        #: occlusion threshold calibrated for this model and similarity (its card), None if not
+        self.occlusion_similarity = card.occlusion_similarity(similarity)
         meta = card.metadata
         self.source = mirrored_of  # the left view's cost, whose features this one mirrors
         if mirrored_of is None:
@@ -93,7 +99,9 @@ class LearnedCost(MatchingCost):
 
     @property
     def feature_seconds(self) -> float:
-        return self.cache.seconds
+        """Seconds of network inference so far; the mirrored view's cost reports none (its
+        features are the left view's, counted there)."""
+        return self.cache.seconds if self.source is None else 0.0
 
     def prepare(self, left, right, left_valid, right_valid) -> None:
         self.left, self.right = left, right

@@ -1,0 +1,316 @@
+"""Learned cost fusion (after CBMV, Batsos et al. CVPR 2018): a small classifier over several
+matching costs and their confidences gives the matching probability of each candidate cell.
+
+Per cell (pixel, candidate disparity inside its interval) the inputs are, for every base cost
+(zero-mean NCC at the card's windows, those NCC volumes aggregated by SGM where the card says so,
+and the model's cosine cost; ``FusionSpec``):
+
+- the cell's cost, in [0, 1];
+- the cell's cost minus the pixel's best cost in its band (0 at the pixel's winner);
+- the pixel's margin: the best cost at least two disparities away from the winner minus the
+  winner's cost (a peak-ratio confidence; 1 when the band has no such cell);
+
+and per pixel of the left view: the grey gradient magnitude, the grey standard deviation over
+5 x 5 and the distance to the nearest strong grey edge (clipped at ``EDGE_DISTANCE_CLIP`` px,
+divided by it); per cell, its place between the lowest and highest cosine winners nearby and the
+right image's edge distance at x - d (``fusion_inputs``). The classifier is an ONNX graph shipped with the model (``fusion`` in its
+card); it reads ``inputs`` (F, N) float32 (one input per row, one cell per column) and writes
+``logits`` (N,). The cost is the match's
+negative log-likelihood, -log sigmoid(logit), clipped and scaled (``NLL_SCALE``, ``NLL_CLIP``).
+
+``fusion_inputs`` is the one definition of these inputs: the training of the classifier
+(``training.fusion``) calls it on the same banded volumes the matcher computes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter, uniform_filter
+
+from service.inference import sessions
+from service.inference.registry import ModelCard, ModelError
+from service.pipeline.matching_cost.base import MatchingCost
+from service.pipeline.matching_cost.learned import LearnedCost
+from service.pipeline.matching_cost.ncc import ZeroMeanNCC
+from service.pipeline.volume import INVALID, INVALID_THRESHOLD, BandedVolume
+
+#: NCC windows fused with the learned cosine (odd, pixels)
+FUSION_WINDOWS = (3,)
+#: grey step (images in 0..1) over which a pixel is on a strong edge
+EDGE_THRESHOLD = 0.08
+EDGE_DISTANCE_CLIP = 16.0
+#: per-pixel context channels (gradient, 5 x 5 deviation, edge distance)
+CONTEXT_CHANNELS = 3
+#: SGM penalties of the aggregated NCC inputs (the NCC pipeline's: Penalties.edge_adaptive(0.4, 1.0, 0.1, 0.3))
+AGGREGATION_PENALTIES = {"p1": 0.4, "p2": 1.0, "adaptive": True, "alpha": 0.1, "beta": 0.1, "gamma": 0.3}
+#: SGM penalties of the aggregated cosine input (those tuned for the shipped msaff cosine:
+#: Penalties.edge_adaptive(0.4, 2.0, 0.02, 0.1))
+COSINE_AGGREGATION_PENALTIES = {"p1": 0.4, "p2": 2.0, "adaptive": True, "alpha": 0.04, "beta": 0.02, "gamma": 0.2}
+#: window (px) and scale (px) of the winner-range inputs
+RANGE_WINDOW = 9
+RANGE_SCALE = 8.0
+#: cost of a cell: NLL_SCALE * min(-log p, NLL_CLIP), the negative log-likelihood of the match
+#: (under SGM it measured far better than 1 - p, which is flat away from the peak), in units
+#: comparable to the NCC cost
+NLL_SCALE = np.float32(0.1)
+NLL_CLIP = np.float32(6.0)
+#: candidate cells per classifier call
+CELLS_PER_RUN = 1 << 18
+
+
+def input_count(costs: int) -> int:
+    """Classifier inputs per cell for ``costs`` base costs."""
+    return 3 * costs + CONTEXT_CHANNELS + 3
+
+
+def context_features(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 per-pixel context of a grey image in about 0..1: gradient magnitude,
+    5 x 5 standard deviation, distance to the nearest strong edge / ``EDGE_DISTANCE_CLIP``."""
+    img = image.astype(np.float32, copy=False)
+    gx = np.zeros_like(img)
+    gy = np.zeros_like(img)
+    gx[:, 1:-1] = 0.5 * (img[:, 2:] - img[:, :-2])
+    gy[1:-1] = 0.5 * (img[2:] - img[:-2])
+    grad = np.hypot(gx, gy)
+    mean = uniform_filter(img, 5, mode="reflect")
+    std = np.sqrt(np.maximum(uniform_filter(img * img, 5, mode="reflect") - mean * mean, 0.0))
+    edges = grad > EDGE_THRESHOLD / 2  # central difference: half the step
+    if edges.any():
+        dist = distance_transform_edt(~edges).astype(np.float32)
+    else:
+        dist = np.full(img.shape, EDGE_DISTANCE_CLIP, np.float32)
+    dist = np.minimum(dist, EDGE_DISTANCE_CLIP) / np.float32(EDGE_DISTANCE_CLIP)
+    return np.stack([grad, std, dist], axis=2).astype(np.float32)
+
+
+def _best_and_margin(masked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel of a volume (n, W, K) with +inf at non-candidates: the best cost (0 where none),
+    its band index and the margin to the best cell at least two disparities from it (1 where
+    there is none)."""
+    n, w, k = masked.shape
+    kbest = np.argmin(masked, axis=2)
+    best = np.take_along_axis(masked, kbest[:, :, None], axis=2)[:, :, 0]
+    # the best beyond the winner's +-1: blank the three cells around it and take the minimum
+    blank = masked.copy()
+    rows = np.arange(n * w)
+    flat = blank.reshape(n * w, k)
+    kb = kbest.reshape(-1)
+    for dk in (-1, 0, 1):
+        kk = kb + dk
+        ok = (kk >= 0) & (kk < k)
+        flat[rows[ok], kk[ok]] = np.inf
+    second = flat.min(axis=1).reshape(n, w)
+    with np.errstate(invalid="ignore"):
+        margin = np.where(np.isfinite(second) & np.isfinite(best), second - best, 1.0).astype(np.float32)
+    best = np.where(np.isfinite(best), best, 0.0).astype(np.float32)
+    return best, kbest, margin
+
+
+def fusion_inputs(costs: list[np.ndarray], context: np.ndarray, offset: np.ndarray, right_edge: np.ndarray,
+                  prune_costs: tuple[int, ...] = (), prune: float = np.inf
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Classifier inputs of the candidate cells of banded volumes sharing one offset.
+
+    ``costs``: base cost volumes (n, W, K) float32 (``INVALID`` at non-candidates), the learned
+    cosine last; ``context``: (n, W, 3) from ``context_features`` of the left image; ``offset``:
+    (n, W) disparity of band index 0; ``right_edge``: (n, W) the right image's edge-distance
+    channel. A cell is a candidate when every cost has it. A candidate whose cost exceeds its
+    pixel's best by more than ``prune`` in every cost of ``prune_costs`` is pruned: hopeless for
+    every expert, it gets no inputs (the matcher gives it the largest cost). Returns (inputs
+    (F, N) float32, one input per row, one kept cell per column in C order; candidate mask and
+    kept mask, (n, W, K) each).
+
+    Besides each cost's cell value, cell minus best and margin and the left context, a cell has:
+    its disparity's place between the lowest and highest winner of the last cost (the cosine)
+    over ``RANGE_WINDOW`` x ``RANGE_WINDOW`` pixels, in units of ``RANGE_SCALE`` px and clipped
+    to [-2, 2] (near a depth jump both surfaces' disparities are there, and a wide receptive
+    field prefers the nearer one), and the right image's edge distance at x - d.
+    """
+    n, w, k = costs[0].shape
+    valid = np.ones((n, w, k), bool)
+    for c in costs:
+        valid &= c < INVALID_THRESHOLD
+    stats = []
+    hopeless = np.ones((n, w, k), bool) if prune_costs else np.zeros((n, w, k), bool)
+    for j, c in enumerate(costs):
+        best, kbest, margin = _best_and_margin(np.where(valid, c, np.float32(np.inf)))
+        stats.append((best, margin))
+        if j in prune_costs:
+            hopeless &= (c - best[:, :, None]) > prune
+    kept = valid & ~hopeless
+    cell = np.flatnonzero(kept)  # C-order cell indices
+    pix = cell // k
+    band = (cell - pix * k).astype(np.int32)
+    out = np.empty((input_count(len(costs)), cell.size), np.float32)
+    for j, (c, (best, margin)) in enumerate(zip(costs, stats)):
+        np.take(c, cell, out=out[3 * j])
+        np.subtract(out[3 * j], np.take(best, pix), out=out[3 * j + 1])
+        np.take(margin, pix, out=out[3 * j + 2])
+    j = 3 * len(costs)
+    for ch in range(CONTEXT_CHANNELS):
+        np.take(context[:, :, ch], pix, out=out[j + ch])
+    j += CONTEXT_CHANNELS
+    d = np.take(offset, pix) + band
+    winner = (offset + kbest).astype(np.float32)  # the last cost's (the cosine's) winners
+    has = valid.any(axis=2)
+    winner[~has] = float(np.median(winner[has])) if has.any() else 0.0
+    wmin = minimum_filter(winner, RANGE_WINDOW, mode="nearest")
+    wmax = maximum_filter(winner, RANGE_WINDOW, mode="nearest")
+    np.clip((d - np.take(wmin, pix)) / RANGE_SCALE, -2.0, 2.0, out=out[j])
+    np.clip((np.take(wmax, pix) - d) / RANGE_SCALE, -2.0, 2.0, out=out[j + 1])
+    y = pix // w
+    cols = np.clip(pix - y * w - d, 0, w - 1)
+    np.take(right_edge, y * w + cols, out=out[j + 2])
+    return out, valid, kept
+
+
+@dataclass(frozen=True)
+class FusionSpec:
+    """What a fusion classifier reads (recorded in the card's ``fusion`` entry): NCC at
+    ``windows``, then for each of ``aggregated`` (an index into ``windows``) that NCC volume
+    aggregated by SGM with ``penalties`` and divided by the number of paths, then the cosine."""
+
+    windows: tuple[int, ...] = FUSION_WINDOWS
+    aggregated: tuple[int, ...] = ()
+    penalties: dict = field(default_factory=lambda: dict(AGGREGATION_PENALTIES))
+    #: SGM paths of the aggregated inputs (8 or 4)
+    directions: int = 8
+    #: also the cosine volume aggregated by SGM (with ``cosine_penalties``), before the cosine
+    aggregate_cosine: bool = False
+    cosine_penalties: dict = field(default_factory=lambda: dict(COSINE_AGGREGATION_PENALTIES))
+    #: cells whose aggregated and cosine costs both exceed their pixel's best by more than this
+    #: skip the classifier (``fusion_inputs``); inf keeps every cell
+    prune: float = np.inf
+
+    @classmethod
+    def from_card(cls, card: ModelCard) -> "FusionSpec":
+        entry = card.card.get("fusion") or {}
+        prune = entry.get("prune")
+        return cls(windows=tuple(entry.get("windows", FUSION_WINDOWS)), aggregated=tuple(entry.get("aggregated", ())),
+                   penalties=dict(entry.get("aggregation_penalties", AGGREGATION_PENALTIES)),
+                   directions=int(entry.get("aggregation_directions", 8)),
+                   prune=float(prune) if prune is not None else np.inf,
+                   aggregate_cosine=bool(entry.get("aggregate_cosine", False)),
+                   cosine_penalties=dict(entry.get("cosine_aggregation_penalties", COSINE_AGGREGATION_PENALTIES)))
+
+    @property
+    def costs(self) -> int:
+        return len(self.windows) + len(self.aggregated) + int(self.aggregate_cosine) + 1
+
+    @property
+    def prune_costs(self) -> tuple[int, ...]:
+        """The costs a pruned cell must be hopeless in: the aggregated ones and the cosine."""
+        return tuple(range(len(self.windows), self.costs)) if np.isfinite(self.prune) else ()
+
+    def as_card(self) -> dict:
+        return {"windows": list(self.windows), "aggregated": list(self.aggregated),
+                "aggregation_penalties": dict(self.penalties), "aggregation_directions": self.directions,
+                "aggregate_cosine": self.aggregate_cosine, "cosine_aggregation_penalties": dict(self.cosine_penalties),
+                "prune": self.prune if np.isfinite(self.prune) else None, "inputs": input_count(self.costs)}
+
+
+class FusedCost(MatchingCost):
+    """NCC at several windows (raw, and SGM-aggregated where the spec says) and a model's
+    cosine, fused by the model's classifier. With ``classifier=False`` (training) it only
+    computes the inputs (``inputs``)."""
+
+    def __init__(self, card: ModelCard, threads: int | None = None, precision: str = "fp32",
+                 mirrored_of: "FusedCost | None" = None, spec: FusionSpec | None = None,
+                 classifier: bool = True) -> None:
+        if classifier and card.fusion is None:
+            raise ModelError(f"model {card.name!r} ships no fusion classifier; use similarity cosine")
+        self.card = card
+        self.threads = threads
+        self.precision = precision
+        self.spec = spec or (mirrored_of.spec if mirrored_of else FusionSpec.from_card(card))
+        if mirrored_of is None:
+            self.nccs = [ZeroMeanNCC(w) for w in self.spec.windows]
+            self.learned = LearnedCost(card, "cosine", threads, precision=precision)
+        else:
+            self.nccs = [c.mirror() for c in mirrored_of.nccs]
+            self.learned = mirrored_of.learned.mirror()
+        self.classifier = classifier
+        self.session = sessions.get_session(card.fusion, threads) if classifier else None
+        self.name = f"{card.name}/fused" + ("/int8" if precision == "int8" else "")
+        self.tuned_penalties = card.sgm_penalties("fused")
+        self.occlusion_similarity = card.occlusion_similarity("fused")
+        # the base volumes (and SGM's work volume) and the classifier inputs of a strip
+        self.bytes_per_cell = 4 * (self.spec.costs + (2 if self.spec.aggregated else 0)) + 4 * input_count(self.spec.costs)
+        self.bytes_per_pixel = self.learned.bytes_per_pixel
+
+    @property
+    def feature_seconds(self) -> float:
+        return self.learned.feature_seconds
+
+    def _cost(self, logits: np.ndarray) -> np.ndarray:
+        """Cost of the cells: NLL_SCALE * min(-log p, NLL_CLIP), p = sigmoid(logit)."""
+        nll = np.logaddexp(np.float32(0.0), -logits.astype(np.float32))
+        np.minimum(nll, NLL_CLIP, out=nll)
+        nll *= NLL_SCALE
+        return nll
+
+    @staticmethod
+    def similarity(cost: np.ndarray) -> np.ndarray:
+        """The matching probability p = exp(-cost / NLL_SCALE) (0 where the NLL was clipped)."""
+        p = np.exp(-cost / NLL_SCALE)
+        return np.where(cost >= NLL_SCALE * NLL_CLIP * 0.999, 0.0, p).astype(np.float32)
+
+    def mirror(self) -> "FusedCost":
+        return FusedCost(self.card, self.threads, self.precision, mirrored_of=self, classifier=self.classifier)
+
+    def prepare(self, left, right, left_valid, right_valid) -> None:
+        self.learned.prepare(left, right, left_valid, right_valid)
+        for c in self.nccs:
+            c.prepare(left, right, left_valid, right_valid)
+        self.guide = left.astype(np.float32, copy=False)
+        self.context = context_features(left)
+        self.right_edge = context_features(right)[:, :, 2]
+
+    def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
+        ones, the cosine) and their common offset."""
+        from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate
+
+        vols = [c.volume(rows, lo, hi) for c in self.nccs]
+        agg = []
+        directions = DIRECTIONS_8 if self.spec.directions == 8 else DIRECTIONS_4
+        for i in self.spec.aggregated:
+            a = aggregate(vols[i], Penalties(**self.spec.penalties), self.guide[rows], directions)
+            a *= np.float32(1.0 / len(directions))
+            agg.append(a)
+        cos = self.learned.volume(rows, lo, hi)
+        if self.spec.aggregate_cosine:
+            a = aggregate(cos, Penalties(**self.spec.cosine_penalties), self.guide[rows], directions)
+            a *= np.float32(1.0 / len(directions))
+            agg.append(a)
+        return [v.cost for v in vols] + agg + [cos.cost], vols[0].offset
+
+    def inputs(self, rows: slice, lo: np.ndarray, hi: np.ndarray):
+        """Yield (first row, last row + 1, inputs (F, N), candidate mask, kept mask) for blocks of
+        the strip ``rows`` (strip-relative rows), at most about ``CELLS_PER_RUN`` cells each."""
+        vols, offset = self.base_volumes(rows, lo, hi)
+        n, w, k = vols[0].shape
+        step = max(1, CELLS_PER_RUN // max(1, w * k))
+        ctx, redge = self.context[rows], self.right_edge[rows]
+        h = RANGE_WINDOW // 2  # the winner-range window reaches this far beyond a block
+        for a in range(0, n, step):
+            b = min(n, a + step)
+            ea, eb = max(0, a - h), min(n, b + h)
+            x, valid, kept = fusion_inputs([v[ea:eb] for v in vols], ctx[ea:eb], offset[ea:eb], redge[ea:eb],
+                                           self.spec.prune_costs, self.spec.prune)
+            inner = np.zeros(valid.shape, bool)
+            inner[a - ea : b - ea] = True
+            yield a, b, x[:, inner[kept]], valid[a - ea : b - ea], kept[a - ea : b - ea]
+
+    def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
+        out = BandedVolume.from_intervals(lo, hi)
+        for a, b, x, valid, kept in self.inputs(rows, lo, hi):
+            block = out.cost[a:b]
+            block[valid] = NLL_SCALE * NLL_CLIP  # pruned cells: the largest cost
+            if not x.shape[1]:
+                continue
+            logits = sessions.run(self.session, {"inputs": x})[0].reshape(-1)
+            block[kept] = self._cost(logits)
+        return out

@@ -1,0 +1,259 @@
+"""Learned cost fusion: its inputs against a per-cell reference, and the fused cost in the
+matcher (a known shift is recovered, the card lists it, the classifier's checksum is checked)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import maximum_filter, minimum_filter
+
+from service.pipeline.matching_cost.fused import (
+    CONTEXT_CHANNELS,
+    RANGE_SCALE,
+    RANGE_WINDOW,
+    context_features,
+    fusion_inputs,
+    input_count,
+)
+from service.pipeline.volume import INVALID
+
+
+def _reference(costs, context, offset, right_edge, prune_costs=(), prune=np.inf):
+    """The documented inputs, cell by cell in Python loops."""
+    n, w, k = costs[0].shape
+    valid = np.ones((n, w, k), bool)
+    for c in costs:
+        valid &= c < 1e29
+    rows = []
+    winners = np.zeros((n, w), np.float32)
+    bests = []
+    for c in costs:
+        best = np.zeros((n, w))
+        kb = np.zeros((n, w), int)
+        margin = np.ones((n, w))
+        for y in range(n):
+            for x in range(w):
+                cand = [kk for kk in range(k) if valid[y, x, kk]]
+                if not cand:
+                    continue
+                kbest = min(cand, key=lambda kk: (c[y, x, kk], kk))
+                kb[y, x], best[y, x] = kbest, c[y, x, kbest]
+                far = [c[y, x, kk] for kk in cand if abs(kk - kbest) >= 2]
+                margin[y, x] = min(far) - best[y, x] if far else 1.0
+        bests.append((best, kb, margin))
+    kb_last = bests[-1][1]
+    has = valid.any(axis=2)
+    winners = (offset + kb_last).astype(np.float32)
+    winners[~has] = np.median(winners[has])
+    wmin = minimum_filter(winners, RANGE_WINDOW, mode="nearest")
+    wmax = maximum_filter(winners, RANGE_WINDOW, mode="nearest")
+    kept = valid.copy()
+    for y in range(n):
+        for x in range(w):
+            for kk in range(k):
+                if not valid[y, x, kk]:
+                    continue
+                if prune_costs and all(costs[j][y, x, kk] - bests[j][0][y, x] > prune for j in prune_costs):
+                    kept[y, x, kk] = False
+                    continue
+                row = []
+                for c, (best, _, margin) in zip(costs, bests):
+                    row += [c[y, x, kk], c[y, x, kk] - best[y, x], margin[y, x]]
+                row += list(context[y, x])
+                d = offset[y, x] + kk
+                row += [np.clip((d - wmin[y, x]) / RANGE_SCALE, -2, 2), np.clip((wmax[y, x] - d) / RANGE_SCALE, -2, 2)]
+                row.append(right_edge[y, min(max(x - d, 0), w - 1)])
+                rows.append(row)
+    return np.array(rows, np.float32), valid, kept
+
+
+@pytest.mark.parametrize("prune", [None, 0.3])
+def test_fusion_inputs_match_a_per_cell_reference(prune):
+    rng = np.random.default_rng(0)
+    n, w, k = 12, 30, 7
+    costs = [rng.random((n, w, k)).astype(np.float32) for _ in range(3)]
+    for c in costs:
+        c[rng.random((n, w, k)) < 0.15] = INVALID
+    costs[0][3, 4] = INVALID  # a pixel with no candidate at all
+    img = rng.random((n, w)).astype(np.float32)
+    ctx = context_features(img)
+    offset = rng.integers(-5, 5, (n, w)).astype(np.int32)
+    args = ((1, 2), prune) if prune is not None else ()
+    x, valid, kept = fusion_inputs(costs, ctx, offset, ctx[:, :, 2], *args)
+    ref, ref_valid, ref_kept = _reference(costs, ctx, offset, ctx[:, :, 2], *args)
+    assert x.shape == (input_count(3), int(kept.sum())) == ref.T.shape
+    assert (valid == ref_valid).all() and (kept == ref_kept).all()
+    if prune is None:
+        assert (kept == valid).all()
+    else:
+        assert 0 < kept.sum() < valid.sum()
+    np.testing.assert_allclose(x.T, ref, atol=1e-6)
+
+
+def test_context_features_are_bounded_and_find_edges():
+    img = np.zeros((32, 40), np.float32)
+    img[:, 20:] = 1.0  # one vertical step at column 20
+    ctx = context_features(img)
+    assert ctx.shape == (32, 40, CONTEXT_CHANNELS)
+    dist = ctx[:, :, 2]
+    assert dist.min() == 0.0 and dist.max() <= 1.0
+    assert (dist[:, 19:21] == 0).all()  # on the edge
+    assert dist[5, 2] == pytest.approx(1.0)  # 16 px or more away: clipped
+    assert dist[5, 10] == pytest.approx(9 / 16)
+
+
+def _texture(h, w, seed=0):
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    return np.clip(0.5 + 0.2 * gaussian_filter(rng.standard_normal((h, w)), 1.2) / 0.25, 0, 1).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def card():
+    from service.inference import registry
+
+    return registry.get("msaff")
+
+
+def test_card_offers_the_fused_similarity(card):
+    from service.pipeline.matching_cost.fused import FusionSpec
+
+    assert "fused" in card.similarities and card.fusion is not None
+    spec = FusionSpec.from_card(card)
+    assert card.card["fusion"]["inputs"] == input_count(spec.costs)
+
+
+def test_fused_cost_recovers_a_known_shift(card):
+    """A textured pair shifted by 5 px: the fused cost's winner-take-all finds it at every
+    pixel whose right match is inside the image, and its cost is the clipped, scaled NLL."""
+    from service.pipeline.matching_cost.fused import NLL_CLIP, NLL_SCALE, FusedCost
+
+    left = _texture(64, 96)
+    right = np.roll(left, -5, axis=1)
+    cost = FusedCost(card)
+    ok = np.ones(left.shape, bool)
+    cost.prepare(left, right, ok, ok)
+    lo = np.full(left.shape, -8, np.int32)
+    hi = np.full(left.shape, 12, np.int32)
+    vol = cost.volume(slice(0, 64), lo, hi)
+    valid = vol.cost < 1e29
+    assert (vol.cost[valid] >= 0).all() and (vol.cost[valid] <= NLL_SCALE * NLL_CLIP + 1e-6).all()
+    d = vol.offset + np.argmin(vol.cost, axis=2)
+    inner = (slice(4, 60), slice(16, 86))
+    assert (d[inner] == 5).mean() > 0.99
+    sim = cost.similarity(np.take_along_axis(vol.cost, (d - vol.offset)[:, :, None], axis=2)[:, :, 0])
+    assert sim[inner].mean() > 0.5
+
+
+def test_fused_blocks_do_not_change_the_result(card, monkeypatch):
+    """The classifier runs on blocks of rows whose inputs reach RANGE_WINDOW // 2 rows beyond the
+    block: blocks of two rows give exactly the volume of one block."""
+    from service.pipeline.matching_cost import fused
+
+    left = _texture(40, 96, seed=3)
+    right = np.roll(left, -3, axis=1)
+    ok = np.ones(left.shape, bool)
+    lo = np.full(left.shape, -6, np.int32)
+    hi = np.full(left.shape, 10, np.int32)
+
+    def volume():
+        cost = fused.FusedCost(card)
+        cost.prepare(left, right, ok, ok)
+        return cost.volume(slice(0, 40), lo, hi).cost
+
+    whole = volume()
+    monkeypatch.setattr(fused, "CELLS_PER_RUN", 2 * 96 * 17)
+    np.testing.assert_allclose(volume(), whole, rtol=1e-6, atol=1e-6)
+
+
+def _pair(tmp_path, shift=4):
+    import imagecodecs
+
+    left = (_texture(64, 96) * 255).astype(np.uint8)
+    right = np.roll(left, -shift, axis=1)
+    imagecodecs.imwrite(str(tmp_path / "l.png"), left)
+    imagecodecs.imwrite(str(tmp_path / "r.png"), right)
+    return str(tmp_path / "l.png"), str(tmp_path / "r.png")
+
+
+def _models_with(tmp_path, **card_fields):
+    """A copy of models/ whose msaff card has ``card_fields`` set."""
+    import json
+    import shutil
+
+    from service.inference import registry
+
+    dest = tmp_path / "models"
+    shutil.copytree(registry.DEFAULT_DIR, dest)
+    path = dest / "msaff.card.json"
+    doc = json.loads(path.read_text())
+    doc.update(card_fields)
+    path.write_text(json.dumps(doc))
+    return dest
+
+
+@pytest.mark.parametrize("default", [True, False])
+def test_the_card_default_decides_the_cli_model_and_similarity(tmp_path, monkeypatch, default):
+    """Without --model the model whose card says default runs, with its card's similarity and
+    learned levels; with no default card, ncc. The disparity of a known 4 px shift comes back."""
+    import json
+
+    import tifffile
+
+    from service.cli import main
+
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(_models_with(tmp_path, default=default, default_similarity="fused",
+                                                             default_learned_levels=[0])))
+    left, right = _pair(tmp_path)
+    out = tmp_path / "o"
+    assert main(["match", left, right, "--out", str(out), "--disp-min", "-8", "--disp-max", "8", "--quiet"]) == 0
+    meta = json.loads((out / "metadata.json").read_text())
+    if default:
+        assert meta["model"]["name"] == "msaff" and meta["model"]["similarity"] == "fused"
+        assert meta["parameters"]["learned_levels"] == [0]
+        assert [lv["matcher"] for lv in meta["levels"]][-1] == "msaff"
+    else:
+        assert meta["model"]["name"] == "ncc"
+    disp = tifffile.imread(out / "disparity.tif")
+    assert (np.abs(disp[4:60, 16:86] - 4) < 0.5).mean() > 0.99
+
+
+def test_a_similarity_the_model_does_not_ship_is_refused(tmp_path, monkeypatch, capsys):
+    import json
+
+    from service.cli import main
+
+    models = _models_with(tmp_path)
+    doc = json.loads((models / "msaff.card.json").read_text())
+    del doc["fusion"]
+    (models / "msaff.card.json").write_text(json.dumps(doc))
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
+    left, right = _pair(tmp_path)
+    rc = main(["match", left, right, "--out", str(tmp_path / "o"), "--model", "msaff", "--similarity", "fused", "--quiet"])
+    assert rc == 2 and "does not ship the fused similarity" in capsys.readouterr().err
+
+
+def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, monkeypatch):
+    """``python -m training fuse`` on two small generated scenes: the graph is written beside the
+    card with its SHA-256, verifies, and runs in the matcher (exported parity recorded)."""
+    import json
+
+    from service.inference import registry
+    from service.pipeline.matcher import MatchConfig, match
+    from training.__main__ import main as training_main
+
+    models = _models_with(tmp_path)
+    old = registry.sha256_file(models / "msaff-fusion.onnx")
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
+    assert training_main(["fuse", "--middlebury", "", "--scenes", "2", "--minutes", "0.05", "--pixels", "500",
+                          "--check-scenes", "2"]) == 0
+    card = registry.get("msaff", models)
+    entry = json.loads((models / "msaff.card.json").read_text())["fusion"]
+    assert card.fusion == models / "msaff-fusion.onnx" and card.sha256["msaff-fusion.onnx"] == registry.sha256_file(card.fusion)
+    assert card.sha256["msaff-fusion.onnx"] != old  # a new classifier replaced the shipped one
+    assert entry["parity_max_abs"] < 1e-4 and entry["cells"] > 0 and entry["inputs"] == input_count(3)
+    left = _texture(48, 80)
+    r = match(left, np.roll(left, -2, axis=1), -4, 6, config=MatchConfig(model="msaff", similarity="fused",
+                                                                          learned_levels=(0,)))
+    assert np.isfinite(r.disparity).all()

@@ -1,0 +1,328 @@
+"""Train the cost-fusion classifier of a model (``similarity fused``) and add it to its card.
+
+Samples: for each training scene and pyramid level 0 and 1, the classifier's inputs (``FusionSpec``:
+NCC, SGM-aggregated NCC, the model's cosine) in the banded volumes the matcher would build: intervals
+propagated from the true disparity as the matcher propagates its coarse one ([min - 7, max + 7]
+over 7 x 7, with a random error of the coarse level), or the whole range as at the pyramid's top.
+The inputs come from ``FusedCost.inputs`` (``fusion_inputs``) on those volumes: exactly what the
+matcher feeds the classifier. Target per cell: max(0, 1 - |d - D|) at non-occluded
+pixels (soft, so the cost keeps a sub-pixel shape), 0 at every cell of an occluded pixel.
+
+Scenes: tsukuba, venus and teddy (never cones), procedural aerial scenes and warped photographs
+from seeds that no validation or evaluation set uses. Run:
+``python -m training fuse --model msaff [--scenes 24] [--minutes 3] [--hidden 16]``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import maximum_filter, minimum_filter
+
+from service.inference import registry
+from service.pipeline import pyramid
+from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+from training.data.sample import StereoSample
+
+#: seeds of the generated fusion scenes (the validation sets use 777/778, the held-out aerial
+#: evaluation 12345, the synthetic aerial test 2024)
+SEED_AERIAL, SEED_WARPED, SEED_CHECK = 4101, 4102, 4103
+MIDDLEBURY_TRAINING = ("tsukuba", "venus", "teddy")
+#: pixels this close (px) to a depth jump make half of each scene's samples
+JUMP_BAND = 12.0
+
+
+def generated_scenes(count: int, seed_aerial: int = SEED_AERIAL, seed_warped: int = SEED_WARPED,
+                     size: tuple[int, int] = (256, 384)) -> list[StereoSample]:
+    """``count`` generated scenes, half procedural aerial and half warped photographs."""
+    from training.data.procedural import AerialSceneConfig, aerial_scene
+    from training.data.warping import warped_scene
+
+    ra, rw = np.random.default_rng(seed_aerial), np.random.default_rng(seed_warped)
+    half = count // 2
+    return ([aerial_scene(ra, AerialSceneConfig(size=size)) for _ in range(half)]
+            + [warped_scene(rw, size) for _ in range(count - half)])
+
+
+def _level_truth(disp: np.ndarray, occluded: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
+    """True disparity (level pixels, NaN unknown or mixed) and occlusion at pyramid ``level``."""
+    for _ in range(level):
+        h, w = disp.shape
+        d = np.pad(disp, ((0, h % 2), (0, w % 2)), mode="edge")
+        o = np.pad(occluded, ((0, h % 2), (0, w % 2)), mode="edge")
+        blocks = np.stack([d[0::2, 0::2], d[1::2, 0::2], d[0::2, 1::2], d[1::2, 1::2]])
+        # a block with an unknown or mixed (depth jump) truth is unknown at the coarse level
+        spread = blocks.max(axis=0) - blocks.min(axis=0)
+        disp = np.where(spread <= 1.0, blocks.mean(axis=0) / 2, np.nan).astype(np.float32)
+        occluded = (o[0::2, 0::2] | o[1::2, 0::2] | o[0::2, 1::2] | o[1::2, 1::2])
+    return disp, occluded
+
+
+def distance_to_jumps(truth: np.ndarray, step: float = 1.5) -> np.ndarray:
+    """Distance (px) of each pixel to the nearest depth jump: a step of more than ``step`` px of
+    disparity between adjacent pixels (unknown truth counts as no jump)."""
+    from scipy.ndimage import distance_transform_edt
+
+    t = np.nan_to_num(truth, nan=0.0)
+    known = np.isfinite(truth)
+    jump = np.zeros(truth.shape, bool)
+    dx = (np.abs(np.diff(t, axis=1)) > step) & known[:, 1:] & known[:, :-1]
+    dy = (np.abs(np.diff(t, axis=0)) > step) & known[1:] & known[:-1]
+    jump[:, 1:] |= dx
+    jump[:, :-1] |= dx
+    jump[1:] |= dy
+    jump[:-1] |= dy
+    if not jump.any():
+        return np.full(truth.shape, np.inf)
+    return distance_transform_edt(~jump)
+
+
+def _bands(truth: np.ndarray, dmin: int, dmax: int, rng: np.random.Generator, full: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Intervals as the matcher builds them: the whole range, or the coarse disparity (the truth
+    with a random error) dilated by 7 in disparity over 7 x 7."""
+    shape = truth.shape
+    if full:
+        return np.full(shape, dmin, np.int32), np.full(shape, dmax, np.int32)
+    filled = np.where(np.isfinite(truth), truth, np.nanmedian(truth))
+    coarse = np.rint(filled + rng.normal(0.0, 0.7, shape)).astype(np.int32)
+    lo = np.clip(minimum_filter(coarse, 7) - 7, dmin, dmax)
+    hi = np.clip(maximum_filter(coarse, 7) + 7, dmin, dmax)
+    return lo.astype(np.int32), hi.astype(np.int32)
+
+
+def _level_volumes(cost: FusedCost, img_l, img_r, ok_l, ok_r, lo, hi):
+    """(inputs (N, F), mask (H, W, K) of the cells given to the classifier) of a whole level, as the
+    matcher computes them."""
+    cost.prepare(img_l, img_r, ok_l, ok_r)
+    xs, masks = [], []
+    for _, _, x, _, kept in cost.inputs(slice(0, img_l.shape[0]), lo, hi):
+        xs.append(x.T)
+        masks.append(kept)
+    return np.concatenate(xs), np.concatenate(masks)
+
+
+def scene_samples(sample: StereoSample, card: registry.ModelCard, rng: np.random.Generator, spec: FusionSpec,
+                  pixels: int = 20000, levels: tuple[int, ...] = (0, 1), threads: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs (N, F), targets (N,)) of ``pixels`` random pixels' candidate cells per level."""
+    xs, ys = [], []
+    known = np.isfinite(sample.disparity)
+    dmin = int(np.floor(np.nanmin(sample.disparity))) - 2
+    dmax = int(np.ceil(np.nanmax(sample.disparity))) + 2
+    ones = np.ones(sample.shape, bool)
+    pyr_l = pyramid.build(sample.left, ones, max(levels))
+    pyr_r = pyramid.build(sample.right, ones, max(levels))
+    for level in levels:
+        (img_l, ok_l), (img_r, ok_r) = pyr_l[level], pyr_r[level]
+        truth, occ = _level_truth(np.where(known, sample.disparity, np.nan), sample.occluded, level)
+        lmin, lmax = int(np.floor(dmin / 2**level)), int(np.ceil(dmax / 2**level))
+        lo, hi = _bands(truth, lmin, lmax, rng, full=level > 0 and rng.random() < 0.5)
+        cost = FusedCost(card, threads, spec=spec, classifier=False)
+        x, valid = _level_volumes(cost, img_l, img_r, ok_l, ok_r, lo, hi)
+        # per-cell targets in the same (C) order as the inputs
+        d = lo[:, :, None] + np.arange(valid.shape[2], dtype=np.int32)
+        err = np.abs(d - truth[:, :, None])
+        target = np.where(occ[:, :, None], 0.0, np.clip(1.0 - err, 0.0, 1.0))
+        usable = (np.isfinite(truth) | occ)[:, :, None] & valid
+        usable &= np.isfinite(target)
+        # half the pixels from within JUMP_BAND px of a depth jump, where a wide receptive field
+        # fattens the foreground and SGM cannot repair it
+        pick = np.zeros(valid.shape[:2], bool)
+        has = usable.any(axis=2)
+        near = has & (distance_to_jumps(truth) < JUMP_BAND)
+        for region, share in ((near, 0.5), (has & ~near, 0.5)):
+            flat = np.flatnonzero(region)
+            pick.flat[rng.choice(flat, size=min(int(pixels * share), flat.size), replace=False)] = True
+        keep = (usable & pick[:, :, None])[valid]
+        xs.append(x[keep])
+        ys.append(target[valid][keep].astype(np.float32))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def collect(card: registry.ModelCard, middlebury_root: str | None, scenes: int, rng: np.random.Generator,
+            spec: FusionSpec, pixels: int = 20000, log=print) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    samples: list[StereoSample] = []
+    names: list[str] = []
+    if middlebury_root:
+        from training.data.middlebury import load
+
+        for name in MIDDLEBURY_TRAINING:
+            samples.append(load(middlebury_root, name))
+            names.append(f"middlebury/{name}")
+    samples += generated_scenes(scenes)
+    names += [f"generated aerial seed {SEED_AERIAL} x {scenes // 2}", f"generated warped seed {SEED_WARPED} x {scenes - scenes // 2}"]
+    xs, ys = [], []
+    for i, s in enumerate(samples):
+        x, y = scene_samples(s, card, rng, spec, pixels)
+        xs.append(x)
+        ys.append(y)
+        log(f"scene {i + 1}/{len(samples)} {s.source or 'generated'}: {x.shape[0]} cells")
+    return np.concatenate(xs), np.concatenate(ys), names
+
+
+def train_classifier(x: np.ndarray, y: np.ndarray, hidden: int = 32, minutes: float = 4.0, seed: int = 0,
+                     log=print):
+    """A two-hidden-layer MLP (ReLU) trained with BCE on soft targets, inputs standardised
+    inside the model. Returns the torch module (eval mode)."""
+    import torch
+
+    torch.manual_seed(seed)
+    f = x.shape[1]
+    mean = torch.tensor(x.mean(axis=0))
+    std = torch.tensor(x.std(axis=0) + 1e-4)
+
+    class Fusion(torch.nn.Module):
+        """Reads (F, N), one input per row (the layout ``fusion_inputs`` writes), so that the
+        graph runs column-major matrix products without a transpose."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.register_buffer("mean", mean[:, None])
+            self.register_buffer("std", std[:, None])
+            self.l1 = torch.nn.Linear(f, hidden)
+            self.l2 = torch.nn.Linear(hidden, hidden)
+            self.l3 = torch.nn.Linear(hidden, 1)
+
+        def forward(self, inputs):
+            z = (inputs - self.mean) / self.std
+            z = torch.relu(self.l1.weight @ z + self.l1.bias[:, None])
+            z = torch.relu(self.l2.weight @ z + self.l2.bias[:, None])
+            return (self.l3.weight @ z + self.l3.bias[:, None])[0]
+
+    model = Fusion()
+    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    loss_fn = torch.nn.BCEWithLogitsLoss()
+    batch = 16384
+    t0 = time.perf_counter()
+    step = 0
+    deadline = t0 + 60 * minutes
+    total_steps = None
+    while time.perf_counter() < deadline:
+        perm = torch.randperm(xt.shape[0])
+        for s in range(0, xt.shape[0] - batch + 1, batch):
+            idx = perm[s : s + batch]
+            loss = loss_fn(model(xt[idx].T), yt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            if step % 500 == 0:
+                log(f"step {step} loss {loss.item():.4f} ({time.perf_counter() - t0:.0f} s)")
+            if time.perf_counter() >= deadline:
+                break
+        if total_steps is None:  # after the first epoch, decay the rate for the rest of the time
+            total_steps = step
+            for g in opt.param_groups:
+                g["lr"] = 1e-3
+    model.eval()
+    model.steps = step  # type: ignore[attr-defined]
+    return model
+
+
+def export_classifier(model, path: Path, inputs: int) -> None:
+    import torch
+
+    dummy = torch.zeros(inputs, 4)
+    torch.onnx.export(model, (dummy,), str(path), input_names=["inputs"], output_names=["logits"],
+                      dynamic_axes={"inputs": {1: "cells"}, "logits": {0: "cells"}}, opset_version=17, dynamo=False)
+
+
+def evaluate_wta(card: registry.ModelCard, model, spec: FusionSpec, scenes: list[StereoSample],
+                 rng: np.random.Generator) -> dict:
+    """Winner-take-all bad-1 (% of non-occluded known pixels) of the fusion on ``scenes`` at
+    level 0 with propagated bands, and of the best single input (the per-pixel value of fusing)."""
+    import torch
+
+    bad = np.zeros(spec.costs + 1)
+    total = 0
+    for s in scenes:
+        truth = s.disparity
+        dmin = int(np.floor(np.nanmin(truth))) - 2
+        dmax = int(np.ceil(np.nanmax(truth))) + 2
+        lo, hi = _bands(truth, dmin, dmax, rng, full=False)
+        ones = np.ones(s.shape, bool)
+        cost = FusedCost(card, spec=spec, classifier=False)
+        x, valid = _level_volumes(cost, s.left, s.right, ones, ones, lo, hi)
+        with torch.no_grad():
+            logit = model(torch.from_numpy(np.ascontiguousarray(x.T))).numpy()
+        ok = np.isfinite(truth) & ~s.occluded
+        volumes = []
+        for j in range(spec.costs):
+            v = np.full(valid.shape, np.inf, np.float32)
+            v[valid] = x[:, 3 * j]
+            volumes.append(v)
+        fused = np.full(valid.shape, np.inf, np.float32)
+        fused[valid] = -logit
+        for j, v in enumerate([*volumes, fused]):
+            d = lo + np.argmin(v, axis=2)
+            bad[j] += float((np.abs(d - truth) > 1)[ok].sum())
+        total += int(ok.sum())
+    names = ([f"ncc{w}" for w in spec.windows] + [f"sgm-ncc{spec.windows[i]}" for i in spec.aggregated]
+             + (["sgm-cosine"] if spec.aggregate_cosine else []) + ["cosine", "fused"])
+    return {n: round(100 * float(b) / max(1, total), 2) for n, b in zip(names, bad)}
+
+
+def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes: float = 3.0, hidden: int = 16,
+         pixels: int = 20000, seed: int = 0, aggregated: tuple[int, ...] = (0,), cache: str | None = None,
+         directions: int = 8, prune: float = 0.2, aggregate_cosine: bool = False, check_scenes: int = 4,
+         log=print) -> dict:
+    """Train the fusion classifier of ``model_name``, write ``<name>-fusion.onnx`` beside its
+    card and record it there (file, SHA-256, inputs, training data, WTA check)."""
+    import torch
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    card = registry.get(model_name)
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    spec = FusionSpec(aggregated=aggregated, directions=directions, prune=prune, aggregate_cosine=aggregate_cosine)
+    if cache and Path(cache).is_file():
+        with np.load(cache, allow_pickle=False) as z:
+            x, y, names = z["x"], z["y"], [str(v) for v in z["names"]]
+        log(f"samples from {cache}")
+    else:
+        x, y, names = collect(card, middlebury_root, scenes, rng, spec, pixels, log=log)
+        if cache:
+            np.savez(cache, x=x, y=y, names=np.array(names))
+    t_collect = time.perf_counter() - t0
+    log(f"{x.shape[0]} cells, {x.shape[1]} inputs, positive mass {y.mean():.3f}; collected in {t_collect:.0f} s")
+    model = train_classifier(x, y, hidden, minutes, seed, log=log)
+    check = evaluate_wta(card, model, spec, generated_scenes(check_scenes, SEED_CHECK, SEED_CHECK + 1, (256, 320)), rng)
+    log(f"winner-take-all D1 on {check_scenes} generated check scenes: {check}")
+    root = registry.models_dir()
+    path = root / f"{model_name}-fusion.onnx"
+    export_classifier(model, path, x.shape[1])
+    # parity of the exported graph against the module
+    from service.inference import sessions
+
+    probe = np.ascontiguousarray(x[:4096].T)
+    with torch.no_grad():
+        ref = model(torch.from_numpy(probe)).numpy()
+    got = sessions.run(sessions.get_session(path, 1), {"inputs": probe})[0]
+    parity = float(np.abs(got - ref).max())
+    card_path = root / f"{model_name}.card.json"
+    doc = json.loads(card_path.read_text())
+    doc["files"][path.name] = {"sha256": registry.sha256_file(path), "bytes": path.stat().st_size}
+    doc["fusion"] = {
+        "file": path.name,
+        **spec.as_card(),
+        "hidden": [hidden, hidden],
+        "trained_on": names,
+        "cells": int(x.shape[0]),
+        "steps": int(model.steps),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "wta_D1_check_scenes": check,
+        "check_scenes": f"{check_scenes} generated (aerial seed {SEED_CHECK}, warped seed {SEED_CHECK + 1}), level 0",
+        "parity_max_abs": parity,
+        "command": (f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
+                    f"--hidden {hidden} --pixels {pixels} --aggregated {' '.join(map(str, aggregated))} "
+                    f"--directions {directions} --prune {prune}" + (" --aggregate-cosine" if aggregate_cosine else "")),
+        "date": _dt.date.today().isoformat(),
+    }
+    card_path.write_text(json.dumps(doc, indent=2) + "\n")
+    log(f"wrote {path} (parity {parity:.2e}) and recorded it in {card_path}")
+    return doc["fusion"]
