@@ -144,7 +144,7 @@ def scene_samples(sample: StereoSample, card: registry.ModelCard, rng: np.random
 
 
 def collect(card: registry.ModelCard, middlebury_root: str | None, scenes: int, rng: np.random.Generator,
-            spec: FusionSpec, pixels: int = 20000, log=print) -> tuple[np.ndarray, np.ndarray, list[str]]:
+            spec: FusionSpec, pixels: int = 20000, middlebury_pixels: int | None = None, log=print) -> tuple[np.ndarray, np.ndarray, list[str]]:
     samples: list[StereoSample] = []
     names: list[str] = []
     if middlebury_root:
@@ -156,8 +156,9 @@ def collect(card: registry.ModelCard, middlebury_root: str | None, scenes: int, 
     samples += generated_scenes(scenes)
     names += [f"generated aerial seed {SEED_AERIAL} x {scenes // 2}", f"generated warped seed {SEED_WARPED} x {scenes - scenes // 2}"]
     xs, ys = [], []
+    real = middlebury_pixels if middlebury_pixels is not None else pixels
     for i, s in enumerate(samples):
-        x, y = scene_samples(s, card, rng, spec, pixels)
+        x, y = scene_samples(s, card, rng, spec, real if s.source.startswith("middlebury/") else pixels)
         xs.append(x)
         ys.append(y)
         log(f"scene {i + 1}/{len(samples)} {s.source or 'generated'}: {x.shape[0]} cells")
@@ -270,7 +271,7 @@ def evaluate_wta(card: registry.ModelCard, model, spec: FusionSpec, scenes: list
 def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes: float = 3.0, hidden: int = 16,
          pixels: int = 20000, seed: int = 0, aggregated: tuple[int, ...] = (0,), cache: str | None = None,
          directions: int = 8, prune: float = 0.2, aggregate_cosine: bool = False, check_scenes: int = 4,
-         log=print) -> dict:
+         middlebury_pixels: int | None = None, log=print) -> dict:
     """Train the fusion classifier of ``model_name``, write ``<name>-fusion.onnx`` beside its
     card and record it there (file, SHA-256, inputs, training data, WTA check)."""
     import torch
@@ -285,7 +286,7 @@ def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes
             x, y, names = z["x"], z["y"], [str(v) for v in z["names"]]
         log(f"samples from {cache}")
     else:
-        x, y, names = collect(card, middlebury_root, scenes, rng, spec, pixels, log=log)
+        x, y, names = collect(card, middlebury_root, scenes, rng, spec, pixels, middlebury_pixels, log=log)
         if cache:
             np.savez(cache, x=x, y=y, names=np.array(names))
     t_collect = time.perf_counter() - t0
@@ -319,7 +320,9 @@ def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes
         "check_scenes": f"{check_scenes} generated (aerial seed {SEED_CHECK}, warped seed {SEED_CHECK + 1}), level 0",
         "parity_max_abs": parity,
         "command": (f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
-                    f"--hidden {hidden} --pixels {pixels} --aggregated {' '.join(map(str, aggregated))} "
+                    f"--hidden {hidden} --pixels {pixels} "
+                    + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
+                    + f"--check-scenes {check_scenes} --aggregated {' '.join(map(str, aggregated))} "
                     f"--directions {directions} --prune {prune}" + (" --aggregate-cosine" if aggregate_cosine else "")),
         "date": _dt.date.today().isoformat(),
     }
