@@ -56,7 +56,7 @@ def resolve_model(model: str | None, similarity: str | None) -> tuple[str, str, 
     similarities a model does not ship raise InputError."""
     name = model or registry.default_model()
     if name == "ncc":
-        if similarity not in (None, "cosine") and similarity not in SIMILARITIES:
+        if similarity is not None and similarity not in SIMILARITIES:
             raise InputError(f"unknown similarity {similarity!r}; choose one of {', '.join(SIMILARITIES)}")
         return name, similarity or "cosine", None
     card = registry.get(name)
