@@ -257,3 +257,25 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
     r = match(left, np.roll(left, -2, axis=1), -4, 6, config=MatchConfig(model="msaff", similarity="fused",
                                                                           learned_levels=(0,)))
     assert np.isfinite(r.disparity).all()
+
+
+def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
+    """The card's fusion.sgm_directions sets the paths of the SGM over the fused cost; NCC levels
+    keep MatchConfig.directions."""
+    from service.pipeline import matcher
+    from service.pipeline.matcher import MatchConfig, match
+
+    used = []
+    real = matcher.aggregate
+
+    def spy(volume, penalties, guide, directions):
+        used.append(len(directions))
+        return real(volume, penalties, guide, directions)
+
+    monkeypatch.setattr(matcher, "aggregate", spy)
+    left = _texture(48, 80)
+    match(left, np.roll(left, -2, axis=1), -4, 6, config=MatchConfig(model="msaff", similarity="fused", levels=2,
+                                                                      learned_levels=(0,)))
+    assert card.card["fusion"]["sgm_directions"] == 4
+    # level 1 (NCC): 8 paths, both views; level 0 (fused): the card's 4, both views
+    assert used == [8, 8, 4, 4]

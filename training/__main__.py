@@ -48,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
                          "the classifier (largest cost)")
     fu.add_argument("--aggregate-cosine", action="store_true", help="the SGM-aggregated cosine is an input too")
     fu.add_argument("--middlebury-pixels", type=int, help="pixels sampled per Middlebury scene and level (default --pixels)")
+    fu.add_argument("--sgm-directions", type=int, default=4, choices=[4, 8],
+                    help="SGM paths of the matcher over the fused cost (recorded in the card)")
     fu.add_argument("--check-scenes", type=int, default=4, help="generated scenes of the winner-take-all check")
     fu.add_argument("--cache", help="an .npz of collected samples: read when it exists, else written (a rerun that "
                                     "changes only the classifier skips the collection)")
@@ -76,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         fuse(args.model, args.middlebury or None, args.scenes, args.minutes, args.hidden, args.pixels,
              aggregated=tuple(args.aggregated), cache=args.cache, directions=args.directions, prune=args.prune,
              aggregate_cosine=args.aggregate_cosine, check_scenes=args.check_scenes,
-             middlebury_pixels=args.middlebury_pixels)
+             middlebury_pixels=args.middlebury_pixels, sgm_directions=args.sgm_directions)
     elif args.command == "split-mlp":
         from training.export import add_mlp_split
 

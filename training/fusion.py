@@ -271,7 +271,7 @@ def evaluate_wta(card: registry.ModelCard, model, spec: FusionSpec, scenes: list
 def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes: float = 3.0, hidden: int = 16,
          pixels: int = 20000, seed: int = 0, aggregated: tuple[int, ...] = (0,), cache: str | None = None,
          directions: int = 8, prune: float = 0.2, aggregate_cosine: bool = False, check_scenes: int = 4,
-         middlebury_pixels: int | None = None, log=print) -> dict:
+         middlebury_pixels: int | None = None, sgm_directions: int = 4, log=print) -> dict:
     """Train the fusion classifier of ``model_name``, write ``<name>-fusion.onnx`` beside its
     card and record it there (file, SHA-256, inputs, training data, WTA check)."""
     import torch
@@ -311,6 +311,9 @@ def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes
     doc["fusion"] = {
         "file": path.name,
         **spec.as_card(),
+        # paths of the matcher's SGM over the fused cost: 4 measured better than 8 (the aggregated
+        # inputs carry 8 paths already; README, "Learned cost fusion")
+        "sgm_directions": sgm_directions,
         "hidden": [hidden, hidden],
         "trained_on": names,
         "cells": int(x.shape[0]),
@@ -322,7 +325,7 @@ def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes
         "command": (f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
                     f"--hidden {hidden} --pixels {pixels} "
                     + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
-                    + f"--check-scenes {check_scenes} --aggregated {' '.join(map(str, aggregated))} "
+                    + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} --aggregated {' '.join(map(str, aggregated))} "
                     f"--directions {directions} --prune {prune}" + (" --aggregate-cosine" if aggregate_cosine else "")),
         "date": _dt.date.today().isoformat(),
     }

@@ -59,6 +59,7 @@ class MatchConfig:
     #: penalties at the levels that use a learned cost; None: those tuned for the model and its
     #: similarity, recorded in its card (``sgm``), else ``UNTUNED_LEARNED_PENALTIES``
     learned_penalties: Penalties | None = None
+    #: SGM paths (8 or 4); a cost may ask for its own (``sgm_directions``: the fused cost's card)
     directions: int = 8
     levels: int | None = None
     max_coarse_range: int = 32
@@ -257,7 +258,8 @@ class _View:
 
 def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float]):
     """Cost volume, SGM and winner-take-all of one view over ``rows``."""
-    directions = DIRECTIONS_8 if config.directions == 8 else DIRECTIONS_4
+    paths = getattr(view.cost, "sgm_directions", None) or config.directions
+    directions = DIRECTIONS_8 if paths == 8 else DIRECTIONS_4
     t = time.perf_counter()
     f0 = view.cost.feature_seconds
     vol = view.cost.volume(rows, view.lo[rows], view.hi[rows])

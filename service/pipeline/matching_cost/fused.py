@@ -236,6 +236,9 @@ class FusedCost(MatchingCost):
         self.name = f"{card.name}/fused" + ("/int8" if precision == "int8" else "")
         self.tuned_penalties = card.sgm_penalties("fused")
         self.occlusion_similarity = card.occlusion_similarity("fused")
+        #: SGM paths over the fused cost (the card's ``fusion.sgm_directions``; None: the
+        #: matcher's): the aggregated inputs already carry 8 paths of smoothing
+        self.sgm_directions = (card.card.get("fusion") or {}).get("sgm_directions")
         # the base volumes (and SGM's work volume) and the classifier inputs of a strip
         self.bytes_per_cell = 4 * (self.spec.costs + (2 if self.spec.aggregated else 0)) + 4 * input_count(self.spec.costs)
         self.bytes_per_pixel = self.learned.bytes_per_pixel
