@@ -183,6 +183,9 @@ class FusionSpec:
     #: cells whose aggregated and cosine costs both exceed their pixel's best by more than this
     #: skip the classifier (``fusion_inputs``); inf keeps every cell
     prune: float = np.inf
+    #: SGM paths of the matcher over the fused cost (None: the matcher's own): the aggregated
+    #: inputs already carry 8 paths of smoothing
+    sgm_directions: int | None = None
 
     @classmethod
     def from_card(cls, card: ModelCard) -> "FusionSpec":
@@ -193,7 +196,8 @@ class FusionSpec:
                    directions=int(entry.get("aggregation_directions", 8)),
                    prune=float(prune) if prune is not None else np.inf,
                    aggregate_cosine=bool(entry.get("aggregate_cosine", False)),
-                   cosine_penalties=dict(entry.get("cosine_aggregation_penalties", COSINE_AGGREGATION_PENALTIES)))
+                   cosine_penalties=dict(entry.get("cosine_aggregation_penalties", COSINE_AGGREGATION_PENALTIES)),
+                   sgm_directions=entry.get("sgm_directions"))
 
     @property
     def costs(self) -> int:
@@ -236,9 +240,8 @@ class FusedCost(MatchingCost):
         self.name = f"{card.name}/fused" + ("/int8" if precision == "int8" else "")
         self.tuned_penalties = card.sgm_penalties("fused")
         self.occlusion_similarity = card.occlusion_similarity("fused")
-        #: SGM paths over the fused cost (the card's ``fusion.sgm_directions``; None: the
-        #: matcher's): the aggregated inputs already carry 8 paths of smoothing
-        self.sgm_directions = (card.card.get("fusion") or {}).get("sgm_directions")
+        self.sgm_directions = self.spec.sgm_directions
+        self.source = mirrored_of  # the left view's cost, whose context images this one mirrors
         # the base volumes (and SGM's work volume) and the classifier inputs of a strip
         self.bytes_per_cell = 4 * (self.spec.costs + (2 if self.spec.aggregated else 0)) + 4 * input_count(self.spec.costs)
         self.bytes_per_pixel = self.learned.bytes_per_pixel
@@ -268,8 +271,13 @@ class FusedCost(MatchingCost):
         for c in self.nccs:
             c.prepare(left, right, left_valid, right_valid)
         self.guide = left.astype(np.float32, copy=False)
-        self.context = context_features(left)
-        self.right_edge = context_features(right)[:, :, 2]
+        if self.source is None:
+            self.context = context_features(left)
+            self.right_context = context_features(right)
+        else:  # the mirrored pair: the left view's context images, mirrored (the features are symmetric)
+            self.context = self.source.right_context[:, ::-1]
+            self.right_context = self.source.context[:, ::-1]
+        self.right_edge = self.right_context[:, :, 2]
 
     def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
@@ -277,15 +285,14 @@ class FusedCost(MatchingCost):
         from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate
 
         vols = [c.volume(rows, lo, hi) for c in self.nccs]
-        agg = []
-        directions = DIRECTIONS_8 if self.spec.directions == 8 else DIRECTIONS_4
-        for i in self.spec.aggregated:
-            a = aggregate(vols[i], Penalties(**self.spec.penalties), self.guide[rows], directions)
-            a *= np.float32(1.0 / len(directions))
-            agg.append(a)
         cos = self.learned.volume(rows, lo, hi)
+        directions = DIRECTIONS_8 if self.spec.directions == 8 else DIRECTIONS_4
+        todo = [(vols[i], self.spec.penalties) for i in self.spec.aggregated]
         if self.spec.aggregate_cosine:
-            a = aggregate(cos, Penalties(**self.spec.cosine_penalties), self.guide[rows], directions)
+            todo.append((cos, self.spec.cosine_penalties))
+        agg = []
+        for vol, pen in todo:
+            a = aggregate(vol, Penalties(**pen), self.guide[rows], directions)
             a *= np.float32(1.0 / len(directions))
             agg.append(a)
         return [v.cost for v in vols] + agg + [cos.cost], vols[0].offset
