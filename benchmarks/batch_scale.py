@@ -14,6 +14,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import imagecodecs
@@ -80,14 +81,18 @@ def main() -> None:
                 out = tmp / f"out{n}"
                 s = _run(api.url, rows, out, args.concurrency)
                 rates[n] = args.pairs / s.seconds
-                print(f"{n} worker(s): {args.pairs} pairs {args.size}x{args.size} in {s.seconds:.1f} s = "
-                      f"{rates[n]:.2f} pairs/s (done {s.count('done')}, failed {s.count('failed')}, "
-                      f"retried calls {s.retries})")
+                print(
+                    f"{n} worker(s): {args.pairs} pairs {args.size}x{args.size} in {s.seconds:.1f} s = "
+                    f"{rates[n]:.2f} pairs/s (done {s.count('done')}, failed {s.count('failed')}, "
+                    f"retried calls {s.retries})"
+                )
                 if n == 2:
                     t = time.monotonic()
                     again = _run(api.url, rows, out, args.concurrency)
-                    print(f"rerun (resume): skipped {again.count('skipped')}, done {again.count('done')}, "
-                          f"{time.monotonic() - t:.2f} s")
+                    print(
+                        f"rerun (resume): skipped {again.count('skipped')}, done {again.count('done')}, "
+                        f"{time.monotonic() - t:.2f} s"
+                    )
             finally:
                 cluster.stop()
         print(f"ratio 2 workers / 1 worker: {rates[2] / rates[1]:.2f}")
@@ -101,9 +106,10 @@ def main() -> None:
             api = cluster.start_api()
             cluster.wait_workers(2)
             rep = _Quiet()
-            result = {}
-            th = threading.Thread(target=lambda: result.update(s=_run(api.url, rows, tmp / "out-kill",
-                                                                      args.concurrency, rep)))
+            result: dict[str, Any] = {}
+            th = threading.Thread(
+                target=lambda: result.update(s=_run(api.url, rows, tmp / "out-kill", args.concurrency, rep))
+            )
             t0 = time.monotonic()
             th.start()
             while rep.done < args.pairs // 5:
@@ -119,12 +125,14 @@ def main() -> None:
             th.join()
             s = result["s"]
             jobs = httpx.get(api.url + "/v1/jobs?limit=500", timeout=30).json()
-            statuses = {}
+            statuses: dict[str, int] = {}
             for j in jobs["jobs"]:
                 statuses[j["status"]] = statuses.get(j["status"], 0) + 1
             reruns = sum(j["attempts"] > 1 for j in jobs["jobs"])
-            print(f"batch with kills: done {s.count('done')}, failed {s.count('failed')} in {s.seconds:.1f} s; "
-                  f"retried calls {s.retries}; server jobs {jobs['total']} {statuses}; jobs run twice {reruns}")
+            print(
+                f"batch with kills: done {s.count('done')}, failed {s.count('failed')} in {s.seconds:.1f} s; "
+                f"retried calls {s.retries}; server jobs {jobs['total']} {statuses}; jobs run twice {reruns}"
+            )
         finally:
             cluster.stop()
     finally:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
-import json
 
 import numpy as np
 
@@ -31,8 +30,9 @@ def validation_set(count: int = 6) -> list:
     from training.data.warping import warped_scene
 
     rng_a, rng_w = np.random.default_rng(777), np.random.default_rng(778)
-    return ([aerial_scene(rng_a, AerialSceneConfig(size=(256, 320))) for _ in range(count)]
-            + [warped_scene(rng_w, (256, 320)) for _ in range(count)])
+    return [aerial_scene(rng_a, AerialSceneConfig(size=(256, 320))) for _ in range(count)] + [
+        warped_scene(rng_w, (256, 320)) for _ in range(count)
+    ]
 
 
 def scores(samples, config: MatchConfig) -> dict:
@@ -52,12 +52,17 @@ def scores(samples, config: MatchConfig) -> dict:
         total += int(ok.sum())
     precision = tp / max(1, tp + fp)
     recall = tp / max(1, tp + fn)
-    return {"precision": 100 * precision, "recall": 100 * recall,
-            "f1": 100 * 2 * precision * recall / max(1e-9, precision + recall), "d1": 100 * bad / max(1, total)}
+    return {
+        "precision": 100 * precision,
+        "recall": 100 * recall,
+        "f1": 100 * 2 * precision * recall / max(1e-9, precision + recall),
+        "d1": 100 * bad / max(1, total),
+    }
 
 
 def main() -> None:
     from benchmarks.eval_middlebury import parse_spec
+    from service.inference import card as card_schema
     from service.inference import registry
 
     ap = argparse.ArgumentParser(description=__doc__)
@@ -69,8 +74,10 @@ def main() -> None:
     args = ap.parse_args()
     samples = validation_set()
     base = parse_spec(f"{args.model}/{args.similarity}" + (f":{args.learned_levels}" if args.learned_levels else ""))
-    print(f"validation: {len(samples)} scenes (6 procedural aerial seed 777, 6 warped seed 778), "
-          f"model {args.model}, similarity {args.similarity}")
+    print(
+        f"validation: {len(samples)} scenes (6 procedural aerial seed 777, 6 warped seed 778), "
+        f"model {args.model}, similarity {args.similarity}"
+    )
     print(f"{'threshold':>9} {'occ precision':>13} {'recall':>7} {'F1':>6} {'D1 non-occ':>10}")
     results = {}
     for tau in args.thresholds:
@@ -80,17 +87,20 @@ def main() -> None:
     best = max(results, key=lambda t: results[t]["f1"])
     print(f"best F1 at threshold {best:.2f}")
     if args.write_card:
-        path = registry.models_dir() / f"{args.model}.card.json"
-        card = json.loads(path.read_text())
-        card.setdefault("occlusion", {})[args.similarity] = {
-            "threshold": best,
-            "f1": round(results[best]["f1"], 1),
-            "f1_without": round(results[0.0]["f1"], 1) if 0.0 in results else None,
-            "d1": round(results[best]["d1"], 2),
-            "command": f"python -m benchmarks.calibrate_occlusion --model {args.model} --similarity {args.similarity} --write-card",
-            "date": _dt.date.today().isoformat(),
-        }
-        path.write_text(json.dumps(card, indent=2) + "\n")
+        path = card_schema.card_path(registry.models_dir(), args.model)
+        card = card_schema.load(path)
+        card.occlusion[args.similarity] = card_schema.OcclusionEntry.model_validate(
+            {
+                "threshold": best,
+                "f1": round(results[best]["f1"], 1),
+                "f1_without": round(results[0.0]["f1"], 1) if 0.0 in results else None,
+                "d1": round(results[best]["d1"], 2),
+                "command": f"python -m benchmarks.calibrate_occlusion --model {args.model} "
+                f"--similarity {args.similarity} --write-card",
+                "date": _dt.date.today().isoformat(),
+            }
+        )
+        card_schema.save(card, path)
         print(f"recorded in {path}")
 
 

@@ -62,19 +62,26 @@ def main() -> None:
     for name, cost in costs.items():
         disp = libsgm_aggregate(cost, 0.1, 1.0).argmin(2).astype(np.float32)
         sgm_disp[name] = disp
-        print(f"{name:<16} {d1(cost.argmin(2), region):6.2f} {d1(disp, region):6.2f} "
-              f"{d1(disp, region & p.disc):9.2f} {d1(disp, region & ~p.disc):14.2f}")
+        print(
+            f"{name:<16} {d1(cost.argmin(2), region):6.2f} {d1(disp, region):6.2f} "
+            f"{d1(disp, region & p.disc):9.2f} {d1(disp, region & ~p.disc):14.2f}"
+        )
     disp = sgm_disp[f"{args.model} cosine"]
     err = disp - p.disparity
     near = region & p.disc
-    print(f"{args.model} after SGM, near discontinuities: too large (fattening) "
-          f"{100 * float((err[near] > 1).mean()):.2f}%, too small {100 * float((err[near] < -1).mean()):.2f}%")
+    print(
+        f"{args.model} after SGM, near discontinuities: too large (fattening) "
+        f"{100 * float((err[near] > 1).mean()):.2f}%, too small {100 * float((err[near] < -1).mean()):.2f}%"
+    )
     truth = np.nan_to_num(p.disparity)
     jump = (maximum_filter(truth, 3) - minimum_filter(truth, 3)) > 2
     dist = distance_transform_edt(~jump)
     for a, b in ((0, 2), (2, 4), (4, 8), (8, 16), (16, None)):
         mask = region & (dist >= a) & (dist < (b if b is not None else np.inf))
-        print(f"  {a}-{b if b is not None else ''} px from a jump: {100 * mask.sum() / region.sum():5.1f}% of pixels, D1 {d1(disp, mask):5.1f}%")
+        print(
+            f"  {a}-{b if b is not None else ''} px from a jump: {100 * mask.sum() / region.sum():5.1f}% of pixels, "
+            f"D1 {d1(disp, mask):5.1f}%"
+        )
 
 
 if __name__ == "__main__":

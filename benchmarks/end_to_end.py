@@ -37,9 +37,14 @@ def main() -> None:
         e = np.abs(d - s.disparity)
         return 100.0 * float((np.where(np.isfinite(e), e, np.inf)[ok] > 1).mean())
 
-    print(f"{args.size}x{args.size} pair, range {args.disp_min}..{args.disp_max}, levels {[lv.index for lv in ours.levels]}")
-    print(f"  deepsim NCC {t_ours / mp:7.2f} s/MP   D1 {d1(ours.disparity):5.2f}%   stages " +
-          ", ".join(f"{k} {v:.2f}s" for k, v in ours.timings.items()))
+    print(
+        f"{args.size}x{args.size} pair, range {args.disp_min}..{args.disp_max}, "
+        f"levels {[lv.index for lv in ours.levels]}"
+    )
+    print(
+        f"  deepsim NCC {t_ours / mp:7.2f} s/MP   D1 {d1(ours.disparity):5.2f}%   stages "
+        + ", ".join(f"{k} {v:.2f}s" for k, v in ours.timings.items())
+    )
     print(f"  OpenCV SGBM {t_peer / mp:7.2f} s/MP   D1 {d1(peer):5.2f}%")
     print(f"  ratio ours/SGBM {t_ours / t_peer:.1f}")
 

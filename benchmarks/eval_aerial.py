@@ -28,7 +28,7 @@ def evaluate(models: tuple[str, ...] = ("ncc", "msaff"), count: int = 6) -> dict
 
     scenes = held_out_aerial(count=count)
     methods = [f"deepsim_{m}" for m in models] + ["sgbm"]
-    disp = {m: [] for m in methods}
+    disp: dict[str, list[np.ndarray]] = {m: [] for m in methods}
     truth, region = [], []
     for s in scenes:
         lo = int(np.floor(np.nanmin(s.disparity))) - 2

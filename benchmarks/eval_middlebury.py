@@ -30,24 +30,29 @@ def parse_spec(spec: str, base: MatchConfig | None = None) -> MatchConfig:
     """The configuration of a method spec ``MODEL[/SIMILARITY][@PRECISION][:LEVELS]``: for example
     ``ncc``, ``msaff`` (the card's defaults), ``msaff/cosine``, ``msaff/fused@int8``,
     ``msaff/fused:0`` (learned at full resolution only; levels comma-separated, ``paper`` for the
-    paper's split 0,1,2)."""
+    paper's split 0,1,2), ``msaff/mlp+split`` (the MLP through its split graphs)."""
     from service.inference import registry
 
     rest, _, levels = spec.partition(":")
     rest, _, precision = rest.partition("@")
     model, _, similarity = rest.partition("/")
-    cfg = dataclasses.replace(base or MatchConfig(), model=model, precision=precision or "fp32")
+    similarity, split, _ = similarity.partition("+split")
+    cfg = dataclasses.replace(base or MatchConfig(), model=model, precision=precision or "fp32", mlp_split=bool(split))
     if model != "ncc":
         card = registry.get(model)
-        cfg = dataclasses.replace(cfg, similarity=similarity or card.default_similarity,
-                                  learned_levels=card.default_learned_levels)
+        cfg = dataclasses.replace(
+            cfg, similarity=similarity or card.default_similarity, learned_levels=card.default_learned_levels
+        )
     if levels:
-        cfg = dataclasses.replace(cfg, learned_levels=None if levels == "paper" else
-                                  tuple(int(v) for v in levels.split(",") if v != ""))
+        cfg = dataclasses.replace(
+            cfg, learned_levels=None if levels == "paper" else tuple(int(v) for v in levels.split(",") if v != "")
+        )
     return cfg
 
 
-def evaluate(root: str, scenes: list[str], config: MatchConfig | None = None, models: tuple[str, ...] = ("ncc",)) -> list[dict]:
+def evaluate(
+    root: str, scenes: list[str], config: MatchConfig | None = None, models: tuple[str, ...] = ("ncc",)
+) -> list[dict]:
     """One row per scene: D1/D2/D3 of each of our ``models`` (key deepsim_<model>) and of SGBM."""
     rows = []
     for name in scenes:
@@ -74,9 +79,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", required=True, help="folder of the Middlebury scenes")
     ap.add_argument("--scenes", nargs="*", default=list(middlebury.SCENES))
-    ap.add_argument("--models", nargs="*", default=["ncc"], help="our methods: MODEL[/SIMILARITY][@PRECISION][:LEVELS], e.g. ncc msaff/cosine msaff/fused@int8 msaff/fused:0")
-    ap.add_argument("--validation", action="store_true",
-                    help="also the generated validation set (12 scenes of benchmarks.calibrate_occlusion): D1 per method")
+    ap.add_argument(
+        "--models",
+        nargs="*",
+        default=["ncc"],
+        help="our methods: MODEL[/SIMILARITY][@PRECISION][:LEVELS], "
+        "e.g. ncc msaff/cosine msaff/fused@int8 msaff/fused:0",
+    )
+    ap.add_argument(
+        "--validation",
+        action="store_true",
+        help="also the generated validation set (12 scenes of benchmarks.calibrate_occlusion): D1 per method",
+    )
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
     rows = evaluate(args.data, args.scenes, models=tuple(args.models))
@@ -87,15 +101,19 @@ def main() -> None:
         cells = " | ".join(f"{r[m]['D1']:6.2f} {r[m]['D2']:6.2f} {r[m]['D3']:6.2f}" for m in methods)
         secs = " / ".join(f"{r['seconds'][m]:.2f}" for m in methods)
         print(f"{r['scene']:<9} {r['range'][0]}..{r['range'][1]:<4} | {cells} | {secs}")
-    print("near discontinuities (disc.png), D1: " + "; ".join(
-        f"{r['scene']} " + "/".join(f"{r[m + '_disc']['D1']:.1f}" for m in methods) for r in rows))
+    print(
+        "near discontinuities (disc.png), D1: "
+        + "; ".join(f"{r['scene']} " + "/".join(f"{r[m + '_disc']['D1']:.1f}" for m in methods) for r in rows)
+    )
     if args.validation:
         from benchmarks.calibrate_occlusion import scores, validation_set
 
         samples = validation_set()
         val = {m: round(scores(samples, parse_spec(m))["d1"], 2) for m in args.models}
-        print("generated validation set (6 aerial seed 777, 6 warped seed 778), D1 non-occluded: "
-              + "; ".join(f"{m} {v:.2f}" for m, v in val.items()))
+        print(
+            "generated validation set (6 aerial seed 777, 6 warped seed 778), D1 non-occluded: "
+            + "; ".join(f"{m} {v:.2f}" for m, v in val.items())
+        )
         rows.append({"scene": "validation", "D1": val})
     if args.json:
         with open(args.json, "w") as f:

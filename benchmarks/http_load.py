@@ -23,7 +23,7 @@ import imagecodecs
 import numpy as np
 
 from benchmarks.server_process import Server
-from service.api.settings import Settings
+from service.core.settings import Settings
 from service.run import MatchRequest, run_match
 from service.synthetic import random_dot_scene
 
@@ -49,14 +49,39 @@ def main() -> None:
     # the in-process and command-line references use the threads one server worker gets
     threads = Settings(**({"workers": args.workers} if args.workers else {})).threads_per_worker
     os.environ["DEEPSIM_THREADS"] = str(threads)
-    req = MatchRequest(str(tmp / "left.png"), str(tmp / "right.png"), str(tmp / "inproc"), -12, 16, args.model)
+    req = MatchRequest(
+        left=str(tmp / "left.png"),
+        right=str(tmp / "right.png"),
+        out_dir=str(tmp / "inproc"),
+        disp_min=-12,
+        disp_max=16,
+        model=args.model,
+    )
     run_match(req)
     inproc = statistics.median(run_match(req)["timings_s"]["total"] for _ in range(5))
     cli = []
     for _ in range(3):
         t = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "service.cli", "match", req.left, req.right, "--out", str(tmp / "cli"),
-                        "--disp-min", "-12", "--disp-max", "16", "--model", args.model, "--quiet"], check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "service.cli",
+                "match",
+                req.left,
+                req.right,
+                "--out",
+                str(tmp / "cli"),
+                "--disp-min",
+                "-12",
+                "--disp-max",
+                "16",
+                "--model",
+                args.model,
+                "--quiet",
+            ],
+            check=True,
+        )
         cli.append(time.perf_counter() - t)
 
     extra = {"workers": args.workers} if args.workers else {}
@@ -78,10 +103,14 @@ def main() -> None:
         with srv.client() as c:
             c.post("/v1/match", files=files, data=form).raise_for_status()  # warm the worker
             workers = c.get("/readyz").json()["workers"]
-        print(f"pair {args.size}x{args.size}, model {args.model}, server workers {workers['workers']} x "
-              f"{workers['threads_per_worker']} threads, queue {workers['queue_size']}")
-        print(f"in-process run_match ({threads} thread(s), as a worker): {inproc * 1000:.0f} ms; `deepsim match` "
-              f"command: {statistics.median(cli) * 1000:.0f} ms (includes interpreter start)")
+        print(
+            f"pair {args.size}x{args.size}, model {args.model}, server workers {workers['workers']} x "
+            f"{workers['threads_per_worker']} threads, queue {workers['queue_size']}"
+        )
+        print(
+            f"in-process run_match ({threads} thread(s), as a worker): {inproc * 1000:.0f} ms; `deepsim match` "
+            f"command: {statistics.median(cli) * 1000:.0f} ms (includes interpreter start)"
+        )
         print(f"{'clients':>7} {'req/s':>7} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'429s':>5}")
         for clients in (1, 4, 16):
             lat: list[float] = []
@@ -89,7 +118,7 @@ def main() -> None:
             lock = threading.Lock()
             per_client = max(1, args.requests // clients)
 
-            def client(_):
+            def client(_, per_client=per_client, lat=lat, lock=lock, retries=retries):
                 with srv.client() as c:
                     for _ in range(per_client):
                         t = time.perf_counter()
@@ -109,12 +138,17 @@ def main() -> None:
                 list(ex.map(client, range(clients)))
             wall = time.perf_counter() - t0
             ms = [1000 * v for v in lat]
-            print(f"{clients:>7} {len(lat) / wall:7.2f} {_pct(ms, 50):8.0f} {_pct(ms, 95):8.0f} {_pct(ms, 99):8.0f} "
-                  f"{retries[0]:>5}")
+            print(
+                f"{clients:>7} {len(lat) / wall:7.2f} {_pct(ms, 50):8.0f} {_pct(ms, 95):8.0f} {_pct(ms, 99):8.0f} "
+                f"{retries[0]:>5}"
+            )
             if clients == 1:
                 p50 = _pct(lat, 50)
-                print(f"        HTTP overhead at 1 client: {1000 * (p50 - inproc):.0f} ms over in-process "
-                      f"({p50 / inproc:.2f}x); the command line takes {statistics.median(cli) / p50:.1f}x the HTTP latency")
+                print(
+                    f"        HTTP overhead at 1 client: {1000 * (p50 - inproc):.0f} ms over in-process "
+                    f"({p50 / inproc:.2f}x); the command line takes "
+                    f"{statistics.median(cli) / p50:.1f}x the HTTP latency"
+                )
         print(f"peak RSS of server + workers: {peak[0] / 2**20:.0f} MiB")
     finally:
         done.set()

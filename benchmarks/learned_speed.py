@@ -91,9 +91,13 @@ def main() -> None:
     ap.add_argument("--model", default="msaff")
     ap.add_argument("--disp-min", type=int, default=-48)
     ap.add_argument("--disp-max", type=int, default=63)
-    ap.add_argument("--methods", nargs="*", default=None,
-                    help="end-to-end methods as MODEL[/SIMILARITY][@PRECISION][:LEVELS] (default: ncc, the model's "
-                         "cosine fp32 and int8, fused and fused:0 when it ships them); ratios are against MODEL/cosine")
+    ap.add_argument(
+        "--methods",
+        nargs="*",
+        default=None,
+        help="end-to-end methods as MODEL[/SIMILARITY][@PRECISION][:LEVELS] (default: ncc, the model's "
+        "cosine fp32 and int8, fused and fused:0 when it ships them); ratios are against MODEL/cosine",
+    )
     args = ap.parse_args()
     threads = len(os.sched_getaffinity(0))
     card = registry.get(args.model)
@@ -101,24 +105,35 @@ def main() -> None:
     macs = macs_per_pixel(card.features)
     mp = args.size * args.size / 1e6
     print(f"machine float32 floor: {floor / 1e9:.1f} GMAC/s ({2 * floor / 1e9:.1f} GFLOP/s), {threads} threads")
-    print(f"{args.model}: {macs / 1e3:.0f} kMAC per pixel; floor time {macs * args.size**2 / floor:.2f} s for "
-          f"{args.size}x{args.size}")
+    print(
+        f"{args.model}: {macs / 1e3:.0f} kMAC per pixel; floor time {macs * args.size**2 / floor:.2f} s for "
+        f"{args.size}x{args.size}"
+    )
     for precision in ("fp32", "int8"):
         path = card.features_for(precision)
         t = feature_rate(path, args.size, threads)
         rate = macs * args.size**2 / t
-        print(f"  features {precision}: {t:.2f} s per {args.size}^2 image = {rate / 1e9:.1f} GMAC/s"
-              + (f", {rate / floor:.2f} of the float32 floor" if precision == "fp32" else
-                 f" (fp32-equivalent), {rate / floor:.2f} of the float32 floor"))
+        print(
+            f"  features {precision}: {t:.2f} s per {args.size}^2 image = {rate / 1e9:.1f} GMAC/s"
+            + (
+                f", {rate / floor:.2f} of the float32 floor"
+                if precision == "fp32"
+                else f" (fp32-equivalent), {rate / floor:.2f} of the float32 floor"
+            )
+        )
     s = random_dot_scene(args.size, seed=3, depth=3.0)
     ok = ~s.occluded
     from benchmarks.eval_middlebury import parse_spec
 
-    methods = args.methods or (["ncc", f"{args.model}/cosine", f"{args.model}/cosine@int8"]
-                               + ([f"{args.model}/fused", f"{args.model}/fused:0"] if card.fusion else []))
-    print(f"end to end, {args.size}x{args.size} random-dot pair, range {args.disp_min}..{args.disp_max} "
-          "(features of both views and both matching directions; stage times are summed over the two "
-          "views, which run in two threads):")
+    methods = args.methods or (
+        ["ncc", f"{args.model}/cosine", f"{args.model}/cosine@int8"]
+        + ([f"{args.model}/fused", f"{args.model}/fused:0"] if card.fusion else [])
+    )
+    print(
+        f"end to end, {args.size}x{args.size} random-dot pair, range {args.disp_min}..{args.disp_max} "
+        "(features of both views and both matching directions; stage times are summed over the two "
+        "views, which run in two threads):"
+    )
     base = None
     for spec in methods:
         cfg = parse_spec(spec)
@@ -130,8 +145,11 @@ def main() -> None:
         d1 = 100.0 * float((np.abs(r.disparity - s.disparity)[ok] > 1).mean())
         stages = {k: v / mp for k, v in r.timings.items() if v > 0.005}
         ratio = f"  {total / base:4.2f}x {args.model}/cosine" if base else ""
-        print(f"  {spec:<20} {total / mp:6.2f} s/MP  D1 {d1:5.2f}%{ratio}  per stage s/MP: "
-              + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()), flush=True)
+        print(
+            f"  {spec:<20} {total / mp:6.2f} s/MP  D1 {d1:5.2f}%{ratio}  per stage s/MP: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()),
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

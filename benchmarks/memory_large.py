@@ -47,10 +47,26 @@ def main() -> None:
             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)"
         )
         res = subprocess.run(
-            [sys.executable, "-c", wrapper, "match", str(folder / "left.tif"), str(folder / "right.tif"),
-             "--out", str(out), "--disp-min", str(args.disp_min), "--disp-max", str(args.disp_max), "--quiet",
-             "--model", args.model],
-            check=True, capture_output=True, text=True,
+            [
+                sys.executable,
+                "-c",
+                wrapper,
+                "match",
+                str(folder / "left.tif"),
+                str(folder / "right.tif"),
+                "--out",
+                str(out),
+                "--disp-min",
+                str(args.disp_min),
+                "--disp-max",
+                str(args.disp_max),
+                "--quiet",
+                "--model",
+                args.model,
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
         )
         wall = time.perf_counter() - t
         peak = int(res.stdout.split()[-1]) / 2**20  # KiB -> GiB
@@ -59,8 +75,11 @@ def main() -> None:
         ok = tifffile.imread(folder / "occ.tif") == 0
         d1 = 100.0 * float((np.abs(disp - truth)[ok] > 1).mean())
         meta = json.loads((out / "metadata.json").read_text())
-    print(f"{args.model}, {args.size}x{args.size}, range {args.disp_min}..{args.disp_max}: peak RSS of deepsim match {peak:.2f} GiB, "
-          f"{wall:.1f} s, {wall / (args.size**2 / 1e6):.2f} s/MP, D1 {d1:.2f}%")
+    print(
+        f"{args.model}, {args.size}x{args.size}, range {args.disp_min}..{args.disp_max}: "
+        f"peak RSS of deepsim match {peak:.2f} GiB, "
+        f"{wall:.1f} s, {wall / (args.size**2 / 1e6):.2f} s/MP, D1 {d1:.2f}%"
+    )
     print("  stages: " + ", ".join(f"{k} {v:.1f}s" for k, v in meta["timings_s"].items()))
 
 

@@ -20,9 +20,16 @@ def sgbm(left: np.ndarray, right: np.ndarray, disp_min: int, disp_max: int, bloc
     pad = max(0, disp_min + n)
     left = np.pad(left, ((0, 0), (pad, 0)), mode="edge")
     right = np.pad(right, ((0, 0), (pad, 0)), mode="edge")
-    matcher = cv2.StereoSGBM_create(
-        minDisparity=disp_min, numDisparities=n, blockSize=block, P1=8 * block * block, P2=32 * block * block,
-        disp12MaxDiff=-1, uniquenessRatio=0, speckleWindowSize=0, mode=cv2.STEREO_SGBM_MODE_HH,
+    matcher = cv2.StereoSGBM.create(
+        minDisparity=disp_min,
+        numDisparities=n,
+        blockSize=block,
+        P1=8 * block * block,
+        P2=32 * block * block,
+        disp12MaxDiff=-1,
+        uniquenessRatio=0,
+        speckleWindowSize=0,
+        mode=cv2.STEREO_SGBM_MODE_HH,
     )
     d = matcher.compute(left, right).astype(np.float32)[:, pad:] / 16.0
     d[d < disp_min] = np.nan

@@ -25,9 +25,16 @@ class Server:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = dict(os.environ)
-        self.env.update({"DEEPSIM_HOST": "127.0.0.1", "DEEPSIM_PORT": str(self.port),
-                         "DEEPSIM_DATA_DIR": str(self.data_dir), "DEEPSIM_CPU_BUDGET": "2",
-                         "DEEPSIM_WORKERS": "1", "DEEPSIM_SHUTDOWN_GRACE_S": "2"})
+        self.env.update(
+            {
+                "DEEPSIM_HOST": "127.0.0.1",
+                "DEEPSIM_PORT": str(self.port),
+                "DEEPSIM_DATA_DIR": str(self.data_dir),
+                "DEEPSIM_CPU_BUDGET": "2",
+                "DEEPSIM_WORKERS": "1",
+                "DEEPSIM_SHUTDOWN_GRACE_S": "2",
+            }
+        )
         self.env.update({f"DEEPSIM_{k.upper()}": str(v) for k, v in settings.items()})
         self.proc: subprocess.Popen | None = None
         #: the command that serves (default: this interpreter's ``service.cli serve``)
@@ -35,11 +42,12 @@ class Server:
         self.cwd: Path | None = None
         self.log = self.data_dir.parent / f"server-{self.port}.log"
 
-    def start(self, ready_timeout: float = 90.0) -> "Server":
+    def start(self, ready_timeout: float = 90.0) -> Server:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log, "ab")
-        self.proc = subprocess.Popen(self.command, env=self.env, cwd=self.cwd, stdout=self._log,
-                                     stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(
+            self.command, env=self.env, cwd=self.cwd, stdout=self._log, stderr=subprocess.STDOUT
+        )
         deadline = time.monotonic() + ready_timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -65,6 +73,8 @@ class Server:
         """Resident memory of the server and its worker processes together."""
         import psutil
 
+        if self.proc is None:
+            return 0
         try:
             root = psutil.Process(self.proc.pid)
             procs = [root, *root.children(recursive=True)]
@@ -100,9 +110,23 @@ class RedisProcess:
             raise RuntimeError("redis-server not found: install it (Debian: apt-get install redis-server)")
         self.port = free_port()
         self.url = f"redis://127.0.0.1:{self.port}/0"
-        self.proc = subprocess.Popen([exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
-                                      "--appendonly", "no", "--dir", str(directory)],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(
+            [
+                exe,
+                "--port",
+                str(self.port),
+                "--bind",
+                "127.0.0.1",
+                "--save",
+                "",
+                "--appendonly",
+                "no",
+                "--dir",
+                str(directory),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         import redis
 
         for _ in range(100):
@@ -132,12 +156,21 @@ class CeleryCluster:
     def start_worker(self, name: str, processes: int = 1, threads: int = 1) -> None:
         env = dict(os.environ)
         env.update({f"DEEPSIM_{k.upper()}": str(v) for k, v in self.env.items()})
-        env.update({"DEEPSIM_DATA_DIR": str(self.data), "DEEPSIM_WORKERS": str(processes),
-                    "DEEPSIM_CPU_BUDGET": str(processes * threads)})
+        env.update(
+            {
+                "DEEPSIM_DATA_DIR": str(self.data),
+                "DEEPSIM_WORKERS": str(processes),
+                "DEEPSIM_CPU_BUDGET": str(processes * threads),
+            }
+        )
         log = open(self.root / f"{name}.log", "ab")
         self.workers[name] = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "worker", "--name", f"{name}@test"],
-            env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
     def start_api(self, **extra) -> Server:
         srv = Server(self.data, **self.env, **extra)

@@ -13,7 +13,7 @@ import numpy as np
 
 from benchmarks.peers import libsgm_aggregate
 from service.pipeline.sgm import Penalties, aggregate
-from service.pipeline.volume import INVALID, BandedVolume
+from service.pipeline.volume import BandedVolume
 
 
 def best_of(fn, repeat: int) -> tuple[float, object]:
@@ -50,8 +50,10 @@ def main() -> None:
     banded = np.take_along_axis(cost, offset[:, :, None] + np.arange(band)[None, None, :], axis=2)
     t_band, _ = best_of(lambda: aggregate(BandedVolume(np.ascontiguousarray(banded), offset), pen), args.repeat)
     print(f"banded, per-pixel offsets, band {band} in the same {k}-disparity range:")
-    print(f"  memory {banded.nbytes / 2**20:.0f} MiB vs dense {cost.nbytes / 2**20:.0f} MiB "
-          f"({banded.nbytes / cost.nbytes:.2f}x); time {t_band:.3f} s vs dense {t_our:.3f} s ({t_band / t_our:.2f}x)")
+    print(
+        f"  memory {banded.nbytes / 2**20:.0f} MiB vs dense {cost.nbytes / 2**20:.0f} MiB "
+        f"({banded.nbytes / cost.nbytes:.2f}x); time {t_band:.3f} s vs dense {t_our:.3f} s ({t_band / t_our:.2f}x)"
+    )
 
 
 if __name__ == "__main__":

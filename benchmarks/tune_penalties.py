@@ -13,27 +13,31 @@ import argparse
 import dataclasses
 import datetime as _dt
 import itertools
-import json
 
 from benchmarks.calibrate_occlusion import scores, validation_set
 from benchmarks.eval_middlebury import evaluate, parse_spec
+from service.inference import card as card_schema
 from service.inference import registry
-from service.pipeline.matcher import MatchConfig
 from service.pipeline.sgm import Penalties
 
 
 def write_card(model: str, similarity: str, best: Penalties, score: dict, scenes: list[str], command: str) -> None:
-    path = registry.models_dir() / f"{model}.card.json"
-    card = json.loads(path.read_text())
-    card.setdefault("sgm", {})[similarity] = {
-        "penalties": dataclasses.asdict(best),
-        "tuned_on": scenes + ["generated validation set (benchmarks.calibrate_occlusion: aerial seed 777, "
-                              "warped photographs seed 778)"],
-        "D1_percent": score,
-        "command": command,
-        "date": _dt.date.today().isoformat(),
-    }
-    path.write_text(json.dumps(card, indent=2) + "\n")
+    path = card_schema.card_path(registry.models_dir(), model)
+    card = card_schema.load(path)
+    card.sgm[similarity] = card_schema.SgmEntry.model_validate(
+        {
+            "penalties": dataclasses.asdict(best),
+            "tuned_on": scenes
+            + [
+                "generated validation set (benchmarks.calibrate_occlusion: aerial seed 777, "
+                "warped photographs seed 778)"
+            ],
+            "D1_percent": score,
+            "command": command,
+            "date": _dt.date.today().isoformat(),
+        }
+    )
+    card_schema.save(card, path)
     print(f"recorded in {path}")
 
 
@@ -56,7 +60,6 @@ def main() -> None:
     learned = args.model != "ncc"
     if args.write_card and not learned:
         ap.error("--write-card is for learned models (NCC's penalties live in MatchConfig)")
-    key = "learned_penalties" if learned else "penalties"
     samples = None if args.no_validation else validation_set()
     results = []
     for p1, p2, beta, floor in itertools.product(args.p1, args.p2, args.beta, args.floor):
@@ -66,7 +69,8 @@ def main() -> None:
         spec = args.model if not learned else f"{args.model}/{args.similarity}"
         if learned and args.learned_levels:
             spec += f":{args.learned_levels}"
-        cfg = dataclasses.replace(parse_spec(spec), **{key: pen})
+        base = parse_spec(spec)
+        cfg = dataclasses.replace(base, learned_penalties=pen) if learned else dataclasses.replace(base, penalties=pen)
         rows = evaluate(args.data, args.scenes, cfg, models=(spec,))
         d1 = [r[f"deepsim_{spec}"]["D1"] for r in rows]
         score = {"middlebury": round(sum(d1) / len(d1), 3)}
@@ -74,16 +78,21 @@ def main() -> None:
             score["validation"] = round(scores(samples, cfg)["d1"], 3)
         mean = sum(score.values()) / len(score)
         results.append((mean, pen, score))
-        print(f"P1 {p1:<5} P2 {p2:<5} beta {beta:<5} floor {floor:<5} Middlebury D1 {d1} mean {score['middlebury']:.2f}"
-              + (f", validation D1 {score['validation']:.2f}" if samples is not None else "")
-              + f"; score {mean:.2f}", flush=True)
+        print(
+            f"P1 {p1:<5} P2 {p2:<5} beta {beta:<5} floor {floor:<5} Middlebury D1 {d1} mean {score['middlebury']:.2f}"
+            + (f", validation D1 {score['validation']:.2f}" if samples is not None else "")
+            + f"; score {mean:.2f}",
+            flush=True,
+        )
     best = min(results, key=lambda r: r[0])
     print(f"best: {best[1]} score {best[0]:.2f} ({best[2]})")
     if args.write_card:
         levels = f"--learned-levels {args.learned_levels} " if args.learned_levels else ""
-        command = (f"python -m benchmarks.tune_penalties --model {args.model} --similarity {args.similarity} {levels}"
-                   f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} "
-                   f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card")
+        command = (
+            f"python -m benchmarks.tune_penalties --model {args.model} --similarity {args.similarity} {levels}"
+            f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} "
+            f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card"
+        )
         write_card(args.model, args.similarity, best[1], best[2], args.scenes, command)
 
 

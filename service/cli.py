@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import time
 
 from service import __version__
+from service.core.failures import FailureKind, describe
+from service.core.request import MatchParams, MatchRequest, cli_flag
 from service.errors import InputError
 from service.pipeline.matcher import MatchConfig
-from service.pipeline.sgm import Penalties
-from service.run import PRECISIONS, SIMILARITIES, MatchRequest, run_match
+from service.run import run_match
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,34 +27,16 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("left")
     m.add_argument("right")
     m.add_argument("--out", required=True, help="output folder (created)")
-    m.add_argument("--disp-min", type=int, help="smallest disparity, pixels (default -width/8)")
-    m.add_argument("--disp-max", type=int, help="largest disparity, pixels (default +width/8)")
-    m.add_argument("--model", help="ncc, or a model shipped in models/ (DEEPSIM_MODELS_DIR); default: the model "
-                                   "whose card says default (deepsim models lists them), else ncc")
-    m.add_argument("--similarity", choices=SIMILARITIES,
-                   help="learned similarity: cosine, mlp, or fused (NCC and cosine fused by the model's "
-                        "classifier); default: the one the model's card names")
-    m.add_argument("--precision", default="fp32", choices=PRECISIONS,
-                   help="learned feature graph: fp32, or int8 (statically quantised; faster)")
+    for name, info in MatchParams.model_fields.items():  # the request schema's fields, as options
+        m.add_argument(cli_flag(name), dest=name, metavar=name.upper(), help=info.description)
     m.add_argument("--left-mask", help="left validity mask, non-zero = valid")
     m.add_argument("--right-mask", help="right validity mask, non-zero = valid")
-    m.add_argument("--levels", type=int, help="number of pyramid levels (default: from the range and size)")
-    m.add_argument("--learned-levels", help="levels that use the learned model, e.g. 0,1,2 (0 = full resolution, "
-                                            "k = 1/2^k; default: the model card's, else 1/4 to full resolution, "
-                                            "the paper's split)")
-    m.add_argument("--p1", type=float, help="SGM penalty P1 (cost units), at every level (default: the NCC values, "
-                                            "and at learned levels those tuned in the model card)")
-    m.add_argument("--p2", type=float, help="SGM penalty P2 (cost units), at every level; adaptive: its alpha and "
-                                            "gamma scale with it (the edge shape is kept)")
-    m.add_argument(
-        "--p2-mode", choices=("adaptive", "constant"),
-        help="adaptive (default): P2 from the image gradient, Pandora's inverseGradient; constant: P2 everywhere",
-    )
     m.add_argument("--memory-mb", type=float, help="memory budget per row strip, MiB")
     m.add_argument("--quiet", action="store_true", help="no progress on stderr")
     m.add_argument("--debug", action="store_true", help="show tracebacks")
     s = sub.add_parser(
-        "serve", help="start the HTTP service",
+        "serve",
+        help="start the HTTP service",
         description="Start the HTTP service. Every setting also reads DEEPSIM_<NAME> (see README).",
     )
     s.add_argument("--host", help="interface to listen on (DEEPSIM_HOST, default 127.0.0.1)")
@@ -62,17 +44,19 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--data-dir", help="job store and results (DEEPSIM_DATA_DIR)")
     s.add_argument("--workers", type=int, help="worker processes (DEEPSIM_WORKERS)")
     w = sub.add_parser(
-        "worker", help="run a Celery worker (DEEPSIM_BACKEND=celery scale-out)",
+        "worker",
+        help="run a Celery worker (DEEPSIM_BACKEND=celery scale-out)",
         description="Run a Celery worker taking jobs from DEEPSIM_REDIS_URL. Same settings as the API; the data "
-                    "directory must be the same shared storage, mounted at the same path.",
+        "directory must be the same shared storage, mounted at the same path.",
     )
     w.add_argument("--workers", type=int, help="worker processes (DEEPSIM_WORKERS)")
     w.add_argument("--name", help="Celery node name (default deepsim-<pid>@<host>)")
     b = sub.add_parser(
-        "batch", help="send the pairs of a manifest to a service",
+        "batch",
+        help="send the pairs of a manifest to a service",
         description="Send every row of MANIFEST (CSV or JSON Lines: id, left, right, optional left_mask, right_mask, "
-                    "disp_min, disp_max, model, similarity, output; paths relative to the manifest) to a DeepSim "
-                    "service and download the results. A rerun skips finished rows and resumes submitted ones.",
+        "disp_min, disp_max, model, similarity, output; paths relative to the manifest) to a DeepSim "
+        "service and download the results. A rerun skips finished rows and resumes submitted ones.",
     )
     b.add_argument("manifest")
     b.add_argument("--url", required=True, help="service address, e.g. http://127.0.0.1:8000")
@@ -80,8 +64,11 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--concurrency", type=int, default=4, help="rows in flight at once (default 4)")
     b.add_argument("--api-key", default=os.environ.get("DEEPSIM_API_KEY"), help="X-API-Key (or DEEPSIM_API_KEY)")
     b.add_argument("--force", action="store_true", help="redo every row, finished ones too")
-    b.add_argument("--server-root", help="send paths relative to this folder (the server's DEEPSIM_INPUT_ROOT, "
-                                         "shared storage) instead of uploading the files")
+    b.add_argument(
+        "--server-root",
+        help="send paths relative to this folder (the server's DEEPSIM_INPUT_ROOT, "
+        "shared storage) instead of uploading the files",
+    )
     b.add_argument("--json", action="store_true", help="JSON lines on stdout instead of progress")
     return p
 
@@ -100,8 +87,14 @@ def _batch(args) -> int:
     except manifest.ManifestError as exc:
         print(f"deepsim: error: {exc}", file=sys.stderr)
         return 2
-    opts = Options(url=args.url, out=Path(args.out), concurrency=args.concurrency, api_key=args.api_key,
-                   force=args.force, server_root=Path(args.server_root) if args.server_root else None)
+    opts = Options(
+        url=args.url,
+        out=Path(args.out),
+        concurrency=args.concurrency,
+        api_key=args.api_key,
+        force=args.force,
+        server_root=Path(args.server_root) if args.server_root else None,
+    )
     runner = BatchRunner(opts, report.choose(args.json))
     try:
         summary = runner.run(rows)
@@ -115,7 +108,7 @@ def _service_settings(**overrides):
     their cards' SHA-256; None (after a one-line error) when either is wrong."""
     from pydantic import ValidationError
 
-    from service.api.settings import Settings
+    from service.core.settings import Settings
     from service.inference import registry
 
     try:
@@ -136,7 +129,7 @@ def _service_settings(**overrides):
 
 
 def _worker(args) -> int:
-    from service.api.settings import get_settings
+    from service.core.settings import get_settings
 
     if args.workers is not None:
         os.environ["DEEPSIM_WORKERS"] = str(args.workers)  # the Celery app reads the environment too
@@ -147,11 +140,23 @@ def _worker(args) -> int:
     from service.jobs.worker import limit_threads
 
     limit_threads(settings.threads_per_worker)  # inherited by the Celery pool's forked children
-    from service.jobs.celery_app import QUEUE, app
+    from service.jobs.celery_app import QUEUE, get_app
+
+    app = get_app()
 
     name = args.name or f"deepsim-{os.getpid()}@%h"
-    app.worker_main(["worker", f"--concurrency={settings.workers}", "--pool=prefork", f"--queues={QUEUE}",
-                     f"--hostname={name}", f"--loglevel={settings.log_level}", "--without-gossip", "--without-mingle"])
+    app.worker_main(
+        [
+            "worker",
+            f"--concurrency={settings.workers}",
+            "--pool=prefork",
+            f"--queues={QUEUE}",
+            f"--hostname={name}",
+            f"--loglevel={settings.log_level}",
+            "--without-gossip",
+            "--without-mingle",
+        ]
+    )
     return 0
 
 
@@ -163,8 +168,14 @@ def _serve(args) -> int:
     settings = _service_settings(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers)
     if settings is None:
         return 2
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
-                access_log=False, timeout_graceful_shutdown=int(settings.shutdown_grace_s) + 5)
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_config=None,
+        access_log=False,
+        timeout_graceful_shutdown=int(settings.shutdown_grace_s) + 5,
+    )
     return 0
 
 
@@ -185,48 +196,6 @@ def _progress_printer(quiet: bool):
     return show
 
 
-def _learned_base(model: str, similarity: str):
-    """The learned levels' penalties that command-line overrides start from: the card's tuned ones."""
-    from service.inference import registry
-    from service.pipeline.matcher import card_penalties
-
-    return card_penalties(registry.get(model).sgm_penalties(similarity))
-
-
-def _penalty_overrides(pen: Penalties, args) -> Penalties:
-    """``pen`` with the command line's --p1, --p2 (the edge shape kept) and --p2-mode."""
-    if args.p1 is not None:
-        pen = dataclasses.replace(pen, p1=args.p1)
-    if args.p2 is not None:
-        pen = pen.with_p2(args.p2)
-    if args.p2_mode is not None:
-        pen = dataclasses.replace(pen, adaptive=args.p2_mode == "adaptive")
-    return pen
-
-
-def _config(args) -> MatchConfig:
-    config = MatchConfig()
-    config.penalties = _penalty_overrides(config.penalties, args)
-    if (args.p1, args.p2, args.p2_mode) != (None, None, None):
-        from service.run import resolve_model
-
-        model, similarity, _ = resolve_model(args.model, args.similarity)
-        if model != "ncc":
-            config.learned_penalties = _penalty_overrides(_learned_base(model, similarity), args)
-    if args.levels is not None:
-        config.levels = args.levels
-    if args.learned_levels is not None:
-        try:
-            config.learned_levels = tuple(sorted({int(v) for v in args.learned_levels.split(",") if v.strip()}))
-        except ValueError:
-            raise InputError(f"--learned-levels {args.learned_levels!r}: give level numbers like 0,1,2") from None
-        if any(v < 0 for v in config.learned_levels):
-            raise InputError("--learned-levels: levels are 0 (full resolution) or more")
-    if args.memory_mb is not None:
-        config.memory_budget_mb = args.memory_mb
-    return config
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "serve":
@@ -236,27 +205,33 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "worker":
         return _worker(args)
     try:
-        if args.command == "match":
-            req = MatchRequest(
-                args.left, args.right, args.out, args.disp_min, args.disp_max, args.model,
-                args.similarity, args.left_mask, args.right_mask, args.precision,
-            )
-            meta = run_match(req, _config(args), _progress_printer(args.quiet))
-            if not args.quiet:
-                t = meta["timings_s"]["total"]
-                print(f"wrote {args.out} ({meta['inputs']['size']['width']}x{meta['inputs']['size']['height']}, {t:.2f} s)")
+        fields = {name: getattr(args, name) for name in MatchParams.model_fields}
+        req = MatchRequest.parse(
+            dict(
+                fields,
+                left=args.left,
+                right=args.right,
+                out_dir=args.out,
+                left_mask=args.left_mask,
+                right_mask=args.right_mask,
+            ),
+            label=cli_flag,
+        )
+        base = MatchConfig() if args.memory_mb is None else MatchConfig(memory_budget_mb=args.memory_mb)
+        meta = run_match(req, base, _progress_printer(args.quiet), label=cli_flag)
+        if not args.quiet:
+            t = meta["timings_s"]["total"]
+            print(f"wrote {args.out} ({meta['inputs']['size']['width']}x{meta['inputs']['size']['height']}, {t:.2f} s)")
         return 0
-    except InputError as exc:
-        print(f"deepsim: error: {exc}", file=sys.stderr)
-        return 2
-    except MemoryError:
-        print("deepsim: error: out of memory; lower --memory-mb or the disparity range", file=sys.stderr)
-        return 3
-    except Exception as exc:  # an internal fault: one line unless --debug
-        if getattr(args, "debug", False):
-            raise
-        print(f"deepsim: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", file=sys.stderr)
-        return 1
+    except Exception as exc:
+        failure = describe(exc)
+        if failure.kind == FailureKind.INTERNAL:  # a fault of ours: one line unless --debug
+            if args.debug:
+                raise
+            print(f"deepsim: {failure.message} (rerun with --debug)", file=sys.stderr)
+        else:
+            print(f"deepsim: error: {failure.message}", file=sys.stderr)
+        return failure.exit_code
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
-"""One match from files to files: read, normalise, match, write (used by the CLI and later the service)."""
+"""One match from files to files: resolve the request against the model cards, read and
+normalise the pair, match it, write the outputs and their metadata. Used by the CLI, the worker
+pool and the Celery workers alike."""
 
 from __future__ import annotations
 
@@ -6,17 +8,18 @@ import dataclasses
 import datetime as _dt
 import platform
 import time
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from service import __version__
-from service.core.choices import PRECISIONS, SIMILARITIES
-from service.errors import InputError
+from service.core.request import Label, MatchParams, MatchRequest, RequestError, check_range, default_range
 from service.inference import registry
 from service.io import images, outputs
-from service.pipeline.matcher import MatchConfig, MatchResult, Progress, default_range, match
+from service.pipeline.matcher import MatchConfig, MatchResult, Progress, match
+
+__all__ = ["MatchRequest", "SIGN_CONVENTION", "config_for", "resolve_model", "resolve_range", "run_match"]
 
 SIGN_CONVENTION = (
     "left pixel (x, y) matches right pixel (x - d, y), as Middlebury and OpenCV; "
@@ -24,74 +27,73 @@ SIGN_CONVENTION = (
 )
 
 
-@dataclass
-class MatchRequest:
-    """A pair of image files and the parameters of one match."""
-
-    left: str
-    right: str
-    out_dir: str
-    disp_min: int | None = None
-    disp_max: int | None = None
-    #: None: the model whose card says ``default`` (``ncc`` when none does)
-    model: str | None = None
-    #: None: the similarity the model's card names as its default (cosine when it names none)
-    similarity: str | None = None
-    left_mask: str | None = None
-    right_mask: str | None = None
-    precision: str = "fp32"
-
-
-def resolve_range(width: int, disp_min: int | None, disp_max: int | None) -> tuple[int, int]:
-    if (disp_min is None) != (disp_max is None):
-        raise InputError("give both --disp-min and --disp-max, or neither for the default range")
-    if disp_min is None:
+def resolve_range(width: int, disp_min: int | None, disp_max: int | None, label: Label = str) -> tuple[int, int]:
+    """The request's range checked against the image width, or the default range."""
+    if disp_min is None or disp_max is None:
         return default_range(width)
-    return int(disp_min), int(disp_max)  # type: ignore[arg-type]
+    check_range(width, disp_min, disp_max, label)
+    return int(disp_min), int(disp_max)
 
 
-def resolve_model(model: str | None, similarity: str | None) -> tuple[str, str, registry.ModelCard | None]:
+def resolve_model(params: MatchParams, label: Label = str) -> tuple[str, str, registry.ModelCard | None]:
     """(model, similarity, card) of a request: unset fields take the defaults the cards name
-    (the default model, then its default similarity); unknown or corrupt models raise ModelError,
-    similarities a model does not ship raise InputError."""
-    name = model or registry.default_model()
+    (the default model, then its default similarity). Unknown or corrupt models raise ModelError;
+    a similarity or precision the model does not ship raises RequestError naming the field."""
+    name = params.model or registry.default_model()
     if name == "ncc":
-        if similarity is not None and similarity not in SIMILARITIES:
-            raise InputError(f"unknown similarity {similarity!r}; choose one of {', '.join(SIMILARITIES)}")
-        return name, similarity or "cosine", None
+        return name, params.similarity or "cosine", None
     card = registry.get(name)
-    sim = similarity or card.default_similarity
-    if sim not in SIMILARITIES:
-        raise InputError(f"unknown similarity {sim!r}; choose one of {', '.join(SIMILARITIES)}")
+    sim = params.similarity or card.default_similarity
     if sim not in card.similarities:
-        raise InputError(f"model {name!r} does not ship the {sim} similarity; it offers {', '.join(card.similarities)}")
+        raise RequestError.one(
+            "similarity", f"model {name!r} does not ship the {sim} similarity; it offers {', '.join(card.similarities)}"
+        )
+    try:
+        card.features_for(params.precision)
+    except registry.ModelError as exc:
+        raise RequestError.one("precision", str(exc)) from None
     return name, sim, card
 
 
+def config_for(params: MatchParams, base: MatchConfig | None = None, label: Label = str) -> MatchConfig:
+    """The matcher's configuration for ``params``: ``base`` (default MatchConfig()) with the
+    resolved model, similarity and precision, the levels and the penalty overrides asked for, and
+    the card's default learned levels where neither names them. ``base`` is not modified."""
+    model, similarity, card = resolve_model(params, label)
+    base = base or MatchConfig()
+    learned = params.learned_levels if params.learned_levels is not None else base.learned_levels
+    if learned is None and card is not None:
+        learned = card.default_learned_levels
+    changes: dict[str, Any] = dict(
+        model=model, similarity=similarity, precision=params.precision, learned_levels=learned
+    )
+    if params.levels is not None:
+        changes["levels"] = params.levels
+    changes.update(params.penalty_overrides())
+    return dataclasses.replace(base, **changes)
+
+
 def run_match(
-    req: MatchRequest, config: MatchConfig | None = None, progress: Progress | None = None,
+    req: MatchRequest,
+    config: MatchConfig | None = None,
+    progress: Progress | None = None,
     max_pixels: int | None = None,
+    label: Label = str,
 ) -> dict:
     """Read the pair, match it, write the outputs; returns the metadata written.
 
-    ``max_pixels`` refuses larger images from their header, before decoding.
+    ``config`` is the base the request's parameters apply to (it is not modified);
+    ``max_pixels`` refuses larger images from their header, before decoding; ``label`` spells
+    field names in errors (``service.core.request.cli_flag`` for the command line).
     """
-    model, similarity, card = resolve_model(req.model, req.similarity)
-    req = dataclasses.replace(req, model=model, similarity=similarity)
-    if req.precision not in PRECISIONS:
-        raise InputError(f"unknown precision {req.precision!r}; choose one of {', '.join(PRECISIONS)}")
-    if card is not None:
-        card.features_for(req.precision)  # int8 asked of a model that ships none: ModelError
-    config = dataclasses.replace(config or MatchConfig(), model=req.model, similarity=req.similarity,
-                                 precision=req.precision)
-    if card is not None and config.learned_levels is None:
-        config.learned_levels = card.default_learned_levels
+    config = config_for(req, config, label)
+    card = None if config.model == "ncc" else registry.get(config.model)
     t0 = time.perf_counter()
     left = images.read_image(req.left, max_pixels)
     right = images.read_image(req.right, max_pixels)
     if left.shape != right.shape:
-        raise InputError(
-            f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
+        raise RequestError.one(
+            "right", f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
         )
     lv = images.valid_pixels(left)
     rv = images.valid_pixels(right)
@@ -99,7 +101,7 @@ def run_match(
         lv &= images.read_mask(req.left_mask, left.shape)
     if req.right_mask:
         rv &= images.read_mask(req.right_mask, right.shape)
-    disp_min, disp_max = resolve_range(left.shape[1], req.disp_min, req.disp_max)
+    disp_min, disp_max = resolve_range(left.shape[1], req.disp_min, req.disp_max, label)
     l_img = images.normalise(left.data, lv)
     r_img = images.normalise(right.data, rv)
     t_read = time.perf_counter() - t0
@@ -115,13 +117,18 @@ def run_match(
 
 
 def metadata(
-    req: MatchRequest, config: MatchConfig, result: MatchResult, left: images.Image, disp_min: int, disp_max: int,
+    req: MatchRequest,
+    config: MatchConfig,
+    result: MatchResult,
+    left: images.Image,
+    disp_min: int,
+    disp_max: int,
     card: registry.ModelCard | None = None,
 ) -> dict:
     valid = np.isfinite(result.disparity)
     return {
         "deepsim_version": __version__,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "host": platform.node(),
         "inputs": {
             "left": req.left,
@@ -132,10 +139,10 @@ def metadata(
             "dtype": str(left.data.dtype),
         },
         "model": {
-            "name": req.model,
+            "name": config.model,
             "sha256": card.sha256 if card else None,
-            "similarity": None if card is None else req.similarity,
-            "precision": None if card is None else req.precision,
+            "similarity": None if card is None else config.similarity,
+            "precision": None if card is None else config.precision,
             "architecture": card.architecture if card else "zero-mean NCC",
         },
         "disparity_range": {"min": disp_min, "max": disp_max},

@@ -57,7 +57,9 @@ def _sample(tex: tuple[np.ndarray, float], xs: np.ndarray, ys: np.ndarray) -> np
     return (top * (1 - fy) + bot * fy).astype(np.float32)
 
 
-def render(shape: tuple[int, int], planes: list[Plane], seed: int = 0, grain: float = 1.0, noise: float = 0.0) -> SyntheticPair:
+def render(
+    shape: tuple[int, int], planes: list[Plane], seed: int = 0, grain: float = 1.0, noise: float = 0.0
+) -> SyntheticPair:
     """Render a left/right pair of ``planes`` (the first one should cover the whole image)."""
     rng = np.random.default_rng(seed)
     h, w = shape

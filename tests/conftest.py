@@ -56,14 +56,3 @@ def server(tmp_path_factory):
     srv.input_root = root / "inputs"
     yield srv
     srv.stop()
-
-
-def corrupted_models(source: Path, dest: Path, filename: str) -> Path:
-    """A copy of the models folder ``source`` in ``dest`` with one byte of ``filename`` flipped."""
-    import shutil
-
-    shutil.copytree(source, dest)
-    data = bytearray((dest / filename).read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    (dest / filename).write_bytes(bytes(data))
-    return dest

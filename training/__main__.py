@@ -13,7 +13,13 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--config", required=True)
     t.add_argument("--out", required=True, help="run folder: checkpoints, metrics.jsonl")
     t.add_argument("--no-resume", action="store_true")
-    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a top-level config value (TOML syntax)")
+    t.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a top-level config value (TOML syntax)",
+    )
     e = sub.add_parser("export", help="export a checkpoint to ONNX with a parity check")
     e.add_argument("checkpoint")
     e.add_argument("--out", required=True, help="folder for <name>.onnx, <name>-mlp.onnx and the model card")
@@ -34,25 +40,47 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument("--card", required=True, help="the model card to extend, e.g. models/msaff.card.json")
     fu = sub.add_parser("fuse", help="train a model's cost-fusion classifier (similarity fused) into its card")
     fu.add_argument("--model", default="msaff", help="a model of DEEPSIM_MODELS_DIR (default models/)")
-    fu.add_argument("--middlebury", default="../shared/data/middlebury-v2",
-                    help="Middlebury root: tsukuba, venus, teddy join the generated scenes ('' for none)")
+    fu.add_argument(
+        "--middlebury",
+        default="../shared/data/middlebury-v2",
+        help="Middlebury root: tsukuba, venus, teddy join the generated scenes ('' for none)",
+    )
     fu.add_argument("--scenes", type=int, default=24, help="generated scenes (half aerial, half warped photographs)")
     fu.add_argument("--minutes", type=float, default=3.0, help="training time of the classifier")
     fu.add_argument("--hidden", type=int, default=16, help="width of its two hidden layers")
     fu.add_argument("--pixels", type=int, default=20000, help="pixels sampled per scene and level")
-    fu.add_argument("--aggregated", type=int, nargs="*", default=[0],
-                    help="indices of the NCC windows whose SGM-aggregated volume is an input too")
+    fu.add_argument(
+        "--aggregated",
+        type=int,
+        nargs="*",
+        default=[0],
+        help="indices of the NCC windows whose SGM-aggregated volume is an input too",
+    )
     fu.add_argument("--directions", type=int, default=8, choices=[4, 8], help="SGM paths of the aggregated inputs")
-    fu.add_argument("--prune", type=float, default=0.2,
-                    help="cells whose aggregated and cosine costs exceed their pixel's best by more than this skip "
-                         "the classifier (largest cost)")
+    fu.add_argument(
+        "--prune",
+        type=float,
+        default=0.2,
+        help="cells whose aggregated and cosine costs exceed their pixel's best by more than this skip "
+        "the classifier (largest cost)",
+    )
     fu.add_argument("--aggregate-cosine", action="store_true", help="the SGM-aggregated cosine is an input too")
-    fu.add_argument("--middlebury-pixels", type=int, help="pixels sampled per Middlebury scene and level (default --pixels)")
-    fu.add_argument("--sgm-directions", type=int, default=4, choices=[4, 8],
-                    help="SGM paths of the matcher over the fused cost (recorded in the card)")
+    fu.add_argument(
+        "--middlebury-pixels", type=int, help="pixels sampled per Middlebury scene and level (default --pixels)"
+    )
+    fu.add_argument(
+        "--sgm-directions",
+        type=int,
+        default=4,
+        choices=[4, 8],
+        help="SGM paths of the matcher over the fused cost (recorded in the card)",
+    )
     fu.add_argument("--check-scenes", type=int, default=4, help="generated scenes of the winner-take-all check")
-    fu.add_argument("--cache", help="an .npz of collected samples: read when it exists, else written (a rerun that "
-                                    "changes only the classifier skips the collection)")
+    fu.add_argument(
+        "--cache",
+        help="an .npz of collected samples: read when it exists, else written (a rerun that "
+        "changes only the classifier skips the collection)",
+    )
     args = ap.parse_args(argv)
     if args.command == "train":
         import tomllib
@@ -67,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "export":
         from training.export import export_checkpoint
 
-        export_checkpoint(args.checkpoint, args.out, args.name, report=args.report, default=args.default, hardware=args.hardware)
+        export_checkpoint(
+            args.checkpoint, args.out, args.name, report=args.report, default=args.default, hardware=args.hardware
+        )
     elif args.command == "evaluate":
         from training.evaluation import evaluate_checkpoint
 
@@ -75,10 +105,22 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "fuse":
         from training.fusion import fuse
 
-        fuse(args.model, args.middlebury or None, args.scenes, args.minutes, args.hidden, args.pixels,
-             aggregated=tuple(args.aggregated), cache=args.cache, directions=args.directions, prune=args.prune,
-             aggregate_cosine=args.aggregate_cosine, check_scenes=args.check_scenes,
-             middlebury_pixels=args.middlebury_pixels, sgm_directions=args.sgm_directions)
+        fuse(
+            args.model,
+            args.middlebury or None,
+            args.scenes,
+            args.minutes,
+            args.hidden,
+            args.pixels,
+            aggregated=tuple(args.aggregated),
+            cache=args.cache,
+            directions=args.directions,
+            prune=args.prune,
+            aggregate_cosine=args.aggregate_cosine,
+            check_scenes=args.check_scenes,
+            middlebury_pixels=args.middlebury_pixels,
+            sgm_directions=args.sgm_directions,
+        )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split
 

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from training import models
 from training.data.sample import StereoSample
 from training.data.tiles import INPUT_MEAN, INPUT_STD
+from training.models.mlp import DecisionMLP
 
 INTERVALS = ((1, 4), (2, 6), (2, 40))
 
@@ -84,12 +85,15 @@ def ncc_scores(s: StereoSample, rows, cols, xs, window: int) -> np.ndarray:
             x0 = np.floor(xr).astype(np.int64)
             t = xr - x0
             row = rp[rows + half + dy]
-            rw.append(row[np.arange(rows.size), x0] * (1 - t) + row[np.arange(rows.size), np.minimum(x0 + 1, rp.shape[1] - 1)] * t)
-    lw, rw = np.stack(lw, 1), np.stack(rw, 1)
-    lw -= lw.mean(1, keepdims=True)
-    rw -= rw.mean(1, keepdims=True)
-    den = np.sqrt((lw**2).sum(1) * (rw**2).sum(1)) + 1e-9
-    return (lw * rw).sum(1) / den
+            rw.append(
+                row[np.arange(rows.size), x0] * (1 - t)
+                + row[np.arange(rows.size), np.minimum(x0 + 1, rp.shape[1] - 1)] * t
+            )
+    a, b = np.stack(lw, 1), np.stack(rw, 1)
+    a -= a.mean(1, keepdims=True)
+    b -= b.mean(1, keepdims=True)
+    den = np.sqrt((a**2).sum(1) * (b**2).sum(1)) + 1e-9
+    return (a * b).sum(1) / den
 
 
 @torch.no_grad()
@@ -101,7 +105,9 @@ def features(model: torch.nn.Module, img: np.ndarray) -> torch.Tensor:
 
 
 @torch.no_grad()
-def network_scores(model, mlp, s: StereoSample, rows, cols, xs_list) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def network_scores(
+    model, mlp, s: StereoSample, rows, cols, xs_list
+) -> tuple[list[np.ndarray], list[np.ndarray | None]]:
     fl, fr = features(model, s.left), features(model, s.right)
     r = torch.from_numpy(rows)
     c = torch.from_numpy(cols)
@@ -113,7 +119,9 @@ def network_scores(model, mlp, s: StereoSample, rows, cols, xs_list) -> tuple[li
         t = (xt - x0).unsqueeze(1)
         right = fr[0, :, r, x0].T * (1 - t) + fr[0, :, r, (x0 + 1).clamp(max=fr.shape[-1] - 1)].T * t
         cos_out.append((left * F.normalize(right, dim=1)).sum(1).numpy())
-        mlp_out.append(torch.sigmoid(mlp(torch.cat([left, F.normalize(right, dim=1)], 1))).numpy() if mlp is not None else None)
+        mlp_out.append(
+            torch.sigmoid(mlp(torch.cat([left, F.normalize(right, dim=1)], 1))).numpy() if mlp is not None else None
+        )
     return cos_out, mlp_out
 
 
@@ -137,9 +145,7 @@ def evaluate_samples(model, mlp, samples: list[StereoSample], seed: int = 0) -> 
                     acc["mlp"][i].append(mlps[i])
                 acc["ncc3"][i].append(ncc_scores(s, rows, cols, (xp, xn)[i], 3))
                 acc["ncc5"][i].append(ncc_scores(s, rows, cols, (xp, xn)[i], 5))
-        out[f"{b1}-{b2}"] = {
-            k: metrics(np.concatenate(v[0]), np.concatenate(v[1])) for k, v in acc.items() if v[0]
-        }
+        out[f"{b1}-{b2}"] = {k: metrics(np.concatenate(v[0]), np.concatenate(v[1])) for k, v in acc.items() if v[0]}
         out[f"{b1}-{b2}"]["_scores"] = {k: (np.concatenate(v[0]), np.concatenate(v[1])) for k, v in acc.items() if v[0]}
     return out
 
@@ -182,11 +188,12 @@ def strip_scores(result: dict) -> dict:
     return {k: {m: v for m, v in block.items() if m != "_scores"} for k, block in result.items()}
 
 
-def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, torch.nn.Module, dict]:
+def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, DecisionMLP, dict]:
     state = torch.load(path, weights_only=False, map_location="cpu")
     model = models.create(state["name"])
     model.load_state_dict(state["model"])
     mlp = models.create("mlp")
+    assert isinstance(mlp, DecisionMLP)
     mlp.load_state_dict(state["mlp"])
     return model.eval(), mlp.eval(), state
 

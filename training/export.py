@@ -20,14 +20,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from service.inference.registry import sha256_file
+from service.inference import card as card_schema
+from service.inference.card import sha256_file
 from training import models
 from training.data.tiles import INPUT_MEAN, INPUT_STD
 from training.evaluation import load_checkpoint
 from training.mining import CURRICULUM
+from training.models.mlp import DecisionMLP
 
 OPSET = 17
-RECEPTIVE_FIELD = {"msaff": 170, "unet32": 140, "unet_attention": 140}
 
 
 class NormalisedFeatures(torch.nn.Module):
@@ -68,17 +69,28 @@ def export_features(backbone: torch.nn.Module, name: str, path: Path, meta: dict
     net = NormalisedFeatures(backbone).eval()
     dummy = torch.zeros(1, 1, 64, 96)
     torch.onnx.export(
-        net, (dummy,), str(path), input_names=["image"], output_names=["features"], opset_version=OPSET,
+        net,
+        (dummy,),
+        str(path),
+        input_names=["image"],
+        output_names=["features"],
+        opset_version=OPSET,
         dynamic_axes={"image": {0: "n", 2: "height", 3: "width"}, "features": {0: "n", 2: "height", 3: "width"}},
         dynamo=False,
     )
     _set_metadata(path, meta)
 
 
-def export_mlp(mlp: torch.nn.Module, path: Path, meta: dict) -> None:
+def export_mlp(mlp: DecisionMLP, path: Path, meta: dict) -> None:
     torch.onnx.export(
-        mlp.eval(), (torch.zeros(8, 128),), str(path), input_names=["pairs"], output_names=["logits"],
-        opset_version=OPSET, dynamic_axes={"pairs": {0: "n"}, "logits": {0: "n"}}, dynamo=False,
+        mlp.eval(),
+        (torch.zeros(8, 128),),
+        str(path),
+        input_names=["pairs"],
+        output_names=["logits"],
+        opset_version=OPSET,
+        dynamic_axes={"pairs": {0: "n"}, "logits": {0: "n"}},
+        dynamo=False,
     )
     _set_metadata(path, meta)
 
@@ -87,12 +99,14 @@ class MlpEmbed(torch.nn.Module):
     """The MLP's first layer split by input half: features (N, F) -> (N, H) for the left role
     and (N, H) for the right role, without bias. Applied once per pixel, not per candidate."""
 
-    def __init__(self, mlp: torch.nn.Module) -> None:
+    def __init__(self, mlp: DecisionMLP) -> None:
         super().__init__()
-        first = mlp.net[0]
-        f = first.in_features // 2
-        self.register_buffer("wl", first.weight.detach()[:, :f].T.contiguous().clone())
-        self.register_buffer("wr", first.weight.detach()[:, f:].T.contiguous().clone())
+        weight = mlp.first.weight.detach()
+        f = mlp.first.in_features // 2
+        self.wl: torch.Tensor
+        self.wr: torch.Tensor
+        self.register_buffer("wl", weight[:, :f].T.contiguous().clone())
+        self.register_buffer("wr", weight[:, f:].T.contiguous().clone())
 
     def forward(self, features: torch.Tensor):
         return features @ self.wl, features @ self.wr
@@ -101,33 +115,57 @@ class MlpEmbed(torch.nn.Module):
 class MlpHead(torch.nn.Module):
     """The rest of the MLP: (left + right) first-layer sums (N, H) -> logits (N)."""
 
-    def __init__(self, mlp: torch.nn.Module) -> None:
+    def __init__(self, mlp: DecisionMLP) -> None:
         super().__init__()
-        self.register_buffer("bias", mlp.net[0].bias.detach().clone())
-        self.rest = mlp.net[1:]
+        self.bias: torch.Tensor
+        self.register_buffer("bias", mlp.first.bias.detach().clone())
+        self.rest = mlp.rest
 
     def forward(self, hidden: torch.Tensor) -> torch.Tensor:
         return self.rest(hidden + self.bias).squeeze(-1)
 
 
-def export_mlp_split(mlp: torch.nn.Module, out_dir: Path, name: str, meta: dict) -> tuple[Path, Path, float]:
+def export_mlp_split(mlp: DecisionMLP, out_dir: Path, name: str, meta: dict) -> tuple[Path, Path, float]:
     """``<name>-mlp-embed.onnx`` and ``<name>-mlp-head.onnx``; returns their paths and the largest
     |split - whole MLP| on random unit features."""
     import onnxruntime as ort
 
     mlp = mlp.eval()
     embed_path, head_path = out_dir / f"{name}-mlp-embed.onnx", out_dir / f"{name}-mlp-head.onnx"
-    f, h = mlp.net[0].in_features // 2, mlp.net[0].out_features
-    torch.onnx.export(MlpEmbed(mlp).eval(), (torch.zeros(8, f),), str(embed_path), input_names=["features"],
-                      output_names=["left", "right"], opset_version=OPSET,
-                      dynamic_axes={"features": {0: "n"}, "left": {0: "n"}, "right": {0: "n"}}, dynamo=False)
-    torch.onnx.export(MlpHead(mlp).eval(), (torch.zeros(8, h),), str(head_path), input_names=["hidden"],
-                      output_names=["logits"], opset_version=OPSET,
-                      dynamic_axes={"hidden": {0: "n"}, "logits": {0: "n"}}, dynamo=False)
-    _set_metadata(embed_path, {**meta, "architecture": "mlp-embed",
-                               "input": f"features (N, {f}): L2-normalised", "output": f"left, right (N, {h})"})
-    _set_metadata(head_path, {**meta, "architecture": "mlp-head",
-                              "input": f"hidden (N, {h}): left(fl) + right(fr)", "output": "logits (N)"})
+    f, h = mlp.first.in_features // 2, mlp.first.out_features
+    torch.onnx.export(
+        MlpEmbed(mlp).eval(),
+        (torch.zeros(8, f),),
+        str(embed_path),
+        input_names=["features"],
+        output_names=["left", "right"],
+        opset_version=OPSET,
+        dynamic_axes={"features": {0: "n"}, "left": {0: "n"}, "right": {0: "n"}},
+        dynamo=False,
+    )
+    torch.onnx.export(
+        MlpHead(mlp).eval(),
+        (torch.zeros(8, h),),
+        str(head_path),
+        input_names=["hidden"],
+        output_names=["logits"],
+        opset_version=OPSET,
+        dynamic_axes={"hidden": {0: "n"}, "logits": {0: "n"}},
+        dynamo=False,
+    )
+    _set_metadata(
+        embed_path,
+        {
+            **meta,
+            "architecture": "mlp-embed",
+            "input": f"features (N, {f}): L2-normalised",
+            "output": f"left, right (N, {h})",
+        },
+    )
+    _set_metadata(
+        head_path,
+        {**meta, "architecture": "mlp-head", "input": f"hidden (N, {h}): left(fl) + right(fr)", "output": "logits (N)"},
+    )
     rng = np.random.default_rng(0)
     a, b = (rng.standard_normal((1000, f)).astype(np.float32) for _ in range(2))
     a /= np.linalg.norm(a, axis=1, keepdims=True)
@@ -145,15 +183,15 @@ def add_mlp_split(checkpoint: str, card_path: str) -> dict:
     """Export the split MLP of ``checkpoint`` next to an existing card and record it there."""
     _, mlp, _ = load_checkpoint(checkpoint)
     card_file = Path(card_path)
-    card = json.loads(card_file.read_text())
-    meta = {k: v for k, v in card.get("metadata", {}).items() if k not in ("input", "output")}
-    embed, head, worst = export_mlp_split(mlp, card_file.parent, card["name"], meta)
+    card = card_schema.load(card_file)
+    meta = {k: v for k, v in card.metadata.items() if k not in ("input", "output")}
+    embed, head, worst = export_mlp_split(mlp, card_file.parent, card.name, meta)
     for p in (embed, head):
-        card["files"][p.name] = {"sha256": sha256_file(p), "bytes": p.stat().st_size}
-    card["mlp_split"] = {"embed": embed.name, "head": head.name}
-    card.setdefault("parity_max_abs", {})["mlp_split"] = worst
-    card_file.write_text(json.dumps(card, indent=2) + "\n")
-    return card
+        card.record_file(p)
+    card.mlp_split = card_schema.SplitEntry(embed=embed.name, head=head.name)
+    card.parity_max_abs["mlp_split"] = worst
+    card_schema.save(card, card_file)
+    return card.model_dump(mode="json", exclude_none=True)
 
 
 def parity(backbone: torch.nn.Module, path: Path, images: list[np.ndarray]) -> float:
@@ -172,7 +210,7 @@ def parity(backbone: torch.nn.Module, path: Path, images: list[np.ndarray]) -> f
     return worst
 
 
-def mlp_parity(mlp: torch.nn.Module, path: Path) -> float:
+def mlp_parity(mlp: DecisionMLP, path: Path) -> float:
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -217,8 +255,15 @@ def _steps_of(checkpoint: str) -> int | None:
         return None
 
 
-def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images: list[np.ndarray] | None = None,
-                      report: str | None = None, default: bool = False, hardware: str | None = None) -> dict:
+def export_checkpoint(
+    checkpoint: str,
+    out: str,
+    name: str | None = None,
+    images: list[np.ndarray] | None = None,
+    report: str | None = None,
+    default: bool = False,
+    hardware: str | None = None,
+) -> dict:
     """Export a checkpoint's backbone and MLP to ``out``; returns the card written beside them.
 
     ``report``: a similarity report (``python -m training evaluate``) to copy into the card;
@@ -233,24 +278,34 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
     common = {
         "architecture": arch,
         "features": 64,
-        "multiple": int(getattr(backbone, "multiple", 8)),
-        "receptive_field_px": RECEPTIVE_FIELD.get(arch, 170),
-        "input": "grey float32 (N, 1, H, W): 0..1 (8-bit x/255; 16-bit percentiles 0.1/99.9 of valid pixels), then (x - input_mean) / input_std",
+        "multiple": models.facts(arch).multiple,
+        "receptive_field_px": models.facts(arch).receptive_field_px,
+        "input": "grey float32 (N, 1, H, W): 0..1 (8-bit x/255; 16-bit percentiles 0.1/99.9 of valid pixels), "
+        "then (x - input_mean) / input_std",
         "input_mean": INPUT_MEAN,
         "input_std": INPUT_STD,
         "output": "features (N, 64, H, W), L2-normalised along channels",
         "training_data": cfg.get("data", {}),
         "training_steps": int(state["step"]),
         "commit": _commit(),
-        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "date": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "parameters": models.count_parameters(backbone),
         "disparity_sign": "left (x, y) matches right (x - d, y)",
     }
     feat_path = out_dir / f"{name}.onnx"
     mlp_path = out_dir / f"{name}-mlp.onnx"
     export_features(backbone, arch, feat_path, common)
-    export_mlp(mlp, mlp_path, {**common, "architecture": "mlp", "parameters": models.count_parameters(mlp),
-                               "input": "pairs (N, 128): [left, right] L2-normalised features", "output": "logits (N); similarity = sigmoid"})
+    export_mlp(
+        mlp,
+        mlp_path,
+        {
+            **common,
+            "architecture": "mlp",
+            "parameters": models.count_parameters(mlp),
+            "input": "pairs (N, 128): [left, right] L2-normalised features",
+            "output": "logits (N); similarity = sigmoid",
+        },
+    )
     embed_path, head_path, split_worst = export_mlp_split(mlp, out_dir, name, common)
     tests = images or parity_images()
     card = {
@@ -263,8 +318,11 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
             head_path.name: {"sha256": sha256_file(head_path), "bytes": head_path.stat().st_size},
         },
         "mlp_split": {"embed": embed_path.name, "head": head_path.name},
-        "parity_max_abs": {"features": parity(backbone, feat_path, tests), "mlp": mlp_parity(mlp, mlp_path),
-                           "mlp_split": split_worst},
+        "parity_max_abs": {
+            "features": parity(backbone, feat_path, tests),
+            "mlp": mlp_parity(mlp, mlp_path),
+            "mlp_split": split_worst,
+        },
         "metadata": common,
         "default": default,
         "training": {
@@ -281,5 +339,5 @@ def export_checkpoint(checkpoint: str, out: str, name: str | None = None, images
         card["training"]["initialised_from"] = {"checkpoint": cfg["init"], "steps": _steps_of(cfg["init"])}
     if report:
         card["evaluation"] = json.loads(Path(report).read_text())
-    (out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=2) + "\n")
+    card_schema.save(card_schema.CardDocument.model_validate(card), card_schema.card_path(out_dir, name))
     return card

@@ -16,13 +16,13 @@ from seeds that no validation or evaluation set uses. Run:
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import maximum_filter, minimum_filter
 
+from service.inference import card as card_schema
 from service.inference import registry
 from service.pipeline import pyramid
 from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
@@ -36,16 +36,18 @@ MIDDLEBURY_TRAINING = ("tsukuba", "venus", "teddy")
 JUMP_BAND = 12.0
 
 
-def generated_scenes(count: int, seed_aerial: int = SEED_AERIAL, seed_warped: int = SEED_WARPED,
-                     size: tuple[int, int] = (256, 384)) -> list[StereoSample]:
+def generated_scenes(
+    count: int, seed_aerial: int = SEED_AERIAL, seed_warped: int = SEED_WARPED, size: tuple[int, int] = (256, 384)
+) -> list[StereoSample]:
     """``count`` generated scenes, half procedural aerial and half warped photographs."""
     from training.data.procedural import AerialSceneConfig, aerial_scene
     from training.data.warping import warped_scene
 
     ra, rw = np.random.default_rng(seed_aerial), np.random.default_rng(seed_warped)
     half = count // 2
-    return ([aerial_scene(ra, AerialSceneConfig(size=size)) for _ in range(half)]
-            + [warped_scene(rw, size) for _ in range(count - half)])
+    return [aerial_scene(ra, AerialSceneConfig(size=size)) for _ in range(half)] + [
+        warped_scene(rw, size) for _ in range(count - half)
+    ]
 
 
 def _level_truth(disp: np.ndarray, occluded: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
@@ -58,7 +60,7 @@ def _level_truth(disp: np.ndarray, occluded: np.ndarray, level: int) -> tuple[np
         # a block with an unknown or mixed (depth jump) truth is unknown at the coarse level
         spread = blocks.max(axis=0) - blocks.min(axis=0)
         disp = np.where(spread <= 1.0, blocks.mean(axis=0) / 2, np.nan).astype(np.float32)
-        occluded = (o[0::2, 0::2] | o[1::2, 0::2] | o[0::2, 1::2] | o[1::2, 1::2])
+        occluded = o[0::2, 0::2] | o[1::2, 0::2] | o[0::2, 1::2] | o[1::2, 1::2]
     return disp, occluded
 
 
@@ -81,7 +83,9 @@ def distance_to_jumps(truth: np.ndarray, step: float = 1.5) -> np.ndarray:
     return distance_transform_edt(~jump)
 
 
-def _bands(truth: np.ndarray, dmin: int, dmax: int, rng: np.random.Generator, full: bool) -> tuple[np.ndarray, np.ndarray]:
+def _bands(
+    truth: np.ndarray, dmin: int, dmax: int, rng: np.random.Generator, full: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """Intervals as the matcher builds them: the whole range, or the coarse disparity (the truth
     with a random error) dilated by 7 in disparity over 7 x 7."""
     shape = truth.shape
@@ -105,9 +109,15 @@ def _level_volumes(cost: FusedCost, img_l, img_r, ok_l, ok_r, lo, hi):
     return np.concatenate(xs), np.concatenate(masks)
 
 
-def scene_samples(sample: StereoSample, card: registry.ModelCard, rng: np.random.Generator, spec: FusionSpec,
-                  pixels: int = 20000, levels: tuple[int, ...] = (0, 1), threads: int | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def scene_samples(
+    sample: StereoSample,
+    card: registry.ModelCard,
+    rng: np.random.Generator,
+    spec: FusionSpec,
+    pixels: int = 20000,
+    levels: tuple[int, ...] = (0, 1),
+    threads: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """(inputs (N, F), targets (N,)) of ``pixels`` random pixels' candidate cells per level."""
     xs, ys = [], []
     known = np.isfinite(sample.disparity)
@@ -143,8 +153,16 @@ def scene_samples(sample: StereoSample, card: registry.ModelCard, rng: np.random
     return np.concatenate(xs), np.concatenate(ys)
 
 
-def collect(card: registry.ModelCard, middlebury_root: str | None, scenes: int, rng: np.random.Generator,
-            spec: FusionSpec, pixels: int = 20000, middlebury_pixels: int | None = None, log=print) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def collect(
+    card: registry.ModelCard,
+    middlebury_root: str | None,
+    scenes: int,
+    rng: np.random.Generator,
+    spec: FusionSpec,
+    pixels: int = 20000,
+    middlebury_pixels: int | None = None,
+    log=print,
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
     samples: list[StereoSample] = []
     names: list[str] = []
     if middlebury_root:
@@ -154,7 +172,10 @@ def collect(card: registry.ModelCard, middlebury_root: str | None, scenes: int, 
             samples.append(load(middlebury_root, name))
             names.append(f"middlebury/{name}")
     samples += generated_scenes(scenes)
-    names += [f"generated aerial seed {SEED_AERIAL} x {scenes // 2}", f"generated warped seed {SEED_WARPED} x {scenes - scenes // 2}"]
+    names += [
+        f"generated aerial seed {SEED_AERIAL} x {scenes // 2}",
+        f"generated warped seed {SEED_WARPED} x {scenes - scenes // 2}",
+    ]
     xs, ys = [], []
     real = middlebury_pixels if middlebury_pixels is not None else pixels
     for i, s in enumerate(samples):
@@ -165,8 +186,7 @@ def collect(card: registry.ModelCard, middlebury_root: str | None, scenes: int, 
     return np.concatenate(xs), np.concatenate(ys), names
 
 
-def train_classifier(x: np.ndarray, y: np.ndarray, hidden: int = 32, minutes: float = 4.0, seed: int = 0,
-                     log=print):
+def train_classifier(x: np.ndarray, y: np.ndarray, hidden: int = 32, minutes: float = 4.0, seed: int = 0, log=print):
     """A two-hidden-layer MLP (ReLU) trained with BCE on soft targets, inputs standardised
     inside the model. Returns the torch module (eval mode)."""
     import torch
@@ -187,6 +207,8 @@ def train_classifier(x: np.ndarray, y: np.ndarray, hidden: int = 32, minutes: fl
             self.l1 = torch.nn.Linear(f, hidden)
             self.l2 = torch.nn.Linear(hidden, hidden)
             self.l3 = torch.nn.Linear(hidden, 1)
+            #: optimiser steps taken (recorded in the card)
+            self.steps = 0
 
         def forward(self, inputs):
             z = (inputs - self.mean) / self.std
@@ -221,7 +243,7 @@ def train_classifier(x: np.ndarray, y: np.ndarray, hidden: int = 32, minutes: fl
             for g in opt.param_groups:
                 g["lr"] = 1e-3
     model.eval()
-    model.steps = step  # type: ignore[attr-defined]
+    model.steps = step
     return model
 
 
@@ -229,12 +251,21 @@ def export_classifier(model, path: Path, inputs: int) -> None:
     import torch
 
     dummy = torch.zeros(inputs, 4)
-    torch.onnx.export(model, (dummy,), str(path), input_names=["inputs"], output_names=["logits"],
-                      dynamic_axes={"inputs": {1: "cells"}, "logits": {0: "cells"}}, opset_version=17, dynamo=False)
+    torch.onnx.export(
+        model,
+        (dummy,),
+        str(path),
+        input_names=["inputs"],
+        output_names=["logits"],
+        dynamic_axes={"inputs": {1: "cells"}, "logits": {0: "cells"}},
+        opset_version=17,
+        dynamo=False,
+    )
 
 
-def evaluate_wta(card: registry.ModelCard, model, spec: FusionSpec, scenes: list[StereoSample],
-                 rng: np.random.Generator) -> dict:
+def evaluate_wta(
+    card: registry.ModelCard, model, spec: FusionSpec, scenes: list[StereoSample], rng: np.random.Generator
+) -> dict:
     """Winner-take-all bad-1 (% of non-occluded known pixels) of the fusion on ``scenes`` at
     level 0 with propagated bands, and of the best single input (the per-pixel value of fusing)."""
     import torch
@@ -263,15 +294,33 @@ def evaluate_wta(card: registry.ModelCard, model, spec: FusionSpec, scenes: list
             d = lo + np.argmin(v, axis=2)
             bad[j] += float((np.abs(d - truth) > 1)[ok].sum())
         total += int(ok.sum())
-    names = ([f"ncc{w}" for w in spec.windows] + [f"sgm-ncc{spec.windows[i]}" for i in spec.aggregated]
-             + (["sgm-cosine"] if spec.aggregate_cosine else []) + ["cosine", "fused"])
+    names = (
+        [f"ncc{w}" for w in spec.windows]
+        + [f"sgm-ncc{spec.windows[i]}" for i in spec.aggregated]
+        + (["sgm-cosine"] if spec.aggregate_cosine else [])
+        + ["cosine", "fused"]
+    )
     return {n: round(100 * float(b) / max(1, total), 2) for n, b in zip(names, bad)}
 
 
-def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes: float = 3.0, hidden: int = 16,
-         pixels: int = 20000, seed: int = 0, aggregated: tuple[int, ...] = (0,), cache: str | None = None,
-         directions: int = 8, prune: float = 0.2, aggregate_cosine: bool = False, check_scenes: int = 4,
-         middlebury_pixels: int | None = None, sgm_directions: int = 4, log=print) -> dict:
+def fuse(
+    model_name: str,
+    middlebury_root: str | None,
+    scenes: int = 24,
+    minutes: float = 3.0,
+    hidden: int = 16,
+    pixels: int = 20000,
+    seed: int = 0,
+    aggregated: tuple[int, ...] = (0,),
+    cache: str | None = None,
+    directions: int = 8,
+    prune: float = 0.2,
+    aggregate_cosine: bool = False,
+    check_scenes: int = 4,
+    middlebury_pixels: int | None = None,
+    sgm_directions: int = 4,
+    log=print,
+) -> dict:
     """Train the fusion classifier of ``model_name``, write ``<name>-fusion.onnx`` beside its
     card and record it there (file, SHA-256, inputs, training data, WTA check)."""
     import torch
@@ -306,29 +355,35 @@ def fuse(model_name: str, middlebury_root: str | None, scenes: int = 24, minutes
     got = sessions.run(sessions.get_session(path, 1), {"inputs": probe})[0]
     parity = float(np.abs(got - ref).max())
     card_path = root / f"{model_name}.card.json"
-    doc = json.loads(card_path.read_text())
-    doc["files"][path.name] = {"sha256": registry.sha256_file(path), "bytes": path.stat().st_size}
-    doc["fusion"] = {
-        "file": path.name,
-        **spec.as_card(),
-        # paths of the matcher's SGM over the fused cost: 4 measured better than 8 (the aggregated
-        # inputs carry 8 paths already; README, "Learned cost fusion")
-        "sgm_directions": sgm_directions,
-        "hidden": [hidden, hidden],
-        "trained_on": names,
-        "cells": int(x.shape[0]),
-        "steps": int(model.steps),
-        "seconds": round(time.perf_counter() - t0, 1),
-        "wta_D1_check_scenes": check,
-        "check_scenes": f"{check_scenes} generated (aerial seed {SEED_CHECK}, warped seed {SEED_CHECK + 1}), level 0",
-        "parity_max_abs": parity,
-        "command": (f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
-                    f"--hidden {hidden} --pixels {pixels} "
-                    + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
-                    + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} --aggregated {' '.join(map(str, aggregated))} "
-                    f"--directions {directions} --prune {prune}" + (" --aggregate-cosine" if aggregate_cosine else "")),
-        "date": _dt.date.today().isoformat(),
-    }
-    card_path.write_text(json.dumps(doc, indent=2) + "\n")
+    doc = card_schema.load(card_path)
+    doc.record_file(path)
+    doc.fusion = card_schema.FusionEntry.model_validate(
+        {
+            "file": path.name,
+            **spec.as_card(),
+            # paths of the matcher's SGM over the fused cost: 4 measured better than 8 (the aggregated
+            # inputs carry 8 paths already; README, "Learned cost fusion")
+            "sgm_directions": sgm_directions,
+            "hidden": [hidden, hidden],
+            "trained_on": names,
+            "cells": int(x.shape[0]),
+            "steps": int(model.steps),
+            "seconds": round(time.perf_counter() - t0, 1),
+            "wta_D1_check_scenes": check,
+            "check_scenes": f"{check_scenes} generated (aerial seed {SEED_CHECK}, "
+            f"warped seed {SEED_CHECK + 1}), level 0",
+            "parity_max_abs": parity,
+            "command": (
+                f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
+                f"--hidden {hidden} --pixels {pixels} "
+                + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
+                + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
+                + f"--aggregated {' '.join(map(str, aggregated))} "
+                f"--directions {directions} --prune {prune}" + (" --aggregate-cosine" if aggregate_cosine else "")
+            ),
+            "date": _dt.date.today().isoformat(),
+        }
+    )
+    card_schema.save(doc, card_path)
     log(f"wrote {path} (parity {parity:.2e}) and recorded it in {card_path}")
-    return doc["fusion"]
+    return doc.fusion.model_dump(mode="json")

@@ -20,15 +20,6 @@ from training.losses import bce, triplet
 from training.mining import CURRICULUM, Stage, mine
 from training.sources import build_sources
 
-#: name prefixes of each architecture's parameter groups, for the differential learning rates
-LR_GROUPS = {
-    "msaff": {"encoder": ("stem", "branches"), "bottleneck": ("fusions",), "decoder": ("head",)},
-    "unet32": {"encoder": tuple(f"encoder.blocks.{i}" for i in range(4)), "bottleneck": ("encoder.blocks.4",),
-               "decoder": ("ups", "decoders", "head")},
-    "unet_attention": {"encoder": tuple(f"encoder.blocks.{i}" for i in range(4)), "bottleneck": ("encoder.blocks.4", "gating"),
-                       "decoder": ("attention", "ups", "decoders", "sides", "head")},
-}
-
 
 def load_config(path: str | Path) -> dict:
     with open(path, "rb") as f:
@@ -36,8 +27,9 @@ def load_config(path: str | Path) -> dict:
 
 
 def param_groups(name: str, model: torch.nn.Module, lr: float, factors: list[float]) -> list[dict]:
-    """decoder lr * factors[0], bottleneck lr * factors[1], encoder lr * factors[2]."""
-    groups = LR_GROUPS[name]
+    """decoder lr * factors[0], bottleneck lr * factors[1], encoder lr * factors[2], by the
+    architecture's groups (``models.facts(name).lr_groups``)."""
+    groups = models.facts(name).lr_groups
     buckets: dict[str, list] = {"decoder": [], "bottleneck": [], "encoder": []}
     for pname, p in model.named_parameters():
         for g, prefixes in groups.items():
@@ -46,7 +38,9 @@ def param_groups(name: str, model: torch.nn.Module, lr: float, factors: list[flo
                 break
         else:
             raise RuntimeError(f"parameter {pname} is in no learning-rate group")
-    return [{"params": buckets[g], "lr": lr * f, "name": g} for g, f in zip(("decoder", "bottleneck", "encoder"), factors)]
+    return [
+        {"params": buckets[g], "lr": lr * f, "name": g} for g, f in zip(("decoder", "bottleneck", "encoder"), factors)
+    ]
 
 
 def stage_at(step: int, steps_per_stage: list[int]) -> tuple[int, Stage]:
@@ -100,15 +94,16 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
         log(f"resumed {ckpt} at step {step}")
         log_path = out / "metrics.jsonl"
         if log_path.is_file():  # drop the steps done after the checkpoint: they are redone
-            keep = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-            log_path.write_text("".join(line + "\n" for line in keep))
+            lines = [line for line in log_path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+            log_path.write_text("".join(line + "\n" for line in lines))
     (out / "config.json").write_text(json.dumps(config, indent=2))
     tile = tuple(config.get("tile", (128, 128)))
     margin = int(config.get("margin", 64))
     bf16 = bool(config.get("bf16", True))
     sources = build_sources(config["data"], rng, tile)
     if bf16:
-        model = model.to(memory_format=torch.channels_last)
+        # nn.Module.to takes memory_format (documented), which torch's type stubs do not list
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     metrics = open(out / "metrics.jsonl", "a")
     every = int(config.get("checkpoint_every", 50))
     keep = {int(k) for k in config.get("keep_checkpoints", [])}
@@ -126,10 +121,18 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             fl = model(left)
             fr = model(right)
-        s = mine(fl.float(), fr.float(), torch.from_numpy(batch.match_x), torch.from_numpy(batch.occluded),
-                 torch.from_numpy(batch.right_real), stage,
-                 negatives=int(config.get("negatives", 1)), far=config.get("far_negatives"),
-                 boundary=int(config.get("boundary_negatives", 0)), boundary_weight=float(config.get("boundary_weight", 0.0)))
+        s = mine(
+            fl.float(),
+            fr.float(),
+            torch.from_numpy(batch.match_x),
+            torch.from_numpy(batch.occluded),
+            torch.from_numpy(batch.right_real),
+            stage,
+            negatives=int(config.get("negatives", 1)),
+            far=config.get("far_negatives"),
+            boundary=int(config.get("boundary_negatives", 0)),
+            boundary_weight=float(config.get("boundary_weight", 0.0)),
+        )
         loss = triplet(s, float(config.get("margin_triplet", 0.3)), stage.occlusion)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -143,21 +146,36 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
             m = s.nocc
             jp = float(((s.pos > s.neg) & m).sum() / m.sum().clamp(min=1))
             rec = {
-                "step": step, "stage": si, **asdict(stage), "loss": float(loss), "mlp_loss": float(mlp_loss),
-                "jp": jp, "pos": float(s.pos[m].mean()) if m.any() else None, "neg": float(s.neg[m].mean()) if m.any() else None,
+                "step": step,
+                "stage": si,
+                **asdict(stage),
+                "loss": float(loss),
+                "mlp_loss": float(mlp_loss),
+                "jp": jp,
+                "pos": float(s.pos[m].mean()) if m.any() else None,
+                "neg": float(s.neg[m].mean()) if m.any() else None,
                 "occ_sim": float(((s.occ_a + s.occ_b) / 2)[s.occ].mean()) if s.occ.any() else None,
-                "seconds": round(time.perf_counter() - t0, 3), "data_seconds": round(t_data, 3),
+                "seconds": round(time.perf_counter() - t0, 3),
+                "data_seconds": round(t_data, 3),
             }
         metrics.write(json.dumps(rec) + "\n")
         metrics.flush()
         if step % 10 == 0 or step == total:
-            log(f"step {step}/{total} stage {si} a={stage.alpha} b=({stage.b1},{stage.b2}) occ={stage.occlusion} "
-                f"loss {rec['loss']:.4f} mlp {rec['mlp_loss']:.4f} jp {jp:.3f} {rec['seconds']:.2f}s/step")
+            log(
+                f"step {step}/{total} stage {si} a={stage.alpha} b=({stage.b1},{stage.b2}) occ={stage.occlusion} "
+                f"loss {rec['loss']:.4f} mlp {rec['mlp_loss']:.4f} jp {jp:.3f} {rec['seconds']:.2f}s/step"
+            )
         if step % every == 0 or step == total or stage_at(step, steps_per_stage)[0] != si or step in keep:
             state = {
-                "model": model.state_dict(), "mlp": mlp.state_dict(), "opt": opt.state_dict(),
-                "opt_mlp": opt_mlp.state_dict(), "step": step, "config": config, "name": name,
-                "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                "model": model.state_dict(),
+                "mlp": mlp.state_dict(),
+                "opt": opt.state_dict(),
+                "opt_mlp": opt_mlp.state_dict(),
+                "step": step,
+                "config": config,
+                "name": name,
+                "numpy_rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
             }
             _save(ckpt, state)
             if step in keep:  # a checkpoint to compare or ship, kept beside last.pt

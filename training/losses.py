@@ -30,8 +30,13 @@ def pair_input(left: torch.Tensor, right: torch.Tensor, mask: torch.Tensor) -> t
     return cat[mask]
 
 
-def bce(mlp: torch.nn.Module, s: Samples, occlusion: bool = False, max_pairs: int = 16384,
-        generator: torch.Generator | None = None) -> torch.Tensor:
+def bce(
+    mlp: torch.nn.Module,
+    s: Samples,
+    occlusion: bool = False,
+    max_pairs: int = 16384,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """BCE of the MLP on detached features: positives 1, negatives 0, occluded pairs 0."""
     fl = s.left_feat.detach()
 
@@ -46,10 +51,16 @@ def bce(mlp: torch.nn.Module, s: Samples, occlusion: bool = False, max_pairs: in
     m = pick(s.nocc)
     zp = mlp(pair_input(fl, s.pos_feat.detach(), m))
     zn = mlp(pair_input(fl, s.neg_feat.detach(), m))
-    loss = F.binary_cross_entropy_with_logits(zp, torch.ones_like(zp)) + F.binary_cross_entropy_with_logits(zn, torch.zeros_like(zn))
+    loss = F.binary_cross_entropy_with_logits(zp, torch.ones_like(zp)) + F.binary_cross_entropy_with_logits(
+        zn, torch.zeros_like(zn)
+    )
     if occlusion and s.occ.any():
         mo = pick(s.occ)
         za = mlp(pair_input(fl, s.occ_feat_a.detach(), mo))
         zb = mlp(pair_input(fl, s.occ_feat_b.detach(), mo))
-        loss = loss + F.binary_cross_entropy_with_logits(za, torch.zeros_like(za)) + F.binary_cross_entropy_with_logits(zb, torch.zeros_like(zb))
+        loss = (
+            loss
+            + F.binary_cross_entropy_with_logits(za, torch.zeros_like(za))
+            + F.binary_cross_entropy_with_logits(zb, torch.zeros_like(zb))
+        )
     return loss

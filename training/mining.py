@@ -33,8 +33,14 @@ class Stage:
 
 
 CURRICULUM = (
-    Stage(1, 2, 8), Stage(1, 2, 6), Stage(1, 1, 5), Stage(1, 1, 4),
-    Stage(0, 2, 8), Stage(0, 2, 6), Stage(0, 1, 5), Stage(0, 1, 4),
+    Stage(1, 2, 8),
+    Stage(1, 2, 6),
+    Stage(1, 1, 5),
+    Stage(1, 1, 4),
+    Stage(0, 2, 8),
+    Stage(0, 2, 6),
+    Stage(0, 1, 5),
+    Stage(0, 1, 4),
     Stage(0, 1, 4, occlusion=True),
 )
 
@@ -153,4 +159,6 @@ def mine(
     occ_fa, occ_fb = gather_columns(fr, occ_ax), gather_columns(fr, occ_bx)
     occ = known & occluded & inside(occ_ax) & inside(occ_bx)
     cos = lambda a: (fl * a).sum(1)  # noqa: E731
-    return Samples(cos(pos_f), cos(neg_f), nocc, cos(occ_fa), cos(occ_fb), occ, fl, pos_f, neg_f, occ_fa, occ_fb, weight)
+    return Samples(
+        cos(pos_f), cos(neg_f), nocc, cos(occ_fa), cos(occ_fb), occ, fl, pos_f, neg_f, occ_fa, occ_fb, weight
+    )

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.inference.registry import sha256_file
+from service.inference import card as card_schema
 
 CALIBRATION_TILE = 192
 TRAINING_SCENES = ("tsukuba", "venus", "teddy")
@@ -38,12 +38,12 @@ def calibration_tiles(count: int, middlebury: str | None, seed: int = 2024) -> l
         for name in TRAINING_SCENES:
             s = mb.load(middlebury, name)
             images += [s.left, s.right]
-    tiles = []
+    tiles: list[np.ndarray] = []
     while len(tiles) < count:
         im = images[len(tiles) % len(images)]
         y = int(rng.integers(0, im.shape[0] - t + 1))
         x = int(rng.integers(0, im.shape[1] - t + 1))
-        tiles.append(np.ascontiguousarray(im[y:y + t, x:x + t], np.float32))
+        tiles.append(np.ascontiguousarray(im[y : y + t, x : x + t], np.float32))
     return tiles
 
 
@@ -66,8 +66,8 @@ def quantize(model: Path, middlebury: str | None, count: int = 32, out: Path | N
 
     model = Path(model)
     card_path = model.with_name(model.stem + ".card.json")
-    card = json.loads(card_path.read_text()) if card_path.is_file() else {"metadata": {}}
-    meta = card.get("metadata", {})
+    card = card_schema.load(card_path) if card_path.is_file() else None
+    meta = card.metadata if card else {}
     mean, std = float(meta.get("input_mean", 0.4346)), float(meta.get("input_std", 0.1949))
     out = out or model.with_name(model.stem + "-int8.onnx")
     name = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"]).get_inputs()[0].name
@@ -76,22 +76,36 @@ def quantize(model: Path, middlebury: str | None, count: int = 32, out: Path | N
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model), str(pre), skip_symbolic_shape=True)
         quantize_static(
-            str(pre), str(out), _Reader(tiles, name, mean, std), quant_format=QuantFormat.QDQ, per_channel=True,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, op_types_to_quantize=["Conv"],
+            str(pre),
+            str(out),
+            _Reader(tiles, name, mean, std),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=["Conv"],
             calibrate_method=CalibrationMethod.Percentile,
             # histograms are updated every few tiles instead of holding every activation in memory
             extra_options={"CalibPercentile": 99.99, "CalibMaxIntermediateOutputs": 1},
         )
     m = onnx.load(str(out))
-    m.metadata_props.add(key="quantization", value=json.dumps({
-        "format": "QDQ", "weights": "int8 per-channel", "activations": "uint8", "ops": ["Conv"],
-        "calibration": f"{count} tiles of {CALIBRATION_TILE} px: procedural aerial, warped photographs"
-                       + (f", Middlebury {', '.join(TRAINING_SCENES)}" if middlebury else ""),
-        "method": "percentile 99.99",
-    }))
+    m.metadata_props.add(
+        key="quantization",
+        value=json.dumps(
+            {
+                "format": "QDQ",
+                "weights": "int8 per-channel",
+                "activations": "uint8",
+                "ops": ["Conv"],
+                "calibration": f"{count} tiles of {CALIBRATION_TILE} px: procedural aerial, warped photographs"
+                + (f", Middlebury {', '.join(TRAINING_SCENES)}" if middlebury else ""),
+                "method": "percentile 99.99",
+            }
+        ),
+    )
     onnx.save(m, str(out))
-    if card_path.is_file():
-        card["files"][out.name] = {"sha256": sha256_file(out), "bytes": out.stat().st_size, "precision": "int8"}
-        card["int8"] = out.name
-        card_path.write_text(json.dumps(card, indent=2) + "\n")
+    if card is not None:
+        card.record_file(out, precision="int8")
+        card.int8 = out.name
+        card_schema.save(card, card_path)
     return out

@@ -4,6 +4,7 @@ a scene feeds many tiles), Middlebury pairs and user folders."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
@@ -29,6 +30,15 @@ class ScenePool:
         return self.pool[int(rng.integers(len(self.pool)))]
 
 
+def _choice(samples: list[StereoSample]) -> Source:
+    """A source drawing one of ``samples`` uniformly."""
+
+    def draw(rng: np.random.Generator) -> StereoSample:
+        return samples[int(rng.integers(len(samples)))]
+
+    return draw
+
+
 def build_sources(data: dict, rng: np.random.Generator, tile: tuple[int, int]) -> list[tuple[float, Source]]:
     """[(weight, source)] from the ``[data]`` table of a training config."""
     size = (max(tile[0] + 32, 160), max(tile[1] + 96, 256))
@@ -38,15 +48,15 @@ def build_sources(data: dict, rng: np.random.Generator, tile: tuple[int, int]) -
         cfg = AerialSceneConfig(size=size)
         out.append((float(data["aerial"]), ScenePool(lambda r: aerial_scene(r, cfg), pool, refresh, rng)))
     if data.get("warped", 0) > 0:
-        out.append((float(data["warped"]), ScenePool(lambda r: warped_scene(r, size), pool, refresh, rng)))
+        out.append((float(data["warped"]), ScenePool(partial(warped_scene, size=size), pool, refresh, rng)))
     if data.get("middlebury", 0) > 0:
         scenes = [middlebury_data.load(data["middlebury_root"], n) for n in data.get("middlebury_scenes", [])]
         if scenes:
-            out.append((float(data["middlebury"]), lambda r, s=scenes: s[int(r.integers(len(s)))]))
+            out.append((float(data["middlebury"]), _choice(scenes)))
     if data.get("folder"):
         samples = [folder_data.load(p) for p in folder_data.pairs(data["folder"])]
         if samples:
-            out.append((float(data.get("folder_weight", 1.0)), lambda r, s=samples: s[int(r.integers(len(s)))]))
+            out.append((float(data.get("folder_weight", 1.0)), _choice(samples)))
     if not out:
         raise ValueError("the [data] table selects no source")
     return out

@@ -10,11 +10,12 @@ import os
 from fastapi import Depends, FastAPI
 
 from service import __version__
-from service.api import deps, logs, problems
-from service.api.metrics import Metrics
+from service.api import deps, problems
 from service.api.middleware import RequestMiddleware
 from service.api.routers import health, jobs, match, models, ops
-from service.api.settings import Settings
+from service.core import logs
+from service.core.metrics import Metrics
+from service.core.settings import Settings
 from service.jobs.backend import create_backend
 
 log = logging.getLogger("deepsim.api")
@@ -32,9 +33,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         backend = create_backend(settings, metrics)
         backend.start()
         app.state.backend = backend
-        log.info("service started", extra={"backend": settings.backend, "workers": settings.workers,
-                                           "threads_per_worker": settings.threads_per_worker,
-                                           "data_dir": str(settings.data_dir), "version": __version__})
+        log.info(
+            "service started",
+            extra={
+                "backend": settings.backend,
+                "workers": settings.workers,
+                "threads_per_worker": settings.threads_per_worker,
+                "data_dir": str(settings.data_dir),
+                "version": __version__,
+            },
+        )
         try:
             yield
         finally:
@@ -42,9 +50,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             backend.close(settings.shutdown_grace_s)
 
     app = FastAPI(
-        title="DeepSim", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None,
+        title="DeepSim",
+        version=__version__,
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
         description="Dense stereo matching (NCC and learned similarity, SGM). Disparity d: left pixel (x, y) "
-                    "matches right pixel (x - d, y). Masks: non-zero = valid.",
+        "matches right pixel (x - d, y). Masks: non-zero = valid.",
     )
     app.state.settings = settings
     app.state.metrics = metrics

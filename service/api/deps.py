@@ -8,7 +8,7 @@ from fastapi import Depends, Request
 from fastapi.security import APIKeyHeader
 
 from service.api.problems import Problem
-from service.api.settings import Settings
+from service.core.settings import Settings
 from service.jobs.backend import JobBackend
 
 _api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="needed when DEEPSIM_API_KEY is set")
@@ -28,5 +28,10 @@ def require_api_key(request: Request, key: str | None = Depends(_api_key_header)
         return
     given = (key or "").encode()
     if not hmac.compare_digest(given, expected.get_secret_value().encode()):
-        raise Problem(401, "missing or wrong X-API-Key header", field="X-API-Key", slug="unauthorized",
-                      headers={"WWW-Authenticate": "ApiKey"})
+        raise Problem(
+            401,
+            "missing or wrong X-API-Key header",
+            field="X-API-Key",
+            slug="unauthorized",
+            headers={"WWW-Authenticate": "ApiKey"},
+        )

@@ -6,75 +6,58 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Annotated
 
 from fastapi import Form, UploadFile
+from pydantic import ConfigDict
 
 from service.api.problems import Problem
+from service.core import request
+from service.core.request import MatchParams, MatchRequest, RequestError
 from service.errors import InputError, with_field_names
-from service.inference.registry import ModelError
 from service.io import images
-from service.run import PRECISIONS, SIMILARITIES, resolve_model
+from service.run import resolve_model
 
 IMAGE_FIELDS = ("left", "right", "left_mask", "right_mask")
-_MAGIC = ((b"II*\x00", ".tif"), (b"MM\x00*", ".tif"), (b"II+\x00", ".tif"), (b"MM\x00+", ".tif"),
-          (b"\x89PNG", ".png"), (b"\xff\xd8\xff", ".jpg"))
+_MAGIC = (
+    (b"II*\x00", ".tif"),
+    (b"MM\x00*", ".tif"),
+    (b"II+\x00", ".tif"),
+    (b"MM\x00+", ".tif"),
+    (b"\x89PNG", ".png"),
+    (b"\xff\xd8\xff", ".jpg"),
+)
 _CHUNK = 1 << 20
 
 
-@dataclass
-class MatchParams:
-    disp_min: int | None
-    disp_max: int | None
-    model: str
-    similarity: str
-    precision: str = "fp32"
+class FormParams(MatchParams):
+    """The match parameters as form fields, beside the uploads and path fields of the same form."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
 
 
-def match_params(
-    disp_min: int | None = Form(None, description="smallest disparity, pixels (left x matches right x - d)"),
-    disp_max: int | None = Form(None, description="largest disparity, pixels"),
-    model: str | None = Form(None, description="ncc or a shipped model (GET /v1/models); default: the model "
-                                               "whose card says default, else ncc"),
-    similarity: str | None = Form(None, description="learned similarity: cosine, mlp or fused; default: the "
-                                                    "model card's"),
-    precision: str = Form("fp32", description="learned feature graph: fp32 or int8 (quantised, faster)"),
-) -> MatchParams:
-    """Form fields checked up front (the range again once the image width is known); the model
-    and similarity left out take the cards' defaults."""
-    if similarity is not None and similarity not in SIMILARITIES:
-        raise Problem(422, f"unknown similarity {similarity!r}; choose one of {', '.join(SIMILARITIES)}",
-                      field="similarity")
+def match_params(form: Annotated[FormParams, Form()]) -> MatchParams:
+    """The form's match parameters (checked by the request schema; a bad field answers 422 through
+    the validation handler), resolved against the model cards: a model, similarity or precision
+    left out takes the cards' defaults. The range is checked again once the image width is known."""
+    params = MatchParams.model_validate(form.model_dump())
     try:
-        model, similarity, card = resolve_model(model or None, similarity or None)
-    except ModelError as exc:
-        raise Problem(422, str(exc), field="model") from None
+        model, similarity, _ = resolve_model(params)
     except InputError as exc:
-        raise Problem(422, str(exc), field="similarity") from None
-    if card is not None:
-        try:
-            card.features_for(precision)
-        except InputError as exc:
-            raise Problem(422, str(exc), field="precision") from None
-    elif precision not in PRECISIONS:
-        raise Problem(422, f"unknown precision {precision!r}; choose fp32 or int8", field="precision")
-    if (disp_min is None) != (disp_max is None):
-        raise Problem(422, "give both disp_min and disp_max, or neither for the default range",
-                      field="disp_min" if disp_min is None else "disp_max")
-    if disp_min is not None and disp_max is not None and disp_min > disp_max:
-        raise Problem(422, f"disp_min {disp_min} is greater than disp_max {disp_max}", field="disp_min")
-    return MatchParams(disp_min, disp_max, model, similarity, precision)
+        raise Problem(422, str(exc), field=getattr(exc, "field", None)) from None
+    return params.model_copy(update={"model": model, "similarity": similarity})
 
 
 def check_range(params: MatchParams, width: int) -> None:
-    for name in ("disp_min", "disp_max"):
-        v = getattr(params, name)
-        if v is not None and abs(v) >= width:
-            raise Problem(422, f"{name} {v} is not inside the image: |d| must be under the width {width}", field=name)
+    if params.disp_min is not None and params.disp_max is not None:
+        try:
+            request.check_range(width, params.disp_min, params.disp_max)
+        except RequestError as exc:
+            raise Problem(422, str(exc), field=exc.field) from None
 
 
-def save_upload(upload: UploadFile, dest_stem: Path, field: str, hasher: "hashlib._Hash") -> Path:
+def save_upload(upload: UploadFile, dest_stem: Path, field: str, hasher: hashlib._Hash) -> Path:
     """Copy an upload to ``dest_stem`` + a suffix sniffed from its first bytes; feeds ``hasher``."""
     upload.file.seek(0)
     head = upload.file.read(8)
@@ -122,8 +105,9 @@ def hash_uploads(uploads: dict[str, UploadFile | None]) -> str:
 def resolve_path(root: Path | None, given: str, field: str) -> Path:
     """A path input, relative to the data root; anything resolving outside it is refused."""
     if root is None:
-        raise Problem(422, "path inputs are disabled on this server (DEEPSIM_INPUT_ROOT is not set); upload the file",
-                      field=field)
+        raise Problem(
+            422, "path inputs are disabled on this server (DEEPSIM_INPUT_ROOT is not set); upload the file", field=field
+        )
     base = root.resolve()
     p = (base / given).resolve()
     if not p.is_relative_to(base):
@@ -145,8 +129,13 @@ def check_images(paths: dict[str, Path], max_pixels: int, too_big_hint: str = ""
     for field in ("left", "right"):
         fh, fw = shapes[field]
         if fh * fw > max_pixels:
-            raise Problem(413, f"{field} is {fw}x{fh} ({fh * fw / 1e6:.1f} MP), over the limit of "
-                               f"{max_pixels / 1e6:.1f} MP{too_big_hint}", field=field, slug="image-too-large")
+            raise Problem(
+                413,
+                f"{field} is {fw}x{fh} ({fh * fw / 1e6:.1f} MP), over the limit of "
+                f"{max_pixels / 1e6:.1f} MP{too_big_hint}",
+                field=field,
+                slug="image-too-large",
+            )
     if shapes["right"] != (h, w):
         rh, rw = shapes["right"]
         raise Problem(422, f"right is {rw}x{rh} but left is {w}x{h}; the pair must have one size", field="right")
@@ -158,16 +147,13 @@ def check_images(paths: dict[str, Path], max_pixels: int, too_big_hint: str = ""
 
 
 def match_request(paths: dict[str, Path], params: MatchParams, out_dir: Path) -> dict:
-    """The worker's MatchRequest as a dict."""
-    return {
-        "left": str(paths["left"]), "right": str(paths["right"]), "out_dir": str(out_dir),
-        "disp_min": params.disp_min, "disp_max": params.disp_max, "model": params.model,
-        "similarity": params.similarity, "precision": params.precision,
-        "left_mask": str(paths["left_mask"]) if "left_mask" in paths else None,
-        "right_mask": str(paths["right_mask"]) if "right_mask" in paths else None,
-    }
+    """The worker's MatchRequest, as the JSON the job store and the workers keep."""
+    files = {f: str(paths[f]) for f in IMAGE_FIELDS if f in paths}
+    return MatchRequest.of(params, out_dir=str(out_dir), **files).model_dump(mode="json")
 
 
 def fingerprint(params: MatchParams, content_sha: str, path_inputs: dict[str, str]) -> str:
-    blob = json.dumps({"params": asdict(params), "content": content_sha, "paths": path_inputs}, sort_keys=True)
+    blob = json.dumps(
+        {"params": params.model_dump(mode="json"), "content": content_sha, "paths": path_inputs}, sort_keys=True
+    )
     return hashlib.sha256(blob.encode()).hexdigest()

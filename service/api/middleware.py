@@ -10,8 +10,8 @@ import re
 import time
 import uuid
 
-from service.api import logs
-from service.api.metrics import Metrics
+from service.core import logs
+from service.core.metrics import Metrics
 
 log = logging.getLogger("deepsim.access")
 _RID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
@@ -37,15 +37,28 @@ class RequestMiddleware:
         limit = self.max_body
 
         async def send_413():
-            body = json.dumps({
-                "type": "tag:deepsim,2026:problem:content-too-large", "title": "Content too large", "status": 413,
-                "detail": f"request body over the limit of {limit} bytes (DEEPSIM_MAX_UPLOAD_BYTES)",
-                "field": "body",
-            }).encode()
+            body = json.dumps(
+                {
+                    "type": "tag:deepsim,2026:problem:content-too-large",
+                    "title": "Content too large",
+                    "status": 413,
+                    "detail": f"request body over the limit of {limit} bytes (DEEPSIM_MAX_UPLOAD_BYTES)",
+                    "field": "body",
+                }
+            ).encode()
             state["status"] = 413
-            await send({"type": "http.response.start", "status": 413, "headers": [
-                (b"content-type", b"application/problem+json"), (b"content-length", str(len(body)).encode()),
-                (b"x-request-id", rid.encode()), (b"connection", b"close")]})
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": 413,
+                    "headers": [
+                        (b"content-type", b"application/problem+json"),
+                        (b"content-length", str(len(body)).encode()),
+                        (b"x-request-id", rid.encode()),
+                        (b"connection", b"close"),
+                    ],
+                }
+            )
             await send({"type": "http.response.body", "body": body})
 
         try:
@@ -90,8 +103,12 @@ class RequestMiddleware:
             self.metrics.requests.labels(scope["method"], path_t, str(state["status"])).inc()
             self.metrics.latency.labels(scope["method"], path_t).observe(dt)
             if path_t not in ("/healthz", "/readyz", "/metrics"):
-                extra = {"method": scope["method"], "path": scope["path"], "status": state["status"],
-                         "duration_ms": round(1000 * dt, 1)}
+                extra = {
+                    "method": scope["method"],
+                    "path": scope["path"],
+                    "status": state["status"],
+                    "duration_ms": round(1000 * dt, 1),
+                }
                 jid = (scope.get("path_params") or {}).get("job_id")
                 if jid:
                     extra["job_id"] = jid

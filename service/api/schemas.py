@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
@@ -74,11 +74,15 @@ class ProblemDetails(BaseModel):
     instance: str | None = None
 
 
-PROBLEM_RESPONSES = {
+PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
     code: {"model": ProblemDetails, "content": {"application/problem+json": {}}, "description": text}
     for code, text in {
-        401: "missing or wrong API key", 404: "unknown job or file", 409: "results not ready",
-        413: "upload or image too large", 422: "invalid field", 429: "queue full (see Retry-After)",
+        401: "missing or wrong API key",
+        404: "unknown job or file",
+        409: "results not ready",
+        413: "upload or image too large",
+        422: "invalid field",
+        429: "queue full (see Retry-After)",
         503: "not ready or timed out (see Retry-After)",
     }.items()
 }

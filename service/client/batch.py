@@ -8,25 +8,17 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from service.client.http import ServiceClient
 from service.client.ledger import Entry, Ledger
 from service.client.manifest import Row
+from service.client.outcome import Outcome, Summary
 from service.client.report import Reporter
 
 RESULTS = ("disparity.tif", "similarity.tif", "occlusion.tif", "metadata.json")
 SIDECAR = "job.json"
-
-
-@dataclass
-class Outcome:
-    row: str
-    status: str  # done, failed, skipped
-    job: str | None = None
-    reason: str | None = None
-    seconds: float = 0.0
 
 
 @dataclass
@@ -40,20 +32,6 @@ class Options:
     server_root: Path | None = None
     poll_max_s: float = 5.0
     job_timeout_s: float = 24 * 3600.0
-
-
-@dataclass
-class Summary:
-    outcomes: list[Outcome] = field(default_factory=list)
-    seconds: float = 0.0
-    retries: int = 0
-
-    def count(self, status: str) -> int:
-        return sum(o.status == status for o in self.outcomes)
-
-    @property
-    def failed(self) -> list[Outcome]:
-        return [o for o in self.outcomes if o.status == "failed"]
 
 
 def _key_base(row: Row) -> str:
@@ -94,8 +72,9 @@ class BatchRunner:
                     outcome = Outcome(row.id, "failed", reason=f"{type(exc).__name__}: {exc}")
                     entry = self.ledger.get(row.id)
                     if entry is not None and entry.state != "submitted":
-                        self.ledger.record(Entry(row.id, "failed", entry.key, entry.generation, entry.job,
-                                                 outcome.reason))
+                        self.ledger.record(
+                            Entry(row.id, "failed", entry.key, entry.generation, entry.job, outcome.reason)
+                        )
                 summary.outcomes.append(outcome)
                 self.report.finished(outcome)
         summary.seconds = time.monotonic() - t0
@@ -144,8 +123,10 @@ class BatchRunner:
                 except ValueError:
                     return Outcome(row.id, "failed", reason=f"{name} {path} is not under --server-root {root}")
         else:
+
             def files_factory():
                 return {name: (path.name, open(path, "rb")) for name, path in row.files().items()}
+
         r = self.client.request("POST", "/v1/jobs", files=files_factory, data=data, headers={"Idempotency-Key": key})
         if r.status_code in (200, 202):
             return r.json()["id"]
@@ -156,8 +137,11 @@ class BatchRunner:
         while True:
             r = self.client.request("GET", f"/v1/jobs/{job}")
             if r.status_code == 404:
-                return {"status": "failed", "error": f"job {job} is unknown to the server (its data was lost?); "
-                                                     "rerun with --force to submit again"}
+                return {
+                    "status": "failed",
+                    "error": f"job {job} is unknown to the server (its data was lost?); "
+                    "rerun with --force to submit again",
+                }
             if r.status_code != 200:
                 return {"status": "failed", "error": _problem(r)}
             body = r.json()
@@ -184,8 +168,11 @@ class BatchRunner:
             os.replace(part, final)
         meta = json.loads((out / "metadata.json").read_text())
         sidecar = {
-            "row": row.id, "job": job, "url": f"{self.o.url.rstrip('/')}/v1/jobs/{job}",
-            "model": meta.get("model", {}), "parameters": {**row.form(), "disparity_range": meta.get("disparity_range")},
+            "row": row.id,
+            "job": job,
+            "url": f"{self.o.url.rstrip('/')}/v1/jobs/{job}",
+            "model": meta.get("model", {}),
+            "parameters": {**row.form(), "disparity_range": meta.get("disparity_range")},
             "inputs": {k: str(v) for k, v in row.files().items()},
             "deepsim_version": meta.get("deepsim_version"),
         }

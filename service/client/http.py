@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import email.utils
-from typing import Callable
+from collections.abc import Callable
 
 import httpx
 import stamina
@@ -34,7 +34,7 @@ def retry_after(response: httpx.Response) -> float | None:
         pass
     try:
         when = email.utils.parsedate_to_datetime(value)
-        return min(MAX_RETRY_AFTER_S, max(0.0, (when - _dt.datetime.now(_dt.timezone.utc)).total_seconds()))
+        return min(MAX_RETRY_AFTER_S, max(0.0, (when - _dt.datetime.now(_dt.UTC)).total_seconds()))
     except (TypeError, ValueError):
         return None
 
@@ -50,11 +50,18 @@ def _backoff(exc: BaseException) -> bool | float:
 class ServiceClient:
     """A thread-safe client; every call retries for at most ``retry_timeout`` seconds."""
 
-    def __init__(self, url: str, api_key: str | None = None, timeout: float = 300.0,
-                 attempts: int = 30, retry_timeout: float = 900.0):
+    def __init__(
+        self,
+        url: str,
+        api_key: str | None = None,
+        timeout: float = 300.0,
+        attempts: int = 30,
+        retry_timeout: float = 900.0,
+    ):
         headers = {"X-API-Key": api_key} if api_key else {}
-        self.http = httpx.Client(base_url=url.rstrip("/"), headers=headers,
-                                 timeout=httpx.Timeout(timeout, connect=10.0))
+        self.http = httpx.Client(
+            base_url=url.rstrip("/"), headers=headers, timeout=httpx.Timeout(timeout, connect=10.0)
+        )
         self.attempts, self.retry_timeout = attempts, retry_timeout
         self.retries = 0
 
@@ -64,8 +71,14 @@ class ServiceClient:
     def request(self, method: str, path: str, files: Callable[[], dict] | None = None, **kw) -> httpx.Response:
         """One call; ``files`` is a factory so that each retry sends the uploads from the start."""
         first = True
-        for attempt in stamina.retry_context(on=_backoff, attempts=self.attempts, timeout=self.retry_timeout,
-                                             wait_initial=0.5, wait_max=30.0, wait_jitter=1.0):
+        for attempt in stamina.retry_context(
+            on=_backoff,
+            attempts=self.attempts,
+            timeout=self.retry_timeout,
+            wait_initial=0.5,
+            wait_max=30.0,
+            wait_jitter=1.0,
+        ):
             with attempt:
                 if not first:
                     self.retries += 1
@@ -83,8 +96,9 @@ class ServiceClient:
 
     def stream_to(self, path: str, dest) -> httpx.Response:
         """GET ``path`` appended to the open binary file ``dest`` (Range from its position), retried."""
-        for attempt in stamina.retry_context(on=_backoff, attempts=self.attempts, timeout=self.retry_timeout,
-                                             wait_initial=0.5, wait_max=30.0):
+        for attempt in stamina.retry_context(
+            on=_backoff, attempts=self.attempts, timeout=self.retry_timeout, wait_initial=0.5, wait_max=30.0
+        ):
             with attempt:
                 start = dest.tell()
                 headers = {"Range": f"bytes={start}-"} if start else {}

@@ -44,7 +44,7 @@ class Ledger:
         return self.entries.get(row)
 
     def record(self, entry: Entry) -> None:
-        entry.time = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        entry.time = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         with self._lock:
             self.entries[entry.row] = entry
             self._fh.write(json.dumps(asdict(entry)) + "\n")

@@ -8,8 +8,10 @@ import threading
 import time
 from typing import TYPE_CHECKING
 
+from service.client.outcome import Outcome, Summary
+
 if TYPE_CHECKING:
-    from service.client.batch import Outcome, Summary
+    from rich.progress import TaskID
 
 
 class Reporter:
@@ -33,12 +35,14 @@ class Reporter:
         extra = " ".join(f"{k}={v}" for k, v in info.items() if v is not None)
         self._line(f"{row}: {what} {extra}".rstrip())
 
-    def finished(self, outcome: "Outcome") -> None:
+    def finished(self, outcome: Outcome) -> None:
         self._line(f"{outcome.row}: {outcome.status}" + (f" ({outcome.reason})" if outcome.reason else ""))
 
-    def summary(self, s: "Summary") -> None:
-        self._line(f"done {s.count('done')}, skipped {s.count('skipped')}, failed {s.count('failed')} "
-                   f"in {s.seconds:.1f} s ({s.retries} retried call(s))")
+    def summary(self, s: Summary) -> None:
+        self._line(
+            f"done {s.count('done')}, skipped {s.count('skipped')}, failed {s.count('failed')} "
+            f"in {s.seconds:.1f} s ({s.retries} retried call(s))"
+        )
         for o in s.failed:
             self._line(f"  FAILED {o.row}: {o.reason}")
 
@@ -59,14 +63,26 @@ class JsonReporter(Reporter):
     def event(self, row: str, what: str, **info) -> None:
         self._emit(event=what, row=row, **{k: v for k, v in info.items() if v is not None})
 
-    def finished(self, outcome: "Outcome") -> None:
-        self._emit(event="finished", row=outcome.row, status=outcome.status, job=outcome.job, reason=outcome.reason,
-                   seconds=round(outcome.seconds, 3))
+    def finished(self, outcome: Outcome) -> None:
+        self._emit(
+            event="finished",
+            row=outcome.row,
+            status=outcome.status,
+            job=outcome.job,
+            reason=outcome.reason,
+            seconds=round(outcome.seconds, 3),
+        )
 
-    def summary(self, s: "Summary") -> None:
-        self._emit(event="summary", done=s.count("done"), skipped=s.count("skipped"), failed=s.count("failed"),
-                   seconds=round(s.seconds, 3), retries=s.retries,
-                   failures=[{"row": o.row, "reason": o.reason} for o in s.failed])
+    def summary(self, s: Summary) -> None:
+        self._emit(
+            event="summary",
+            done=s.count("done"),
+            skipped=s.count("skipped"),
+            failed=s.count("failed"),
+            seconds=round(s.seconds, 3),
+            retries=s.retries,
+            failures=[{"row": o.row, "reason": o.reason} for o in s.failed],
+        )
 
 
 class RichReporter(Reporter):
@@ -78,9 +94,15 @@ class RichReporter(Reporter):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         self.console = Console(stderr=True)
-        self.progress = Progress(TextColumn("[bold]batch"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                 TextColumn("{task.fields[note]}"), console=self.console)
-        self.task = None
+        self.progress = Progress(
+            TextColumn("[bold]batch"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[note]}"),
+            console=self.console,
+        )
+        self.task: TaskID | None = None
 
     def start(self, total: int) -> None:
         self.total = total
@@ -89,14 +111,16 @@ class RichReporter(Reporter):
 
     def event(self, row: str, what: str, **info) -> None:
         note = f"{row}: {what}" + (f" {info['progress']:.0f}%" if info.get("progress") is not None else "")
-        self.progress.update(self.task, note=note)
+        if self.task is not None:
+            self.progress.update(self.task, note=note)
 
-    def finished(self, outcome: "Outcome") -> None:
-        self.progress.advance(self.task)
+    def finished(self, outcome: Outcome) -> None:
+        if self.task is not None:
+            self.progress.advance(self.task)
         if outcome.status == "failed":
             self.progress.console.print(f"[red]{outcome.row}: failed[/red] ({outcome.reason})")
 
-    def summary(self, s: "Summary") -> None:
+    def summary(self, s: Summary) -> None:
         self.progress.stop()
         super().summary(s)
 

@@ -21,9 +21,18 @@ INPUT_NAME = "image"
 class TiledFeatures:
     """Compute (rows, W, F) channels-last features of a band of image rows."""
 
-    def __init__(self, model_path, mean: float, std: float, core: int = 256, margin: int = 96,
-                 multiple: int = 8, threads: int | None = None, whole_limit: int = 1024,
-                 cache_rows: int = 4) -> None:
+    def __init__(
+        self,
+        model_path,
+        mean: float,
+        std: float,
+        core: int = 256,
+        margin: int = 96,
+        multiple: int = 8,
+        threads: int | None = None,
+        whole_limit: int = 1024,
+        cache_rows: int = 4,
+    ) -> None:
         if margin % 8 or core % 8:
             raise ValueError("core and margin must be multiples of 8")
         self.sess = sessions.get_session(model_path, threads)
@@ -52,13 +61,14 @@ class TiledFeatures:
             return self._whole(image)[rows]
         r0, r1 = rows.start, rows.stop
         c = self.core
-        out = None
+        out: np.ndarray | None = None
         for k in range(r0 // c, (r1 - 1) // c + 1):
             band = self._tile_row(image, k)
             if out is None:
                 out = np.empty((r1 - r0, w, band.shape[2]), np.float32)
             ya, yb = max(k * c, r0), min((k + 1) * c, r1)
             out[ya - r0 : yb - r0] = band[ya - k * c : yb - k * c]
+        assert out is not None  # rows is not empty
         return out
 
     def _tile_row(self, image: np.ndarray, k: int) -> np.ndarray:
@@ -78,7 +88,7 @@ class TiledFeatures:
         col_idx = _reflect_index(np.arange(-m, xs[-1] + c + m), w)
         ext = (image[np.ix_(row_idx, col_idx)] - self.mean) / self.std
         n = min(c, h - y)
-        band = None
+        band: np.ndarray | None = None
         for x in xs:
             tile = np.ascontiguousarray(ext[None, None, :, x : x + t], dtype=np.float32)
             feats = sessions.run(self.sess, {INPUT_NAME: tile})[0][0]
@@ -86,6 +96,7 @@ class TiledFeatures:
                 band = np.empty((n, w, feats.shape[0]), np.float16)
             xb = min(x + c, w)
             band[:, x:xb] = np.moveaxis(feats[:, m : m + n, m : m + xb - x], 0, -1)
+        assert band is not None
         self._rows[key] = (image, band)  # the image is held so that its id stays unique
         while len(self._rows) > self.cache_rows:
             self._rows.popitem(last=False)

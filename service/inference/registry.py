@@ -3,20 +3,23 @@ and their SHA-256. A graph whose checksum differs from its card is refused."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
 from service.errors import InputError
+from service.inference import card as card_schema
+from service.inference.card import sha256_file
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "models"
 
 
 class ModelError(InputError):
     """A model that cannot be used: unknown name, missing file, checksum mismatch."""
+
+    #: the request field at fault
+    field = "model"
 
 
 @dataclass
@@ -83,16 +86,10 @@ class ModelCard:
 
     def sgm_penalties(self, similarity: str) -> dict | None:
         """The SGM penalties tuned for this model's ``similarity`` (the card's ``sgm`` entry:
-        p1, p2, adaptive, alpha, beta, gamma in cost units), or None when the card has none."""
+        p1, p2, adaptive, alpha, beta, gamma in cost units, checked by the card schema), or
+        None when the card has none."""
         entry = (self.card.get("sgm") or {}).get(similarity)
-        if not entry:
-            return None
-        pen = entry.get("penalties") if isinstance(entry, dict) else None
-        keys = {"p1", "p2", "adaptive", "alpha", "beta", "gamma"}
-        if not isinstance(pen, dict) or not {"p1", "p2"} <= set(pen) <= keys:
-            raise ModelError(f"model {self.name!r}: its card's sgm.{similarity}.penalties must give p1 and p2 "
-                             f"(and optionally adaptive, alpha, beta, gamma), not {pen!r}")
-        return dict(pen)
+        return dict(entry["penalties"]) if entry else None
 
 
 def models_dir() -> Path:
@@ -104,36 +101,32 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
     root = Path(directory) if directory else models_dir()
     out: dict[str, ModelCard] = {}
     for path in sorted(root.glob("*.card.json")) if root.is_dir() else []:
-        card = json.loads(path.read_text())
-        files = card["files"]
-        int8 = card.get("int8")
-        split = card.get("mlp_split") or {}
-        fusion = (card.get("fusion") or {}).get("file")
-        feats = [f for f in files if not f.endswith("-mlp.onnx") and f not in (int8, fusion, *split.values())]
+        try:
+            doc = card_schema.load(path)
+        except card_schema.CardError as exc:
+            raise ModelError(f"model card {exc}") from None
+        files = doc.files
+        split = doc.mlp_split
+        fusion = doc.fusion.file if doc.fusion else None
+        others = (doc.int8, fusion, *((split.embed, split.head) if split else ()))
+        feats = [f for f in files if not f.endswith("-mlp.onnx") and f not in others]
         mlps = [f for f in files if f.endswith("-mlp.onnx")]
-        out[card["name"]] = ModelCard(
-            name=card["name"],
-            architecture=card.get("architecture", card["name"]),
+        if not feats:
+            raise ModelError(f"model card {path.name}: it lists no feature graph")
+        out[doc.name] = ModelCard(
+            name=doc.name,
+            architecture=doc.architecture or doc.name,
             features=root / feats[0],
             mlp=root / mlps[0] if mlps else None,
-            sha256={f: v["sha256"] for f, v in files.items()},
-            metadata=card.get("metadata", {}),
-            card=card,
-            int8=root / int8 if int8 else None,
-            mlp_embed=root / split["embed"] if split else None,
-            mlp_head=root / split["head"] if split else None,
+            sha256={f: v.sha256 for f, v in files.items()},
+            metadata=doc.metadata,
+            card=doc.model_dump(mode="json", exclude_none=True),
+            int8=root / doc.int8 if doc.int8 else None,
+            mlp_embed=root / split.embed if split else None,
+            mlp_head=root / split.head if split else None,
             fusion=root / fusion if fusion else None,
         )
     return out
-
-
-def sha256_file(path: str | Path) -> str:
-    """Hex SHA-256 of a file, read in 1 MiB blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @lru_cache(maxsize=16)
@@ -148,7 +141,9 @@ def verify(card: ModelCard) -> None:
             raise ModelError(f"model {card.name!r}: file {path.name} is missing")
         st = path.stat()
         if not _verified(str(path), st.st_size, st.st_mtime, card.sha256[path.name]):
-            raise ModelError(f"model {card.name!r}: {path.name} does not match the SHA-256 of its card; refusing to load it")
+            raise ModelError(
+                f"model {card.name!r}: {path.name} does not match the SHA-256 of its card; refusing to load it"
+            )
 
 
 def get(name: str, directory: str | Path | None = None) -> ModelCard:

@@ -15,9 +15,9 @@ import numpy as np
 import tifffile
 from PIL import Image as _PILImage
 
-_PILImage.MAX_IMAGE_PIXELS = None  # probe() applies our own limit; PIL's would refuse large aerial frames
-
 from service.errors import InputError
+
+_PILImage.MAX_IMAGE_PIXELS = None  # probe() applies our own limit; PIL's would refuse large aerial frames
 
 #: GeoTIFF and GDAL tags copied from the left image to the outputs.
 GEO_TAGS = (33550, 33922, 34264, 34735, 34736, 34737, 42112, 50844)
@@ -36,7 +36,7 @@ class Image:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.data.shape  # type: ignore[return-value]
+        return self.data.shape
 
 
 def _read_tiff(path: Path) -> tuple[np.ndarray, list[tuple], float | None]:
@@ -175,15 +175,15 @@ def valid_pixels(image: Image) -> np.ndarray:
     return image.data != image.nodata
 
 
-def normalise(data: np.ndarray, valid: np.ndarray, low_pct: float = 0.1, high_pct: float = 99.9) -> np.ndarray:
+def normalise(data: np.ndarray, valid: np.ndarray | None, low_pct: float = 0.1, high_pct: float = 99.9) -> np.ndarray:
     """float32 grey in about 0..1, computed once per scene.
 
     8-bit: x / 255. 16-bit (often 11-12 bits effective) and int16: robust percentiles of the
-    valid pixels mapped to 0 and 1 (values beyond them are kept, not clipped).
+    valid pixels (None: all pixels) mapped to 0 and 1 (values beyond them are kept, not clipped).
     """
     if data.dtype == np.uint8:
         return data.astype(np.float32) / np.float32(255.0)
-    vals = data[valid]
+    vals = data[valid] if valid is not None else data.ravel()
     if vals.size == 0:
         return np.zeros(data.shape, np.float32)
     lo, hi = np.percentile(vals, [low_pct, high_pct])

@@ -21,7 +21,9 @@ def _atomic_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.part")
 
 
-def write_tiff(path: str | Path, data: np.ndarray, geo_tags: list[tuple] | None = None, nodata: str | None = None) -> None:
+def write_tiff(
+    path: str | Path, data: np.ndarray, geo_tags: list[tuple] | None = None, nodata: str | None = None
+) -> None:
     """Write a single-band TIFF atomically, with ``geo_tags`` (tifffile extratags) and nodata."""
     path = Path(path)
     extratags = list(geo_tags or [])

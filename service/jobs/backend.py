@@ -20,8 +20,8 @@ import uuid
 from abc import ABC, abstractmethod
 from pathlib import Path
 
-from service.api.metrics import Metrics
-from service.jobs.store import Job
+from service.core.metrics import Metrics
+from service.jobs.store import Job, Store
 
 #: synchronous work folders older than this are leftovers of a crash
 _STALE_TMP_S = 6 * 3600
@@ -30,7 +30,7 @@ _STALE_TMP_S = 6 * 3600
 class JobBackend(ABC):
     """What the routes need: a job store, admission, cancellation, synchronous runs, health."""
 
-    store: object  # JobStore or RedisJobStore: get, by_key, list, counts
+    store: Store
 
     def __init__(self, data_dir: Path, metrics: Metrics, max_pixels: int):
         self.data_dir = Path(data_dir)
@@ -81,8 +81,9 @@ class JobBackend(ABC):
         """Raise QueueFull when no job may be admitted now."""
 
     @abstractmethod
-    def create(self, job_id: str, params: dict, idempotency_key: str | None,
-               fingerprint: str | None) -> tuple[Job, bool]:
+    def create(
+        self, job_id: str, params: dict, idempotency_key: str | None, fingerprint: str | None
+    ) -> tuple[Job, bool]:
         """Record and queue a job; with a known key return that job (created False)."""
 
     @abstractmethod

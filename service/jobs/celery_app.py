@@ -6,7 +6,9 @@ Settings for minutes-long jobs: late acknowledgement and re-delivery when a work
 N tasks or past a resident-memory limit, and a Redis visibility timeout longer than the
 longest job (an unacknowledged job is given to another worker only after it).
 
-Run a worker with ``deepsim worker`` (same image, same settings as the API).
+Run a worker with ``deepsim worker`` (same image, same settings as the API). The application
+is built on first use (``get_app()``, or the module attribute ``app`` that ``celery -A
+service.jobs.celery_app:app`` reads), not at import, so importing this module reads no settings.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 from celery import Celery, signals
 from celery.exceptions import SoftTimeLimitExceeded
 
-from service.api.settings import get_settings
+from service.core.settings import get_settings
 
 QUEUE = "deepsim"
 log = logging.getLogger("deepsim.worker")
@@ -30,7 +32,9 @@ def make_celery(settings) -> Celery:
     app = Celery("deepsim", broker=settings.redis_url, backend=settings.redis_url)
     app.conf.update(
         task_default_queue=QUEUE,
-        task_serializer="json", result_serializer="json", accept_content=["json"],
+        task_serializer="json",
+        result_serializer="json",
+        accept_content=["json"],
         task_acks_late=True,
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,
@@ -53,10 +57,28 @@ def make_celery(settings) -> Celery:
         broker_connection_retry_on_startup=True,
         worker_cancel_long_running_tasks_on_connection_loss=False,
     )
+    app.task(
+        name="deepsim.run_job",
+        bind=True,
+        acks_late=True,
+        reject_on_worker_lost=True,
+        ignore_result=True,
+        max_retries=20,
+    )(run_job)
+    app.task(name="deepsim.match_sync", acks_late=False, ignore_result=False)(match_sync)
     return app
 
 
-app = make_celery(get_settings())
+@lru_cache(maxsize=1)
+def get_app() -> Celery:
+    """The worker's Celery application, from the settings (built once)."""
+    return make_celery(get_settings())
+
+
+def __getattr__(name: str):
+    if name == "app":
+        return get_app()
+    raise AttributeError(name)
 
 
 @lru_cache(maxsize=1)
@@ -69,7 +91,7 @@ def _store():
 
 @signals.setup_logging.connect
 def _logging(**_):
-    from service.api import logs
+    from service.core import logs
 
     logs.configure(get_settings().log_level)
     for noisy in ("celery.app.trace", "celery.worker.strategy"):  # our own lines say start and end
@@ -78,7 +100,7 @@ def _logging(**_):
 
 @signals.task_prerun.connect
 def _job_context(task_id=None, task=None, args=None, **_):
-    from service.api import logs
+    from service.core import logs
 
     logs.job_id.set(args[0] if task is not None and task.name == "deepsim.run_job" and args else None)
 
@@ -86,24 +108,24 @@ def _job_context(task_id=None, task=None, args=None, **_):
 def _progress(job_id: str | None):
     import time
 
-    last = [0.0, ""]
+    last_time, last_stage = [0.0], [""]
 
     def show(fraction: float, stage: str) -> None:
         now = time.monotonic()
-        if job_id and (stage != last[1] or now - last[0] > 0.5):
-            last[0], last[1] = now, stage
+        if job_id and (stage != last_stage[0] or now - last_time[0] > 0.5):
+            last_time[0], last_stage[0] = now, stage
             _store().set_progress(job_id, 100.0 * fraction, stage)
 
     return show
 
 
-@app.task(name="deepsim.run_job", bind=True, acks_late=True, reject_on_worker_lost=True, ignore_result=True,
-          max_retries=20)
 def run_job(self, job_id: str) -> None:
     """Run one durable job; a re-delivered job (its worker died) runs again until max_attempts."""
-    from service.errors import InputError, with_field_names
+    from service.core.failures import FailureKind, describe
+    from service.core.request import MatchRequest
+    from service.errors import with_field_names
     from service.io.bundle import write_zip
-    from service.run import MatchRequest, run_match
+    from service.run import run_match
 
     settings, store = get_settings(), _store()
     job = store.get(job_id)
@@ -126,35 +148,38 @@ def run_job(self, job_id: str) -> None:
     request = dict(job.params["request"], out_dir=str(out))
     log.info("match started", extra={"task": job_id, "pid": os.getpid()})
     try:
-        meta = run_match(MatchRequest(**request), progress=_progress(job_id), max_pixels=settings.max_pixels)
+        meta = run_match(
+            MatchRequest.model_validate(request), progress=_progress(job_id), max_pixels=settings.max_pixels
+        )
         write_zip(out)
-    except InputError as exc:
-        store.finish(job_id, "failed", error=with_field_names(str(exc), job.params.get("uploads", {})))
-        return
     except SoftTimeLimitExceeded:
-        store.finish(job_id, "failed", error=f"took longer than DEEPSIM_JOB_TIME_LIMIT_S={settings.job_time_limit_s:.0f} s")
-        return
-    except MemoryError:
-        store.finish(job_id, "failed", error="out of memory; lower the disparity range or the image size")
+        store.finish(
+            job_id, "failed", error=f"took longer than DEEPSIM_JOB_TIME_LIMIT_S={settings.job_time_limit_s:.0f} s"
+        )
         return
     except Exception as exc:
-        log.exception("job failed")
-        store.finish(job_id, "failed", error=f"internal error: {type(exc).__name__}: {exc}")
+        failure = describe(exc)
+        if failure.kind == FailureKind.INTERNAL:
+            log.exception("job failed")
+        message = failure.message
+        if failure.kind == FailureKind.INPUT:
+            message = with_field_names(message, job.params.get("uploads", {}))
+        store.finish(job_id, "failed", error=message)
         return
     if store.finish(job_id, "successful", result={"metadata": meta}):
         log.info("match done", extra={"task": job_id, "seconds": meta["timings_s"].get("total")})
 
 
-@app.task(name="deepsim.match_sync", acks_late=False, ignore_result=False)
 def match_sync(request: dict, max_pixels: int) -> dict:
     """A synchronous match for POST /v1/match; the answer goes back through the result backend."""
-    from service.errors import InputError
-    from service.run import MatchRequest, run_match
+    from service.core.failures import FailureKind, describe
+    from service.core.request import MatchRequest
+    from service.run import run_match
 
     try:
-        return {"ok": True, "meta": run_match(MatchRequest(**request), max_pixels=max_pixels)}
-    except InputError as exc:
-        return {"ok": False, "kind": "input", "message": str(exc)}
+        return {"ok": True, "meta": run_match(MatchRequest.model_validate(request), max_pixels=max_pixels)}
     except Exception as exc:
-        log.exception("synchronous match failed")
-        return {"ok": False, "kind": "internal", "message": f"internal error: {type(exc).__name__}: {exc}"}
+        failure = describe(exc)
+        if failure.kind == FailureKind.INTERNAL:
+            log.exception("synchronous match failed")
+        return {"ok": False, "kind": failure.kind.value, "message": failure.message}

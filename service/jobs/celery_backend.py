@@ -13,9 +13,10 @@ import time
 from celery.exceptions import TimeoutError as CeleryTimeoutError
 from starlette.concurrency import run_in_threadpool
 
-from service.api.metrics import Metrics
+from service.core.failures import FailureKind
+from service.core.metrics import Metrics
 from service.jobs.backend import JobBackend
-from service.jobs.pool import QueueFull, TaskFailed
+from service.jobs.errors import QueueFull, TaskFailed
 from service.jobs.redis_store import RedisJobStore
 from service.jobs.store import Job
 
@@ -31,7 +32,7 @@ class CeleryBackend(JobBackend):
         self.settings = settings
         self.app = celery_app.make_celery(settings)
         self.queue = celery_app.QUEUE
-        self.store = RedisJobStore(settings.redis_url, settings.redis_prefix)
+        self.store: RedisJobStore = RedisJobStore(settings.redis_url, settings.redis_prefix)
         self._workers: list[str] = []
         self._ping_error: str | None = "workers not asked yet"
         self._ping_at = 0.0
@@ -57,7 +58,9 @@ class CeleryBackend(JobBackend):
         if self._depth() >= self.settings.queue_size:
             raise QueueFull(self.retry_after())
 
-    def create(self, job_id: str, params: dict, idempotency_key: str | None, fingerprint: str | None) -> tuple[Job, bool]:
+    def create(
+        self, job_id: str, params: dict, idempotency_key: str | None, fingerprint: str | None
+    ) -> tuple[Job, bool]:
         job, created = self.store.create(params, idempotency_key, fingerprint, job_id=job_id)
         if created:
             try:
@@ -86,13 +89,13 @@ class CeleryBackend(JobBackend):
             self.app.control.revoke(result.id, terminate=True, signal="SIGKILL")
             if isinstance(exc, (CeleryTimeoutError, TimeoutError)):
                 raise TimeoutError from None
-            raise TaskFailed("died", f"{type(exc).__name__}: {exc}") from None
+            raise TaskFailed(FailureKind.DIED, f"{type(exc).__name__}: {exc}") from None
         finally:
             result.forget()
         if not isinstance(answer, dict):
-            raise TaskFailed("died", f"the worker answered {answer!r}")
+            raise TaskFailed(FailureKind.DIED, f"the worker answered {answer!r}")
         if not answer.get("ok"):
-            raise TaskFailed(answer.get("kind", "internal"), answer.get("message", "failed"))
+            raise TaskFailed(answer.get("kind", FailureKind.INTERNAL), answer.get("message", "failed"))
         return answer["meta"]
 
     # -- health -------------------------------------------------------------
@@ -116,9 +119,16 @@ class CeleryBackend(JobBackend):
             pending, busy = self._depth(), self.store.counts()["running"]
         except Exception:
             pending, busy = 0, 0
-        return {"backend": "celery", "workers": len(self._workers), "alive": len(self._workers),
-                "ready": len(self._workers), "busy": busy, "pending": pending,
-                "queue_size": self.settings.queue_size, "names": self._workers}
+        return {
+            "backend": "celery",
+            "workers": len(self._workers),
+            "alive": len(self._workers),
+            "ready": len(self._workers),
+            "busy": busy,
+            "pending": pending,
+            "queue_size": self.settings.queue_size,
+            "names": self._workers,
+        }
 
     def readiness(self) -> tuple[str | None, list[str]]:
         self._ping()

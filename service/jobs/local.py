@@ -9,10 +9,12 @@ import logging
 import shutil
 import uuid
 
-from service.api.metrics import Metrics
+from service.core.failures import FailureKind
+from service.core.metrics import Metrics
 from service.errors import with_field_names
 from service.jobs.backend import JobBackend
-from service.jobs.pool import QueueFull, Task, TaskFailed, WorkerPool
+from service.jobs.errors import QueueFull, TaskFailed
+from service.jobs.pool import Task, WorkerPool
 from service.jobs.store import Job, JobStore
 
 log = logging.getLogger("deepsim.jobs")
@@ -22,10 +24,15 @@ class LocalBackend(JobBackend):
     def __init__(self, settings, metrics: Metrics):
         super().__init__(settings.data_dir, metrics, settings.max_pixels)
         self.max_attempts = settings.max_attempts
-        self.store = JobStore(self.data_dir / "jobs.sqlite")
-        self.pool = WorkerPool(int(settings.workers or 1), settings.threads_per_worker, settings.max_tasks_per_worker,
-                               settings.queue_size, str(settings.models_dir) if settings.models_dir else None,
-                               settings.log_level)
+        self.store: JobStore = JobStore(self.data_dir / "jobs.sqlite")
+        self.pool = WorkerPool(
+            int(settings.workers or 1),
+            settings.threads_per_worker,
+            settings.max_tasks_per_worker,
+            settings.queue_size,
+            str(settings.models_dir) if settings.models_dir else None,
+            settings.log_level,
+        )
 
     # -- lifecycle ----------------------------------------------------------
     def start(self) -> None:
@@ -54,7 +61,9 @@ class LocalBackend(JobBackend):
         if s["pending"] >= s["queue_size"]:
             raise QueueFull(self.pool.retry_after())
 
-    def create(self, job_id: str, params: dict, idempotency_key: str | None, fingerprint: str | None) -> tuple[Job, bool]:
+    def create(
+        self, job_id: str, params: dict, idempotency_key: str | None, fingerprint: str | None
+    ) -> tuple[Job, bool]:
         job, created = self.store.create(params, idempotency_key, fingerprint, job_id=job_id)
         if created:
             try:
@@ -79,7 +88,12 @@ class LocalBackend(JobBackend):
             return True
 
         task = Task(
-            id=jid, request=request, max_pixels=self.max_pixels, job_id=jid, bundle=True, on_start=on_start,
+            id=jid,
+            request=request,
+            max_pixels=self.max_pixels,
+            job_id=jid,
+            bundle=True,
+            on_start=on_start,
             on_progress=lambda f, stage: self.store.set_progress(jid, 100.0 * f, stage),
         )
         self.pool.submit(task, force=force).add_done_callback(lambda fut: self._finished(jid, fut))
@@ -94,15 +108,15 @@ class LocalBackend(JobBackend):
             self.metrics.task_done("job", "successful", meta.get("timings_s", {}).get("total"), meta)
             log.info("job successful", extra={"job_id": jid})
             return
-        kind = exc.kind if isinstance(exc, TaskFailed) else "internal"
-        if kind == "cancelled":
+        kind = exc.kind if isinstance(exc, TaskFailed) else FailureKind.INTERNAL
+        if kind == FailureKind.CANCELLED:
             return
         job = self.store.get(jid)
         if job is None or job.status == "dismissed":
             return
-        if kind == "died" and "stopped" in str(exc):
+        if kind == FailureKind.STOPPED:
             return  # left running: the next start queues it again
-        if kind == "died" and job.attempts < self.max_attempts:
+        if kind == FailureKind.DIED and job.attempts < self.max_attempts:
             self.store.requeue(jid, f"{exc}; run again")
             self._submit(self.store.get(jid), force=True)  # type: ignore[arg-type]
             log.warning("job interrupted, queued again", extra={"job_id": jid, "reason": str(exc)})
@@ -128,13 +142,13 @@ class LocalBackend(JobBackend):
         self.pool.submit(task)
         try:
             return await asyncio.wait_for(asyncio.wrap_future(task.future), timeout_s)
-        except (asyncio.TimeoutError, TimeoutError):
+        except TimeoutError:
             self.pool.cancel(task.id)
             raise TimeoutError from None
         except (asyncio.CancelledError, cf.CancelledError):
             if not task.future.cancelled():
                 raise
-            raise TaskFailed("died", "the server is stopping") from None
+            raise TaskFailed(FailureKind.STOPPED, "the server is stopping") from None
 
     # -- health -------------------------------------------------------------
     def stats(self) -> dict:

@@ -14,30 +14,18 @@ import logging
 import multiprocessing as mp
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from multiprocessing.connection import wait
-from typing import Callable
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
 
+from service.core.failures import FailureKind
 from service.jobs import worker as worker_module
+from service.jobs.errors import QueueFull, TaskFailed
+from service.jobs.protocol import Broken, Done, Failed, Progress, Ready, TaskMessage, WorkerMessage
 
 log = logging.getLogger("deepsim.pool")
 _ctx = mp.get_context("spawn")
-
-
-class QueueFull(Exception):
-    """No room in the waiting queue; ``retry_after`` is a suggestion in seconds."""
-
-    def __init__(self, retry_after: int):
-        super().__init__(f"queue full; retry in {retry_after} s")
-        self.retry_after = retry_after
-
-
-class TaskFailed(Exception):
-    """The match failed. ``kind``: input (the user's data), internal, died (worker lost), cancelled."""
-
-    def __init__(self, kind: str, message: str):
-        super().__init__(message)
-        self.kind = kind
 
 
 @dataclass
@@ -59,8 +47,8 @@ class Task:
 
 @dataclass
 class _Worker:
-    process: mp.Process
-    conn: object
+    process: BaseProcess
+    conn: Connection
     ready: bool = False
     task: Task | None = None
     done: int = 0
@@ -80,8 +68,15 @@ def _settle(future: cf.Future, result=None, exc: BaseException | None = None) ->
 
 
 class WorkerPool:
-    def __init__(self, workers: int, threads: int, max_tasks: int, queue_size: int,
-                 models_dir: str | None = None, log_level: str = "INFO"):
+    def __init__(
+        self,
+        workers: int,
+        threads: int,
+        max_tasks: int,
+        queue_size: int,
+        models_dir: str | None = None,
+        log_level: str = "INFO",
+    ):
         self.size, self.threads, self.max_tasks, self.queue_size = workers, threads, max_tasks, queue_size
         self.models_dir, self.log_level = models_dir, log_level
         self._workers: list[_Worker] = []
@@ -105,7 +100,7 @@ class WorkerPool:
         """Queue a task; raises QueueFull when ``queue_size`` tasks already wait (unless ``force``)."""
         with self._lock:
             if self._draining:
-                raise TaskFailed("died", "the server is stopping")
+                raise TaskFailed(FailureKind.STOPPED, "the server is stopping")
             if not force and len(self._pending) >= self.queue_size:
                 raise QueueFull(self.retry_after())
             self._pending.append(task)
@@ -125,7 +120,7 @@ class WorkerPool:
                     task, w.task = w.task, None
                     w.process.kill()
                     w.retiring = True
-                    _settle(task.future, exc=TaskFailed("cancelled", "cancelled"))
+                    _settle(task.future, exc=TaskFailed(FailureKind.CANCELLED, "cancelled"))
                     self._wake()
                     return True
         return False
@@ -163,7 +158,7 @@ class WorkerPool:
         self._thread.join(timeout=5)
         for w in self._workers:
             if w.task is not None:
-                _settle(w.task.future, exc=TaskFailed("died", "server stopped while the task ran"))
+                _settle(w.task.future, exc=TaskFailed(FailureKind.STOPPED, "server stopped while the task ran"))
             try:
                 w.conn.send(None)
             except OSError:
@@ -186,7 +181,8 @@ class WorkerPool:
         p = _ctx.Process(
             target=worker_module.main,
             args=(child_conn, self.threads, self.models_dir, self.log_level, self.max_tasks),
-            name="deepsim-worker", daemon=True,
+            name="deepsim-worker",
+            daemon=True,
         )
         p.start()
         child_conn.close()
@@ -194,7 +190,7 @@ class WorkerPool:
 
     def _loop(self) -> None:
         while not self._stopping:
-            conns = [w.conn for w in self._workers] + [self._wake_r]
+            conns: list[Connection] = [w.conn for w in self._workers] + [self._wake_r]
             try:
                 ready = wait(conns, timeout=0.5)
             except OSError:
@@ -218,25 +214,24 @@ class WorkerPool:
         except (EOFError, OSError):
             w.retiring = True  # the process is gone or going; _reap replaces it
 
-    def _handle(self, w: _Worker, msg: tuple) -> None:
-        kind = msg[0]
-        if kind == "ready":
+    def _handle(self, w: _Worker, msg: WorkerMessage) -> None:
+        if isinstance(msg, Ready):
             w.ready = True
-            self.models = msg[2]
+            self.models = msg.models
             self.broken = None
             return
-        if kind == "broken":
-            self.broken = msg[2]
-            log.error("worker cannot load the models", extra={"reason": msg[2]})
+        if isinstance(msg, Broken):
+            self.broken = msg.reason
+            log.error("worker cannot load the models", extra={"reason": msg.reason})
             w.retiring = True
             return
         task = w.task
-        if task is None or msg[1] != task.id:
+        if task is None or msg.task != task.id:
             return  # a late message of a cancelled task
-        if kind == "progress":
+        if isinstance(msg, Progress):
             if task.on_progress:
                 try:
-                    task.on_progress(msg[2], msg[3])
+                    task.on_progress(msg.fraction, msg.stage)
                 except Exception:
                     log.exception("progress callback failed")
             return
@@ -249,10 +244,10 @@ class WorkerPool:
                 w.retiring = True  # the worker exits by itself after max_tasks
         if task.started is not None:
             self._durations.append(time.monotonic() - task.started)
-        if kind == "done":
-            _settle(task.future, result=msg[2])
-        else:
-            _settle(task.future, exc=TaskFailed(msg[2], msg[3]))
+        if isinstance(msg, Done):
+            _settle(task.future, result=msg.metadata)
+        elif isinstance(msg, Failed):
+            _settle(task.future, exc=TaskFailed(msg.kind, msg.message))
 
     def _reap(self) -> None:
         """Replace workers that died, were killed (cancel) or retired after ``max_tasks``."""
@@ -272,8 +267,12 @@ class WorkerPool:
                 task, w.task = w.task, None
                 self._workers.remove(w)
             if task is not None:
-                _settle(task.future, exc=TaskFailed(
-                    "died", f"worker process died (exit code {w.process.exitcode}) while matching"))
+                _settle(
+                    task.future,
+                    exc=TaskFailed(
+                        FailureKind.DIED, f"worker process died (exit code {w.process.exitcode}) while matching"
+                    ),
+                )
             try:
                 w.conn.close()
             except OSError:
@@ -286,8 +285,14 @@ class WorkerPool:
     def _assign(self) -> None:
         while True:
             with self._lock:
-                idle = next((w for w in self._workers if w.ready and w.task is None and not w.retiring
-                             and w.process.is_alive()), None)
+                idle = next(
+                    (
+                        w
+                        for w in self._workers
+                        if w.ready and w.task is None and not w.retiring and w.process.is_alive()
+                    ),
+                    None,
+                )
                 if idle is None or not self._pending:
                     return
                 task = self._pending.popleft()
@@ -296,8 +301,7 @@ class WorkerPool:
             if task.on_start is not None and not task.on_start():
                 task.future.cancel()
                 continue
-            msg = {"id": task.id, "job_id": task.job_id, "request": task.request, "max_pixels": task.max_pixels,
-                   "bundle": task.bundle}
+            msg = TaskMessage(task.id, task.request, task.max_pixels, task.job_id, task.bundle)
             with self._lock:
                 idle.task = task
             task.started = time.monotonic()

@@ -8,6 +8,7 @@ Transitions are Lua scripts, so a status check and its change are one atomic ste
 
 from __future__ import annotations
 
+import builtins
 import json
 import uuid
 
@@ -51,8 +52,21 @@ end
 return 1
 """
 
-_FIELDS = ("id", "status", "stage", "progress", "created", "started", "finished", "error", "attempts", "params",
-           "idempotency_key", "fingerprint", "result")
+_FIELDS = (
+    "id",
+    "status",
+    "stage",
+    "progress",
+    "created",
+    "started",
+    "finished",
+    "error",
+    "attempts",
+    "params",
+    "idempotency_key",
+    "fingerprint",
+    "result",
+)
 
 
 def _enc(v) -> str:
@@ -61,8 +75,9 @@ def _enc(v) -> str:
 
 class RedisJobStore:
     def __init__(self, url: str, prefix: str = "deepsim:"):
-        self.r = redis.Redis.from_url(url, decode_responses=True, socket_timeout=10, socket_connect_timeout=5,
-                                      health_check_interval=30)
+        self.r = redis.Redis.from_url(
+            url, decode_responses=True, socket_timeout=10, socket_connect_timeout=5, health_check_interval=30
+        )
         self.p = prefix
         self._create = self.r.register_script(_CREATE)
         self._transition = self.r.register_script(_TRANSITION)
@@ -86,22 +101,50 @@ class RedisJobStore:
     def _from_hash(h: dict) -> Job:
         def opt(k):
             return h.get(k) or None
+
         return Job(
-            id=h["id"], status=h["status"], params=json.loads(h.get("params") or "{}"), created=h["created"],
-            stage=h.get("stage", "queued"), progress=float(h.get("progress") or 0), started=opt("started"),
-            finished=opt("finished"), error=opt("error"), attempts=int(h.get("attempts") or 0),
-            idempotency_key=opt("idempotency_key"), fingerprint=opt("fingerprint"),
+            id=h["id"],
+            status=h["status"],
+            params=json.loads(h.get("params") or "{}"),
+            created=h["created"],
+            stage=h.get("stage", "queued"),
+            progress=float(h.get("progress") or 0),
+            started=opt("started"),
+            finished=opt("finished"),
+            error=opt("error"),
+            attempts=int(h.get("attempts") or 0),
+            idempotency_key=opt("idempotency_key"),
+            fingerprint=opt("fingerprint"),
             result=json.loads(h["result"]) if h.get("result") else {},
         )
 
     # -- the JobStore interface ---------------------------------------------
-    def create(self, params: dict, idempotency_key: str | None = None, fingerprint: str | None = None,
-               job_id: str | None = None) -> tuple[Job, bool]:
-        job = Job(id=job_id or uuid.uuid4().hex, status="accepted", params=params, created=now(),
-                  idempotency_key=idempotency_key, fingerprint=fingerprint)
-        fields = {"id": job.id, "status": "accepted", "stage": "queued", "progress": 0, "created": job.created,
-                  "attempts": 0, "params": json.dumps(params), "idempotency_key": _enc(idempotency_key),
-                  "fingerprint": _enc(fingerprint)}
+    def create(
+        self,
+        params: dict,
+        idempotency_key: str | None = None,
+        fingerprint: str | None = None,
+        job_id: str | None = None,
+    ) -> tuple[Job, bool]:
+        job = Job(
+            id=job_id or uuid.uuid4().hex,
+            status="accepted",
+            params=params,
+            created=now(),
+            idempotency_key=idempotency_key,
+            fingerprint=fingerprint,
+        )
+        fields = {
+            "id": job.id,
+            "status": "accepted",
+            "stage": "queued",
+            "progress": 0,
+            "created": job.created,
+            "attempts": 0,
+            "params": json.dumps(params),
+            "idempotency_key": _enc(idempotency_key),
+            "fingerprint": _enc(fingerprint),
+        }
         args = [self.p, job.id] + [x for kv in fields.items() for x in (kv[0], _enc(kv[1]))]
         key = f"{self.p}key:{idempotency_key}" if idempotency_key else ""
         created, jid = self._create(keys=[self._job_key(job.id), key], args=args)
@@ -120,7 +163,7 @@ class RedisJobStore:
 
     def by_key(self, key: str) -> Job | None:
         jid = self.r.get(f"{self.p}key:{key}")
-        return self.get(jid) if jid else None
+        return self.get(str(jid)) if jid else None
 
     def list(self, limit: int = 20, offset: int = 0, status: str | None = None) -> tuple[list[Job], int]:
         zkey = f"{self.p}status:{status}" if status else f"{self.p}jobs"
@@ -128,7 +171,7 @@ class RedisJobStore:
         ids = self.r.zrevrange(zkey, offset, offset + limit - 1)
         pipe = self.r.pipeline()
         for jid in ids:
-            pipe.hgetall(self._job_key(jid))
+            pipe.hgetall(self._job_key(str(jid)))
         return [self._from_hash(h) for h in pipe.execute() if h], int(total)
 
     def counts(self) -> dict[str, int]:
@@ -138,16 +181,19 @@ class RedisJobStore:
         return dict(zip(STATUSES, map(int, pipe.execute())))
 
     def mark_running(self, job_id: str) -> bool:
-        return self._move(job_id, ("accepted",), "running", stage="starting", progress=0, started=now(),
-                          attempts_inc=1)
+        return self._move(job_id, ("accepted",), "running", stage="starting", progress=0, started=now(), attempts_inc=1)
 
     def set_progress(self, job_id: str, progress: float, stage: str) -> None:
         self._move(job_id, ("running",), "running", progress=round(float(progress), 2), stage=stage)
 
     def finish(self, job_id: str, status: str, error: str | None = None, result: dict | None = None) -> bool:
         assert status in ("successful", "failed")
-        fields = {"stage": "done" if status == "successful" else "failed", "finished": now(), "error": error,
-                  "result": json.dumps(result or {})}
+        fields: dict[str, object] = {
+            "stage": "done" if status == "successful" else "failed",
+            "finished": now(),
+            "error": error,
+            "result": json.dumps(result or {}),
+        }
         if status == "successful":
             fields["progress"] = 100
         return self._move(job_id, ("accepted", "running"), status, **fields)
@@ -173,7 +219,6 @@ class RedisJobStore:
             pipe.delete(f"{self.p}key:{job.idempotency_key}")
         pipe.execute()
 
-    def recover(self, max_attempts: int) -> tuple[list[str], list[str]]:
+    def recover(self, max_attempts: int) -> tuple[builtins.list[str], builtins.list[str]]:
         """Nothing to do here: with Celery, late acknowledgement re-delivers interrupted jobs."""
         return [], []
-

@@ -6,6 +6,7 @@ A job's status moves accepted -> running -> successful | failed; DELETE makes it
 
 from __future__ import annotations
 
+import builtins
 import datetime as _dt
 import json
 import sqlite3
@@ -13,6 +14,7 @@ import threading
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 STATUSES = ("accepted", "running", "successful", "failed", "dismissed")
 FINAL = ("successful", "failed", "dismissed")
@@ -39,7 +41,7 @@ CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status);
 
 
 def now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 @dataclass
@@ -59,13 +61,32 @@ class Job:
     result: dict = field(default_factory=dict)
 
     @classmethod
-    def _from_row(cls, row: sqlite3.Row) -> "Job":
+    def _from_row(cls, row: sqlite3.Row) -> Job:
         return cls(
-            id=row["id"], status=row["status"], params=json.loads(row["params"]), created=row["created"],
-            stage=row["stage"], progress=row["progress"], started=row["started"], finished=row["finished"],
-            error=row["error"], attempts=row["attempts"], idempotency_key=row["idempotency_key"],
-            fingerprint=row["fingerprint"], result=json.loads(row["result"]) if row["result"] else {},
+            id=row["id"],
+            status=row["status"],
+            params=json.loads(row["params"]),
+            created=row["created"],
+            stage=row["stage"],
+            progress=row["progress"],
+            started=row["started"],
+            finished=row["finished"],
+            error=row["error"],
+            attempts=row["attempts"],
+            idempotency_key=row["idempotency_key"],
+            fingerprint=row["fingerprint"],
+            result=json.loads(row["result"]) if row["result"] else {},
         )
+
+
+class Store(Protocol):
+    """What the routes and the backends use of a job store (``JobStore``, ``RedisJobStore``)."""
+
+    def get(self, job_id: str) -> Job | None: ...
+    def by_key(self, key: str) -> Job | None: ...
+    def list(self, limit: int = 20, offset: int = 0, status: str | None = None) -> tuple[builtins.list[Job], int]: ...
+    def counts(self) -> dict[str, int]: ...
+    def close(self) -> None: ...
 
 
 class IdempotencyConflict(Exception):
@@ -101,15 +122,26 @@ class JobStore:
         with self._lock:
             return self._db.execute(sql, args).rowcount
 
-    def create(self, params: dict, idempotency_key: str | None = None, fingerprint: str | None = None,
-               job_id: str | None = None) -> tuple[Job, bool]:
+    def create(
+        self,
+        params: dict,
+        idempotency_key: str | None = None,
+        fingerprint: str | None = None,
+        job_id: str | None = None,
+    ) -> tuple[Job, bool]:
         """Insert an accepted job; with a known ``idempotency_key`` return that job instead.
 
         Returns (job, created). Raises IdempotencyConflict when the key was used for a request
         with another fingerprint.
         """
-        job = Job(id=job_id or uuid.uuid4().hex, status="accepted", params=params, created=now(),
-                  idempotency_key=idempotency_key, fingerprint=fingerprint)
+        job = Job(
+            id=job_id or uuid.uuid4().hex,
+            status="accepted",
+            params=params,
+            created=now(),
+            idempotency_key=idempotency_key,
+            fingerprint=fingerprint,
+        )
         try:
             self._exec(
                 "INSERT INTO jobs (id, status, created, params, idempotency_key, fingerprint) VALUES (?,?,?,?,?,?)",
@@ -151,42 +183,62 @@ class JobStore:
 
     def mark_running(self, job_id: str) -> bool:
         """accepted -> running (attempts + 1); False if the job is no longer accepted."""
-        return self._exec(
-            "UPDATE jobs SET status='running', stage='starting', progress=0, started=?, attempts=attempts+1 "
-            "WHERE id=? AND status='accepted'", (now(), job_id),
-        ) == 1
+        return (
+            self._exec(
+                "UPDATE jobs SET status='running', stage='starting', progress=0, started=?, attempts=attempts+1 "
+                "WHERE id=? AND status='accepted'",
+                (now(), job_id),
+            )
+            == 1
+        )
 
     def set_progress(self, job_id: str, progress: float, stage: str) -> None:
-        self._exec("UPDATE jobs SET progress=?, stage=? WHERE id=? AND status='running'",
-                   (round(float(progress), 2), stage, job_id))
+        self._exec(
+            "UPDATE jobs SET progress=?, stage=? WHERE id=? AND status='running'",
+            (round(float(progress), 2), stage, job_id),
+        )
 
     def finish(self, job_id: str, status: str, error: str | None = None, result: dict | None = None) -> bool:
         """running|accepted -> successful|failed; False if the job was dismissed meanwhile."""
         assert status in ("successful", "failed")
         progress_sql = "100" if status == "successful" else "progress"
-        return self._exec(
-            f"UPDATE jobs SET status=?, stage=?, progress={progress_sql}, finished=?, error=?, result=? "
-            "WHERE id=? AND status IN ('accepted','running')",
-            (status, "done" if status == "successful" else "failed", now(), error,
-             json.dumps(result or {}), job_id),
-        ) == 1
+        return (
+            self._exec(
+                f"UPDATE jobs SET status=?, stage=?, progress={progress_sql}, finished=?, error=?, result=? "
+                "WHERE id=? AND status IN ('accepted','running')",
+                (
+                    status,
+                    "done" if status == "successful" else "failed",
+                    now(),
+                    error,
+                    json.dumps(result or {}),
+                    job_id,
+                ),
+            )
+            == 1
+        )
 
     def requeue(self, job_id: str, reason: str) -> None:
-        self._exec("UPDATE jobs SET status='accepted', stage='queued', progress=0, error=? WHERE id=?",
-                   (reason, job_id))
+        self._exec(
+            "UPDATE jobs SET status='accepted', stage='queued', progress=0, error=? WHERE id=?", (reason, job_id)
+        )
 
     def dismiss(self, job_id: str) -> bool:
         """Any non-dismissed job -> dismissed (its files are removed by the caller)."""
-        return self._exec(
-            "UPDATE jobs SET status='dismissed', stage='dismissed', finished=COALESCE(finished, ?) "
-            "WHERE id=? AND status != 'dismissed'", (now(), job_id),
-        ) == 1
+        return (
+            self._exec(
+                "UPDATE jobs SET status='dismissed', stage='dismissed', finished=COALESCE(finished, ?) "
+                "WHERE id=? AND status != 'dismissed'",
+                (now(), job_id),
+            )
+            == 1
+        )
 
     def delete(self, job_id: str) -> None:
         """Forget a job that was never admitted (its key may be used again)."""
         self._exec("DELETE FROM jobs WHERE id=?", (job_id,))
 
-    def recover(self, max_attempts: int) -> tuple[list[str], list[str]]:
+    def recover(self, max_attempts: int) -> tuple[builtins.list[str], builtins.list[str]]:
         """After a crash or restart: jobs left running are queued again, or failed once they have
         used ``max_attempts`` runs. Returns (ids to run, in submission order; ids failed)."""
         failed = []
@@ -196,8 +248,11 @@ class JobStore:
             if row["attempts"] >= max_attempts:
                 self._exec(
                     "UPDATE jobs SET status='failed', stage='failed', finished=?, error=? WHERE id=?",
-                    (now(), f"interrupted {row['attempts']} time(s) by a server crash or restart; not retried",
-                     row["id"]),
+                    (
+                        now(),
+                        f"interrupted {row['attempts']} time(s) by a server crash or restart; not retried",
+                        row["id"],
+                    ),
                 )
                 failed.append(row["id"])
             else:

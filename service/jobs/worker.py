@@ -41,14 +41,16 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
 
     import logging
 
-    from service.api import logs
+    from service.core import logs
 
     logs.configure(log_level)
     log = logging.getLogger("deepsim.worker")
-    from service.errors import InputError
+    from service.core.failures import describe
+    from service.core.request import MatchRequest
     from service.inference import registry, sessions
     from service.io.bundle import write_zip
-    from service.run import MatchRequest, run_match
+    from service.jobs.protocol import Broken, Done, Failed, Progress, Ready, TaskMessage
+    from service.run import run_match
 
     models = []
     try:
@@ -58,9 +60,9 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
                 sessions.get_session(path, threads)
             models.append({"name": name, "sha256": card.sha256})
     except Exception as exc:  # a broken model must make the worker not ready, not crash silently
-        conn.send(("broken", os.getpid(), f"{type(exc).__name__}: {exc}"))
+        conn.send(Broken(os.getpid(), f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", os.getpid(), models))
+    conn.send(Ready(os.getpid(), models))
     log.info("worker ready", extra={"pid": os.getpid(), "threads": threads})
 
     for _ in range(max_tasks):
@@ -70,34 +72,34 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
             return
         if task is None:
             return
-        tid = task["id"]
-        token = logs.job_id.set(task.get("job_id"))
+        assert isinstance(task, TaskMessage)
+        tid = task.id
+        token = logs.job_id.set(task.job_id)
         log.info("match started", extra={"task": tid})
         last = [0.0, ""]
 
-        def progress(fraction: float, stage: str) -> None:
+        def progress(fraction: float, stage: str, last=last, tid=tid) -> None:
             now = time.monotonic()
             if stage != last[1] or now - last[0] > 0.25 or fraction >= 1.0:
                 last[0], last[1] = now, stage
                 if os.getppid() != parent:
                     os._exit(1)
                 try:
-                    conn.send(("progress", tid, float(fraction), stage))
+                    conn.send(Progress(tid, float(fraction), stage))
                 except OSError:
                     os._exit(1)
 
         try:
-            meta = run_match(MatchRequest(**task["request"]), progress=progress, max_pixels=task.get("max_pixels"))
-            if task.get("bundle"):
-                write_zip(task["request"]["out_dir"])
+            request = MatchRequest.model_validate(task.request)
+            meta = run_match(request, progress=progress, max_pixels=task.max_pixels)
+            if task.bundle:
+                write_zip(request.out_dir)
             log.info("match done", extra={"task": tid, "seconds": meta["timings_s"].get("total")})
-            conn.send(("done", tid, meta))
-        except InputError as exc:
-            conn.send(("failed", tid, "input", str(exc)))
-        except MemoryError:
-            conn.send(("failed", tid, "internal", "out of memory; lower the disparity range or the image size"))
+            conn.send(Done(tid, meta))
         except Exception as exc:
-            log.exception("task failed")
-            conn.send(("failed", tid, "internal", f"internal error: {type(exc).__name__}: {exc}"))
+            failure = describe(exc)
+            if failure.kind == "internal":
+                log.exception("task failed")
+            conn.send(Failed(tid, failure.kind, failure.message))
         finally:
             logs.job_id.reset(token)

@@ -2,11 +2,17 @@
 
 - ``volume``: banded cost volumes (H x W x K with a per-pixel offset)
 - ``pyramid``: image pyramid and per-level plan
-- ``matching_cost``: cost functions (NCC now, learned similarity later) behind one interface
+- ``matching_cost``: cost functions behind one interface (``base``): zero-mean NCC, the learned
+  models' cosine and MLP similarities (``learned``), NCC and cosine fused by the model's
+  classifier (``fused``)
 - ``intervals``: interval propagation from one level to the next
 - ``sgm``: semi-global optimisation on banded volumes
 - ``disparity``: winner-take-all and sub-pixel refinement
 - ``validation``: left-right check and occlusion
 - ``filters``: median filter
-- ``matcher``: the multi-resolution driver (row strips bound the memory)
+- ``matcher``: the multi-resolution driver (row strips bound the strip work) and ``MatchConfig``,
+  which checks itself when built
+
+Below it: ``service.core`` (the request schema, the named choices), ``service.inference`` (the
+shipped models) and ``service.io``. Nothing here imports the API, the jobs or the clients.
 """

@@ -1,7 +1,8 @@
 """The multi-resolution matcher: coarse-to-fine over the pyramid, one banded volume per level.
 
-Each level is processed in row strips with margins, so memory is bounded by the strip
-(``memory_budget_mb``) and not the image. Disparity sign: left (x, y) <-> right (x - d, y).
+Each level is processed in row strips with margins, so the cost volumes and SGM's work arrays
+are bounded by ``memory_budget_mb``; the level's images, intervals, learned features and output
+maps are held whole and grow with the image. Disparity sign: left (x, y) <-> right (x - d, y).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from service.core.choices import PRECISIONS, SIMILARITIES
+from service.core.request import FieldError, RequestError, check_range
 from service.errors import InputError
 from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all
@@ -33,16 +36,22 @@ UNTUNED_LEARNED_PENALTIES = NCC_PENALTIES
 UNCALIBRATED_OCCLUSION_SIMILARITY = 0.65
 
 
-@dataclass
+class ConfigError(RequestError):
+    """A MatchConfig field out of its range; ``field`` names it."""
+
+
+@dataclass(frozen=True)
 class MatchConfig:
-    """Parameters of the matcher (disparities in pixels of the level they apply to)."""
+    """Parameters of the matcher (disparities in pixels of the level they apply to); checked
+    when built (``ConfigError``). Derive variants with ``dataclasses.replace``."""
 
     model: str = "ncc"
-    #: learned similarity head: cosine (default) or mlp
+    #: learned similarity: cosine, mlp, or fused (see ``service.core.choices``)
     similarity: str = "cosine"
     #: learned feature graph: fp32 (default) or int8 (static QDQ quantisation)
     precision: str = "fp32"
-    #: MLP similarity through its split graphs (first layer once per pixel); measured no faster
+    #: MLP similarity through its split graphs (first layer once per pixel); no faster
+    #: (``python -m benchmarks.learned_speed --methods msaff/mlp msaff/mlp+split``)
     mlp_split: bool = False
     #: pyramid levels (0 = full resolution, k = 1/2^k) that use the learned model; None: the
     #: paper's split, 0 .. fine_from (1/4 to full resolution), NCC above
@@ -51,7 +60,7 @@ class MatchConfig:
     threads: int | None = None
     #: NCC window at the coarse levels (index > ``fine_from``: 1/8 and coarser, the paper's NCC
     #: levels) and at the fine ones (where the learned cost goes; with SGM on top a 3 x 3 NCC
-    #: measured best there on Middlebury: D1 teddy 5.8% against 9.6% for 7 x 7)
+    #: measured best there: ``python -m benchmarks.eval_middlebury``, README "Accuracy")
     window: int = 7
     fine_window: int = 3
     fine_from: int = 2
@@ -59,6 +68,11 @@ class MatchConfig:
     #: penalties at the levels that use a learned cost; None: those tuned for the model and its
     #: similarity, recorded in its card (``sgm``), else ``UNTUNED_LEARNED_PENALTIES``
     learned_penalties: Penalties | None = None
+    #: overrides of P1, P2 (the adaptive form's edge shape kept) and the P2 mode (adaptive or
+    #: constant) at every level, on top of ``penalties`` and the learned levels' penalties
+    p1: float | None = None
+    p2: float | None = None
+    p2_mode: str | None = None
     #: SGM paths (8 or 4); a cost may ask for its own (``sgm_directions``: the fused cost's card)
     directions: int = 8
     levels: int | None = None
@@ -79,6 +93,44 @@ class MatchConfig:
     memory_budget_mb: float = 384.0
     strip_margin: int = 32
 
+    def __post_init__(self) -> None:
+        problems = []
+        if self.directions not in (4, 8):
+            problems.append(("directions", f"SGM directions must be 4 or 8, not {self.directions}"))
+        for name in ("window", "fine_window", "median_size"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1 or v % 2 == 0:
+                problems.append((name, f"{name} must be an odd number of pixels (1, 3, 5, ...), not {v!r}"))
+        if self.levels is not None and not 1 <= self.levels <= 16:
+            problems.append(("levels", f"levels must be 1 to 16, not {self.levels}"))
+        if self.learned_levels is not None and any(k < 0 for k in self.learned_levels):
+            problems.append(("learned_levels", "learned levels are 0 (full resolution) or more"))
+        for name in ("p1", "p2", "memory_budget_mb"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                problems.append((name, f"{name} must be greater than 0, not {v}"))
+        if self.p2_mode not in (None, "adaptive", "constant"):
+            problems.append(("p2_mode", f"p2_mode must be adaptive or constant, not {self.p2_mode!r}"))
+        for pen_name in ("penalties", "learned_penalties"):
+            pen = getattr(self, pen_name)
+            if pen is not None and not (pen.p1 >= 0 and pen.p2 >= 0):
+                problems.append((pen_name, f"{pen_name}: P1 and P2 must be 0 or more"))
+        if self.similarity not in SIMILARITIES:
+            problems.append(
+                ("similarity", f"unknown similarity {self.similarity!r}; choose one of {', '.join(SIMILARITIES)}")
+            )
+        if self.precision not in PRECISIONS:
+            problems.append(
+                ("precision", f"unknown precision {self.precision!r}; choose one of {', '.join(PRECISIONS)}")
+            )
+        for name in ("dilate_disp", "dilate_plane", "strip_margin", "max_coarse_range", "min_coarse_size"):
+            if getattr(self, name) < 0:
+                problems.append((name, f"{name} must be 0 or more"))
+        if self.lr_threshold < 0:
+            problems.append(("lr_threshold", "lr_threshold must be 0 or more"))
+        if problems:
+            raise ConfigError([FieldError(f, m) for f, m in problems])
+
     def as_dict(self) -> dict:
         return asdict(self)
 
@@ -94,23 +146,6 @@ class MatchResult:
     mismatch: np.ndarray
     levels: list[pyramid.Level]
     timings: dict[str, float]
-
-
-def check_range(width: int, disp_min: int, disp_max: int) -> None:
-    """Refuse an inverted range or one that no pixel of an image ``width`` wide can use."""
-    if disp_min > disp_max:
-        raise InputError(f"inverted disparity range: disp_min {disp_min} > disp_max {disp_max}")
-    if disp_max - disp_min >= width or disp_min <= -width or disp_max >= width:
-        raise InputError(
-            f"disparity range [{disp_min}, {disp_max}] is wider than the image ({width} px): "
-            "no right pixel could match most of it"
-        )
-
-
-def default_range(width: int) -> tuple[int, int]:
-    """The range used when none is given: [-width/8, width/8] rounded, at least [-1, 1]."""
-    r = max(1, width // 8)
-    return -r, r
 
 
 def match(
@@ -131,7 +166,9 @@ def match(
     """
     config = config or MatchConfig()
     if left.shape != right.shape:
-        raise InputError(f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size")
+        raise InputError(
+            f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
+        )
     shape = left.shape
     check_range(shape[1], disp_min, disp_max)
     lv = np.ones(shape, bool) if left_valid is None else left_valid.astype(bool)
@@ -156,7 +193,7 @@ def match(
     weights = np.array([lvl.shape[0] * lvl.shape[1] for lvl in plan], float)
     weights /= weights.sum()
     done = 0.0
-    disp = None
+    disp = disp_r = None
     out = None
     for i, lvl in enumerate(plan):
         img_l, ok_l = pyr_l[lvl.index]
@@ -168,21 +205,23 @@ def match(
         else:
             t = time.perf_counter()
             args = (lvl.shape, lvl.disp_min, lvl.disp_max, config.dilate_disp, config.dilate_plane)
+            assert disp_r is not None  # set with disp by the level above
             lo, hi = propagate(disp, *args)
             lo_r, hi_r = propagate(disp_r, *args)
             timings["intervals"] += time.perf_counter() - t
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
         window = config.window if lvl.index > config.fine_from else config.fine_window
-        cost = matching_cost.create(lvl.matcher, window, config.similarity, config.threads, config.precision,
-                                    config.mlp_split)
+        cost = matching_cost.create(
+            lvl.matcher, window, config.similarity, config.threads, config.precision, config.mlp_split
+        )
         cost.prepare(img_l, img_r, ok_l, ok_r)
         cost_r = cost.mirror()
         cost_r.prepare(img_r[:, ::-1].copy(), img_l[:, ::-1].copy(), ok_r[:, ::-1].copy(), ok_l[:, ::-1].copy())
 
-        def level_progress(f: float, stage: str, _i=i, _done=done) -> None:
+        def level_progress(f: float, stage: str, _i=i, _done=done, _index=lvl.index) -> None:
             if progress:
-                progress(_done + weights[_i] * f, f"level {lvl.index} {stage}")
+                progress(_done + weights[_i] * f, f"level {_index} {stage}")
 
         pen = _penalties(config, lvl.matcher, cost)
         plan[i] = lvl = replace(lvl, penalties=asdict(pen))
@@ -205,12 +244,21 @@ def match(
 
 def _penalties(config: MatchConfig, matcher: str, cost: matching_cost.MatchingCost) -> Penalties:
     """The SGM penalties of a level: the configured NCC ones, or for a learned cost the configured
-    ones, else those tuned for the model (its card), else the untuned default."""
+    ones, else those tuned for the model (its card), else the untuned default; then the
+    config's P1, P2 and P2-mode overrides."""
     if matcher == "ncc":
-        return config.penalties
-    if config.learned_penalties is not None:
-        return config.learned_penalties
-    return card_penalties(getattr(cost, "tuned_penalties", None))
+        pen = config.penalties
+    elif config.learned_penalties is not None:
+        pen = config.learned_penalties
+    else:
+        pen = card_penalties(getattr(cost, "tuned_penalties", None))
+    if config.p1 is not None:
+        pen = replace(pen, p1=config.p1)
+    if config.p2 is not None:
+        pen = pen.with_p2(config.p2)
+    if config.p2_mode is not None:
+        pen = replace(pen, adaptive=config.p2_mode == "adaptive")
+    return pen
 
 
 def _occlusion_similarity(config: MatchConfig, cost: matching_cost.MatchingCost) -> float:
@@ -276,7 +324,9 @@ def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float
     return vol, d, has
 
 
-def _finish(d: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, ok: np.ndarray, config: MatchConfig) -> np.ndarray:
+def _finish(
+    d: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, ok: np.ndarray, config: MatchConfig
+) -> np.ndarray:
     if config.fill_occlusions:
         d = fill_invalid(d, occluded, mismatched if config.fill_mismatches else np.zeros_like(mismatched), ok)
     d = median(d, config.median_size)
@@ -298,8 +348,9 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
     disparity of one level, computed in row strips."""
     left, right = views
     h, w = left.guide.shape
-    rows = _strip_rows(w, max(left.band, right.band), config.memory_budget_mb, left.cost.bytes_per_pixel,
-                      left.cost.bytes_per_cell)
+    rows = _strip_rows(
+        w, max(left.band, right.band), config.memory_budget_mb, left.cost.bytes_per_pixel, left.cost.bytes_per_cell
+    )
     margin = config.strip_margin if rows < h else 0
     disp = np.empty((h, w), np.float32)
     disp_r = np.empty((h, w), np.float32)

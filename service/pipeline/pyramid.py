@@ -83,9 +83,7 @@ def plan_levels(
     plan = []
     for k in range(top, -1, -1):
         name = matchers if isinstance(matchers, str) else matchers.get(k, "ncc")
-        plan.append(
-            Level(k, level_shape(shape, k), name, math.floor(disp_min / 2**k), math.ceil(disp_max / 2**k))
-        )
+        plan.append(Level(k, level_shape(shape, k), name, math.floor(disp_min / 2**k), math.ceil(disp_max / 2**k)))
     return plan
 
 

@@ -167,6 +167,7 @@ def _scan(
                 _shift_rows(prev[q], t, INVALID, prev_pad[q, :, reach + 1 : reach + 1 + k])
             ext[...] = windows[qq, jj, dshift]
         if pen.adaptive and not first:
+            assert guide is not None  # checked by aggregate()
             ip = i - step
             for q, t in enumerate(shifts):
                 gp = p2[q, :, 0]
@@ -178,7 +179,7 @@ def _scan(
                 gp += f32(pen.gamma)
                 np.maximum(gp, p1, out=gp)
         # cur = min(L[d], L[d - 1] + P1, L[d + 1] + P1, m + P2) - m + C
-        np.add(ext[:, :, : k], p1, out=cur)
+        np.add(ext[:, :, :k], p1, out=cur)
         np.add(ext[:, :, 2:], p1, out=tmp)
         np.minimum(cur, tmp, out=cur)
         np.minimum(cur, mid, out=cur)

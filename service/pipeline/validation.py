@@ -54,9 +54,7 @@ def _nearest_kept(disp: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.nd
     return left_val, right_val
 
 
-def fill_invalid(
-    disp: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, valid: np.ndarray
-) -> np.ndarray:
+def fill_invalid(disp: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Fill failed pixels along each row from the nearest kept disparities on both sides.
 
     Occluded pixels take the farther (smaller) of the two, the background side

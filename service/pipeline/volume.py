@@ -38,14 +38,14 @@ class BandedVolume:
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return self.cost.shape  # type: ignore[return-value]
+        return self.cost.shape
 
     @property
     def band(self) -> int:
         return self.cost.shape[2]
 
     @classmethod
-    def from_intervals(cls, lo: np.ndarray, hi: np.ndarray) -> "BandedVolume":
+    def from_intervals(cls, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """An INVALID volume whose band covers [lo, hi] (inclusive, pixels) at each pixel.
 
         Pixels with lo > hi get an empty interval (all cells stay INVALID).

@@ -57,16 +57,22 @@ def pairs(root: str | Path) -> list[Path]:
 def load(folder: str | Path) -> StereoSample:
     folder = Path(folder)
     meta = json.loads((folder / "meta.json").read_text()) if (folder / "meta.json").is_file() else {}
-    left = read_image(_find(folder, "left"))
-    right = read_image(_find(folder, "right"))
-    dpath = _find(folder, "disparity")
+    found = {stem: _find(folder, stem) for stem in ("left", "right", "disparity")}
+    missing = [stem for stem, p in found.items() if p is None]
+    if missing:
+        raise FileNotFoundError(f"{folder}: no {', '.join(missing)} image")
+    lpath, rpath, dpath = (p for p in found.values() if p is not None)
+    left = read_image(lpath)
+    right = read_image(rpath)
     if dpath.suffix == ".pfm":
         raw = read_pfm(dpath)
     else:
         import imagecodecs
         import tifffile
 
-        raw = (tifffile.imread(dpath) if dpath.suffix in (".tif", ".tiff") else imagecodecs.imread(str(dpath))).astype(np.float32)
+        raw = (tifffile.imread(dpath) if dpath.suffix in (".tif", ".tiff") else imagecodecs.imread(str(dpath))).astype(
+            np.float32
+        )
         if raw.ndim == 3:
             raw = raw[..., 0]
     invalid = meta.get("invalid")
@@ -76,5 +82,9 @@ def load(folder: str | Path) -> StereoSample:
     occluded = ~read_mask(nonocc_path, left.shape) & ~unknown if nonocc_path else np.zeros(left.shape, bool)
     valid = np.ones(left.shape, bool)
     return StereoSample(
-        normalise(left.data, valid), normalise(right.data, valid), disp.astype(np.float32), occluded, source=f"folder/{folder.name}"
+        normalise(left.data, valid),
+        normalise(right.data, valid),
+        disp.astype(np.float32),
+        occluded,
+        source=f"folder/{folder.name}",
     )

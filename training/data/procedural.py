@@ -51,7 +51,9 @@ def aerial_scene(rng: np.random.Generator, cfg: AerialSceneConfig = AerialSceneC
     shape = (h, n)
 
     # terrain and ground cover
-    terrain = rng.uniform(0, 4) * textures.fractal_noise(rng, shape, 3, 0.5, base=96.0 * SUB) + rng.uniform(-3, 3) * ys / h
+    terrain = (
+        rng.uniform(0, 4) * textures.fractal_noise(rng, shape, 3, 0.5, base=96.0 * SUB) + rng.uniform(-3, 3) * ys / h
+    )
     ground = 0.45 + 0.12 * textures.fractal_noise(rng, shape, 6, 0.6, base=48.0 * SUB, anisotropy=SUB)
     ground += 0.05 * textures.speckle(rng, shape, 0.8)
     if rng.random() < 0.4:  # fields: homogeneous parcels
@@ -87,21 +89,21 @@ def aerial_scene(rng: np.random.Generator, cfg: AerialSceneConfig = AerialSceneC
             ridge = rng.uniform(0.3, 0.8) * hh
             roof = base + bh + ridge * (1 - np.abs(v) / hh)
             period = rng.uniform(2.0, 5.0)
-            tone = rng.uniform(0.3, 0.7)
-            tex = tone * textures.tiles(np.abs(v), u, period, rng)
+            roof_tone = rng.uniform(0.3, 0.7)
+            tex = roof_tone * textures.tiles(np.abs(v), u, period, rng)
             shade = np.where(v > 0, rng.uniform(0.75, 1.0), rng.uniform(1.0, 1.2))
             tex = tex * shade
         else:
             roof = base + bh + np.zeros_like(u)
-            tone = rng.uniform(0.35, 0.85)
+            roof_tone = rng.uniform(0.35, 0.85)
             grain = rng.uniform(0.0, 0.05)  # some flat roofs are almost textureless
-            tex = tone + grain * textures.speckle(rng, shape, 1.0)
+            tex = roof_tone + grain * textures.speckle(rng, shape, 1.0)
             if rng.random() < 0.4:  # roof equipment blocks
                 for _ in range(rng.integers(1, 4)):
                     bx, by = rng.uniform(-hw, hw) * 0.7, rng.uniform(-hh, hh) * 0.7
                     box = (np.abs(u - bx) < rng.uniform(1.5, 4)) & (np.abs(v - by) < rng.uniform(1.5, 4))
                     roof = np.where(box, roof + rng.uniform(1, 3), roof)
-                    tex = np.where(box, tone * rng.uniform(0.6, 1.3), tex)
+                    tex = np.where(box, roof_tone * rng.uniform(0.6, 1.3), tex)
         higher = inside & (roof > height)
         height = np.where(higher, roof, height)
         albedo = np.where(higher, tex, albedo)

@@ -17,4 +17,4 @@ class StereoSample:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.left.shape  # type: ignore[return-value]
+        return self.left.shape

@@ -6,8 +6,14 @@ import numpy as np
 from scipy.ndimage import gaussian_filter, zoom
 
 
-def fractal_noise(rng: np.random.Generator, shape: tuple[int, int], octaves: int = 5, persistence: float = 0.55,
-                  base: float = 32.0, anisotropy: float = 1.0) -> np.ndarray:
+def fractal_noise(
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+    octaves: int = 5,
+    persistence: float = 0.55,
+    base: float = 32.0,
+    anisotropy: float = 1.0,
+) -> np.ndarray:
     """Sum of smoothed white noise at halving scales, normalised to zero mean, unit std."""
     out = np.zeros(shape)
     amp, scale = 1.0, base

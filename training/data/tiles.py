@@ -47,7 +47,13 @@ def crop_tile(s: StereoSample, rng: np.random.Generator, th: int, tw: int, margi
     left = s.left[y0 : y0 + th, x0 : x0 + tw]
     x = np.arange(tw, dtype=np.float32)[None, :]
     match = x - d + margin
-    return left, right, match.astype(np.float32), s.occluded[y0 : y0 + th, x0 : x0 + tw], np.broadcast_to(real, right.shape)
+    return (
+        left,
+        right,
+        match.astype(np.float32),
+        s.occluded[y0 : y0 + th, x0 : x0 + tw],
+        np.broadcast_to(real, right.shape),
+    )
 
 
 def make_batch(

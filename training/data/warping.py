@@ -21,8 +21,22 @@ from training.data.sample import StereoSample
 
 #: scikit-image samples used as textures. Never add ``stereo_motorcycle`` (it has ground truth).
 SKIMAGE_PHOTOS = (
-    "astronaut", "brick", "camera", "cat", "coffee", "coins", "grass", "gravel", "moon", "rocket",
-    "page", "retina", "cell", "immunohistochemistry", "hubble_deep_field", "text",
+    "astronaut",
+    "brick",
+    "camera",
+    "cat",
+    "coffee",
+    "coins",
+    "grass",
+    "gravel",
+    "moon",
+    "rocket",
+    "page",
+    "retina",
+    "cell",
+    "immunohistochemistry",
+    "hubble_deep_field",
+    "text",
 )
 
 

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.models import register
+from training.models import ModelFacts, register
 from training.models.layers import conv_bn_relu
 
 
@@ -60,8 +60,16 @@ class AttentionalFusion(nn.Module):
         return w * x + (1 - w) * y
 
 
+FACTS = ModelFacts(
+    parameters=965_792,
+    multiple=8,
+    receptive_field_px=170,
+    lr_groups={"encoder": ("stem", "branches"), "bottleneck": ("fusions",), "decoder": ("head",)},
+)
+
+
 class MSAFF(nn.Module):
-    multiple = 8
+    multiple = FACTS.multiple
     scales = (1, 2, 4, 8)
 
     def __init__(self, features: int = 64) -> None:
@@ -88,6 +96,6 @@ class MSAFF(nn.Module):
         return self.head(y)
 
 
-@register("msaff")
+@register("msaff", FACTS)
 def msaff() -> MSAFF:
     return MSAFF()

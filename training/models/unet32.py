@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from training.models import register
+from training.models import ModelFacts, register
 from training.models.layers import DoubleConv, conv_bn_relu
 
 ENCODER = (32, 64, 128, 256, 512)
@@ -32,8 +32,20 @@ class Encoder(nn.Module):
         return skips  # full, 1/2, 1/4, 1/8, 1/16
 
 
+FACTS = ModelFacts(
+    parameters=7_808_512,
+    multiple=16,
+    receptive_field_px=140,
+    lr_groups={
+        "encoder": tuple(f"encoder.blocks.{i}" for i in range(4)),
+        "bottleneck": ("encoder.blocks.4",),
+        "decoder": ("ups", "decoders", "head"),
+    },
+)
+
+
 class UNet32(nn.Module):
-    multiple = 16
+    multiple = FACTS.multiple
 
     def __init__(self, features: int = 64) -> None:
         super().__init__()
@@ -53,6 +65,6 @@ class UNet32(nn.Module):
         return self.head(y)
 
 
-@register("unet32")
+@register("unet32", FACTS)
 def unet32() -> UNet32:
     return UNet32()

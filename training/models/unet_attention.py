@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.models import register
+from training.models import ModelFacts, register
 from training.models.layers import DoubleConv
 from training.models.unet32 import ENCODER, Encoder
 
@@ -43,14 +43,28 @@ class DualAttention(nn.Module):
     def __init__(self, channels: int, gating: int, inter: int) -> None:
         super().__init__()
         self.gates = nn.ModuleList(GridAttentionGate(channels, gating, inter) for _ in range(2))
-        self.merge = nn.Sequential(nn.Conv2d(2 * channels, channels, 1), nn.BatchNorm2d(channels), nn.ReLU(inplace=True))
+        self.merge = nn.Sequential(
+            nn.Conv2d(2 * channels, channels, 1), nn.BatchNorm2d(channels), nn.ReLU(inplace=True)
+        )
 
     def forward(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
         return self.merge(torch.cat([gate(x, g) for gate in self.gates], dim=1))
 
 
+FACTS = ModelFacts(
+    parameters=9_462_022,
+    multiple=16,
+    receptive_field_px=140,
+    lr_groups={
+        "encoder": tuple(f"encoder.blocks.{i}" for i in range(4)),
+        "bottleneck": ("encoder.blocks.4", "gating"),
+        "decoder": ("attention", "ups", "decoders", "sides", "head"),
+    },
+)
+
+
 class UNetAttention(nn.Module):
-    multiple = 16
+    multiple = FACTS.multiple
 
     def __init__(self, features: int = 64, side: int = 16) -> None:
         super().__init__()
@@ -58,8 +72,12 @@ class UNetAttention(nn.Module):
         c1, c2, c3, c4, c5 = ENCODER  # 32, 64, 128, 256, 512
         self.gating = nn.Sequential(nn.Conv2d(c5, c5, 1), nn.BatchNorm2d(c5), nn.ReLU(inplace=True))
         # attention on the skips at 1/8, 1/4, 1/2, gated by the level below
-        self.attention = nn.ModuleList([DualAttention(c4, c5, c4), DualAttention(c3, c4, c3), DualAttention(c2, c3, c2)])
-        self.ups = nn.ModuleList(nn.ConvTranspose2d(a, b, 2, stride=2) for a, b in ((c5, c4), (c4, c3), (c3, c2), (c2, c1)))
+        self.attention = nn.ModuleList(
+            [DualAttention(c4, c5, c4), DualAttention(c3, c4, c3), DualAttention(c2, c3, c2)]
+        )
+        self.ups = nn.ModuleList(
+            nn.ConvTranspose2d(a, b, 2, stride=2) for a, b in ((c5, c4), (c4, c3), (c3, c2), (c2, c1))
+        )
         self.decoders = nn.ModuleList(DoubleConv(2 * b, b) for b in (c4, c3, c2))
         self.sides = nn.ModuleList(nn.Conv2d(c, side, 1) for c in (c1, c2, c3, c4))
         self.head = nn.Sequential(
@@ -86,6 +104,6 @@ class UNetAttention(nn.Module):
         return self.head(torch.cat(outs, dim=1))
 
 
-@register("unet_attention")
+@register("unet_attention", FACTS)
 def unet_attention() -> UNetAttention:
     return UNetAttention()

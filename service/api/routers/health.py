@@ -18,10 +18,14 @@ def healthz() -> Health:
     return Health(status="ok", version=__version__)
 
 
-@router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}},
-            summary="models loaded and workers up")
+@router.get(
+    "/readyz", response_model=Readiness, responses={503: {"model": Readiness}}, summary="models loaded and workers up"
+)
 def readyz(backend: JobBackend = Depends(deps.backend)):
     reason, models = backend.readiness()
     body = Readiness(ready=reason is None, reason=reason, workers=backend.stats(), models=models)
-    return JSONResponse(body.model_dump(), status_code=200 if reason is None else 503,
-                        headers=None if reason is None else {"Retry-After": "5"})
+    return JSONResponse(
+        body.model_dump(),
+        status_code=200 if reason is None else 503,
+        headers=None if reason is None else {"Retry-After": "5"},
+    )

@@ -12,10 +12,11 @@ from starlette.concurrency import run_in_threadpool
 from service.api import deps, inputs
 from service.api.problems import Problem
 from service.api.schemas import PROBLEM_RESPONSES, JobList, JobStatus, Link, Status
-from service.api.settings import Settings
+from service.core.request import MatchParams
+from service.core.settings import Settings
 from service.io.bundle import FILES
-from service.jobs.pool import QueueFull, TaskFailed
 from service.jobs.backend import JobBackend
+from service.jobs.errors import QueueFull, TaskFailed
 from service.jobs.store import IdempotencyConflict, Job
 
 router = APIRouter(tags=["jobs"])
@@ -27,12 +28,22 @@ def _status(job: Job) -> JobStatus:
     base = f"/v1/jobs/{job.id}"
     links = [Link(href=base, rel="self", type="application/json")]
     if job.status == "successful":
-        links += [Link(href=f"{base}/results/{name}", rel="results", type=_MEDIA["." + name.rsplit(".", 1)[1]])
-                  for name in RESULT_FILES]
+        links += [
+            Link(href=f"{base}/results/{name}", rel="results", type=_MEDIA["." + name.rsplit(".", 1)[1]])
+            for name in RESULT_FILES
+        ]
     return JobStatus(
-        id=job.id, status=job.status, stage=job.stage, progress=job.progress, created=job.created,
-        started=job.started, finished=job.finished, error=job.error, attempts=job.attempts,
-        parameters=dict(job.params.get("parameters", {})), links=links,
+        id=job.id,
+        status=job.status,
+        stage=job.stage,
+        progress=job.progress,
+        created=job.created,
+        started=job.started,
+        finished=job.finished,
+        error=job.error,
+        attempts=job.attempts,
+        parameters=dict(job.params.get("parameters", {})),
+        links=links,
     )
 
 
@@ -43,9 +54,17 @@ def _get(backend: JobBackend, job_id: str) -> Job:
     return job
 
 
-@router.post("/v1/jobs", status_code=202, response_model=JobStatus, summary="submit a pair of any size",
-             responses={200: {"model": JobStatus, "description": "a retried POST: the job of this Idempotency-Key"},
-                        409: PROBLEM_RESPONSES[409], **{k: v for k, v in PROBLEM_RESPONSES.items() if k != 409}})
+@router.post(
+    "/v1/jobs",
+    status_code=202,
+    response_model=JobStatus,
+    summary="submit a pair of any size",
+    responses={
+        200: {"model": JobStatus, "description": "a retried POST: the job of this Idempotency-Key"},
+        409: PROBLEM_RESPONSES[409],
+        **{k: v for k, v in PROBLEM_RESPONSES.items() if k != 409},
+    },
+)
 async def submit_job(
     left: UploadFile | None = File(None, description="left image upload (or left_path)"),
     right: UploadFile | None = File(None, description="right image upload (or right_path)"),
@@ -55,8 +74,10 @@ async def submit_job(
     right_path: str | None = Form(None),
     left_mask_path: str | None = Form(None),
     right_mask_path: str | None = Form(None),
-    idempotency_key: Annotated[str | None, Header(max_length=200, description="a retried POST with the same key returns the same job")] = None,
-    params: inputs.MatchParams = Depends(inputs.match_params),
+    idempotency_key: Annotated[
+        str | None, Header(max_length=200, description="a retried POST with the same key returns the same job")
+    ] = None,
+    params: MatchParams = Depends(inputs.match_params),
     settings: Settings = Depends(deps.settings),
     backend: JobBackend = Depends(deps.backend),
 ):
@@ -74,20 +95,26 @@ async def submit_job(
             content = await run_in_threadpool(inputs.hash_uploads, uploads)
             fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
             if existing.fingerprint not in (None, fp):
-                raise Problem(409, "this Idempotency-Key was used for a different request",
-                              field="Idempotency-Key", slug="idempotency-conflict")
+                raise Problem(
+                    409,
+                    "this Idempotency-Key was used for a different request",
+                    field="Idempotency-Key",
+                    slug="idempotency-conflict",
+                )
             return _replay(existing)
     try:
         backend.check_capacity()
     except QueueFull as exc:
-        raise Problem(429, "the job queue is full; retry later", slug="queue-full",
-                      headers={"Retry-After": str(exc.retry_after)}) from None
+        raise Problem(
+            429, "the job queue is full; retry later", slug="queue-full", headers={"Retry-After": str(exc.retry_after)}
+        ) from None
     paths = {f: inputs.resolve_path(settings.input_root, p, f"{f}_path") for f, p in path_fields.items() if p}
     job_id = backend.new_job_id()
     job_dir = backend.job_dir(job_id)
     try:
         saved, content = await run_in_threadpool(
-            inputs.save_uploads, {f: u for f, u in uploads.items() if u is not None}, job_dir / "inputs")
+            inputs.save_uploads, {f: u for f, u in uploads.items() if u is not None}, job_dir / "inputs"
+        )
         paths.update(saved)
         _, width = await run_in_threadpool(inputs.check_images, paths, settings.max_pixels)
         inputs.check_range(params, width)
@@ -95,19 +122,32 @@ async def submit_job(
         stored = {
             "request": request,
             "uploads": {f: str(p) for f, p in saved.items()},
-            "parameters": {**params.__dict__, "inputs": {f: (path_fields[f] or f"upload:{uploads[f].filename}")
-                                                         for f in inputs.IMAGE_FIELDS
-                                                         if path_fields[f] or uploads[f] is not None}},
+            "parameters": {
+                **params.model_dump(mode="json"),
+                "inputs": {
+                    f: path_fields[f] or f"upload:{getattr(uploads[f], 'filename', '')}"
+                    for f in inputs.IMAGE_FIELDS
+                    if path_fields[f] or uploads[f] is not None
+                },
+            },
         }
         fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
         try:
             job, created = backend.create(job_id, stored, idempotency_key, fp)
         except IdempotencyConflict:
-            raise Problem(409, "this Idempotency-Key was used for a different request", field="Idempotency-Key",
-                          slug="idempotency-conflict") from None
+            raise Problem(
+                409,
+                "this Idempotency-Key was used for a different request",
+                field="Idempotency-Key",
+                slug="idempotency-conflict",
+            ) from None
         except QueueFull as exc:
-            raise Problem(429, "the job queue is full; retry later", slug="queue-full",
-                          headers={"Retry-After": str(exc.retry_after)}) from None
+            raise Problem(
+                429,
+                "the job queue is full; retry later",
+                slug="queue-full",
+                headers={"Retry-After": str(exc.retry_after)},
+            ) from None
         except TaskFailed:
             raise Problem(503, "the server is stopping; retry", slug="stopping", headers={"Retry-After": "5"}) from None
     except BaseException:
@@ -120,8 +160,11 @@ async def submit_job(
 
 
 def _replay(job: Job) -> JSONResponse:
-    return JSONResponse(_status(job).model_dump(), status_code=200,
-                        headers={"Location": f"/v1/jobs/{job.id}", "Idempotent-Replayed": "true"})
+    return JSONResponse(
+        _status(job).model_dump(),
+        status_code=200,
+        headers={"Location": f"/v1/jobs/{job.id}", "Idempotent-Replayed": "true"},
+    )
 
 
 @router.get("/v1/jobs", response_model=JobList, summary="jobs, newest first", responses=PROBLEM_RESPONSES)
@@ -142,32 +185,47 @@ def list_jobs(
     return JobList(jobs=[_status(j) for j in jobs], total=total, limit=limit, offset=offset, links=links)
 
 
-@router.get("/v1/jobs/{job_id}", response_model=JobStatus, summary="status and progress of a job",
-            responses=PROBLEM_RESPONSES)
+@router.get(
+    "/v1/jobs/{job_id}", response_model=JobStatus, summary="status and progress of a job", responses=PROBLEM_RESPONSES
+)
 def get_job(job_id: str, backend: JobBackend = Depends(deps.backend)) -> JobStatus:
     return _status(_get(backend, job_id))
 
 
-@router.get("/v1/jobs/{job_id}/results/{name}", summary="one result file, or bundle.zip (Range requests work)",
-            response_class=FileResponse,
-            responses={200: {"content": {"image/tiff": {}, "application/json": {}, "application/zip": {}}},
-                       **PROBLEM_RESPONSES})
+@router.get(
+    "/v1/jobs/{job_id}/results/{name}",
+    summary="one result file, or bundle.zip (Range requests work)",
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"image/tiff": {}, "application/json": {}, "application/zip": {}}},
+        **PROBLEM_RESPONSES,
+    },
+)
 def get_result(job_id: str, name: str, backend: JobBackend = Depends(deps.backend)):
     if name not in RESULT_FILES:
-        raise Problem(404, f"no result {name!r}; results are {', '.join(RESULT_FILES)}", field="name",
-                      slug="unknown-result")
+        raise Problem(
+            404, f"no result {name!r}; results are {', '.join(RESULT_FILES)}", field="name", slug="unknown-result"
+        )
     job = _get(backend, job_id)
     if job.status != "successful":
-        raise Problem(409, f"job {job_id} is {job.status}; results exist once it is successful",
-                      slug="results-not-ready", job_status=job.status)
+        raise Problem(
+            409,
+            f"job {job_id} is {job.status}; results exist once it is successful",
+            slug="results-not-ready",
+            job_status=job.status,
+        )
     path = backend.results_dir(job_id) / name
     if not path.is_file():
         raise Problem(404, f"result {name} of job {job_id} is missing on disk", field="name", slug="missing-result")
     return FileResponse(path, media_type=_MEDIA[path.suffix], filename=f"{job_id}-{name}")
 
 
-@router.delete("/v1/jobs/{job_id}", response_model=JobStatus, summary="cancel a job and remove its files",
-               responses=PROBLEM_RESPONSES)
+@router.delete(
+    "/v1/jobs/{job_id}",
+    response_model=JobStatus,
+    summary="cancel a job and remove its files",
+    responses=PROBLEM_RESPONSES,
+)
 async def delete_job(job_id: str, backend: JobBackend = Depends(deps.backend)) -> JobStatus:
     _get(backend, job_id)
     await run_in_threadpool(backend.dismiss, job_id)

@@ -14,12 +14,24 @@ router = APIRouter(tags=["models"])
 def list_models() -> ModelList:
     cards = registry.discover()
     default = registry.default_model()
-    models = [ModelInfo(name="ncc", architecture="zero-mean NCC (hand-crafted baseline)", default=default == "ncc",
-                        similarities=["cosine"])]
+    models = [
+        ModelInfo(
+            name="ncc",
+            architecture="zero-mean NCC (hand-crafted baseline)",
+            default=default == "ncc",
+            similarities=["cosine"],
+        )
+    ]
     for name, card in cards.items():
-        models.append(ModelInfo(
-            name=name, architecture=card.architecture, default=name == default,
-            similarities=card.similarities, default_similarity=card.default_similarity,
-            sha256=card.sha256, metadata=card.metadata,
-        ))
+        models.append(
+            ModelInfo(
+                name=name,
+                architecture=card.architecture,
+                default=name == default,
+                similarities=card.similarities,
+                default_similarity=card.default_similarity,
+                sha256=card.sha256,
+                metadata=card.metadata,
+            )
+        )
     return ModelList(models=models, default=default)

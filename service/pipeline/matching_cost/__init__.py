@@ -2,14 +2,23 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 
-_REGISTRY: dict[str, type[MatchingCost]] = {"ncc": ZeroMeanNCC}
+#: hand-crafted costs by name, each made from its window (pixels); learned ones come from models/
+_REGISTRY: dict[str, Callable[..., MatchingCost]] = {"ncc": ZeroMeanNCC}
 
 
-def create(name: str, window: int = 7, similarity: str = "cosine", threads: int | None = None,
-           precision: str = "fp32", mlp_split: bool = False) -> MatchingCost:
+def create(
+    name: str,
+    window: int = 7,
+    similarity: str = "cosine",
+    threads: int | None = None,
+    precision: str = "fp32",
+    mlp_split: bool = False,
+) -> MatchingCost:
     """A matching cost by name: ``ncc`` (with ``window``) or a shipped model of ``models/``
     (with ``similarity`` cosine, mlp or fused, feature graph ``precision`` fp32 or int8). Unknown names
     raise ``ModelError`` listing the known."""

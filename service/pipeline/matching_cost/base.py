@@ -21,8 +21,11 @@ class MatchingCost(ABC):
     bytes_per_pixel: int = 0
     #: memory the cost holds per candidate cell of a strip, besides the volume it returns (bytes)
     bytes_per_cell: int = 0
-    #: seconds spent so far in network inference (learned costs; reported as the "features" stage)
-    feature_seconds: float = 0.0
+
+    @property
+    def feature_seconds(self) -> float:
+        """Seconds spent so far in network inference (learned costs; the "features" stage)."""
+        return 0.0
 
     @abstractmethod
     def prepare(self, left: np.ndarray, right: np.ndarray, left_valid: np.ndarray, right_valid: np.ndarray) -> None:
@@ -33,11 +36,10 @@ class MatchingCost(ABC):
         """Costs for image rows ``rows``; ``lo``/``hi`` (n_rows, W) int32, inclusive."""
 
     @abstractmethod
-    def mirror(self) -> "MatchingCost":
+    def mirror(self) -> MatchingCost:
         """An unprepared cost for the right view, which the matcher prepares with the mirrored
         pair (mirrored right as left, mirrored left as right)."""
 
-    @staticmethod
-    def similarity(cost: np.ndarray) -> np.ndarray:
+    def similarity(self, cost: np.ndarray) -> np.ndarray:
         """Similarity in [0, 1] for a cost of this matcher (default 1 - cost)."""
         return 1.0 - cost

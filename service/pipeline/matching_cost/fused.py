@@ -13,10 +13,10 @@ and the model's cosine cost; ``FusionSpec``):
 and per pixel of the left view: the grey gradient magnitude, the grey standard deviation over
 5 x 5 and the distance to the nearest strong grey edge (clipped at ``EDGE_DISTANCE_CLIP`` px,
 divided by it); per cell, its place between the lowest and highest cosine winners nearby and the
-right image's edge distance at x - d (``fusion_inputs``). The classifier is an ONNX graph shipped with the model (``fusion`` in its
-card); it reads ``inputs`` (F, N) float32 (one input per row, one cell per column) and writes
-``logits`` (N,). The cost is the match's
-negative log-likelihood, -log sigmoid(logit), clipped and scaled (``NLL_SCALE``, ``NLL_CLIP``).
+right image's edge distance at x - d (``fusion_inputs``). The classifier is an ONNX graph
+shipped with the model (``fusion`` in its card); it reads ``inputs`` (F, N) float32 (one input
+per row, one cell per column) and writes ``logits`` (N,). The cost is the match's negative
+log-likelihood, -log sigmoid(logit), clipped and scaled (``NLL_SCALE``, ``NLL_CLIP``).
 
 ``fusion_inputs`` is the one definition of these inputs: the training of the classifier
 (``training.fusion``) calls it on the same banded volumes the matcher computes.
@@ -34,7 +34,7 @@ from service.inference.registry import ModelCard, ModelError
 from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
-from service.pipeline.volume import INVALID, INVALID_THRESHOLD, BandedVolume
+from service.pipeline.volume import INVALID_THRESHOLD, BandedVolume
 
 #: NCC windows fused with the learned cosine (odd, pixels)
 FUSION_WINDOWS = (3,)
@@ -108,9 +108,14 @@ def _best_and_margin(masked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return best, kbest, margin
 
 
-def fusion_inputs(costs: list[np.ndarray], context: np.ndarray, offset: np.ndarray, right_edge: np.ndarray,
-                  prune_costs: tuple[int, ...] = (), prune: float = np.inf
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fusion_inputs(
+    costs: list[np.ndarray],
+    context: np.ndarray,
+    offset: np.ndarray,
+    right_edge: np.ndarray,
+    prune_costs: tuple[int, ...] = (),
+    prune: float = np.inf,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Classifier inputs of the candidate cells of banded volumes sharing one offset.
 
     ``costs``: base cost volumes (n, W, K) float32 (``INVALID`` at non-candidates), the learned
@@ -188,16 +193,19 @@ class FusionSpec:
     sgm_directions: int | None = None
 
     @classmethod
-    def from_card(cls, card: ModelCard) -> "FusionSpec":
+    def from_card(cls, card: ModelCard) -> FusionSpec:
         entry = card.card.get("fusion") or {}
         prune = entry.get("prune")
-        return cls(windows=tuple(entry.get("windows", FUSION_WINDOWS)), aggregated=tuple(entry.get("aggregated", ())),
-                   penalties=dict(entry.get("aggregation_penalties", AGGREGATION_PENALTIES)),
-                   directions=int(entry.get("aggregation_directions", 8)),
-                   prune=float(prune) if prune is not None else np.inf,
-                   aggregate_cosine=bool(entry.get("aggregate_cosine", False)),
-                   cosine_penalties=dict(entry.get("cosine_aggregation_penalties", COSINE_AGGREGATION_PENALTIES)),
-                   sgm_directions=entry.get("sgm_directions"))
+        return cls(
+            windows=tuple(entry.get("windows", FUSION_WINDOWS)),
+            aggregated=tuple(entry.get("aggregated", ())),
+            penalties=dict(entry.get("aggregation_penalties", AGGREGATION_PENALTIES)),
+            directions=int(entry.get("aggregation_directions", 8)),
+            prune=float(prune) if prune is not None else np.inf,
+            aggregate_cosine=bool(entry.get("aggregate_cosine", False)),
+            cosine_penalties=dict(entry.get("cosine_aggregation_penalties", COSINE_AGGREGATION_PENALTIES)),
+            sgm_directions=entry.get("sgm_directions"),
+        )
 
     @property
     def costs(self) -> int:
@@ -209,10 +217,16 @@ class FusionSpec:
         return tuple(range(len(self.windows), self.costs)) if np.isfinite(self.prune) else ()
 
     def as_card(self) -> dict:
-        return {"windows": list(self.windows), "aggregated": list(self.aggregated),
-                "aggregation_penalties": dict(self.penalties), "aggregation_directions": self.directions,
-                "aggregate_cosine": self.aggregate_cosine, "cosine_aggregation_penalties": dict(self.cosine_penalties),
-                "prune": self.prune if np.isfinite(self.prune) else None, "inputs": input_count(self.costs)}
+        return {
+            "windows": list(self.windows),
+            "aggregated": list(self.aggregated),
+            "aggregation_penalties": dict(self.penalties),
+            "aggregation_directions": self.directions,
+            "aggregate_cosine": self.aggregate_cosine,
+            "cosine_aggregation_penalties": dict(self.cosine_penalties),
+            "prune": self.prune if np.isfinite(self.prune) else None,
+            "inputs": input_count(self.costs),
+        }
 
 
 class FusedCost(MatchingCost):
@@ -220,15 +234,21 @@ class FusedCost(MatchingCost):
     cosine, fused by the model's classifier. With ``classifier=False`` (training) it only
     computes the inputs (``inputs``)."""
 
-    def __init__(self, card: ModelCard, threads: int | None = None, precision: str = "fp32",
-                 mirrored_of: "FusedCost | None" = None, spec: FusionSpec | None = None,
-                 classifier: bool = True) -> None:
+    def __init__(
+        self,
+        card: ModelCard,
+        threads: int | None = None,
+        precision: str = "fp32",
+        mirrored_of: FusedCost | None = None,
+        spec: FusionSpec | None = None,
+        classifier: bool = True,
+    ) -> None:
         if classifier and card.fusion is None:
             raise ModelError(f"model {card.name!r} ships no fusion classifier; use similarity cosine")
         self.card = card
         self.threads = threads
         self.precision = precision
-        self.spec = spec or (mirrored_of.spec if mirrored_of else FusionSpec.from_card(card))
+        self.spec: FusionSpec = spec or (mirrored_of.spec if mirrored_of else FusionSpec.from_card(card))
         if mirrored_of is None:
             self.nccs = [ZeroMeanNCC(w) for w in self.spec.windows]
             self.learned = LearnedCost(card, "cosine", threads, precision=precision)
@@ -243,7 +263,9 @@ class FusedCost(MatchingCost):
         self.sgm_directions = self.spec.sgm_directions
         self.source = mirrored_of  # the left view's cost, whose context images this one mirrors
         # the base volumes (and SGM's work volume) and the classifier inputs of a strip
-        self.bytes_per_cell = 4 * (self.spec.costs + (2 if self.spec.aggregated else 0)) + 4 * input_count(self.spec.costs)
+        self.bytes_per_cell = 4 * (self.spec.costs + (2 if self.spec.aggregated else 0)) + 4 * input_count(
+            self.spec.costs
+        )
         self.bytes_per_pixel = self.learned.bytes_per_pixel
 
     @property
@@ -263,7 +285,7 @@ class FusedCost(MatchingCost):
         p = np.exp(-cost / NLL_SCALE)
         return np.where(cost >= NLL_SCALE * NLL_CLIP * 0.999, 0.0, p).astype(np.float32)
 
-    def mirror(self) -> "FusedCost":
+    def mirror(self) -> FusedCost:
         return FusedCost(self.card, self.threads, self.precision, mirrored_of=self, classifier=self.classifier)
 
     def prepare(self, left, right, left_valid, right_valid) -> None:
@@ -308,8 +330,14 @@ class FusedCost(MatchingCost):
         for a in range(0, n, step):
             b = min(n, a + step)
             ea, eb = max(0, a - h), min(n, b + h)
-            x, valid, kept = fusion_inputs([v[ea:eb] for v in vols], ctx[ea:eb], offset[ea:eb], redge[ea:eb],
-                                           self.spec.prune_costs, self.spec.prune)
+            x, valid, kept = fusion_inputs(
+                [v[ea:eb] for v in vols],
+                ctx[ea:eb],
+                offset[ea:eb],
+                redge[ea:eb],
+                self.spec.prune_costs,
+                self.spec.prune,
+            )
             inner = np.zeros(valid.shape, bool)
             inner[a - ea : b - ea] = True
             yield a, b, x[:, inner[kept]], valid[a - ea : b - ea], kept[a - ea : b - ea]

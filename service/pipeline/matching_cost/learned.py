@@ -42,8 +42,8 @@ class _Features:
 
     def __init__(self, extractor: TiledFeatures) -> None:
         self.extractor = extractor
-        self.key = None
-        self.value = None
+        self.key: tuple[int, int, int, int] | None = None
+        self.value: tuple[np.ndarray, np.ndarray] | None = None
         self.seconds = 0.0  # spent in the feature extractor
         # the two views of a strip may ask at once (the matcher runs them in threads)
         self.lock = threading.Lock()
@@ -62,9 +62,17 @@ class _Features:
 class LearnedCost(MatchingCost):
     """Cosine or MLP similarity of a shipped model."""
 
-    def __init__(self, card: ModelCard, similarity: str = "cosine", threads: int | None = None,
-                 core: int = 256, margin: int = 96, mirrored_of: "LearnedCost | None" = None,
-                 precision: str = "fp32", mlp_split: bool = False) -> None:
+    def __init__(
+        self,
+        card: ModelCard,
+        similarity: str = "cosine",
+        threads: int | None = None,
+        core: int = 256,
+        margin: int = 96,
+        mirrored_of: LearnedCost | None = None,
+        precision: str = "fp32",
+        mlp_split: bool = False,
+    ) -> None:
         if similarity not in ("cosine", "mlp"):
             raise ValueError(f"unknown similarity {similarity!r}")
         if similarity == "mlp" and card.mlp is None:
@@ -81,18 +89,24 @@ class LearnedCost(MatchingCost):
         meta = card.metadata
         self.source = mirrored_of  # the left view's cost, whose features this one mirrors
         if mirrored_of is None:
-            extractor = TiledFeatures(card.features_for(precision), meta.get("input_mean", 0.4346), meta.get("input_std", 0.1949),
-                                      core=core, margin=margin, multiple=card.multiple, threads=threads)
+            extractor = TiledFeatures(
+                card.features_for(precision),
+                meta.get("input_mean", 0.4346),
+                meta.get("input_std", 0.1949),
+                core=core,
+                margin=margin,
+                multiple=card.multiple,
+                threads=threads,
+            )
             self.cache = _Features(extractor)
         else:
             self.cache = mirrored_of.cache
         self.mlp_sess = sessions.get_session(card.mlp, threads) if similarity == "mlp" else None
         #: the MLP's first layer applied once per pixel (left and right halves), then the rest per
         #: candidate: 128x384 multiply-adds per candidate fewer (about 14% of the MLP). Off by
-        #: default: gathering the 384-wide sums per candidate cost as much as the layer it saves
-        #: (0.96x on this machine's CPU)
-        self.split = (mlp_split and similarity == "mlp" and card.mlp_embed is not None
-                      and card.mlp_head is not None)
+        #: default: gathering the 384-wide sums per candidate costs as much as the layer it saves
+        #: (``python -m benchmarks.learned_speed --methods msaff/mlp msaff/mlp+split``)
+        self.split = mlp_split and similarity == "mlp" and card.mlp_embed is not None and card.mlp_head is not None
         if self.split:
             self.embed_sess = sessions.get_session(card.mlp_embed, threads)
             self.head_sess = sessions.get_session(card.mlp_head, threads)
@@ -107,10 +121,16 @@ class LearnedCost(MatchingCost):
         self.left, self.right = left, right
         self.left_valid, self.right_valid = left_valid, right_valid
 
-    def mirror(self) -> "LearnedCost":
+    def mirror(self) -> LearnedCost:
         """The right view's cost: the same features, roles swapped and mirrored."""
-        return LearnedCost(self.card, self.similarity_kind, self.threads, mirrored_of=self, precision=self.precision,
-                           mlp_split=self.split)
+        return LearnedCost(
+            self.card,
+            self.similarity_kind,
+            self.threads,
+            mirrored_of=self,
+            precision=self.precision,
+            mlp_split=self.split,
+        )
 
     def _strip_features(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
         if self.source is None:
@@ -134,7 +154,9 @@ class LearnedCost(MatchingCost):
             if a >= b:
                 continue
             rcc = np.clip(rc, 0, b - a - 1)
-            ok &= left_ok[:, c0:c1, None] & np.take_along_axis(right_ok[:, a:b], rcc.reshape(n, -1), axis=1).reshape(rcc.shape)
+            ok &= left_ok[:, c0:c1, None] & np.take_along_axis(right_ok[:, a:b], rcc.reshape(n, -1), axis=1).reshape(
+                rcc.shape
+            )
             if self.similarity_kind == "cosine":
                 sims = np.matmul(fl[:, c0:c1], fr[:, a:b].transpose(0, 2, 1))  # (n, B, R) cosines
                 vals = np.take_along_axis(sims, rcc, axis=2)
@@ -159,6 +181,7 @@ class LearnedCost(MatchingCost):
 
     def _mlp(self, fl: np.ndarray, fr: np.ndarray, rcc: np.ndarray, ok: np.ndarray) -> np.ndarray:
         """sigmoid(MLP([left, right])) for the candidate cells, by batches through onnxruntime."""
+
         def logits(r, c, kk):
             pairs = np.concatenate([fl[r, c], fr[r, rcc[r, c, kk]]], axis=1).astype(np.float32)
             return sessions.run(self.mlp_sess, {"pairs": pairs})[0]

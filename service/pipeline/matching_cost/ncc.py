@@ -22,7 +22,7 @@ class ZeroMeanNCC(MatchingCost):
         self.window = window
         self.eps = np.float32(eps)
 
-    def mirror(self) -> "ZeroMeanNCC":
+    def mirror(self) -> ZeroMeanNCC:
         return ZeroMeanNCC(self.window, float(self.eps))
 
     def prepare(self, left, right, left_valid, right_valid) -> None:
@@ -78,9 +78,10 @@ class ZeroMeanNCC(MatchingCost):
             if x0 >= x1:
                 continue
             ya, yb = r0 + ra, r0 + rb
-            prod = self.left_pad[ya : yb + 2 * half, x0 : x1 + 2 * half] * self.right_pad[
-                ya : yb + 2 * half, x0 - d : x1 - d + 2 * half
-            ]
+            prod = (
+                self.left_pad[ya : yb + 2 * half, x0 : x1 + 2 * half]
+                * self.right_pad[ya : yb + 2 * half, x0 - d : x1 - d + 2 * half]
+            )
             cross = uniform_filter(prod, self.window, mode="constant")[half : half + rb - ra, half : half + x1 - x0]
             cross -= self.mean_l[ya:yb, x0:x1] * self.mean_r[ya:yb, x0 - d : x1 - d]
             cross /= self.std_l[ya:yb, x0:x1] * self.std_r[ya:yb, x0 - d : x1 - d]

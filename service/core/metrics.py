@@ -11,15 +11,25 @@ _JOB = (0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1800, 3600)
 class Metrics:
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry()
-        self.requests = Counter("deepsim_http_requests_total", "HTTP requests", ["method", "route", "status"], registry=r)
-        self.latency = Histogram("deepsim_http_request_duration_seconds", "HTTP request latency",
-                                 ["method", "route"], buckets=_LATENCY, registry=r)
-        self.tasks = Counter("deepsim_tasks_total", "Finished matches by kind (job, sync) and outcome",
-                             ["kind", "outcome"], registry=r)
-        self.task_seconds = Histogram("deepsim_task_duration_seconds", "Time a worker spent on one match",
-                                      ["kind"], buckets=_JOB, registry=r)
-        self.stage_seconds = Histogram("deepsim_stage_duration_seconds", "Pipeline stage time per match",
-                                       ["stage"], buckets=_JOB, registry=r)
+        self.requests = Counter(
+            "deepsim_http_requests_total", "HTTP requests", ["method", "route", "status"], registry=r
+        )
+        self.latency = Histogram(
+            "deepsim_http_request_duration_seconds",
+            "HTTP request latency",
+            ["method", "route"],
+            buckets=_LATENCY,
+            registry=r,
+        )
+        self.tasks = Counter(
+            "deepsim_tasks_total", "Finished matches by kind (job, sync) and outcome", ["kind", "outcome"], registry=r
+        )
+        self.task_seconds = Histogram(
+            "deepsim_task_duration_seconds", "Time a worker spent on one match", ["kind"], buckets=_JOB, registry=r
+        )
+        self.stage_seconds = Histogram(
+            "deepsim_stage_duration_seconds", "Pipeline stage time per match", ["stage"], buckets=_JOB, registry=r
+        )
         self.megapixels = Counter("deepsim_megapixels_total", "Left-image megapixels matched", registry=r)
         self.queue_depth = Gauge("deepsim_queue_depth", "Tasks waiting for a worker", registry=r)
         self.workers_busy = Gauge("deepsim_workers_busy", "Workers running a match", registry=r)

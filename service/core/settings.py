@@ -70,7 +70,7 @@ class Settings(BaseSettings):
     worker_max_memory_mb: int = Field(6144, ge=64)
 
     @model_validator(mode="after")
-    def _derived(self) -> "Settings":
+    def _derived(self) -> Settings:
         if self.workers is None:
             self.workers = max(1, self.cpu_budget // 2)
         if self.api_key is not None and not self.api_key.get_secret_value():

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from service.cli import main
-from tests.conftest import corrupted_models
 from service.inference import registry
 from service.inference.features import TiledFeatures
 from service.inference.registry import ModelError
-from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.volume import INVALID_THRESHOLD
+from tests.helpers import corrupted_models
 
 
 @pytest.fixture(scope="module")
@@ -29,8 +29,14 @@ def _texture(h, w, seed=0):
 
 def test_shipped_model_loads_and_verifies(card):
     assert card.features.is_file() and card.mlp is not None and card.int8 is not None
-    assert set(card.sha256) == {card.features.name, card.mlp.name, card.int8.name, card.mlp_embed.name,
-                                card.mlp_head.name, card.fusion.name}
+    assert set(card.sha256) == {
+        card.features.name,
+        card.mlp.name,
+        card.int8.name,
+        card.mlp_embed.name,
+        card.mlp_head.name,
+        card.fusion.name,
+    }
     assert card.metadata["architecture"] == card.architecture
     assert card.features_for("int8") == card.int8 and card.features_for("fp32") == card.features
 
@@ -63,8 +69,24 @@ def test_int8_pipeline_matches_like_fp32(tmp_path):
     imagecodecs.imwrite(str(tmp_path / "r.png"), right)
     out = {}
     for precision in ("fp32", "int8"):
-        rc = main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / precision),
-                   "--model", "msaff", "--precision", precision, "--disp-min", "-12", "--disp-max", "16", "--quiet"])
+        rc = main(
+            [
+                "match",
+                str(tmp_path / "l.png"),
+                str(tmp_path / "r.png"),
+                "--out",
+                str(tmp_path / precision),
+                "--model",
+                "msaff",
+                "--precision",
+                precision,
+                "--disp-min",
+                "-12",
+                "--disp-max",
+                "16",
+                "--quiet",
+            ]
+        )
         assert rc == 0
         out[precision] = tifffile.imread(tmp_path / precision / "disparity.tif")
     meta = json.loads((tmp_path / "int8" / "metadata.json").read_text())
@@ -75,6 +97,7 @@ def test_int8_pipeline_matches_like_fp32(tmp_path):
         return 100.0 * float((np.abs(d - s.disparity)[ok] > 1).mean())
 
     assert abs(d1(out["int8"]) - d1(out["fp32"])) < 1.0, (d1(out["int8"]), d1(out["fp32"]))
+    assert d1(out["fp32"]) < 3.0 and d1(out["int8"]) < 3.0, (d1(out["int8"]), d1(out["fp32"]))  # both match
 
 
 @pytest.mark.parametrize("graph", ["features", "int8", "fusion"])
@@ -198,14 +221,45 @@ def test_cli_learned_model(card, tmp_path, capsys):
     right = np.roll(left, -4, axis=1)
     imagecodecs.imwrite(str(tmp_path / "l.png"), left)
     imagecodecs.imwrite(str(tmp_path / "r.png"), right)
-    rc = main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o"),
-               "--disp-min", "-8", "--disp-max", "8", "--model", card.name, "--quiet"])
+    rc = main(
+        [
+            "match",
+            str(tmp_path / "l.png"),
+            str(tmp_path / "r.png"),
+            "--out",
+            str(tmp_path / "o"),
+            "--disp-min",
+            "-8",
+            "--disp-max",
+            "8",
+            "--model",
+            card.name,
+            "--quiet",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     import json
 
     meta = json.loads((tmp_path / "o" / "metadata.json").read_text())
     assert meta["model"]["sha256"] == card.sha256
-    rc = main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o"), "--model", "nope", "--quiet"])
+    import tifffile
+
+    # right = left shifted 4 px to the left: left x matches right x - 4, so d = 4 (the rolled-in
+    # columns at the right edge and the first 4 columns, which have no match, aside)
+    d = tifffile.imread(tmp_path / "o" / "disparity.tif")[:, 8:-12]
+    assert (np.abs(d - 4.0) <= 0.5).mean() > 0.95, np.nanmedian(d)
+    rc = main(
+        [
+            "match",
+            str(tmp_path / "l.png"),
+            str(tmp_path / "r.png"),
+            "--out",
+            str(tmp_path / "o"),
+            "--model",
+            "nope",
+            "--quiet",
+        ]
+    )
     assert rc == 2 and "unknown model 'nope'" in capsys.readouterr().err
 
 
@@ -237,11 +291,17 @@ def test_learned_similarity_marks_occlusions_the_lr_check_misses():
     truth = s.occluded & known
     found = {}
     for tau in (0.0, MatchConfig().learned_occlusion_similarity):
-        occ = match(s.left, s.right, lo, hi, config=MatchConfig(model="msaff", learned_occlusion_similarity=tau)).occlusion
+        occ = match(
+            s.left, s.right, lo, hi, config=MatchConfig(model="msaff", learned_occlusion_similarity=tau)
+        ).occlusion
         found[tau] = (int((occ & truth).sum()), int((occ & known).sum()))
     (tp0, n0), (tp1, n1) = found.values()
-    assert tp1 > tp0, found  # more true occlusions flagged
-    assert tp1 / max(1, n1) > 0.5, found  # and most flags are true
+    # the threshold can only add flags: most of those it adds must be true occlusions, and they
+    # must be a real share of the occlusions the left-right check missed
+    added, added_true = n1 - n0, tp1 - tp0
+    assert added > 0 and added_true / added > 0.5, found
+    assert added_true >= 0.05 * (int(truth.sum()) - tp0), found
+    assert tp1 / max(1, n1) > 0.5, found
 
 
 def test_learned_levels_are_configurable(tmp_path):
@@ -253,8 +313,20 @@ def test_learned_levels_are_configurable(tmp_path):
     left, right = random_dot_scene(128, seed=6).as_uint(8)
     imagecodecs.imwrite(str(tmp_path / "l.png"), left)
     imagecodecs.imwrite(str(tmp_path / "r.png"), right)
-    base = ["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "msaff", "--levels", "3",
-            "--disp-min", "-12", "--disp-max", "16", "--quiet"]
+    base = [
+        "match",
+        str(tmp_path / "l.png"),
+        str(tmp_path / "r.png"),
+        "--model",
+        "msaff",
+        "--levels",
+        "3",
+        "--disp-min",
+        "-12",
+        "--disp-max",
+        "16",
+        "--quiet",
+    ]
     assert main([*base, "--out", str(tmp_path / "a"), "--learned-levels", "1"]) == 0
     meta = json.loads((tmp_path / "a" / "metadata.json").read_text())
     matchers = {lv["index"]: lv["matcher"] for lv in meta["levels"]}
@@ -303,20 +375,64 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
     l8, r8 = s.as_uint(8)
     imagecodecs.imwrite(str(tmp_path / "l.png"), l8)
     imagecodecs.imwrite(str(tmp_path / "r.png"), r8)
-    assert main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o"),
-                 "--model", "msaff", "--levels", "2", "--learned-levels", "0", "--disp-min", "-8",
-                 "--disp-max", "8", "--p1", "0.9", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "match",
+                str(tmp_path / "l.png"),
+                str(tmp_path / "r.png"),
+                "--out",
+                str(tmp_path / "o"),
+                "--model",
+                "msaff",
+                "--levels",
+                "2",
+                "--learned-levels",
+                "0",
+                "--disp-min",
+                "-8",
+                "--disp-max",
+                "8",
+                "--p1",
+                "0.9",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     levels = {lv["index"]: lv for lv in json.loads((tmp_path / "o" / "metadata.json").read_text())["levels"]}
     assert levels[0]["penalties"] == {**tuned, "p1": 0.9}
     assert levels[1]["penalties"]["p1"] == 0.9 and levels[1]["penalties"]["p2"] == base.penalties.p2
     # --p2 rescales the tuned penalties and keeps their edge shape (beta, alpha / P2, gamma / P2)
-    assert main(["match", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(tmp_path / "o2"),
-                 "--model", "msaff", "--levels", "2", "--learned-levels", "0", "--disp-min", "-8",
-                 "--disp-max", "8", "--p2", "3.8", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "match",
+                str(tmp_path / "l.png"),
+                str(tmp_path / "r.png"),
+                "--out",
+                str(tmp_path / "o2"),
+                "--model",
+                "msaff",
+                "--levels",
+                "2",
+                "--learned-levels",
+                "0",
+                "--disp-min",
+                "-8",
+                "--disp-max",
+                "8",
+                "--p2",
+                "3.8",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     levels = {lv["index"]: lv for lv in json.loads((tmp_path / "o2" / "metadata.json").read_text())["levels"]}
     assert levels[0]["penalties"] == pytest.approx({**tuned, "p2": 3.8, "alpha": 0.19, "gamma": 0.38})
     assert levels[1]["penalties"] == pytest.approx(dataclasses.asdict(base.penalties.with_p2(3.8)))
     card["sgm"] = {"cosine": {"penalties": {"p1": 0.5}}}
     card_path.write_text(json.dumps(card))
-    with pytest.raises(ModelError, match="p1 and p2"):
+    with pytest.raises(ModelError, match=r"msaff.card.json: sgm.cosine.penalties.p2: Field required"):
         used(base)

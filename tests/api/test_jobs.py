@@ -10,23 +10,13 @@ import zipfile
 import numpy as np
 import tifffile
 
+from tests.helpers import wait_for
+
 FORM = {"disp_min": "-12", "disp_max": "16"}
 
 
 def _files(pair, *names):
     return {n: (pair[n].name, pair[n].read_bytes()) for n in names}
-
-
-def wait_for(c, jid, statuses=("successful", "failed", "dismissed"), timeout=120.0, seen=None):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        body = c.get(f"/v1/jobs/{jid}").json()
-        if seen is not None:
-            seen.append((body["status"], body["progress"], body["stage"]))
-        if body["status"] in statuses:
-            return body
-        time.sleep(0.05)
-    raise AssertionError(f"job {jid} still {body['status']} after {timeout} s")
 
 
 def test_job_lifecycle_to_success(server, small_pair):
@@ -107,15 +97,23 @@ def test_idempotent_retry_returns_the_same_job(server, small_pair):
     key = uuid.uuid4().hex
     with server.client() as c:
         before = c.get("/v1/jobs").json()["total"]
-        first = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM, headers={"Idempotency-Key": key})
-        again = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM, headers={"Idempotency-Key": key})
+        first = c.post(
+            "/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM, headers={"Idempotency-Key": key}
+        )
+        again = c.post(
+            "/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM, headers={"Idempotency-Key": key}
+        )
         assert first.status_code == 202 and again.status_code == 200
         assert again.headers["idempotent-replayed"] == "true"
         assert first.json()["id"] == again.json()["id"]
         assert again.headers["location"] == first.headers["location"]
         assert c.get("/v1/jobs").json()["total"] == before + 1
-        other = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data={**FORM, "disp_max": "20"},
-                       headers={"Idempotency-Key": key})
+        other = c.post(
+            "/v1/jobs",
+            files=_files(small_pair, "left", "right"),
+            data={**FORM, "disp_max": "20"},
+            headers={"Idempotency-Key": key},
+        )
         assert other.status_code == 409 and other.json()["field"] == "Idempotency-Key"
         assert c.get("/v1/jobs").json()["total"] == before + 1
         wait_for(c, first.json()["id"])

@@ -2,8 +2,8 @@
 
 import pytest
 
-from service.api.settings import Settings
 from service.cli import main
+from service.core.settings import Settings
 
 
 def test_environment_and_derived_values(monkeypatch, tmp_path):

@@ -10,7 +10,7 @@ import psutil
 import pytest
 
 from benchmarks.server_process import CeleryCluster, RedisProcess
-from tests.test_api_jobs import wait_for
+from tests.helpers import wait_for
 
 FORM = {"disp_min": "-12", "disp_max": "16"}
 VISIBILITY_S = 10
@@ -36,8 +36,9 @@ def redis_url(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory, redis_url):
-    c = CeleryCluster(tmp_path_factory.mktemp("cluster"), redis_url, visibility_timeout_s=VISIBILITY_S,
-                      job_time_limit_s=120)
+    c = CeleryCluster(
+        tmp_path_factory.mktemp("cluster"), redis_url, visibility_timeout_s=VISIBILITY_S, job_time_limit_s=120
+    )
     c.start_worker("w1")
     c.start_worker("w2")
     try:
@@ -119,4 +120,6 @@ def test_killed_worker_loses_no_job_and_a_new_replica_sees_all(cluster, tmp_path
         assert first["total"] == second["total"] >= 13
         assert [(j["id"], j["status"]) for j in first["jobs"]] == [(j["id"], j["status"]) for j in second["jobs"]]
         assert c2.get(f"/v1/jobs/{jid}/results/disparity.tif").status_code == 200
-    assert not [p for p in psutil.process_iter(["cmdline"]) if p.info["cmdline"] and f"{runner}@test" in p.info["cmdline"]]
+    assert not [
+        p for p in psutil.process_iter(["cmdline"]) if p.info["cmdline"] and f"{runner}@test" in p.info["cmdline"]
+    ]

@@ -11,15 +11,21 @@ from benchmarks.server_process import Server
 
 _PNG = imagecodecs.png_encode(np.random.default_rng(1).integers(0, 255, (40, 48), dtype=np.uint8))
 _scalar = st.one_of(
-    st.none(), st.integers(-10**7, 10**7), st.text(max_size=24), st.sampled_from(["", "0", "-1", "ncc", "msaff", "mlp",
-                                                                                   "../x", "zip", "npz", "1e9"]),
+    st.none(),
+    st.integers(-(10**7), 10**7),
+    st.text(max_size=24),
+    st.sampled_from(["", "0", "-1", "ncc", "msaff", "mlp", "../x", "zip", "npz", "1e9"]),
 )
 _blob = st.one_of(st.just(_PNG), st.just(_PNG), st.none(), st.binary(max_size=300), st.just(_PNG[:60]), st.just(b""))
 #: mostly valid values for the fields we know, so that fuzzing reaches past the first check
 _VALID = {
-    "disp_min": st.integers(-20, 0), "disp_max": st.integers(0, 20), "model": st.sampled_from(["ncc", "msaff"]),
-    "similarity": st.sampled_from(["cosine", "mlp"]), "format": st.sampled_from(["zip", "npz"]),
-    "limit": st.integers(1, 50), "offset": st.integers(0, 50),
+    "disp_min": st.integers(-20, 0),
+    "disp_max": st.integers(0, 20),
+    "model": st.sampled_from(["ncc", "msaff"]),
+    "similarity": st.sampled_from(["cosine", "mlp"]),
+    "format": st.sampled_from(["zip", "npz"]),
+    "limit": st.integers(1, 50),
+    "offset": st.integers(0, 50),
     "status": st.sampled_from(["accepted", "running", "successful", "failed", "dismissed"]),
 }
 
@@ -59,19 +65,39 @@ def _operations(schema: dict) -> list[dict]:
 
 
 def _request(op: dict):
-    path_params = {p["name"]: st.one_of(st.text(alphabet="abcdef0123456789-", min_size=1, max_size=32),
-                                        st.sampled_from(["disparity.tif", "bundle.zip", "..", "%2e%2e"]))
-                   for p in op["params"] if p["in"] == "path"}
+    path_params = {
+        p["name"]: st.one_of(
+            st.text(alphabet="abcdef0123456789-", min_size=1, max_size=32),
+            st.sampled_from(["disparity.tif", "bundle.zip", "..", "%2e%2e"]),
+        )
+        for p in op["params"]
+        if p["in"] == "path"
+    }
     query = {p["name"]: _field(p["name"]) for p in op["params"] if p["in"] == "query"}
-    headers = {p["name"]: st.one_of(st.none(), st.text(alphabet="abcdefXYZ0123456789-", max_size=40))
-               for p in op["params"] if p["in"] == "header"}
-    files = {n: (st.one_of(st.none(), st.none(), st.none(), _blob) if "mask" in n else _blob)
-             for n, is_file in op["form"].items() if is_file}
-    data = {n: (st.one_of(st.none(), st.none(), st.none(), _scalar) if n.endswith("_path") else _field(n))
-            for n, is_file in op["form"].items() if not is_file}
-    return st.fixed_dictionaries({"path": st.fixed_dictionaries(path_params), "query": st.fixed_dictionaries(query),
-                                  "headers": st.fixed_dictionaries(headers), "files": st.fixed_dictionaries(files),
-                                  "data": st.fixed_dictionaries(data)})
+    headers = {
+        p["name"]: st.one_of(st.none(), st.text(alphabet="abcdefXYZ0123456789-", max_size=40))
+        for p in op["params"]
+        if p["in"] == "header"
+    }
+    files = {
+        n: (st.one_of(st.none(), st.none(), st.none(), _blob) if "mask" in n else _blob)
+        for n, is_file in op["form"].items()
+        if is_file
+    }
+    data = {
+        n: (st.one_of(st.none(), st.none(), st.none(), _scalar) if n.endswith("_path") else _field(n))
+        for n, is_file in op["form"].items()
+        if not is_file
+    }
+    return st.fixed_dictionaries(
+        {
+            "path": st.fixed_dictionaries(path_params),
+            "query": st.fixed_dictionaries(query),
+            "headers": st.fixed_dictionaries(headers),
+            "files": st.fixed_dictionaries(files),
+            "data": st.fixed_dictionaries(data),
+        }
+    )
 
 
 def test_fuzz_openapi_no_5xx(fuzz_server):

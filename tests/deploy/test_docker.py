@@ -11,11 +11,9 @@ import sys
 import venv
 from pathlib import Path
 
-import pytest
-
 from benchmarks.server_process import Server, free_port
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCKERFILE = ROOT / "Dockerfile"
 
 
@@ -38,7 +36,7 @@ def _final_stage() -> list[tuple[str, str]]:
 
 def _healthcheck_cmd() -> list[str]:
     rest = next(r for w, r in _final_stage() if w == "HEALTHCHECK")
-    return json.loads(rest[rest.index("CMD") + 3:].strip())
+    return json.loads(rest[rest.index("CMD") + 3 :].strip())
 
 
 def _pip_spec() -> str:
@@ -59,8 +57,12 @@ def test_dockerfile_contract():
     hc = _healthcheck_cmd()
     assert hc[0] == "python" and "/healthz" in hc[-1]
     env = words["ENV"]
-    for item in ("DEEPSIM_DATA_DIR=/data", "DEEPSIM_HOST=0.0.0.0", "DEEPSIM_MODELS_DIR=/opt/deepsim/models",
-                 "TMPDIR=/data/tmp"):
+    for item in (
+        "DEEPSIM_DATA_DIR=/data",
+        "DEEPSIM_HOST=0.0.0.0",
+        "DEEPSIM_MODELS_DIR=/opt/deepsim/models",
+        "TMPDIR=/data/tmp",
+    ):
         assert item in env
     assert json.loads(words["VOLUME"]) == ["/data"]
     assert any(w == "COPY" and "models/" in r for w, r in final)
@@ -76,8 +78,7 @@ def test_healthcheck_command_against_a_server(server):
     cmd[0] = sys.executable
     ok = subprocess.run(cmd, env={**os.environ, "DEEPSIM_PORT": str(server.port)}, timeout=30)
     assert ok.returncode == 0
-    dead = subprocess.run(cmd, env={**os.environ, "DEEPSIM_PORT": str(free_port())}, timeout=30,
-                          capture_output=True)
+    dead = subprocess.run(cmd, env={**os.environ, "DEEPSIM_PORT": str(free_port())}, timeout=30, capture_output=True)
     assert dead.returncode != 0
 
 
@@ -92,8 +93,12 @@ def test_image_dependency_set_in_a_clean_venv(tmp_path, small_pair):
     venv.create(env_dir, with_pip=True)
     py = env_dir / "bin" / "python"
     spec = _pip_spec().replace(".", str(context), 1)
-    res = subprocess.run([str(py), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", spec],
-                         capture_output=True, text=True, timeout=1500)
+    res = subprocess.run(
+        [str(py), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", spec],
+        capture_output=True,
+        text=True,
+        timeout=1500,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     no_torch = subprocess.run([str(py), "-c", "import torch"], capture_output=True)
     assert no_torch.returncode != 0, "torch must not be in the service image"

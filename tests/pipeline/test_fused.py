@@ -203,8 +203,10 @@ def test_the_card_default_decides_the_cli_model_and_similarity(tmp_path, monkeyp
 
     from service.cli import main
 
-    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(_models_with(tmp_path, default=default, default_similarity="fused",
-                                                             default_learned_levels=[0])))
+    monkeypatch.setenv(
+        "DEEPSIM_MODELS_DIR",
+        str(_models_with(tmp_path, default=default, default_similarity="fused", default_learned_levels=[0])),
+    )
     left, right = _pair(tmp_path)
     out = tmp_path / "o"
     assert main(["match", left, right, "--out", str(out), "--disp-min", "-8", "--disp-max", "8", "--quiet"]) == 0
@@ -230,7 +232,9 @@ def test_a_similarity_the_model_does_not_ship_is_refused(tmp_path, monkeypatch, 
     (models / "msaff.card.json").write_text(json.dumps(doc))
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
     left, right = _pair(tmp_path)
-    rc = main(["match", left, right, "--out", str(tmp_path / "o"), "--model", "msaff", "--similarity", "fused", "--quiet"])
+    rc = main(
+        ["match", left, right, "--out", str(tmp_path / "o"), "--model", "msaff", "--similarity", "fused", "--quiet"]
+    )
     assert rc == 2 and "does not ship the fused similarity" in capsys.readouterr().err
 
 
@@ -246,16 +250,27 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
     models = _models_with(tmp_path)
     old = registry.sha256_file(models / "msaff-fusion.onnx")
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
-    assert training_main(["fuse", "--middlebury", "", "--scenes", "2", "--minutes", "0.05", "--pixels", "500",
-                          "--check-scenes", "2"]) == 0
+    assert (
+        training_main(
+            ["fuse", "--middlebury", "", "--scenes", "2", "--minutes", "0.05", "--pixels", "500", "--check-scenes", "2"]
+        )
+        == 0
+    )
     card = registry.get("msaff", models)
     entry = json.loads((models / "msaff.card.json").read_text())["fusion"]
-    assert card.fusion == models / "msaff-fusion.onnx" and card.sha256["msaff-fusion.onnx"] == registry.sha256_file(card.fusion)
+    assert card.fusion == models / "msaff-fusion.onnx" and card.sha256["msaff-fusion.onnx"] == registry.sha256_file(
+        card.fusion
+    )
     assert card.sha256["msaff-fusion.onnx"] != old  # a new classifier replaced the shipped one
     assert entry["parity_max_abs"] < 1e-4 and entry["cells"] > 0 and entry["inputs"] == input_count(3)
     left = _texture(48, 80)
-    r = match(left, np.roll(left, -2, axis=1), -4, 6, config=MatchConfig(model="msaff", similarity="fused",
-                                                                          learned_levels=(0,)))
+    r = match(
+        left,
+        np.roll(left, -2, axis=1),
+        -4,
+        6,
+        config=MatchConfig(model="msaff", similarity="fused", learned_levels=(0,)),
+    )
     assert np.isfinite(r.disparity).all()
 
 
@@ -274,8 +289,13 @@ def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
 
     monkeypatch.setattr(matcher, "aggregate", spy)
     left = _texture(48, 80)
-    match(left, np.roll(left, -2, axis=1), -4, 6, config=MatchConfig(model="msaff", similarity="fused", levels=2,
-                                                                      learned_levels=(0,)))
+    match(
+        left,
+        np.roll(left, -2, axis=1),
+        -4,
+        6,
+        config=MatchConfig(model="msaff", similarity="fused", levels=2, learned_levels=(0,)),
+    )
     assert card.card["fusion"]["sgm_directions"] == 4
     # level 1 (NCC): 8 paths, both views; level 0 (fused): the card's 4, both views
     assert used == [8, 8, 4, 4]

@@ -11,7 +11,7 @@ import zipfile
 import pytest
 
 from benchmarks.server_process import Server
-from tests.test_api_jobs import wait_for
+from tests.helpers import wait_for
 
 CLIENTS = 20
 FORM = {"disp_min": "-12", "disp_max": "16"}
@@ -61,7 +61,9 @@ def test_concurrent_sync_matches(loaded, small_pair):
     assert set(statuses) <= {200, 429}, statuses
     assert statuses.count(200) >= CLIENTS  # the workers kept serving
     print(f"\nsync: {statuses.count(200)} ok, {statuses.count(429)} x 429, peak RSS {sampler.peak / 2**20:.0f} MiB")
-    assert sampler.peak < 2 * 2**30
+    # the API process and two workers, each holding every shipped graph's session (about 350 MiB
+    # measured with this test's -s output); a leak of the 80 uploads or their results would show
+    assert sampler.peak < 768 * 2**20
 
 
 def test_concurrent_jobs_none_lost_or_duplicated(loaded, small_pair):
@@ -74,7 +76,7 @@ def test_concurrent_jobs_none_lost_or_duplicated(loaded, small_pair):
         with loaded.client(timeout=120) as c:
             for j in range(3):
                 key = f"load-{i}-{j}-{uuid.uuid4().hex[:6]}"
-                for attempt in range(60):  # a client that retries, as the batch client does
+                for _attempt in range(60):  # a client that retries, as the batch client does
                     r = c.post("/v1/jobs", files=files, data=FORM, headers={"Idempotency-Key": key})
                     if r.status_code in (200, 202):
                         break

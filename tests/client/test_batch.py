@@ -2,7 +2,6 @@
 retries on 429, a failing row, a server killed and restarted mid-batch."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -89,8 +88,13 @@ def test_batch_runs_resumes_and_forces(tmp_path, capsys, batch_server):
     assert summary["retries"] > 0  # one worker, a queue of 1, 4 rows in flight: 429s, honoured
     for r in rows:
         d = out / r["id"]
-        assert sorted(p.name for p in d.iterdir()) == ["disparity.tif", "job.json", "metadata.json",
-                                                       "occlusion.tif", "similarity.tif"]
+        assert sorted(p.name for p in d.iterdir()) == [
+            "disparity.tif",
+            "job.json",
+            "metadata.json",
+            "occlusion.tif",
+            "similarity.tif",
+        ]
         side = json.loads((d / "job.json").read_text())
         assert side["job"] and side["row"] == r["id"]
     side = json.loads((out / "pair-1" / "job.json").read_text())
@@ -132,8 +136,20 @@ def test_resume_after_the_client_is_killed(tmp_path, batch_server):
     m = _csv(tmp_path / "m.csv", rows)
     out = tmp_path / "out"
     before = _total(batch_server)
-    cmd = [sys.executable, "-m", "service.cli", "batch", str(m), "--url", batch_server.url, "--out", str(out),
-           "--concurrency", "2", "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "batch",
+        str(m),
+        "--url",
+        batch_server.url,
+        "--out",
+        str(out),
+        "--concurrency",
+        "2",
+        "--json",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     submitted = 0
     for line in proc.stdout:
@@ -160,8 +176,20 @@ def test_server_killed_and_restarted_mid_batch(tmp_path):
     try:
         rows = _write_pairs(tmp_path, 6, size=192, seed0=40)
         m = _csv(tmp_path / "m.csv", rows)
-        cmd = [sys.executable, "-m", "service.cli", "batch", str(m), "--url", srv.url, "--out", str(tmp_path / "o"),
-               "--concurrency", "3", "--json"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "batch",
+            str(m),
+            "--url",
+            srv.url,
+            "--out",
+            str(tmp_path / "o"),
+            "--concurrency",
+            "3",
+            "--json",
+        ]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         for line in proc.stdout:
             if json.loads(line)["event"] == "submitted":
@@ -186,8 +214,9 @@ def test_by_reference_paths_under_the_server_root(server, capsys, tmp_path):
     shared.mkdir()
     rows = _write_pairs(shared, 2, seed0=60)
     m = _csv(shared / "m.csv", rows)
-    rc, stdout, _ = _batch([m, "--url", server.url, "--out", tmp_path / "o", "--server-root", server.input_root,
-                            "--json"], capsys)
+    rc, stdout, _ = _batch(
+        [m, "--url", server.url, "--out", tmp_path / "o", "--server-root", server.input_root, "--json"], capsys
+    )
     assert rc == 0, stdout
     side = json.loads((tmp_path / "o" / "pair-0" / "job.json").read_text())
     with server.client() as c:
@@ -196,6 +225,5 @@ def test_by_reference_paths_under_the_server_root(server, capsys, tmp_path):
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     m2 = _csv(outside / "m.csv", _write_pairs(outside, 1))
-    rc, _, err = _batch([m2, "--url", server.url, "--out", tmp_path / "o2", "--server-root", server.input_root],
-                        capsys)
+    rc, _, err = _batch([m2, "--url", server.url, "--out", tmp_path / "o2", "--server-root", server.input_root], capsys)
     assert rc == 1 and "is not under --server-root" in err

@@ -52,33 +52,63 @@ def test_console_script_runs(pair, tmp_path):
 
 
 def test_default_range(pair, tmp_path, capsys):
+    """No range given: [-width/8, width/8], recorded, and the pixels whose truth lies inside it match."""
+    import json
+
     rc, err = run(match_args(pair, tmp_path / "o"), capsys)
     assert rc == 0, err
+    meta = json.loads((tmp_path / "o" / "metadata.json").read_text())
+    assert meta["disparity_range"] == {"min": -12, "max": 12}
+    d = tifffile.imread(tmp_path / "o" / "disparity.tif")
+    assert np.nanmin(d) >= -12.5 and np.nanmax(d) <= 12.5
+    s = random_dot_scene(96, seed=2)
+    inside = ~s.occluded & (np.abs(s.disparity) <= 11)
+    assert (np.abs(d - s.disparity)[inside] > 1).mean() < 0.02
 
 
 def test_missing_file(pair, tmp_path, capsys):
-    expect_error(capsys, ["match", str(tmp_path / "nope.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "no such file")
+    expect_error(
+        capsys,
+        ["match", str(tmp_path / "nope.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")],
+        "no such file",
+    )
 
 
 def test_empty_file(pair, tmp_path, capsys):
     (tmp_path / "empty.png").write_bytes(b"")
-    expect_error(capsys, ["match", str(tmp_path / "empty.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "empty file")
+    expect_error(
+        capsys,
+        ["match", str(tmp_path / "empty.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")],
+        "empty file",
+    )
 
 
 def test_not_an_image(pair, tmp_path, capsys):
     (tmp_path / "text.png").write_text("hello, not a png")
-    expect_error(capsys, ["match", str(tmp_path / "text.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "cannot be read")
+    expect_error(
+        capsys,
+        ["match", str(tmp_path / "text.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")],
+        "cannot be read",
+    )
 
 
 def test_truncated_image(pair, tmp_path, capsys):
     data = (pair / "left.png").read_bytes()
     (tmp_path / "cut.png").write_bytes(data[: len(data) // 3])
-    expect_error(capsys, ["match", str(tmp_path / "cut.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "cannot be read")
+    expect_error(
+        capsys,
+        ["match", str(tmp_path / "cut.png"), str(pair / "right.png"), "--out", str(tmp_path / "o")],
+        "cannot be read",
+    )
 
 
 def test_sizes_differ(pair, tmp_path, capsys):
     imagecodecs.imwrite(str(tmp_path / "small.png"), np.zeros((90, 96), np.uint8))
-    expect_error(capsys, ["match", str(pair / "left.png"), str(tmp_path / "small.png"), "--out", str(tmp_path / "o")], "differ in size")
+    expect_error(
+        capsys,
+        ["match", str(pair / "left.png"), str(tmp_path / "small.png"), "--out", str(tmp_path / "o")],
+        "differ in size",
+    )
 
 
 def test_mask_wrong_size(pair, tmp_path, capsys):
@@ -91,7 +121,9 @@ def test_inverted_range(pair, tmp_path, capsys):
 
 
 def test_range_wider_than_image(pair, tmp_path, capsys):
-    expect_error(capsys, match_args(pair, tmp_path / "o", "--disp-min", "-60", "--disp-max", "60"), "wider than the image")
+    expect_error(
+        capsys, match_args(pair, tmp_path / "o", "--disp-min", "-60", "--disp-max", "60"), "wider than the image"
+    )
 
 
 def test_half_range(pair, tmp_path, capsys):
@@ -101,12 +133,27 @@ def test_half_range(pair, tmp_path, capsys):
 def test_image_too_small(tmp_path, capsys):
     img = np.zeros((6, 40), np.uint8)
     imagecodecs.imwrite(str(tmp_path / "a.png"), img)
-    expect_error(capsys, ["match", str(tmp_path / "a.png"), str(tmp_path / "a.png"), "--out", str(tmp_path / "o"),
-                          "--disp-min", "-2", "--disp-max", "2"], "too small")
+    expect_error(
+        capsys,
+        [
+            "match",
+            str(tmp_path / "a.png"),
+            str(tmp_path / "a.png"),
+            "--out",
+            str(tmp_path / "o"),
+            "--disp-min",
+            "-2",
+            "--disp-max",
+            "2",
+        ],
+        "too small",
+    )
 
 
 def test_too_many_levels(pair, tmp_path, capsys):
-    expect_error(capsys, match_args(pair, tmp_path / "o", "--levels", "6", "--disp-min", "-4", "--disp-max", "4"), "too small")
+    expect_error(
+        capsys, match_args(pair, tmp_path / "o", "--levels", "6", "--disp-min", "-4", "--disp-max", "4"), "too small"
+    )
 
 
 def test_all_nodata(pair, tmp_path, capsys):
@@ -116,12 +163,20 @@ def test_all_nodata(pair, tmp_path, capsys):
 
 def test_float_image_refused(pair, tmp_path, capsys):
     tifffile.imwrite(tmp_path / "f.tif", np.zeros((96, 96), np.float32))
-    expect_error(capsys, ["match", str(tmp_path / "f.tif"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "unsupported sample type float32")
+    expect_error(
+        capsys,
+        ["match", str(tmp_path / "f.tif"), str(pair / "right.png"), "--out", str(tmp_path / "o")],
+        "unsupported sample type float32",
+    )
 
 
 def test_int32_image_refused(pair, tmp_path, capsys):
     tifffile.imwrite(tmp_path / "i.tif", np.zeros((96, 96), np.int32))
-    expect_error(capsys, ["match", str(tmp_path / "i.tif"), str(pair / "right.png"), "--out", str(tmp_path / "o")], "unsupported sample type int32")
+    expect_error(
+        capsys,
+        ["match", str(tmp_path / "i.tif"), str(pair / "right.png"), "--out", str(tmp_path / "o")],
+        "unsupported sample type int32",
+    )
 
 
 def test_unknown_model(pair, tmp_path, capsys):

@@ -34,8 +34,22 @@ def test_sync_match_bundle_equals_command_line(server, small_pair, tmp_path):
     assert set(np.unique(occ)) <= {0, 1}
 
     out = tmp_path / "cli"
-    rc = main(["match", str(small_pair["left"]), str(small_pair["right"]), "--out", str(out), "--quiet",
-               "--disp-min", "-12", "--disp-max", "16", "--left-mask", str(small_pair["left_mask"])])
+    rc = main(
+        [
+            "match",
+            str(small_pair["left"]),
+            str(small_pair["right"]),
+            "--out",
+            str(out),
+            "--quiet",
+            "--disp-min",
+            "-12",
+            "--disp-max",
+            "16",
+            "--left-mask",
+            str(small_pair["left_mask"]),
+        ]
+    )
     assert rc == 0
     np.testing.assert_array_equal(tifffile.imread(out / "disparity.tif"), disp)
     np.testing.assert_array_equal(tifffile.imread(out / "occlusion.tif"), occ)
@@ -55,8 +69,16 @@ def test_sync_match_learned_model(server, small_pair):
     with server.client() as c:
         r = c.post("/v1/match", files=_files(small_pair, "left", "right"), data={**FORM, "model": "msaff"})
     assert r.status_code == 200, r.text
-    meta = json.loads(zipfile.ZipFile(io.BytesIO(r.content)).read("metadata.json"))
+    bundle = zipfile.ZipFile(io.BytesIO(r.content))
+    meta = json.loads(bundle.read("metadata.json"))
     assert meta["model"]["name"] == "msaff" and len(meta["model"]["sha256"]["msaff.onnx"]) == 64
+    # the pair's known disparities are found (small_pair is random_dot_scene(96, seed=2))
+    from service.synthetic import random_dot_scene
+
+    s = random_dot_scene(96, seed=2)
+    d = tifffile.imread(io.BytesIO(bundle.read("disparity.tif")))
+    ok = ~s.occluded
+    assert (np.abs(d - s.disparity)[ok] > 1).mean() < 0.03
 
 
 def test_health_models_metrics(server, small_pair):
@@ -81,8 +103,9 @@ def test_health_models_metrics(server, small_pair):
 
 def test_json_logs_carry_request_and_job_ids(server, small_pair):
     with server.client() as c:
-        r = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM,
-                   headers={"X-Request-ID": "logtest-1"})
+        r = c.post(
+            "/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM, headers={"X-Request-ID": "logtest-1"}
+        )
         jid = r.json()["id"]
         for _ in range(300):
             if c.get(f"/v1/jobs/{jid}").json()["status"] == "successful":
@@ -90,5 +113,7 @@ def test_json_logs_carry_request_and_job_ids(server, small_pair):
             time.sleep(0.1)
     lines = [json.loads(line) for line in server.log.read_text().splitlines() if line.startswith("{")]
     assert any(rec.get("request_id") == "logtest-1" and rec.get("path") == "/v1/jobs" for rec in lines)
-    assert any(rec.get("job_id") == jid and rec["logger"] == "deepsim.worker" and rec["message"] == "match done"
-               for rec in lines)
+    assert any(
+        rec.get("job_id") == jid and rec["logger"] == "deepsim.worker" and rec["message"] == "match done"
+        for rec in lines
+    )

@@ -8,8 +8,7 @@ import psutil
 import pytest
 
 from benchmarks.server_process import Server
-from tests.conftest import corrupted_models
-from tests.test_api_jobs import wait_for
+from tests.helpers import corrupted_models, wait_for
 
 SMALL = {"disp_min": "-12", "disp_max": "16"}
 SLOW = {"disp_min": "-40", "disp_max": "48"}
@@ -114,8 +113,9 @@ def test_sigterm_drains_a_running_job(tmp_path, slow_pair):
 def test_readiness_false_while_no_worker(tmp_path):
     srv = Server(tmp_path / "data").start()
     try:
-        worker = next(p for p in psutil.Process(srv.proc.pid).children()
-                      if "resource_tracker" not in " ".join(p.cmdline()))
+        worker = next(
+            p for p in psutil.Process(srv.proc.pid).children() if "resource_tracker" not in " ".join(p.cmdline())
+        )
         worker.kill()
         seen = set()
         deadline = time.monotonic() + 30
@@ -134,7 +134,7 @@ def test_readiness_false_while_no_worker(tmp_path):
 
 
 def test_corrupt_model_refused_at_start(tmp_path):
-    models = corrupted_models(Path(__file__).resolve().parents[1] / "models", tmp_path / "models", "msaff.onnx")
+    models = corrupted_models(Path(__file__).resolve().parents[2] / "models", tmp_path / "models", "msaff.onnx")
     srv = Server(tmp_path / "data", models_dir=models)
     with pytest.raises(RuntimeError, match="does not match the SHA-256"):
         srv.start(ready_timeout=30)

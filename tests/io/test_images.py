@@ -35,7 +35,23 @@ def test_16bit_geotiff_round_trip(pair16, tmp_path):
     img = read_image(d / "left.tif")
     assert img.data.dtype == np.uint16 and img.shape == (128, 128)
     out = tmp_path / "res"
-    assert main(["match", str(d / "left.tif"), str(d / "right.tif"), "--out", str(out), "--disp-min", "-16", "--disp-max", "20", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "match",
+                str(d / "left.tif"),
+                str(d / "right.tif"),
+                "--out",
+                str(out),
+                "--disp-min",
+                "-16",
+                "--disp-max",
+                "20",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     with tifffile.TiffFile(out / "disparity.tif") as tif:
         page = tif.pages.first
         disp = page.asarray()
@@ -67,8 +83,22 @@ def test_nodata_gives_nan(pair16, tmp_path):
     mask[40:60, 30:70] = 0
     imagecodecs.imwrite(str(tmp_path / "mask.png"), mask * 255)
     out = tmp_path / "res"
-    rc = main(["match", str(d / "left.tif"), str(d / "right.tif"), "--out", str(out), "--disp-min", "-16",
-               "--disp-max", "20", "--left-mask", str(tmp_path / "mask.png"), "--quiet"])
+    rc = main(
+        [
+            "match",
+            str(d / "left.tif"),
+            str(d / "right.tif"),
+            "--out",
+            str(out),
+            "--disp-min",
+            "-16",
+            "--disp-max",
+            "20",
+            "--left-mask",
+            str(tmp_path / "mask.png"),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     disp = tifffile.imread(out / "disparity.tif")
     assert np.isnan(disp[mask == 0]).all() and np.isfinite(disp[mask != 0]).all()
@@ -84,7 +114,7 @@ def test_rgb_png_and_jpeg_read_as_grey(tmp_path):
     grey = read_image(tmp_path / "a.png").data.astype(float)
     expect = rgb @ np.array([0.299, 0.587, 0.114])
     assert np.abs(grey - expect).max() <= 0.51
-    rgb16 = (rgb.astype(np.uint16) * 257)
+    rgb16 = rgb.astype(np.uint16) * 257
     tifffile.imwrite(tmp_path / "rgb16.tif", rgb16, photometric="rgb")
     assert read_image(tmp_path / "rgb16.tif").data.dtype == np.uint16
 

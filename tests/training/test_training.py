@@ -20,15 +20,33 @@ from training.mining import Stage, mine  # noqa: E402
 
 torch.set_num_threads(2)
 
-PAPER_COUNTS = {"msaff": 965_792, "unet32": 7_808_512, "unet_attention": 9_462_022, "mlp": 345_601}
+FEATURE_MODELS = models.available("features")
 
 
-@pytest.mark.parametrize("name", sorted(PAPER_COUNTS))
-def test_parameter_counts(name):
-    assert models.count_parameters(models.create(name)) == PAPER_COUNTS[name]
+def test_the_registry_holds_the_papers_architectures():
+    assert set(FEATURE_MODELS) >= {"msaff", "unet32", "unet_attention"} and models.available("similarity") == ["mlp"]
 
 
-@pytest.mark.parametrize("name", ["msaff", "unet32", "unet_attention"])
+@pytest.mark.parametrize("name", models.available())
+def test_parameter_counts_are_the_papers(name):
+    facts = models.facts(name)
+    assert facts.parameters is not None, f"{name} declares no parameter count"
+    assert models.count_parameters(models.create(name)) == facts.parameters
+
+
+@pytest.mark.parametrize("name", FEATURE_MODELS)
+def test_facts_describe_the_network(name):
+    """Every parameter sits in one learning-rate group; the module's multiple is the declared one."""
+    from training.loop import param_groups
+
+    net = models.create(name)
+    facts = models.facts(name)
+    assert getattr(net, "multiple", 1) == facts.multiple and facts.receptive_field_px
+    groups = param_groups(name, net, 1.0, [1.0, 0.5, 0.25])
+    assert sum(len(g["params"]) for g in groups) == len(list(net.parameters()))
+
+
+@pytest.mark.parametrize("name", FEATURE_MODELS)
 def test_odd_sizes_give_full_resolution_features(name):
     net = models.create(name).eval()
     x = torch.randn(1, 1, 37, 53)
@@ -102,8 +120,11 @@ def test_mining_picks_true_matches_as_positives_never_as_negatives():
     assert not (s.nocc & torch.from_numpy(occluded)).any()
     assert s.occ.sum() > 0 and not (s.occ & ~torch.from_numpy(occluded)).any()
     # occluded pixels only ever produce negatives: the occlusion loss pushes their similarity down
-    loss = triplet(s, 0.3, occlusion=True)
-    assert float(loss) >= 0
+    # one-hot features: S+ = 1 and S- = 0, so the gap term is max(0 - 1 + m, 0), zero under m = 1
+    assert float(triplet(s, 0.3)) == pytest.approx(0.0, abs=1e-6)
+    assert float(triplet(s, 1.5)) == pytest.approx(0.5, abs=1e-5)
+    occ_term = float((s.occ_a + s.occ_b).clamp(min=0)[s.occ].mean())
+    assert float(triplet(s, 1.5, occlusion=True)) == pytest.approx(0.5 + occ_term, abs=1e-5)
 
 
 def _mined(match, wr, fl, fr, stage, **kw):
@@ -165,8 +186,17 @@ def test_boundary_negatives_offer_the_surface_across_a_jump():
 
 def _tiny_config(name: str, steps: int) -> dict:
     return {
-        "model": name, "seed": 0, "threads": 2, "bf16": True, "tile": [64, 64], "margin": 24, "batch": 2,
-        "lr": 2e-3, "lr_factors": [1.0, 1.0, 1.0], "checkpoint_every": 1000, "steps_per_stage": [steps],
+        "model": name,
+        "seed": 0,
+        "threads": 2,
+        "bf16": True,
+        "tile": [64, 64],
+        "margin": 24,
+        "batch": 2,
+        "lr": 2e-3,
+        "lr_factors": [1.0, 1.0, 1.0],
+        "checkpoint_every": 1000,
+        "steps_per_stage": [steps],
         "data": {"aerial": 0.5, "warped": 0.5, "pool": 2, "refresh": 0.0},
     }
 
@@ -190,7 +220,14 @@ def test_tiny_training_run_lowers_the_loss(tmp_path):
     assert torch.load(tmp_path / "run" / "step21.pt", weights_only=False)["step"] == 21
     # fine-tuning: "init" starts a new run from that checkpoint's weights (learning rate 0 here,
     # so they must come out unchanged), with its own step count
-    ft = {**_tiny_config("msaff", 2), "init": str(ckpt), "lr": 0.0, "mlp_lr": 0.0, "negatives": 4, "far_negatives": 12.0}
+    ft = {
+        **_tiny_config("msaff", 2),
+        "init": str(ckpt),
+        "lr": 0.0,
+        "mlp_lr": 0.0,
+        "negatives": 4,
+        "far_negatives": 12.0,
+    }
     out = train(ft, tmp_path / "ft", log=lambda *_: None)
     a, b = torch.load(ckpt, weights_only=False), torch.load(out, weights_only=False)
     assert b["step"] == 2
@@ -208,8 +245,14 @@ def test_bce_trains_the_mlp():
     opt = torch.optim.Adam(mlp.parameters(), lr=1e-3)
     with torch.no_grad():
         fl, fr = net(torch.from_numpy(batch.left)), net(torch.from_numpy(batch.right))
-    s = mine(fl, fr, torch.from_numpy(batch.match_x), torch.from_numpy(batch.occluded),
-             torch.from_numpy(batch.right_real), Stage(0, 2, 8))
+    s = mine(
+        fl,
+        fr,
+        torch.from_numpy(batch.match_x),
+        torch.from_numpy(batch.occluded),
+        torch.from_numpy(batch.right_real),
+        Stage(0, 2, 8),
+    )
     losses = []
     for _ in range(30):
         loss = bce(mlp, s, occlusion=True, generator=torch.Generator().manual_seed(0))
@@ -220,7 +263,7 @@ def test_bce_trains_the_mlp():
     assert losses[-1] < losses[0]
 
 
-@pytest.mark.parametrize("name", ["msaff", "unet32", "unet_attention"])
+@pytest.mark.parametrize("name", FEATURE_MODELS)
 def test_training_and_export_parity(name, tmp_path, middlebury_root):
     from training.data import middlebury
     from training.data.tiles import INPUT_MEAN, INPUT_STD
@@ -316,7 +359,7 @@ def test_speed_benchmark_counts_every_multiply_add_of_the_shipped_graph():
             mod.register_forward_hook(count)
     with torch.no_grad():
         net(torch.zeros(1, 1, 128, 128))
-    graph = Path(__file__).resolve().parents[1] / "models" / "msaff.onnx"
+    graph = Path(__file__).resolve().parents[2] / "models" / "msaff.onnx"
     assert macs_per_pixel(graph, size=128) == pytest.approx(total / 128**2, rel=1e-9)
     assert total / 128**2 > 4e5
 

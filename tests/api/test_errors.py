@@ -11,7 +11,7 @@ import pytest
 import tifffile
 
 from benchmarks.server_process import Server
-from tests.test_api_jobs import wait_for
+from tests.helpers import wait_for
 
 FORM = {"disp_min": "-12", "disp_max": "16"}
 KEY = "s3cret-key"
@@ -19,10 +19,17 @@ KEY = "s3cret-key"
 
 def _png_claiming(width: int, height: int) -> bytes:
     """A PNG whose header claims width x height, with almost no data: a decompression bomb."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 1000)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 1000))
+        + chunk(b"IEND", b"")
+    )
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +89,9 @@ def test_empty_file(server, blobs):
 
 
 def test_not_an_image(server, blobs):
-    problem(post_match(server, {"left": blobs["text"], "right": blobs["right"]}), 422, "left", "not a TIFF, PNG or JPEG")
+    problem(
+        post_match(server, {"left": blobs["text"], "right": blobs["right"]}), 422, "left", "not a TIFF, PNG or JPEG"
+    )
 
 
 def test_truncated_png(server, blobs):
@@ -91,8 +100,9 @@ def test_truncated_png(server, blobs):
 
 def test_truncated_png_job_fails_with_reason(server, blobs):
     with server.client() as c:
-        r = c.post("/v1/jobs", files={"left": ("l.png", blobs["truncated_png"]), "right": ("r.png", blobs["right"])},
-                   data=FORM)
+        r = c.post(
+            "/v1/jobs", files={"left": ("l.png", blobs["truncated_png"]), "right": ("r.png", blobs["right"])}, data=FORM
+        )
         assert r.status_code == 202
         body = wait_for(c, r.json()["id"])
     assert body["status"] == "failed" and body["error"].startswith("left:"), body
@@ -111,8 +121,9 @@ def test_truncated_tiff(server, blobs):
 def test_decompression_bomb(server, blobs):
     problem(post_match(server, {"left": blobs["bomb_png"], "right": blobs["bomb_png"]}), 413, "left", "/v1/jobs")
     with server.client() as c:
-        r = c.post("/v1/jobs", files={"left": ("l.png", blobs["bomb_png"]), "right": ("r.png", blobs["bomb_png"])},
-                   data=FORM)
+        r = c.post(
+            "/v1/jobs", files={"left": ("l.png", blobs["bomb_png"]), "right": ("r.png", blobs["bomb_png"])}, data=FORM
+        )
     problem(r, 413, "left", "10000.0 MP")
 
 
@@ -125,17 +136,20 @@ def test_mask_wrong_size(server, blobs):
     problem(post_match(server, files), 422, "left_mask", "70x50")
 
 
-@pytest.mark.parametrize("data, field, fragment", [
-    ({"disp_min": "10", "disp_max": "-10"}, "disp_min", "greater than"),
-    ({"disp_min": "-5", "disp_max": "100000"}, "disp_max", "width"),
-    ({"disp_min": "-5"}, "disp_max", "both"),
-    ({"disp_min": "abc", "disp_max": "3"}, "disp_min", "integer"),
-    ({**FORM, "model": "nope"}, "model", "unknown model"),
-    ({**FORM, "similarity": "l2"}, "similarity", "unknown similarity"),
-    ({**FORM, "format": "tar"}, "format", None),
-    ({**FORM, "model": "msaff", "precision": "int4"}, "precision", "unknown precision"),
-    ({**FORM, "precision": "fp16"}, "precision", "unknown precision"),
-])
+@pytest.mark.parametrize(
+    "data, field, fragment",
+    [
+        ({"disp_min": "10", "disp_max": "-10"}, "disp_min", "greater than"),
+        ({"disp_min": "-5", "disp_max": "100000"}, "disp_max", "width"),
+        ({"disp_min": "-5"}, "disp_max", "both"),
+        ({"disp_min": "abc", "disp_max": "3"}, "disp_min", "integer"),
+        ({**FORM, "model": "nope"}, "model", "unknown model"),
+        ({**FORM, "similarity": "l2"}, "similarity", "unknown similarity"),
+        ({**FORM, "format": "tar"}, "format", None),
+        ({**FORM, "model": "msaff", "precision": "int4"}, "precision", "unknown precision"),
+        ({**FORM, "precision": "fp16"}, "precision", "unknown precision"),
+    ],
+)
 def test_bad_parameters(server, blobs, data, field, fragment):
     problem(post_match(server, {"left": blobs["left"], "right": blobs["right"]}, data), 422, field, fragment)
 
@@ -154,8 +168,13 @@ def test_wrong_query_type(server):
 
 def test_oversized_upload_declared(strict, blobs):
     big = b"\x89PNG" + b"\x00" * 400_000
-    r = httpx.post(strict.url + "/v1/match", files={"left": ("l.png", big), "right": ("r.png", big)}, data=FORM,
-                   headers={"X-API-Key": KEY}, timeout=30)
+    r = httpx.post(
+        strict.url + "/v1/match",
+        files={"left": ("l.png", big), "right": ("r.png", big)},
+        data=FORM,
+        headers={"X-API-Key": KEY},
+        timeout=30,
+    )
     problem(r, 413, "body", "limit")
 
 
@@ -164,14 +183,19 @@ def test_oversized_upload_streamed(strict):
     sent = {"bytes": 0}
 
     def body():
-        boundary = b"--xyz\r\nContent-Disposition: form-data; name=\"left\"; filename=\"l.png\"\r\n\r\n"
+        boundary = b'--xyz\r\nContent-Disposition: form-data; name="left"; filename="l.png"\r\n\r\n'
         yield boundary
         for _ in range(100):  # 6.4 MB, far over the 300 kB limit
             sent["bytes"] += 65536
             yield b"\x00" * 65536
+
     try:
-        r = httpx.post(strict.url + "/v1/match", content=body(), timeout=30,
-                       headers={"X-API-Key": KEY, "Content-Type": "multipart/form-data; boundary=xyz"})
+        r = httpx.post(
+            strict.url + "/v1/match",
+            content=body(),
+            timeout=30,
+            headers={"X-API-Key": KEY, "Content-Type": "multipart/form-data; boundary=xyz"},
+        )
     except (httpx.RemoteProtocolError, httpx.WriteError):
         pytest.fail("the server dropped the connection instead of answering 413")
     problem(r, 413, "body")
@@ -179,8 +203,13 @@ def test_oversized_upload_streamed(strict):
 
 def test_sync_pixel_limit_points_to_jobs(strict):
     img = imagecodecs.png_encode(np.zeros((150, 150), np.uint8))
-    r = httpx.post(strict.url + "/v1/match", files={"left": ("l.png", img), "right": ("r.png", img)}, data=FORM,
-                   headers={"X-API-Key": KEY}, timeout=30)
+    r = httpx.post(
+        strict.url + "/v1/match",
+        files={"left": ("l.png", img), "right": ("r.png", img)},
+        data=FORM,
+        headers={"X-API-Key": KEY},
+        timeout=30,
+    )
     problem(r, 413, "left", "/v1/jobs")
 
 
@@ -191,8 +220,9 @@ def test_api_key(strict, blobs):
         problem(httpx.get(strict.url + path), 401, "X-API-Key")
         problem(httpx.get(strict.url + path, headers={"X-API-Key": "wrong"}), 401)
         assert httpx.get(strict.url + path, headers={"X-API-Key": KEY}).status_code == 200
-    r = httpx.post(strict.url + "/v1/match", files={"left": ("l", blobs["left"]), "right": ("r", blobs["right"])},
-                   data=FORM)
+    r = httpx.post(
+        strict.url + "/v1/match", files={"left": ("l", blobs["left"]), "right": ("r", blobs["right"])}, data=FORM
+    )
     problem(r, 401)
 
 
@@ -225,9 +255,14 @@ def test_unknown_job(server):
 
 def test_results_before_success(server, slow_pair, blobs):
     with server.client() as c:
-        r = c.post("/v1/jobs", files={"left": ("l.tif", slow_pair["left"].read_bytes()),
-                                      "right": ("r.tif", slow_pair["right"].read_bytes())},
-                   data={"disp_min": "-40", "disp_max": "48"})
+        r = c.post(
+            "/v1/jobs",
+            files={
+                "left": ("l.tif", slow_pair["left"].read_bytes()),
+                "right": ("r.tif", slow_pair["right"].read_bytes()),
+            },
+            data={"disp_min": "-40", "disp_max": "48"},
+        )
         jid = r.json()["id"]
         body = problem(c.get(f"/v1/jobs/{jid}/results/disparity.tif"), 409, None, "successful")
         assert body["job_status"] in ("accepted", "running")

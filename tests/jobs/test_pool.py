@@ -1,0 +1,105 @@
+"""The worker pool on real worker processes: results, failure kinds, cancellation, a lost worker,
+and the bounded queue."""
+
+import os
+import time
+import uuid
+
+import pytest
+
+from service.core.failures import FailureKind
+from service.core.request import MatchRequest
+from service.jobs.errors import QueueFull, TaskFailed
+from service.jobs.pool import Task, WorkerPool
+
+
+def _ready(pool: WorkerPool, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pool.stats()["ready"] == pool.size:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"workers not ready: {pool.stats()} {pool.broken}")
+
+
+@pytest.fixture(scope="module")
+def pool():
+    p = WorkerPool(workers=1, threads=1, max_tasks=50, queue_size=1)
+    p.start()
+    _ready(p)
+    yield p
+    p.shutdown(grace_s=2)
+
+
+def _task(pair, out, **params) -> Task:
+    req = MatchRequest(left=str(pair["left"]), right=str(pair["right"]), out_dir=str(out), model="ncc", **params)
+    return Task(id=uuid.uuid4().hex, request=req.model_dump(mode="json"))
+
+
+def test_a_task_returns_its_metadata_and_reports_progress(pool, small_pair, tmp_path):
+    seen = []
+    task = _task(small_pair, tmp_path / "o", disp_min=-12, disp_max=16)
+    task.on_progress = lambda f, stage: seen.append(f)
+    meta = pool.submit(task).result(timeout=120)
+    assert meta["disparity_range"] == {"min": -12, "max": 16}
+    assert (tmp_path / "o" / "disparity.tif").is_file()
+    assert seen and seen == sorted(seen) and 0 <= seen[0] and seen[-1] <= 1.0
+    assert pool.models and {m["name"] for m in pool.models} >= {"msaff"}
+
+
+def test_bad_input_fails_as_input(pool, small_pair, tmp_path):
+    task = _task({"left": tmp_path / "missing.png", "right": small_pair["right"]}, tmp_path / "o")
+    with pytest.raises(TaskFailed) as info:
+        pool.submit(task).result(timeout=120)
+    assert info.value.kind == FailureKind.INPUT and "missing.png" in str(info.value)
+
+
+def test_cancelling_a_running_task_replaces_its_worker(pool, slow_pair, tmp_path):
+    task = _task(slow_pair, tmp_path / "o", disp_min=-40, disp_max=40)
+    started = []
+    task.on_progress = lambda f, stage: started.append(f)
+    fut = pool.submit(task)
+    deadline = time.monotonic() + 60
+    while not started and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert started, "the task never started"
+    assert pool.cancel(task.id)
+    with pytest.raises(TaskFailed) as info:
+        fut.result(timeout=30)
+    assert info.value.kind == FailureKind.CANCELLED
+    _ready(pool)
+
+
+def test_a_worker_killed_mid_task_fails_it_as_died(pool, slow_pair, tmp_path):
+    task = _task(slow_pair, tmp_path / "o", disp_min=-40, disp_max=40)
+    started = []
+    task.on_progress = lambda f, stage: started.append(f)
+    fut = pool.submit(task)
+    deadline = time.monotonic() + 60
+    while not started and time.monotonic() < deadline:
+        time.sleep(0.02)
+    busy = [w for w in pool._workers if w.task is not None]
+    assert busy, "no worker holds the task"
+    os.kill(busy[0].process.pid, 9)
+    with pytest.raises(TaskFailed) as info:
+        fut.result(timeout=60)
+    assert info.value.kind == FailureKind.DIED and "exit code" in str(info.value)
+    _ready(pool)
+
+
+def test_the_waiting_queue_is_bounded(pool, slow_pair, small_pair, tmp_path):
+    running = _task(slow_pair, tmp_path / "a", disp_min=-40, disp_max=40)
+    started = []
+    running.on_progress = lambda f, stage: started.append(f)
+    first = pool.submit(running)
+    deadline = time.monotonic() + 60
+    while not started and time.monotonic() < deadline:
+        time.sleep(0.02)
+    waiting = pool.submit(_task(small_pair, tmp_path / "b"))  # the one free place
+    with pytest.raises(QueueFull) as info:
+        pool.submit(_task(small_pair, tmp_path / "c"))
+    assert info.value.retry_after >= 1
+    assert pool.cancel(running.id)
+    with pytest.raises(TaskFailed):
+        first.result(timeout=30)
+    assert waiting.result(timeout=120)["inputs"]["size"] == {"width": 96, "height": 96}

@@ -1,0 +1,140 @@
+"""Unit tests of the pipeline steps against slow, obvious references: NCC, winner-take-all,
+the left-right check, the filling of failed pixels and the NaN-aware median."""
+
+import numpy as np
+import pytest
+
+from service.pipeline.disparity import winner_take_all
+from service.pipeline.filters import median
+from service.pipeline.matching_cost.ncc import ZeroMeanNCC
+from service.pipeline.validation import fill_invalid, left_right_check
+from service.pipeline.volume import INVALID
+
+
+def _ncc_reference(left, right, lv, rv, y, x, d, window):
+    """Zero-mean NCC of one cell, windows read with mirrored borders, as the cost (1 - ncc) / 2."""
+    half = window // 2
+    lp = np.pad(left.astype(np.float64), half, mode="symmetric")
+    rp = np.pad(right.astype(np.float64), half, mode="symmetric")
+    if not (0 <= x - d < left.shape[1]) or not (lv[y, x] and rv[y, x - d]):
+        return None
+    a = lp[y : y + window, x : x + window].ravel()
+    b = rp[y : y + window, x - d : x - d + window].ravel()
+    a, b = a - a.mean(), b - b.mean()
+    eps = 1e-5
+    ncc = (a * b).mean() / np.sqrt((a.var() + eps) * (b.var() + eps))
+    return (1 - np.clip(ncc, -1, 1)) / 2
+
+
+@pytest.mark.parametrize("window", [1, 3, 5])
+def test_ncc_matches_a_per_cell_reference(window):
+    rng = np.random.default_rng(0)
+    h, w = 12, 20
+    left = rng.random((h, w), dtype=np.float32)
+    right = np.roll(left, -2, axis=1) + 0.05 * rng.random((h, w), dtype=np.float32)
+    lv = np.ones((h, w), bool)
+    rv = rng.random((h, w)) > 0.1  # some right nodata
+    lo = rng.integers(-3, 4, (h, w)).astype(np.int32)
+    hi = lo + rng.integers(0, 4, (h, w)).astype(np.int32)
+    cost = ZeroMeanNCC(window)
+    cost.prepare(left, right, lv, rv)
+    rows = slice(3, 9)
+    vol = cost.volume(rows, lo[rows], hi[rows])
+    checked = 0
+    for yy in range(rows.stop - rows.start):
+        y = rows.start + yy
+        for x in range(w):
+            for k in range(vol.band):
+                d = int(vol.offset[yy, x]) + k
+                got = vol.cost[yy, x, k]
+                ref = _ncc_reference(left, right, lv, rv, y, x, d, window) if lo[y, x] <= d <= hi[y, x] else None
+                if ref is None:
+                    assert got == INVALID, (y, x, d)
+                else:
+                    assert got == pytest.approx(ref, abs=2e-3 if window > 1 else 1e-3), (y, x, d)
+                    checked += 1
+    assert checked > 200
+
+
+def test_ncc_window_must_be_odd():
+    with pytest.raises(ValueError, match="odd"):
+        ZeroMeanNCC(4)
+
+
+def test_winner_take_all_refines_a_parabola_and_marks_empty_pixels():
+    k = np.arange(7, dtype=np.float32)
+    true = 3.3  # a parabola's minimum between candidates 3 and 4
+    agg = np.empty((2, 2, 7), np.float32)
+    agg[...] = (k - true) ** 2
+    agg[1, 1] = INVALID  # no candidate at all
+    offset = np.array([[-2, 0], [5, 0]], np.int32)
+    disp, idx, has = winner_take_all(agg, offset)
+    assert has.tolist() == [[True, True], [True, False]]
+    assert idx[0, 0] == 3
+    assert disp[0, 0] == pytest.approx(-2 + true, abs=1e-5)
+    assert disp[1, 0] == pytest.approx(5 + true, abs=1e-5)
+    assert np.isnan(disp[1, 1])
+
+
+def test_winner_take_all_keeps_band_edges_unrefined():
+    agg = np.array([[[0.0, 1.0, 2.0]]], np.float32)
+    disp, idx, _ = winner_take_all(agg, np.zeros((1, 1), np.int32))
+    assert idx[0, 0] == 0 and disp[0, 0] == 0.0
+
+
+def test_left_right_check_tells_occluded_from_mismatched():
+    # one row of 10 px, every left pixel at d = 2 and every right pixel at d = 2 (consistent),
+    # except left x = 7 at d = 0, whose right match (x = 7) says 2
+    dl = np.full((1, 10), 2.0, np.float32)
+    dr = np.full((1, 10), 2.0, np.float32)
+    dl[0, 7] = 0.0
+    occluded, mismatched = left_right_check(dl, dr, threshold=0.5)
+    # left 0 and 1 match right -2 and -1: outside, and no right pixel maps onto them (xr + 2 >= 2)
+    assert occluded[0, :2].all() and not mismatched[0, :2].any()
+    # left 7 fails, but right 5 maps onto it (5 + 2): it could have been matched
+    assert mismatched[0, 7] and not occluded[0, 7]
+    others = np.ones(10, bool)
+    others[[0, 1, 7]] = False
+    assert not (occluded | mismatched)[0, others].any()
+
+
+def test_left_right_check_ignores_nodata():
+    dl = np.full((2, 6), 1.0, np.float32)
+    dl[0, 3] = np.nan
+    occluded, mismatched = left_right_check(dl, dl.copy(), 1.0)
+    assert not occluded[0, 3] and not mismatched[0, 3]
+
+
+def test_fill_takes_the_background_for_occlusions_and_the_median_for_mismatches():
+    disp = np.array([[10.0, 10.0, 99.0, 99.0, 3.0, 3.0, 50.0, 4.0, 4.0]], np.float32)
+    occ = np.zeros_like(disp, bool)
+    mis = np.zeros_like(disp, bool)
+    occ[0, 2:4] = True  # between 10 (left) and 3 (right): background is 3
+    mis[0, 6] = True  # between 3 and 4, own 50: median 4
+    out = fill_invalid(disp, occ, mis, np.ones_like(occ))
+    assert out[0, 2:4].tolist() == [3.0, 3.0]
+    assert out[0, 6] == 4.0
+    assert out[0, [0, 1, 4, 5, 7, 8]].tolist() == disp[0, [0, 1, 4, 5, 7, 8]].tolist()
+
+
+def test_fill_leaves_invalid_pixels_and_rows_without_support():
+    disp = np.array([[5.0, 1.0, 5.0], [7.0, 7.0, 7.0]], np.float32)
+    occ = np.array([[False, True, False], [True, True, True]])
+    valid = np.array([[True, False, True], [True, True, True]])
+    out = fill_invalid(disp, occ, np.zeros_like(occ), valid)
+    assert out[0, 1] == 1.0  # not valid: not filled
+    assert out[1].tolist() == [7.0, 7.0, 7.0]  # no kept value on the row: left as it is
+
+
+def test_median_matches_scipy_away_from_nan_and_keeps_pixels_near_nan():
+    from scipy.ndimage import median_filter
+
+    rng = np.random.default_rng(1)
+    disp = rng.random((9, 9)).astype(np.float32)
+    disp[0, 0] = np.nan
+    out = median(disp, 3)
+    ref = median_filter(np.nan_to_num(disp), size=3, mode="nearest")
+    assert np.allclose(out[3:, 3:], ref[3:, 3:])
+    assert np.isnan(out[0, 0])
+    assert out[1, 1] == disp[1, 1]  # a NaN in its window: kept
+    assert median(disp, 1) is disp

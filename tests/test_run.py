@@ -1,0 +1,84 @@
+"""service.run: the request resolved against the cards into a MatchConfig, and applied as given."""
+
+import dataclasses
+
+import pytest
+
+from service.core.request import MatchParams, MatchRequest, RequestError
+from service.pipeline.matcher import NCC_PENALTIES, MatchConfig, _penalties
+from service.pipeline.matching_cost import ZeroMeanNCC
+from service.run import config_for, resolve_model, run_match
+
+
+def test_config_for_leaves_its_base_alone():
+    base = MatchConfig(levels=2, memory_budget_mb=64.0)
+    cfg = config_for(MatchParams(model="ncc", levels=3, p1=0.2), base)
+    assert base == MatchConfig(levels=2, memory_budget_mb=64.0)
+    assert (cfg.levels, cfg.p1, cfg.memory_budget_mb, cfg.model) == (3, 0.2, 64.0, "ncc")
+
+
+def test_learned_levels_default_to_the_card_and_yield_to_the_request():
+    from service.inference import registry
+
+    card = registry.get("msaff")
+    assert config_for(MatchParams(model="msaff")).learned_levels == card.default_learned_levels
+    assert config_for(MatchParams(model="msaff", learned_levels=(0,))).learned_levels == (0,)
+    assert config_for(MatchParams(model="msaff"), MatchConfig(learned_levels=(1,))).learned_levels == (1,)
+
+
+def test_unset_model_and_similarity_take_the_cards_defaults():
+    from service.inference import registry
+
+    name, sim, card = resolve_model(MatchParams())
+    assert name == registry.default_model()
+    if card is not None:
+        assert sim == card.default_similarity
+
+
+def test_a_similarity_the_model_lacks_names_the_field(tmp_path, monkeypatch):
+    # a copy of the shipped card without its fusion classifier
+    import json
+    import shutil
+
+    from service.inference import registry
+
+    src = registry.models_dir()
+    for f in src.glob("msaff*"):
+        shutil.copy(f, tmp_path / f.name)
+    card = json.loads((tmp_path / "msaff.card.json").read_text())
+    card.pop("fusion")
+    del card["files"]["msaff-fusion.onnx"]
+    (tmp_path / "msaff.card.json").write_text(json.dumps(card))
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(tmp_path))
+    assert "fused" not in registry.get("msaff").similarities
+    with pytest.raises(RequestError) as info:
+        resolve_model(MatchParams(model="msaff", similarity="fused"))
+    assert info.value.field == "similarity" and "does not ship the fused similarity" in str(info.value)
+
+
+def test_penalty_overrides_reach_ncc_and_learned_levels():
+    cfg = MatchConfig(p1=0.25, p2=2.0, p2_mode="constant")
+    ncc = _penalties(cfg, "ncc", ZeroMeanNCC(3))
+    assert (ncc.p1, ncc.p2, ncc.adaptive) == (0.25, 2.0, False)
+    assert ncc.alpha == pytest.approx(NCC_PENALTIES.alpha * 2.0 / NCC_PENALTIES.p2)  # edge shape kept
+
+    class Learned(ZeroMeanNCC):
+        tuned_penalties = {"p1": 0.05, "p2": 0.5, "adaptive": True, "alpha": 0.05, "beta": 0.1, "gamma": 0.1}
+
+    learned = _penalties(dataclasses.replace(cfg, p2=None), "msaff", Learned(3))
+    assert (learned.p1, learned.p2, learned.adaptive, learned.gamma) == (0.25, 0.5, False, 0.1)
+
+
+def test_run_match_refuses_a_range_wider_than_the_image_naming_the_field(small_pair, tmp_path):
+    req = MatchRequest(
+        left=str(small_pair["left"]),
+        right=str(small_pair["right"]),
+        out_dir=str(tmp_path / "o"),
+        disp_min=-60,
+        disp_max=60,
+        model="ncc",
+    )
+    with pytest.raises(RequestError) as info:
+        run_match(req)
+    assert info.value.field == "disp_max" and "wider than the image" in str(info.value)
+    assert not (tmp_path / "o").exists()
