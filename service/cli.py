@@ -8,6 +8,7 @@ import sys
 import time
 
 from service import __version__
+from service.client.manifest import COLUMNS
 from service.core.failures import FailureKind, describe
 from service.core.request import MatchParams, MatchRequest, cli_flag
 from service.errors import InputError
@@ -54,8 +55,9 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser(
         "batch",
         help="send the pairs of a manifest to a service",
-        description="Send every row of MANIFEST (CSV or JSON Lines: id, left, right, optional left_mask, right_mask, "
-        "disp_min, disp_max, model, similarity, output; paths relative to the manifest) to a DeepSim "
+        description="Send every row of MANIFEST (CSV or JSON Lines: id, left, right, optional "
+        + ", ".join(c for c in COLUMNS if c not in ("id", "left", "right"))
+        + "; paths relative to the manifest; the match fields as for deepsim match) to a DeepSim "
         "service and download the results. A rerun skips finished rows and resumes submitted ones.",
     )
     b.add_argument("manifest")

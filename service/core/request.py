@@ -112,12 +112,15 @@ class MatchParams(BaseModel):
     @field_validator("learned_levels", mode="before")
     @classmethod
     def _level_list(cls, v: Any) -> Any:
-        """``"0,1,2"``, ``["0,1", "2"]`` (repeated form fields) or ``[0, 1, 2]``: sorted, unique."""
-        if v is None:
+        """``"0,1,2"``, ``["0,1", "2"]`` (repeated form fields) or ``[0, 1, 2]``: sorted, unique;
+        blank: not given."""
+        if v is None or (isinstance(v, str) and not v.strip()):
             return None
         items = v.split(",") if isinstance(v, str) else list(v) if isinstance(v, Iterable) else [v]
         flat = [p for item in items for p in (item.split(",") if isinstance(item, str) else [item])]
         flat = [p.strip() if isinstance(p, str) else p for p in flat if not (isinstance(p, str) and not p.strip())]
+        if not flat:
+            return None
         try:
             levels = sorted({int(p) for p in flat})
         except (TypeError, ValueError):

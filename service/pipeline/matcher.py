@@ -60,7 +60,7 @@ class MatchConfig:
     threads: int | None = None
     #: NCC window at the coarse levels (index > ``fine_from``: 1/8 and coarser, the paper's NCC
     #: levels) and at the fine ones (where the learned cost goes; with SGM on top a 3 x 3 NCC
-    #: measured best there: ``python -m benchmarks.eval_middlebury``, README "Accuracy")
+    #: measured best there: ``make eval``)
     window: int = 7
     fine_window: int = 3
     fine_from: int = 2

@@ -148,6 +148,10 @@ def test_mask_wrong_size(server, blobs):
         ({**FORM, "format": "tar"}, "format", None),
         ({**FORM, "model": "msaff", "precision": "int4"}, "precision", "unknown precision"),
         ({**FORM, "precision": "fp16"}, "precision", "unknown precision"),
+        ({**FORM, "p1": "-1"}, "p1", "must be greater than 0"),
+        ({**FORM, "p2_mode": "steep"}, "p2_mode", "choose one of adaptive, constant"),
+        ({**FORM, "learned_levels": "0,x"}, "learned_levels", "level numbers"),
+        ({**FORM, "levels": "0"}, "levels", "at least 1"),
     ],
 )
 def test_bad_parameters(server, blobs, data, field, fragment):

@@ -65,6 +65,19 @@ def test_sync_match_npz(server, small_pair):
     assert json.loads(str(z["metadata"]))["model"]["name"] == "ncc"
 
 
+def test_sync_match_takes_the_sgm_overrides(server, small_pair):
+    """The request schema's P1, P2 mode and levels reach the matcher over HTTP as on the command line."""
+    form = {**FORM, "p1": "0.2", "p2_mode": "constant", "levels": "2"}
+    with server.client() as c:
+        r = c.post("/v1/match", files=_files(small_pair, "left", "right"), data=form)
+    assert r.status_code == 200, r.text
+    meta = json.loads(zipfile.ZipFile(io.BytesIO(r.content)).read("metadata.json"))
+    assert len(meta["levels"]) == 2
+    for level in meta["levels"]:
+        assert level["penalties"]["p1"] == 0.2 and level["penalties"]["adaptive"] is False
+    assert meta["parameters"]["p1"] == 0.2 and meta["parameters"]["p2_mode"] == "constant"
+
+
 def test_sync_match_learned_model(server, small_pair):
     with server.client() as c:
         r = c.post("/v1/match", files=_files(small_pair, "left", "right"), data={**FORM, "model": "msaff"})

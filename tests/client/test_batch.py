@@ -74,6 +74,36 @@ def test_manifest_errors_are_all_reported_before_sending(tmp_path, capsys, batch
         manifest.load(_jsonl(tmp_path / "m.jsonl", [{**rows[0], "colour": "red"}]))
 
 
+def test_manifest_takes_every_field_of_the_request_schema(tmp_path):
+    """Columns beyond the range and model are the request schema's, checked by it, sent as form
+    fields; a bad one is reported with its line and field."""
+    rows = _write_pairs(tmp_path, 2)
+    extra = ("precision", "levels", "learned_levels", "p1", "p2", "p2_mode")
+    rows[0].update(precision="int8", levels=3, learned_levels="0;1", p1=0.3, p2=1.5, p2_mode="constant")
+    path = _csv(tmp_path / "m.csv", rows, ("id", "left", "right", "disp_min", "disp_max", "model", *extra))
+    with pytest.raises(manifest.ManifestError) as info:
+        manifest.load(path)
+    assert "m.csv:2: learned_levels '0;1'" in str(info.value) and "level numbers" in str(info.value)
+    rows[0]["learned_levels"] = 1
+    loaded = manifest.load(
+        _csv(tmp_path / "m.csv", rows, ("id", "left", "right", "disp_min", "disp_max", "model", *extra))
+    )
+    assert loaded[0].form() == {
+        "disp_min": "-12",
+        "disp_max": "16",
+        "precision": "int8",
+        "levels": "3",
+        "learned_levels": "1",
+        "p1": "0.3",
+        "p2": "1.5",
+        "p2_mode": "constant",
+    }
+    assert loaded[1].form() == {"disp_min": "-12", "disp_max": "16"}
+    rows[1]["p2_mode"] = "steep"
+    with pytest.raises(manifest.ManifestError, match=r"m.csv:3: unknown p2_mode 'steep'"):
+        manifest.load(_csv(tmp_path / "m.csv", rows, ("id", "left", "right", "disp_min", "disp_max", *extra)))
+
+
 def test_batch_runs_resumes_and_forces(tmp_path, capsys, batch_server):
     rows = _write_pairs(tmp_path, 6)
     rows[1]["model"] = "msaff"

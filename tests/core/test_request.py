@@ -15,7 +15,7 @@ def errors_of(data, label=str):
 
 
 def test_blank_and_missing_fields_take_the_defaults():
-    p = MatchParams.parse({"disp_min": "", "model": "  ", "precision": "", "similarity": None})
+    p = MatchParams.parse({"disp_min": "", "model": "  ", "precision": "", "similarity": None, "learned_levels": ""})
     assert p == MatchParams()
     assert p.precision == "fp32" and p.model is None and p.disp_min is None
 

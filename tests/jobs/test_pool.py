@@ -31,6 +31,18 @@ def pool():
     p.shutdown(grace_s=2)
 
 
+def _start(pool: WorkerPool, task: Task):
+    """Submit ``task`` and wait until its worker reports progress; returns its future."""
+    started = []
+    task.on_progress = lambda f, stage: started.append(f)
+    fut = pool.submit(task)
+    deadline = time.monotonic() + 60
+    while not started and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert started, "the task never started"
+    return fut
+
+
 def _task(pair, out, **params) -> Task:
     req = MatchRequest(left=str(pair["left"]), right=str(pair["right"]), out_dir=str(out), model="ncc", **params)
     return Task(id=uuid.uuid4().hex, request=req.model_dump(mode="json"))
@@ -56,13 +68,7 @@ def test_bad_input_fails_as_input(pool, small_pair, tmp_path):
 
 def test_cancelling_a_running_task_replaces_its_worker(pool, slow_pair, tmp_path):
     task = _task(slow_pair, tmp_path / "o", disp_min=-40, disp_max=40)
-    started = []
-    task.on_progress = lambda f, stage: started.append(f)
-    fut = pool.submit(task)
-    deadline = time.monotonic() + 60
-    while not started and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert started, "the task never started"
+    fut = _start(pool, task)
     assert pool.cancel(task.id)
     with pytest.raises(TaskFailed) as info:
         fut.result(timeout=30)
@@ -71,13 +77,7 @@ def test_cancelling_a_running_task_replaces_its_worker(pool, slow_pair, tmp_path
 
 
 def test_a_worker_killed_mid_task_fails_it_as_died(pool, slow_pair, tmp_path):
-    task = _task(slow_pair, tmp_path / "o", disp_min=-40, disp_max=40)
-    started = []
-    task.on_progress = lambda f, stage: started.append(f)
-    fut = pool.submit(task)
-    deadline = time.monotonic() + 60
-    while not started and time.monotonic() < deadline:
-        time.sleep(0.02)
+    fut = _start(pool, _task(slow_pair, tmp_path / "o", disp_min=-40, disp_max=40))
     busy = [w for w in pool._workers if w.task is not None]
     assert busy, "no worker holds the task"
     os.kill(busy[0].process.pid, 9)
@@ -89,12 +89,7 @@ def test_a_worker_killed_mid_task_fails_it_as_died(pool, slow_pair, tmp_path):
 
 def test_the_waiting_queue_is_bounded(pool, slow_pair, small_pair, tmp_path):
     running = _task(slow_pair, tmp_path / "a", disp_min=-40, disp_max=40)
-    started = []
-    running.on_progress = lambda f, stage: started.append(f)
-    first = pool.submit(running)
-    deadline = time.monotonic() + 60
-    while not started and time.monotonic() < deadline:
-        time.sleep(0.02)
+    first = _start(pool, running)
     waiting = pool.submit(_task(small_pair, tmp_path / "b"))  # the one free place
     with pytest.raises(QueueFull) as info:
         pool.submit(_task(small_pair, tmp_path / "c"))
