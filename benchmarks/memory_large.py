@@ -1,7 +1,12 @@
-"""Peak resident memory of ``deepsim match`` on a large pair (default 4096 x 4096, range -64..64).
+"""Peak resident memory of ``deepsim match`` beside its pre-flight estimate, and time per megapixel.
 
-The pair is written to TIFF first, then the command line runs in a child process whose
-peak RSS (getrusage) is reported. Run: ``python -m benchmarks.memory_large``.
+Each pair is written to TIFF first (optionally with ragged nodata borders, isolated valid pixels
+along them and a nodata band in the right image, as satellite epipolar pairs have), then
+``deepsim match --estimate`` and ``deepsim match`` run in child processes; the second reports its
+own peak RSS (getrusage). Run:
+
+    python -m benchmarks.memory_large [--sizes 4096 10000] [--nodata] [--model ncc] [--memory-mb MB]
+    python -m benchmarks.memory_large --calibrate   # the sizes behind service.pipeline.memory's constants
 """
 
 from __future__ import annotations
@@ -17,70 +22,104 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
+CALIBRATION = [(256, 32, 384), (512, 32, 384), (1024, 64, 384), (1024, 64, 128), (1536, 64, 384), (2048, 64, 1024)]
 
-def make_pair(folder: Path, size: int) -> None:
+
+def make_pair(folder: Path, size: int, nodata: bool) -> None:
     code = (
-        "import sys, tifffile; from service.synthetic import random_dot_scene;"
-        f"s = random_dot_scene({size}, seed=5, depth=4.0); l, r = s.as_uint(8);"
-        f"tifffile.imwrite(sys.argv[1] + '/left.tif', l); tifffile.imwrite(sys.argv[1] + '/right.tif', r);"
-        "tifffile.imwrite(sys.argv[1] + '/truth.tif', s.disparity);"
-        "tifffile.imwrite(sys.argv[1] + '/occ.tif', s.occluded.astype('uint8'))"
+        "import sys, numpy as np, tifffile; from service.synthetic import random_dot_scene;"
+        f"s = random_dot_scene({size}, seed=5, depth={size / 1024:.3f} * 4.0); l, r = s.as_uint(8);"
+        "l = l.astype(np.uint16) * 12 + 300; r = r.astype(np.uint16) * 12 + 300;"
+        "occ = s.occluded.copy(); truth = s.disparity.copy()\n"
+        f"if {nodata}:\n"
+        "    h, w = l.shape; rng = np.random.default_rng(0)\n"
+        "    edge = (w // 40 + (w // 80) * np.sin(np.arange(h) / 37.0)).astype(int)\n"
+        "    lv = np.arange(w)[None, :] >= edge[:, None]\n"
+        "    lv[rng.integers(0, h, h // 4), rng.integers(0, max(1, w // 80), h // 4)] = True\n"
+        "    rv = lv.copy(); rv[h // 3 : h // 3 + h // 50] = False\n"
+        "    l[~lv] = 0; r[~rv] = 0\n"
+        "tags = [(42113, 's', 0, '0', True)]\n"
+        "tifffile.imwrite(sys.argv[1] + '/left.tif', l, extratags=tags);"
+        "tifffile.imwrite(sys.argv[1] + '/right.tif', r, extratags=tags);"
+        "tifffile.imwrite(sys.argv[1] + '/truth.tif', truth);"
+        "tifffile.imwrite(sys.argv[1] + '/occ.tif', occ.astype('uint8'))"
     )
     subprocess.run([sys.executable, "-c", code, str(folder)], check=True)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--size", type=int, default=4096)
-    ap.add_argument("--disp-min", type=int, default=-64)
-    ap.add_argument("--disp-max", type=int, default=64)
-    ap.add_argument("--model", default="ncc", help="ncc or a shipped model (learned levels)")
-    args = ap.parse_args()
+def run(size: int, disp_min: int, disp_max: int, model: str, budget: float | None, nodata: bool) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        make_pair(folder, args.size)
-        out = folder / "out"
-        t = time.perf_counter()
-        # The matcher runs alone in its child and reports its own peak RSS (KiB on Linux).
-        wrapper = (
-            "import resource, sys; from service.cli import main; rc = main(sys.argv[1:]);"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)"
+        make_pair(folder, size, nodata)
+        args = [
+            "match",
+            str(folder / "left.tif"),
+            str(folder / "right.tif"),
+            "--disp-min",
+            str(disp_min),
+            "--disp-max",
+            str(disp_max),
+            "--model",
+            model,
+        ]
+        if budget is not None:
+            args += ["--memory-mb", str(budget)]
+        est = subprocess.run(
+            [sys.executable, "-m", "service.cli", *args, "--estimate"], check=True, capture_output=True, text=True
         )
+        estimate = json.loads(est.stdout)
+        wrapper = (  # VmHWM: this process's own peak (ru_maxrss would keep the forking parent's)
+            "from service.cli import main; import sys; rc = main(sys.argv[1:]);"
+            "print(next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')));"
+            "sys.exit(rc)"
+        )
+        t = time.perf_counter()
         res = subprocess.run(
-            [
-                sys.executable,
-                "-c",
-                wrapper,
-                "match",
-                str(folder / "left.tif"),
-                str(folder / "right.tif"),
-                "--out",
-                str(out),
-                "--disp-min",
-                str(args.disp_min),
-                "--disp-max",
-                str(args.disp_max),
-                "--quiet",
-                "--model",
-                args.model,
-            ],
+            [sys.executable, "-c", wrapper, *args, "--out", str(folder / "out"), "--quiet"],
             check=True,
             capture_output=True,
             text=True,
         )
         wall = time.perf_counter() - t
-        peak = int(res.stdout.split()[-1]) / 2**20  # KiB -> GiB
-        disp = tifffile.imread(out / "disparity.tif")
+        peak = int(res.stdout.split()[-1]) / 1024  # KiB -> MiB
+        disp = tifffile.imread(folder / "out" / "disparity.tif")
         truth = tifffile.imread(folder / "truth.tif")
-        ok = tifffile.imread(folder / "occ.tif") == 0
+        ok = (tifffile.imread(folder / "occ.tif") == 0) & np.isfinite(disp)
         d1 = 100.0 * float((np.abs(disp - truth)[ok] > 1).mean())
-        meta = json.loads((out / "metadata.json").read_text())
-    print(
-        f"{args.model}, {args.size}x{args.size}, range {args.disp_min}..{args.disp_max}: "
-        f"peak RSS of deepsim match {peak:.2f} GiB, "
-        f"{wall:.1f} s, {wall / (args.size**2 / 1e6):.2f} s/MP, D1 {d1:.2f}%"
+        meta = json.loads((folder / "out" / "metadata.json").read_text())
+    return {
+        "size": size,
+        "model": model,
+        "nodata": nodata,
+        "budget_mb": budget,
+        "peak_mb": round(peak),
+        "estimate_mb": round(estimate["peak_memory_mb"]),
+        "ratio": round(estimate["peak_memory_mb"] / peak, 2),
+        "seconds": round(wall, 1),
+        "s_per_mp": round(wall / (size**2 / 1e6), 2),
+        "estimated_seconds": estimate["seconds"],
+        "d1": round(d1, 2),
+        "levels": [(lv["index"], lv["widest_band"], lv["capped_pixels"]) for lv in meta["levels"]],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[4096])
+    ap.add_argument("--disp-min", type=int, default=-64)
+    ap.add_argument("--disp-max", type=int, default=64)
+    ap.add_argument("--model", default="ncc", help="ncc or a shipped model (learned levels)")
+    ap.add_argument("--memory-mb", type=float, help="strip budget (default: the matcher's)")
+    ap.add_argument("--nodata", action="store_true", help="ragged nodata borders and a right-only nodata band")
+    ap.add_argument("--calibrate", action="store_true", help="the calibration runs (NCC, several sizes and budgets)")
+    args = ap.parse_args()
+    cases = (
+        [(s, -r, r, b) for s, r, b in CALIBRATION]
+        if args.calibrate
+        else [(s, args.disp_min, args.disp_max, args.memory_mb) for s in args.sizes]
     )
-    print("  stages: " + ", ".join(f"{k} {v:.1f}s" for k, v in meta["timings_s"].items()))
+    for size, lo, hi, budget in cases:
+        print(json.dumps(run(size, lo, hi, args.model, budget, args.nodata)), flush=True)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from service.core.failures import FailureKind, describe
 from service.core.request import MatchParams, MatchRequest, cli_flag
 from service.errors import InputError
 from service.pipeline.matcher import MatchConfig
-from service.run import run_match
+from service.run import estimate_match, run_match
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -27,11 +27,17 @@ def _parser() -> argparse.ArgumentParser:
     )
     m.add_argument("left")
     m.add_argument("right")
-    m.add_argument("--out", required=True, help="output folder (created)")
+    m.add_argument("--out", help="output folder (created); required unless --estimate")
     for name, info in MatchParams.model_fields.items():  # the request schema's fields, as options
         m.add_argument(cli_flag(name), dest=name, metavar=name.upper(), help=info.description)
     m.add_argument("--left-mask", help="left validity mask, non-zero = valid")
     m.add_argument("--right-mask", help="right validity mask, non-zero = valid")
+    m.add_argument(
+        "--estimate",
+        action="store_true",
+        help="print the pre-flight estimate as one JSON object (peak_memory_mb, seconds, levels) on "
+        "stdout and exit without matching (reads the image headers only)",
+    )
     m.add_argument("--memory-mb", type=float, help="memory budget per row strip, MiB")
     m.add_argument("--quiet", action="store_true", help="no progress on stderr")
     m.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -206,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
         return _batch(args)
     if args.command == "worker":
         return _worker(args)
+    if not args.out and not args.estimate:
+        print("deepsim: error: --out is required (or --estimate)", file=sys.stderr)
+        return 2
     try:
         fields = {name: getattr(args, name) for name in MatchParams.model_fields}
         req = MatchRequest.parse(
@@ -213,13 +222,18 @@ def main(argv: list[str] | None = None) -> int:
                 fields,
                 left=args.left,
                 right=args.right,
-                out_dir=args.out,
+                out_dir=args.out or "",
                 left_mask=args.left_mask,
                 right_mask=args.right_mask,
             ),
             label=cli_flag,
         )
         base = MatchConfig() if args.memory_mb is None else MatchConfig(memory_budget_mb=args.memory_mb)
+        if args.estimate:
+            import json
+
+            print(json.dumps(estimate_match(req, base, label=cli_flag)))
+            return 0
         meta = run_match(req, base, _progress_printer(args.quiet), label=cli_flag)
         if not args.quiet:
             t = meta["timings_s"]["total"]

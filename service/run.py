@@ -17,9 +17,18 @@ from service import __version__
 from service.core.request import Label, MatchParams, MatchRequest, RequestError, check_range, default_range
 from service.inference import registry
 from service.io import images, outputs
+from service.pipeline import memory
 from service.pipeline.matcher import MatchConfig, MatchResult, Progress, match
 
-__all__ = ["MatchRequest", "SIGN_CONVENTION", "config_for", "resolve_model", "resolve_range", "run_match"]
+__all__ = [
+    "MatchRequest",
+    "SIGN_CONVENTION",
+    "config_for",
+    "estimate_match",
+    "resolve_model",
+    "resolve_range",
+    "run_match",
+]
 
 SIGN_CONVENTION = (
     "left pixel (x, y) matches right pixel (x - d, y), as Middlebury and OpenCV; "
@@ -73,6 +82,20 @@ def config_for(params: MatchParams, base: MatchConfig | None = None, label: Labe
     return dataclasses.replace(base, **changes)
 
 
+def estimate_match(
+    req: MatchRequest, config: MatchConfig | None = None, max_pixels: int | None = None, label: Label = str
+) -> dict:
+    """The pre-flight estimate of ``run_match(req, config)``: peak resident memory (MiB), seconds
+    and the planned levels, from the images' headers only (nothing decoded, nothing matched)."""
+    config = config_for(req, config, label)
+    h, w = images.probe(req.left, max_pixels)
+    rh, rw = images.probe(req.right, max_pixels)
+    if (rh, rw) != (h, w):
+        raise RequestError.one("right", f"left {w}x{h} and right {rw}x{rh} differ in size")
+    disp_min, disp_max = resolve_range(w, req.disp_min, req.disp_max, label)
+    return memory.estimate((h, w), disp_min, disp_max, config).as_dict()
+
+
 def run_match(
     req: MatchRequest,
     config: MatchConfig | None = None,
@@ -102,8 +125,12 @@ def run_match(
     if req.right_mask:
         rv &= images.read_mask(req.right_mask, right.shape)
     disp_min, disp_max = resolve_range(left.shape[1], req.disp_min, req.disp_max, label)
-    l_img = images.normalise(left.data, lv)
-    r_img = images.normalise(right.data, rv)
+    if left.data.dtype != right.data.dtype:
+        raise RequestError.one(
+            "right", f"left is {left.data.dtype} but right is {right.data.dtype}; the pair must have one sample type"
+        )
+    l_img, r_img = images.normalise_pair(left.data, right.data, lv, rv)
+    assert r_img is not None
     t_read = time.perf_counter() - t0
     result = match(l_img, r_img, disp_min, disp_max, lv, rv, config, progress)
     meta = metadata(req, config, result, left, disp_min, disp_max, card)

@@ -57,6 +57,28 @@ def check_range(params: MatchParams, width: int) -> None:
             raise Problem(422, str(exc), field=exc.field) from None
 
 
+def check_fits(params: MatchParams, shape: tuple[int, int], worker_memory_mb: float) -> dict:
+    """The job's pre-flight estimate (``service.pipeline.memory``); 413 with the estimate when it
+    cannot fit a worker's memory (``DEEPSIM_WORKER_MEMORY_MB``)."""
+    from service.core.request import default_range
+    from service.pipeline import memory
+    from service.run import config_for
+
+    dmin, dmax = (params.disp_min, params.disp_max)
+    if dmin is None or dmax is None:
+        dmin, dmax = default_range(shape[1])
+    est = memory.estimate(shape, dmin, dmax, config_for(params)).as_dict()
+    if est["peak_memory_mb"] > worker_memory_mb:
+        raise Problem(
+            413,
+            f"this match needs about {est['peak_memory_mb']:.0f} MiB, more than a worker may use "
+            f"({worker_memory_mb} MiB, DEEPSIM_WORKER_MEMORY_MB); narrow the disparity range or split the image",
+            slug="too-much-memory",
+            estimate=est,
+        )
+    return est
+
+
 def save_upload(upload: UploadFile, dest_stem: Path, field: str, hasher: hashlib._Hash) -> Path:
     """Copy an upload to ``dest_stem`` + a suffix sniffed from its first bytes; feeds ``hasher``."""
     upload.file.seek(0)

@@ -26,6 +26,9 @@ class JobStatus(BaseModel):
     error: str | None = Field(None, description="why the job failed, or why it is being run again")
     attempts: int = 0
     parameters: dict
+    estimate: dict | None = Field(
+        None, description="pre-flight estimate: peak_memory_mb, seconds (this service's CPUs), levels"
+    )
     links: list[Link] = []
 
 

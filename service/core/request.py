@@ -106,7 +106,7 @@ class MatchParams(BaseModel):
         """None or a blank string: the field's default."""
         if v is None or (isinstance(v, str) and not v.strip()):
             default = cls.model_fields[info.field_name or ""].default
-            return None if default is PydanticUndefined else default
+            return v if default is PydanticUndefined else default
         return v
 
     @field_validator("learned_levels", mode="before")

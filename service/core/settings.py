@@ -42,8 +42,12 @@ class Settings(BaseSettings):
     queue_size: int = Field(32, ge=1)
     #: largest synchronous pair, pixels per image; larger ones are sent to /v1/jobs (413)
     sync_max_pixels: int = Field(4_000_000, ge=1)
-    #: largest job pair, pixels per image (checked from the header, before decoding)
-    max_pixels: int = Field(400_000_000, ge=1)
+    #: memory one worker may use for a match (MiB): a job whose pre-flight estimate is larger is
+    #: refused with 413 before it is queued, instead of being killed
+    worker_memory_mb: int = Field(6144, ge=256)
+    #: largest job pair, pixels per image (checked from the header, before decoding); default:
+    #: what ``worker_memory_mb`` can hold (``service.pipeline.memory.max_pixels_for``)
+    max_pixels: int | None = Field(None, ge=1)
     #: largest request body, bytes, counted while streaming
     max_upload_bytes: int = Field(2 * 1024**3, ge=1)
     #: a synchronous match taking longer is cancelled (503, retry as a job)

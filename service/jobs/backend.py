@@ -23,6 +23,14 @@ from pathlib import Path
 from service.core.metrics import Metrics
 from service.jobs.store import Job, Store
 
+
+def job_max_pixels(settings) -> int:
+    """Pixels per image a job may have: ``DEEPSIM_MAX_PIXELS``, else what the worker memory holds."""
+    from service.pipeline.memory import max_pixels_for
+
+    return int(settings.max_pixels or max_pixels_for(settings.worker_memory_mb))
+
+
 #: synchronous work folders older than this are leftovers of a crash
 _STALE_TMP_S = 6 * 3600
 

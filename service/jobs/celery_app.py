@@ -125,6 +125,7 @@ def run_job(self, job_id: str) -> None:
     from service.core.request import MatchRequest
     from service.errors import with_field_names
     from service.io.bundle import write_zip
+    from service.jobs.backend import job_max_pixels
     from service.run import run_match
 
     settings, store = get_settings(), _store()
@@ -149,7 +150,7 @@ def run_job(self, job_id: str) -> None:
     log.info("match started", extra={"task": job_id, "pid": os.getpid()})
     try:
         meta = run_match(
-            MatchRequest.model_validate(request), progress=_progress(job_id), max_pixels=settings.max_pixels
+            MatchRequest.model_validate(request), progress=_progress(job_id), max_pixels=job_max_pixels(settings)
         )
         write_zip(out)
     except SoftTimeLimitExceeded:

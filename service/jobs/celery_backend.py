@@ -15,7 +15,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.core.failures import FailureKind
 from service.core.metrics import Metrics
-from service.jobs.backend import JobBackend
+from service.jobs.backend import JobBackend, job_max_pixels
 from service.jobs.errors import QueueFull, TaskFailed
 from service.jobs.redis_store import RedisJobStore
 from service.jobs.store import Job
@@ -26,7 +26,7 @@ _PING_EVERY_S = 5.0
 
 class CeleryBackend(JobBackend):
     def __init__(self, settings, metrics: Metrics):
-        super().__init__(settings.data_dir, metrics, settings.max_pixels)
+        super().__init__(settings.data_dir, metrics, job_max_pixels(settings))
         from service.jobs import celery_app
 
         self.settings = settings

@@ -12,7 +12,7 @@ import uuid
 from service.core.failures import FailureKind
 from service.core.metrics import Metrics
 from service.errors import with_field_names
-from service.jobs.backend import JobBackend
+from service.jobs.backend import JobBackend, job_max_pixels
 from service.jobs.errors import QueueFull, TaskFailed
 from service.jobs.pool import Task, WorkerPool
 from service.jobs.store import Job, JobStore
@@ -22,7 +22,7 @@ log = logging.getLogger("deepsim.jobs")
 
 class LocalBackend(JobBackend):
     def __init__(self, settings, metrics: Metrics):
-        super().__init__(settings.data_dir, metrics, settings.max_pixels)
+        super().__init__(settings.data_dir, metrics, job_max_pixels(settings))
         self.max_attempts = settings.max_attempts
         self.store: JobStore = JobStore(self.data_dir / "jobs.sqlite")
         self.pool = WorkerPool(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import maximum_filter, minimum_filter
+from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
 
 
 def upsample_disparity(disp: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -26,7 +26,9 @@ def propagate(
 
     The coarse disparity (NaN where it has none) is upsampled x2, then the interval is
     [min - dilate_disp, max + dilate_disp] over a (2 * dilate_plane + 1)^2 neighbourhood,
-    clipped to [disp_min, disp_max]. Pixels with no coarse value around get the whole range.
+    clipped to [disp_min, disp_max]. Pixels with no coarse value around (isolated valid pixels
+    along nodata borders) take the interval of the nearest pixel that has one; only a level
+    with no coarse value at all gets the whole range.
     """
     up = upsample_disparity(coarse_disp, shape)
     size = 2 * dilate_plane + 1
@@ -34,8 +36,13 @@ def propagate(
     low = minimum_filter(np.where(missing, np.inf, up), size=size, mode="nearest")
     high = maximum_filter(np.where(missing, -np.inf, up), size=size, mode="nearest")
     none = ~np.isfinite(low)
-    low[none] = disp_min
-    high[none] = disp_max
+    if none.all():
+        low[:] = disp_min
+        high[:] = disp_max
+    elif none.any():
+        iy, ix = distance_transform_edt(none, return_distances=False, return_indices=True)
+        low = low[iy, ix]
+        high = high[iy, ix]
     lo = np.floor(low).astype(np.int32) - dilate_disp
     hi = np.ceil(high).astype(np.int32) + dilate_disp
     np.clip(lo, disp_min, disp_max, out=lo)

@@ -14,6 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 
 from service.core.choices import PRECISIONS, SIMILARITIES
 from service.core.request import FieldError, RequestError, check_range
@@ -90,8 +91,12 @@ class MatchConfig:
     median_size: int = 5
     fill_occlusions: bool = True
     fill_mismatches: bool = True
-    memory_budget_mb: float = 384.0
+    memory_budget_mb: float = 1024.0
     strip_margin: int = 32
+    #: the widest search interval of a pixel, candidates at its level: wider ones (isolated
+    #: pixels beside a large depth jump) are narrowed around their middle, and each level's
+    #: metadata counts them (``capped_pixels``)
+    max_band: int = 256
 
     def __post_init__(self) -> None:
         problems = []
@@ -123,6 +128,8 @@ class MatchConfig:
             problems.append(
                 ("precision", f"unknown precision {self.precision!r}; choose one of {', '.join(PRECISIONS)}")
             )
+        if self.max_band < 1:
+            problems.append(("max_band", f"max_band must be at least 1, not {self.max_band}"))
         for name in ("dilate_disp", "dilate_plane", "strip_margin", "max_coarse_range", "min_coarse_size"):
             if getattr(self, name) < 0:
                 problems.append((name, f"{name} must be 0 or more"))
@@ -161,7 +168,7 @@ def match(
 ) -> MatchResult:
     """Match an epipolar pair of float32 grey images (about 0..1) of the same shape.
 
-    ``trace``, when given, receives one dict per level (index, lo, hi, disparity) for
+    ``trace``, when given, receives one dict per level (index, lo, hi, valid, disparity) for
     inspection and tests.
     """
     config = config or MatchConfig()
@@ -177,8 +184,7 @@ def match(
         raise InputError("the left image has no valid pixel (all nodata)")
     if not rv.any():
         raise InputError("the right image has no valid pixel (all nodata)")
-    # NCC at 1/8 and coarser (the paper's split), the model from 1/4 to full resolution
-    learned = set(config.learned_levels) if config.learned_levels is not None else set(range(config.fine_from + 1))
+    learned = learned_level_set(config)
     matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
     plan = pyramid.plan_levels(
         shape, disp_min, disp_max, matchers, config.levels, config.max_coarse_range, config.min_coarse_size
@@ -201,7 +207,7 @@ def match(
         if disp is None:
             lo = np.full(lvl.shape, lvl.disp_min, np.int32)
             hi = np.full(lvl.shape, lvl.disp_max, np.int32)
-            lo_r, hi_r = lo, hi
+            lo_r, hi_r = lo.copy(), hi.copy()
         else:
             t = time.perf_counter()
             args = (lvl.shape, lvl.disp_min, lvl.disp_max, config.dilate_disp, config.dilate_plane)
@@ -211,20 +217,22 @@ def match(
             timings["intervals"] += time.perf_counter() - t
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
+        capped = cap_band(lo, hi, ok_l, config.max_band) + cap_band(lo_r, hi_r, ok_r, config.max_band)
         window = config.window if lvl.index > config.fine_from else config.fine_window
         cost = matching_cost.create(
             lvl.matcher, window, config.similarity, config.threads, config.precision, config.mlp_split
         )
         cost.prepare(img_l, img_r, ok_l, ok_r)
         cost_r = cost.mirror()
-        cost_r.prepare(img_r[:, ::-1].copy(), img_l[:, ::-1].copy(), ok_r[:, ::-1].copy(), ok_l[:, ::-1].copy())
+        cost_r.prepare(img_r[:, ::-1], img_l[:, ::-1], ok_r[:, ::-1], ok_l[:, ::-1])
 
         def level_progress(f: float, stage: str, _i=i, _done=done, _index=lvl.index) -> None:
             if progress:
                 progress(_done + weights[_i] * f, f"level {_index} {stage}")
 
         pen = _penalties(config, lvl.matcher, cost)
-        plan[i] = lvl = replace(lvl, penalties=asdict(pen))
+        widest = int(max(1, (np.where(ok_l, hi - lo + 1, 1)).max(), (np.where(ok_r, hi_r - lo_r + 1, 1)).max()))
+        plan[i] = lvl = replace(lvl, penalties=asdict(pen), widest_band=widest, capped_pixels=capped)
         tau = 0.0 if lvl.matcher == "ncc" else _occlusion_similarity(config, cost)
         views = (
             _View(cost, img_l, ok_l, lo, hi, pen, tau),
@@ -234,12 +242,20 @@ def match(
         done += weights[i]
         disp, disp_r = out[0], out[4]
         if trace is not None:
-            trace.append({"index": lvl.index, "lo": lo, "hi": hi, "disparity": disp})
+            trace.append({"index": lvl.index, "lo": lo, "hi": hi, "valid": ok_l, "disparity": disp})
     assert out is not None
     disp, sim, occ, mism = out[:4]
     if progress:
         progress(1.0, "done")
     return MatchResult(disp, sim, occ.astype(np.uint8), mism, plan, dict(timings))
+
+
+def learned_level_set(config: MatchConfig) -> set[int]:
+    """The levels that use the learned model: the configured ones, else the paper's split (NCC
+    at 1/8 and coarser, the model from 1/4 to full resolution)."""
+    if config.learned_levels is not None:
+        return set(config.learned_levels)
+    return set(range(config.fine_from + 1))
 
 
 def _penalties(config: MatchConfig, matcher: str, cost: matching_cost.MatchingCost) -> Penalties:
@@ -276,10 +292,60 @@ def card_penalties(tuned: dict | None) -> Penalties:
     return Penalties(**tuned) if tuned else UNTUNED_LEARNED_PENALTIES
 
 
-def _strip_rows(width: int, band: int, budget_mb: float, extra_per_pixel: int = 0, extra_per_cell: int = 0) -> int:
-    # left cost + right cost + aggregate, float32 each, per-pixel work arrays, the cost's own
-    per_row = width * (band * (4 * 3 + extra_per_cell) + 96 + extra_per_pixel)
-    return max(16, int(budget_mb * 2**20 // per_row))
+#: bytes per candidate cell of a strip, both views together: each view's cost volume (built with
+#: a spare cell, then copied), SGM's aggregate and its path buffers; fitted to peak RSS
+#: (``python -m benchmarks.memory_large --calibrate``)
+STRIP_BYTES_PER_CELL = 32
+#: bytes per pixel of a strip besides its cells: disparities, masks, SGM's per-row work arrays
+STRIP_BYTES_PER_PIXEL = 96
+#: the fewest rows a strip has, whatever the budget
+MIN_STRIP_ROWS = 16
+
+
+def strip_bytes(rows: int, width: int, band: int, extra_per_pixel: int = 0, extra_per_cell: int = 0) -> int:
+    """Memory of one strip of ``rows`` x ``width`` pixels and ``band`` candidates (bytes)."""
+    return rows * width * (band * (STRIP_BYTES_PER_CELL + extra_per_cell) + STRIP_BYTES_PER_PIXEL + extra_per_pixel)
+
+
+def plan_strips(
+    row_band: np.ndarray, width: int, budget_mb: float, margin: int, extra_per_pixel: int = 0, extra_per_cell: int = 0
+) -> list[tuple[int, int, int, int]]:
+    """Row strips (r0, r1, e0, e1) of a level: the core rows [r0, r1) and the rows computed
+    with their margins [e0, e1). Each strip is sized from the widest band of its own rows
+    (``row_band``, per image row), so a wide interval costs its own rows only; the whole level
+    is one strip, without margins, when it fits ``budget_mb``."""
+    h = len(row_band)
+    budget = budget_mb * 2**20
+    if strip_bytes(h, width, int(row_band.max()), extra_per_pixel, extra_per_cell) <= budget:
+        return [(0, h, 0, h)]
+    strips = []
+    r0 = 0
+    while r0 < h:
+        e0 = max(0, r0 - margin)
+        ends = np.minimum(h, np.arange(r0 + 1, h + 1) + margin)  # e1 for r1 = r0 + 1 .. h
+        bands = np.maximum.accumulate(row_band[e0:])[ends - e0 - 1]
+        cost = (
+            (ends - e0)
+            * width
+            * (bands * (STRIP_BYTES_PER_CELL + extra_per_cell) + STRIP_BYTES_PER_PIXEL + extra_per_pixel)
+        )
+        fits = np.flatnonzero(cost <= budget)
+        n = max(MIN_STRIP_ROWS, int(fits[-1]) + 1 if fits.size else 0)
+        r1 = min(h, r0 + n)
+        strips.append((r0, r1, e0, min(h, r1 + margin)))
+        r0 = r1
+    return strips
+
+
+def cap_band(lo: np.ndarray, hi: np.ndarray, valid: np.ndarray, cap: int) -> int:
+    """Narrow intervals wider than ``cap`` candidates to ``cap`` around their middle (in place);
+    returns how many valid pixels were narrowed."""
+    wide = valid & (hi - lo + 1 > cap)
+    if wide.any():
+        mid = (lo[wide].astype(np.int64) + hi[wide]) // 2
+        lo[wide] = mid - (cap - 1) // 2
+        hi[wide] = lo[wide] + cap - 1
+    return int(wide.sum())
 
 
 @dataclass
@@ -296,12 +362,22 @@ class _View:
     occlusion_similarity: float = 0.0
 
     def __post_init__(self) -> None:
-        self.lo = np.where(self.valid, self.lo, 1).astype(np.int32)
-        self.hi = np.where(self.valid, self.hi, 0).astype(np.int32)
+        # nodata pixels get an empty interval, in place (the level's own interval arrays)
+        self.lo[~self.valid] = 1
+        self.hi[~self.valid] = 0
 
     @property
     def band(self) -> int:
         return int(max(1, (self.hi - self.lo + 1).max()))
+
+    @property
+    def row_band(self) -> np.ndarray:
+        """The widest interval of each image row (candidates, at least 1)."""
+        return np.maximum(1, (self.hi - self.lo + 1).max(axis=1))
+
+    def prior(self, rows: slice) -> np.ndarray:
+        """The middle of each pixel's interval over ``rows`` (pixels), float32."""
+        return (0.5 * (self.lo[rows] + self.hi[rows])).astype(np.float32)
 
 
 def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float]):
@@ -325,10 +401,22 @@ def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float
 
 
 def _finish(
-    d: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, ok: np.ndarray, config: MatchConfig
+    d: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, ok: np.ndarray, prior: np.ndarray, config: MatchConfig
 ) -> np.ndarray:
+    """Filled, median-filtered disparity: a value at every valid pixel, NaN exactly at nodata.
+
+    Valid pixels that nothing fills along their row (a row whose right image is all nodata)
+    take the nearest filled pixel's value, else ``prior`` (their interval's middle)."""
     if config.fill_occlusions:
         d = fill_invalid(d, occluded, mismatched if config.fill_mismatches else np.zeros_like(mismatched), ok)
+    missing = ok & ~np.isfinite(d)
+    if missing.any():
+        have = ok & np.isfinite(d)
+        if have.any():
+            iy, ix = distance_transform_edt(~have, return_distances=False, return_indices=True)
+            d = np.where(missing, d[iy, ix], d)
+        else:
+            d = np.where(missing, prior, d)
     d = median(d, config.median_size)
     d[~ok] = np.nan
     return d
@@ -348,18 +436,16 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
     disparity of one level, computed in row strips."""
     left, right = views
     h, w = left.guide.shape
-    rows = _strip_rows(
-        w, max(left.band, right.band), config.memory_budget_mb, left.cost.bytes_per_pixel, left.cost.bytes_per_cell
+    row_band = np.maximum(left.row_band, right.row_band)
+    strips = plan_strips(
+        row_band, w, config.memory_budget_mb, config.strip_margin, left.cost.bytes_per_pixel, left.cost.bytes_per_cell
     )
-    margin = config.strip_margin if rows < h else 0
     disp = np.empty((h, w), np.float32)
     disp_r = np.empty((h, w), np.float32)
     sim = np.zeros((h, w), np.float32)
     occ = np.zeros((h, w), bool)
     mism = np.zeros((h, w), bool)
-    for r0 in range(0, h, rows):
-        r1 = min(h, r0 + rows)
-        e0, e1 = max(0, r0 - margin), min(h, r1 + margin)
+    for r0, r1, e0, e1 in strips:
         ext = slice(e0, e1)
         core = slice(r0 - e0, r0 - e0 + (r1 - r0))
         # the two views in two threads: NumPy and onnxruntime release the GIL
@@ -384,8 +470,8 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
             tau = left.occlusion_similarity
             o |= ok & has & ~m & (_similarity_at(vol, d, left.cost) < tau)
             o_r |= ok_r & has_r & ~m_r[:, ::-1] & (_similarity_at(vol_r, dm, right.cost) < tau)[:, ::-1]
-        d = _finish(d, o, m, ok, config)
-        dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, config)
+        d = _finish(d, o, m, ok, left.prior(ext), config)
+        dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, right.prior(ext)[:, ::-1], config)
         s = _similarity_at(vol, d, left.cost)
         disp[r0:r1] = d[core]
         disp_r[r0:r1] = dr[core]

@@ -6,6 +6,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 
 from service.errors import InputError
 
@@ -24,6 +25,10 @@ class Level:
     disp_max: int
     #: the SGM penalties the matcher used at this level (set when the level is matched)
     penalties: dict | None = None
+    #: the widest search interval of a valid pixel (candidates), after the cap
+    widest_band: int | None = None
+    #: valid pixels (both views) whose interval was narrowed to ``MatchConfig.max_band``
+    capped_pixels: int | None = None
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -96,10 +101,43 @@ def downsample(image: np.ndarray) -> np.ndarray:
     return 0.25 * (img[0::2, 0::2] + img[1::2, 0::2] + img[0::2, 1::2] + img[1::2, 1::2])
 
 
+def fill_nodata(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``image`` with each nodata pixel set to the value of the nearest valid one, so that no
+    fill value makes a false edge for the matching windows or the adaptive P2 (a copy when
+    anything changes; an image without valid pixels is returned as it is)."""
+    if valid.all() or not valid.any():
+        return image
+    iy, ix = distance_transform_edt(~valid, return_distances=False, return_indices=True)
+    return image[iy, ix]
+
+
+def masked_downsample(image: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Half-resolution (image, valid): a coarse pixel is valid when at least 2 of its 4 children
+    are, and its value is the mean of its valid children only (nodata never leaks in)."""
+    h, w = image.shape
+    img = np.where(valid, image, 0).astype(np.float32)
+    ok = valid.astype(np.float32)
+    if h % 2 or w % 2:
+        pad = ((0, h % 2), (0, w % 2))
+        img, ok = np.pad(img, pad, mode="edge"), np.pad(ok, pad, mode="edge")
+    total = img[0::2, 0::2] + img[1::2, 0::2] + img[0::2, 1::2] + img[1::2, 1::2]
+    count = ok[0::2, 0::2] + ok[1::2, 0::2] + ok[0::2, 1::2] + ok[1::2, 1::2]
+    mean = np.divide(total, count, out=np.zeros_like(total), where=count > 0)
+    return mean.astype(np.float32), count >= 2
+
+
 def build(image: np.ndarray, valid: np.ndarray, top: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """[(image, valid)] for levels 0 .. top; a coarse pixel is valid when most of its four are."""
-    out = [(image.astype(np.float32, copy=False), valid.astype(bool, copy=False))]
+    """[(image, valid)] for levels 0 .. top: masked 2 x 2 means (``masked_downsample``), and at
+    every level nodata filled from the nearest valid pixel (``fill_nodata``)."""
+    valid = valid.astype(bool, copy=False)
+    image = image.astype(np.float32, copy=False)
+    out = [(fill_nodata(image, valid), valid)]
+    raw, ok = image, valid
     for _ in range(top):
-        img, ok = out[-1]
-        out.append((downsample(img), downsample(ok.astype(np.float32)) >= 0.5))
+        if ok.all():
+            raw = downsample(raw)
+            ok = np.ones(raw.shape, bool)
+        else:
+            raw, ok = masked_downsample(raw, ok)
+        out.append((fill_nodata(raw, ok), ok))
     return out

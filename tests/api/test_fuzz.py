@@ -4,7 +4,7 @@ every parameter and form field of every operation; the server must never answer 
 import imagecodecs
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from benchmarks.server_process import Server
@@ -23,6 +23,12 @@ _VALID = {
     "disp_max": st.integers(0, 20),
     "model": st.sampled_from(["ncc", "msaff"]),
     "similarity": st.sampled_from(["cosine", "mlp"]),
+    "precision": st.sampled_from(["fp32", "int8"]),
+    "levels": st.integers(1, 2),
+    "learned_levels": st.sampled_from(["0", "0,1", "1"]),
+    "p1": st.floats(0.05, 2.0),
+    "p2": st.floats(0.1, 4.0),
+    "p2_mode": st.sampled_from(["adaptive", "constant"]),
     "format": st.sampled_from(["zip", "npz"]),
     "limit": st.integers(1, 50),
     "offset": st.integers(0, 50),
@@ -31,7 +37,10 @@ _VALID = {
 
 
 def _field(name: str):
-    return st.one_of(_VALID[name], _VALID[name], _scalar) if name in _VALID else _scalar
+    if name not in _VALID:
+        return _scalar
+    # the schema's optional fields are mostly left out, as clients do, else mostly valid
+    return st.one_of(st.none(), st.none(), _VALID[name], _VALID[name], _scalar)
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +65,10 @@ def _operations(schema: dict) -> list[dict]:
             body = op.get("requestBody", {}).get("content", {})
             for media in body.values():
                 ref = media["schema"].get("$ref", "")
-                props = comps.get(ref.rsplit("/", 1)[-1], {}).get("properties", {})
+                body_schema = comps.get(ref.rsplit("/", 1)[-1], {})
+                props = dict(body_schema.get("properties", {}))
+                for part in body_schema.get("allOf", []):  # the request schema's form model
+                    props.update(comps.get(part.get("$ref", "").rsplit("/", 1)[-1], {}).get("properties", {}))
                 for name, prop in props.items():
                     text = str(prop)
                     form[name] = "binary" in text or "contentMediaType" in text
@@ -127,6 +139,16 @@ def test_fuzz_openapi_no_5xx(fuzz_server):
         if r.status_code >= 400:
             assert r.headers["content-type"].startswith("application/problem+json"), r.text[:200]
 
+    # one well-formed job among the random ones, so the check below never depends on luck
+    jobs = next(op for op in ops if op["method"] == "POST" and op["path"] == "/v1/jobs")
+    valid = {
+        "path": {},
+        "query": {},
+        "headers": {},
+        "files": {"left": _PNG, "right": _PNG},
+        "data": {"disp_min": -4, "disp_max": 4},
+    }
+    run = example((jobs, valid))(run)
     run()
     client.close()
     print(seen["by_op"])

@@ -138,3 +138,27 @@ def test_paging(server, small_pair):
         for jid in ids:
             wait_for(c, jid)
         assert json.loads(c.get(f"/v1/jobs/{jid}/results/metadata.json").text)["inputs"]["size"]["width"] == 96
+
+
+def test_a_job_carries_its_estimate_and_one_that_cannot_fit_is_refused(tmp_path, small_pair):
+    """POST /v1/jobs answers the pre-flight estimate in its 202 body; a job whose estimate exceeds
+    DEEPSIM_WORKER_MEMORY_MB is refused with 413 and the estimate, before it is queued."""
+    from benchmarks.server_process import Server
+
+    srv = Server(tmp_path / "data", worker_memory_mb=256).start()
+    try:
+        with srv.client() as c:
+            ok = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data={**FORM, "model": "ncc"})
+            assert ok.status_code == 202, ok.text
+            est = ok.json()["estimate"]
+            assert 0 < est["peak_memory_mb"] < 256 and est["levels"][-1]["shape"] == [96, 96]
+            assert c.get(ok.headers["Location"]).json()["estimate"] == est
+            big = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data={**FORM, "model": "msaff"})
+            assert big.status_code == 413, big.text
+            body = big.json()
+            assert body["type"].endswith("too-much-memory") and body["estimate"]["peak_memory_mb"] > 256
+            assert "DEEPSIM_WORKER_MEMORY_MB" in body["detail"]
+            assert c.get("/v1/jobs").json()["total"] == 1  # the refused job was never recorded
+            wait_for(c, ok.json()["id"])
+    finally:
+        srv.stop()

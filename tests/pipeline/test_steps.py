@@ -138,3 +138,39 @@ def test_median_matches_scipy_away_from_nan_and_keeps_pixels_near_nan():
     assert np.isnan(out[0, 0])
     assert out[1, 1] == disp[1, 1]  # a NaN in its window: kept
     assert median(disp, 1) is disp
+
+
+@pytest.mark.parametrize("rows", [(0, 7), (5, 17), (13, 20), (0, 20)])
+def test_ncc_strips_give_the_rows_of_the_whole_level(rows):
+    """Window statistics computed per strip (with the image's symmetric borders) equal those of
+    the whole level: a strip's volume is the whole volume's rows."""
+    rng = np.random.default_rng(3)
+    left, right = rng.random((2, 20, 40), dtype=np.float32)
+    lv, rv = rng.random((2, 20, 40)) > 0.1
+    cost = ZeroMeanNCC(5)
+    cost.prepare(left, right, lv, rv)
+    lo = np.full((20, 40), -3, np.int32)
+    hi = np.full((20, 40), 6, np.int32)
+    whole = cost.volume(slice(0, 20), lo, hi)
+    a, b = rows
+    part = cost.volume(slice(a, b), lo[a:b], hi[a:b])
+    np.testing.assert_allclose(part.cost, whole.cost[a:b], atol=2e-6)
+
+
+def test_strips_cover_every_row_once_and_keep_to_the_budget():
+    from service.pipeline.matcher import MIN_STRIP_ROWS, plan_strips, strip_bytes
+
+    rng = np.random.default_rng(0)
+    row_band = rng.integers(5, 40, 300)
+    row_band[100:110] = 250  # a few rows with a wide interval: only their strip pays for it
+    strips = plan_strips(row_band, 500, 64, 32)
+    assert strips[0][0] == 0 and strips[-1][1] == 300
+    assert all(a[1] == b[0] for a, b in zip(strips, strips[1:]))
+    for r0, r1, e0, e1 in strips:
+        assert e0 == max(0, r0 - 32) and e1 == min(300, r1 + 32)
+        band = int(row_band[e0:e1].max())
+        assert strip_bytes(e1 - e0, 500, band) <= 64 * 2**20 or r1 - r0 == min(MIN_STRIP_ROWS, 300 - r0)
+    narrow = [r1 - r0 for r0, r1, e0, e1 in strips[:-1] if row_band[e0:e1].max() < 250]
+    wide = [r1 - r0 for r0, r1, e0, e1 in strips if row_band[e0:e1].max() == 250]
+    assert min(narrow) > max(wide)  # strips away from the wide rows are taller
+    assert plan_strips(row_band, 500, 1e6, 32) == [(0, 300, 0, 300)]  # fits: one strip, no margins

@@ -43,6 +43,7 @@ def _status(job: Job) -> JobStatus:
         error=job.error,
         attempts=job.attempts,
         parameters=dict(job.params.get("parameters", {})),
+        estimate=job.params.get("estimate"),
         links=links,
     )
 
@@ -116,12 +117,14 @@ async def submit_job(
             inputs.save_uploads, {f: u for f, u in uploads.items() if u is not None}, job_dir / "inputs"
         )
         paths.update(saved)
-        _, width = await run_in_threadpool(inputs.check_images, paths, settings.max_pixels)
+        height, width = await run_in_threadpool(inputs.check_images, paths, backend.max_pixels)
         inputs.check_range(params, width)
+        estimate = inputs.check_fits(params, (height, width), settings.worker_memory_mb)
         request = inputs.match_request(paths, params, backend.results_dir(job_id))
         stored = {
             "request": request,
             "uploads": {f: str(p) for f, p in saved.items()},
+            "estimate": estimate,
             "parameters": {
                 **params.model_dump(mode="json"),
                 "inputs": {

@@ -266,7 +266,7 @@ class FusedCost(MatchingCost):
         self.bytes_per_cell = 4 * (self.spec.costs + (2 if self.spec.aggregated else 0)) + 4 * input_count(
             self.spec.costs
         )
-        self.bytes_per_pixel = self.learned.bytes_per_pixel
+        self.bytes_per_pixel = self.learned.bytes_per_pixel + sum(c.bytes_per_pixel for c in self.nccs)
 
     @property
     def feature_seconds(self) -> float:

@@ -1,7 +1,8 @@
 """Zero-mean normalised cross-correlation on a square window, as a banded cost.
 
-cost = (1 - ncc) / 2 in [0, 1]. Window statistics use reflected borders; a cell is a
-candidate only when its right pixel x - d is inside the right image and valid.
+cost = (1 - ncc) / 2 in [0, 1]. Window statistics use reflected borders and are computed per
+row strip; a cell is a candidate only when its right pixel x - d is inside the right image and
+valid.
 """
 
 from __future__ import annotations
@@ -13,40 +14,62 @@ from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.volume import INVALID, BandedVolume
 
 
+def symmetric_index(idx: np.ndarray, n: int) -> np.ndarray:
+    """Indices into 0 .. n-1 with symmetric borders (NumPy's ``symmetric`` pad, SciPy's
+    ``reflect``: d c b a | a b c d | d c b a)."""
+    period = 2 * n
+    idx = np.mod(idx, period)
+    return np.where(idx >= n, period - 1 - idx, idx)
+
+
 class ZeroMeanNCC(MatchingCost):
+    """Zero-mean NCC whose window statistics are computed per row strip (only the strip's rows
+    and their window margins are held), so the level costs no whole-image arrays of its own."""
+
     name = "ncc"
+    #: the strip's padded images, window means and standard deviations, float32 (bytes per pixel)
+    bytes_per_pixel = 8 * 4
 
     def __init__(self, window: int = 7, eps: float = 1e-5) -> None:
         if window < 1 or window % 2 == 0:
             raise ValueError("NCC window must be odd and positive")
         self.window = window
         self.eps = np.float32(eps)
+        self.shape: tuple[int, int] | None = None
 
     def mirror(self) -> ZeroMeanNCC:
         return ZeroMeanNCC(self.window, float(self.eps))
 
     def prepare(self, left, right, left_valid, right_valid) -> None:
-        w, half = self.window, self.window // 2
-        left = left.astype(np.float32, copy=False)
-        right = right.astype(np.float32, copy=False)
-        # Windows read mirrored borders; the padded copies make every window exact.
-        self.left_pad = np.pad(left, half, mode="symmetric")
-        self.right_pad = np.pad(right, half, mode="symmetric")
+        self.left = left
+        self.right = right
         self.shape = left.shape
         self.left_valid = left_valid
         self.right_valid = right_valid
-        self.mean_l = uniform_filter(left, w, mode="reflect")
-        self.mean_r = uniform_filter(right, w, mode="reflect")
-        var_l = uniform_filter(left * left, w, mode="reflect") - self.mean_l**2
-        var_r = uniform_filter(right * right, w, mode="reflect") - self.mean_r**2
-        self.std_l = np.sqrt(np.maximum(var_l, 0) + self.eps)
-        self.std_r = np.sqrt(np.maximum(var_r, 0) + self.eps)
+
+    def _strip(self, r0: int, r1: int) -> None:
+        """Padded images (rows r0 - half .. r1 + half, columns padded by half) and window
+        statistics (rows r0 .. r1) of one strip, with the image's symmetric borders."""
+        assert self.shape is not None, "prepare() first"
+        h = self.shape[0]
+        w, half = self.window, self.window // 2
+        rows = symmetric_index(np.arange(r0 - half, r1 + half), h)
+        out = []
+        for image in (self.left, self.right):
+            slab = np.asarray(image[rows], np.float32)
+            pad = np.pad(slab, ((0, 0), (half, half)), mode="symmetric")
+            mean = uniform_filter(slab, w, mode="reflect")
+            var = uniform_filter(slab * slab, w, mode="reflect") - mean**2
+            std = np.sqrt(np.maximum(var, 0) + self.eps)
+            out.append((pad, mean[half : half + r1 - r0], std[half : half + r1 - r0]))
+        (self.left_pad, self.mean_l, self.std_l), (self.right_pad, self.mean_r, self.std_r) = out
 
     #: columns per block: each block loops only over its own disparities, on the bounding
     #: box of the pixels that need each one, so the work follows the band, not the range
     block = 128
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
+        self._strip(rows.start, rows.stop)
         vol = BandedVolume.from_intervals(lo, hi)
         n, w, k = vol.shape
         # A trash cell at index k takes the writes of non-candidates.
@@ -59,6 +82,7 @@ class ZeroMeanNCC(MatchingCost):
 
     def _fill_block(self, buf, r0: int, c0: int, lo: np.ndarray, hi: np.ndarray, offset: np.ndarray) -> None:
         """Costs of columns [c0, c0 + lo.shape[1]) of the strip starting at image row r0."""
+        assert self.shape is not None, "prepare() first"
         h_img, w_img = self.shape
         half = self.window // 2
         k = buf.shape[2] - 1
@@ -77,14 +101,14 @@ class ZeroMeanNCC(MatchingCost):
             x1 = min(c0 + int(cols_any[-1]) + 1, w_img + d)
             if x0 >= x1:
                 continue
-            ya, yb = r0 + ra, r0 + rb
+            ya, yb = r0 + ra, r0 + rb  # image rows; the strip's arrays start at row r0
             prod = (
-                self.left_pad[ya : yb + 2 * half, x0 : x1 + 2 * half]
-                * self.right_pad[ya : yb + 2 * half, x0 - d : x1 - d + 2 * half]
+                self.left_pad[ra : rb + 2 * half, x0 : x1 + 2 * half]
+                * self.right_pad[ra : rb + 2 * half, x0 - d : x1 - d + 2 * half]
             )
             cross = uniform_filter(prod, self.window, mode="constant")[half : half + rb - ra, half : half + x1 - x0]
-            cross -= self.mean_l[ya:yb, x0:x1] * self.mean_r[ya:yb, x0 - d : x1 - d]
-            cross /= self.std_l[ya:yb, x0:x1] * self.std_r[ya:yb, x0 - d : x1 - d]
+            cross -= self.mean_l[ra:rb, x0:x1] * self.mean_r[ra:rb, x0 - d : x1 - d]
+            cross /= self.std_l[ra:rb, x0:x1] * self.std_r[ra:rb, x0 - d : x1 - d]
             np.clip(cross, -1.0, 1.0, out=cross)
             cost = (1.0 - cross) * np.float32(0.5)
             la, lb = x0 - c0, x1 - c0  # block-local columns

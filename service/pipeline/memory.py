@@ -1,0 +1,133 @@
+"""What a match will hold and take, before it runs: peak resident memory and seconds.
+
+The model follows the matcher: a fixed part (interpreter, NumPy, SciPy, onnxruntime, the
+models' sessions), a whole-image part (inputs, pyramid, per-level images, intervals, the cost's
+prepared arrays, learned features, output maps) that grows with the pixels, and the strip part
+that ``memory_budget_mb`` bounds (``matcher.plan_strips``, ``STRIP_BYTES_PER_CELL``). The
+constants are fitted to peak RSS measured on this project's CPU machines; refit them with
+``python -m benchmarks.memory_large --calibrate``, which prints the estimate beside the measured
+peak for each run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.pipeline import pyramid
+
+#: interpreter, NumPy, SciPy, onnxruntime and the image libraries, loaded (MiB)
+BASE_MB = 60.0
+#: a learned model's sessions and their arenas (MiB)
+LEARNED_FIXED_MB = 250.0
+#: whole-image bytes per full-resolution pixel of an NCC match: the pair (native, float32, masks),
+#: the pyramid, a level's intervals, the NCC statistics of both views and the output maps
+WHOLE_BYTES_PER_PIXEL = 90.0
+#: bytes per level pixel of the whole-level features of both views (float32, 64 channels), held
+#: for learned levels up to ``WHOLE_FEATURE_SIDE`` px per side
+LEARNED_BYTES_PER_LEVEL_PIXEL = 2 * 64 * 4 + 200.0
+WHOLE_FEATURE_SIDE = 1024
+#: an NCC cost's strip arrays (``ZeroMeanNCC.bytes_per_pixel``)
+NCC_STRIP_BYTES_PER_PIXEL = 8 * 4
+#: the widest interval of a row assumed at levels below the top (candidates; the top level uses
+#: its whole range): typical of scenes with depth jumps, capped by ``MatchConfig.max_band``
+TYPICAL_ROW_BAND = 96
+#: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
+#: project's 2-CPU machines (``python -m benchmarks.learned_speed``)
+SECONDS_PER_MP = {"ncc": 15.0, "cosine": 25.0, "mlp": 90.0, "fused": 50.0}
+
+
+@dataclass
+class LevelEstimate:
+    index: int
+    shape: tuple[int, int]
+    matcher: str
+    band: int
+    strips: int
+    peak_mb: float
+
+    def as_dict(self) -> dict:
+        return {
+            "index": self.index,
+            "shape": list(self.shape),
+            "matcher": self.matcher,
+            "band": self.band,
+            "strips": self.strips,
+            "peak_memory_mb": round(self.peak_mb, 1),
+        }
+
+
+@dataclass
+class Estimate:
+    """Peak resident memory (MiB) and wall time (s) of a match, and the levels behind them."""
+
+    peak_memory_mb: float
+    seconds: float
+    levels: list[LevelEstimate] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {
+            "peak_memory_mb": round(self.peak_memory_mb, 1),
+            "seconds": round(self.seconds, 1),
+            "levels": [lv.as_dict() for lv in self.levels],
+        }
+
+
+def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Estimate:
+    """The estimate for a pair of ``shape`` (H, W) and range [disp_min, disp_max] under
+    ``config`` (a ``MatchConfig``; its model, similarity and learned levels resolved)."""
+    from service.pipeline.matcher import learned_level_set, plan_strips, strip_bytes
+
+    learned = learned_level_set(config)
+    matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
+    plan = pyramid.plan_levels(
+        shape, disp_min, disp_max, matchers, config.levels, config.max_coarse_range, config.min_coarse_size
+    )
+    h0, w0 = shape
+    fixed = BASE_MB + (LEARNED_FIXED_MB if any(lv.matcher != "ncc" for lv in plan) else 0.0)
+    whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
+    per_cell, per_pixel = _cost_bytes(config)
+    levels, peak = [], 0.0
+    for i, lvl in enumerate(plan):
+        h, w = lvl.shape
+        band = lvl.disp_max - lvl.disp_min + 1 if i == 0 else min(TYPICAL_ROW_BAND, config.max_band)
+        band = min(band, config.max_band)
+        is_learned = lvl.matcher != "ncc"
+        cell, pixel = (per_cell, per_pixel) if is_learned else (0, NCC_STRIP_BYTES_PER_PIXEL)
+        strips = plan_strips(np.full(h, band), w, config.memory_budget_mb, config.strip_margin, pixel, cell)
+        strip_mb = max(strip_bytes(e1 - e0, w, band, pixel, cell) for _, _, e0, e1 in strips)
+        level_mb = strip_mb / 2**20
+        if is_learned and max(h, w) <= WHOLE_FEATURE_SIDE:
+            level_mb += LEARNED_BYTES_PER_LEVEL_PIXEL * h * w / 2**20
+        levels.append(LevelEstimate(lvl.index, (h, w), lvl.matcher, band, len(strips), fixed + whole + level_mb))
+        peak = max(peak, fixed + whole + level_mb)
+    finest = plan[-1].matcher
+    kind = "ncc" if finest == "ncc" else config.similarity
+    seconds = SECONDS_PER_MP.get(kind, SECONDS_PER_MP["ncc"]) * h0 * w0 / 1e6
+    return Estimate(peak, seconds, levels)
+
+
+def max_pixels_for(memory_mb: float) -> int:
+    """The pixels per image whose whole-image part fits ``memory_mb`` beside the fixed part of a
+    learned model and the default strip budget (each job's own estimate is checked too)."""
+    from service.pipeline.matcher import MatchConfig
+
+    free = memory_mb - BASE_MB - LEARNED_FIXED_MB - MatchConfig().memory_budget_mb
+    return max(1_000_000, int(free * 2**20 / WHOLE_BYTES_PER_PIXEL))
+
+
+def _cost_bytes(config) -> tuple[int, int]:
+    """(bytes per cell, bytes per pixel) a learned level's cost adds to a strip (its
+    ``MatchingCost.bytes_per_cell`` and ``bytes_per_pixel``)."""
+    if config.model == "ncc":
+        return 0, NCC_STRIP_BYTES_PER_PIXEL
+    if config.similarity == "fused":
+        return 4 * (3 + 2) + 4 * 15, 2 * 64 * 4 + 3 * NCC_STRIP_BYTES_PER_PIXEL
+    return 0, 2 * 64 * 4
+
+
+def _strip_bytes(rows: int, width: int, band: int, learned: bool, per_cell: int, per_pixel: int) -> float:
+    from service.pipeline.matcher import strip_bytes
+
+    return float(strip_bytes(rows, width, band, per_pixel if learned else 0, per_cell if learned else 0))

@@ -1,0 +1,161 @@
+"""Nodata contracts and bounded bands on satellite-like inputs: ragged nodata borders, isolated
+valid pixels along them, a nodata band in the right image only, 16-bit samples."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import tifffile
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from service.pipeline.matcher import MatchConfig, match
+from service.synthetic import random_dot_scene
+
+GDAL_NODATA = 42113
+
+
+def satellite_like(size=192, seed=0, isolated=True):
+    """A 16-bit pair with ragged left/right nodata borders (0 = nodata), isolated valid pixels
+    scattered in the nodata along the left border, and rows 40-49 nodata in the right image only."""
+    rng = np.random.default_rng(seed)
+    s = random_dot_scene(size, seed=seed, depth=2.0)
+    left = (s.left * 3000 + 500).astype(np.uint16)
+    right = (s.right * 3000 + 500).astype(np.uint16)
+    h, w = left.shape
+    edge = (12 + 8 * np.sin(np.arange(h) / 7.0) + rng.integers(0, 5, h)).astype(int)  # ragged border
+    lv = np.arange(w)[None, :] >= edge[:, None]
+    lv &= np.arange(w)[None, :] < (w - 6 - edge[::-1, None] // 2)
+    if isolated:
+        ys = rng.integers(0, h, 60)
+        xs = rng.integers(0, 6, 60)
+        lv[ys, xs] = True  # isolated valid pixels inside the nodata border
+    rv = np.roll(lv, -3, axis=1)
+    rv[40:50] = False
+    left[~lv] = 0
+    right[~rv] = 0
+    return s, left, right, lv, rv
+
+
+def _grey(a, valid_a, b, valid_b):
+    from service.io.images import normalise_pair
+
+    return normalise_pair(a, b, valid_a, valid_b)
+
+
+def test_nan_exactly_at_left_nodata_and_bands_bounded():
+    s, left, right, lv, rv = satellite_like()
+    gl, gr = _grey(left, lv, right, rv)
+    trace = []
+    r = match(gl, gr, -20, 30, lv, rv, MatchConfig(), trace=trace)
+    assert np.array_equal(np.isnan(r.disparity), ~lv)
+    assert r.occlusion[40:50][lv[40:50]].all()  # no right pixel: occluded, yet a value is given
+    # isolated pixels take their nearest neighbour's interval: no level's widest band reaches the
+    # full range because of them
+    *_, lv2, rv2 = satellite_like(isolated=False)
+    trace2 = []
+    g2l, g2r = _grey(left, lv2, right, rv2)
+    r2 = match(g2l, g2r, -20, 30, lv2, rv2, MatchConfig(), trace=trace2)
+    for lvl, lvl2 in zip(r.levels[1:], r2.levels[1:]):
+        assert lvl.widest_band <= lvl2.widest_band + 8, (lvl, lvl2)
+        assert lvl.capped_pixels == 0
+    ok = lv & ~r.occlusion.astype(bool)
+    assert (np.abs(r.disparity - s.disparity)[ok] > 1).mean() < 0.05
+
+
+def test_the_band_cap_narrows_and_counts():
+    s, left, right, lv, rv = satellite_like(isolated=False)
+    gl, gr = _grey(left, lv, right, rv)
+    trace = []
+    r = match(gl, gr, -20, 30, lv, rv, MatchConfig(max_band=12), trace=trace)
+    for t, lvl in zip(trace, r.levels):
+        width = np.where(t["valid"], t["hi"] - t["lo"] + 1, 0)
+        assert width.max() <= 12 and lvl.widest_band <= 12
+    assert sum(lvl.capped_pixels for lvl in r.levels) > 0
+    assert np.array_equal(np.isnan(r.disparity), ~lv)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), holes=st.integers(0, 12), band_rows=st.integers(0, 20))
+def test_nan_only_at_nodata_for_random_masks(seed, holes, band_rows):
+    rng = np.random.default_rng(seed)
+    s = random_dot_scene(64, seed=seed % 7)
+    lv = np.ones((64, 64), bool)
+    rv = np.ones((64, 64), bool)
+    for _ in range(holes):  # rectangles of nodata in either image
+        y, x = rng.integers(0, 60, 2)
+        hh, ww = rng.integers(1, 20, 2)
+        (lv if rng.random() < 0.5 else rv)[y : y + hh, x : x + ww] = False
+    if band_rows:
+        y = int(rng.integers(0, 64 - band_rows))
+        rv[y : y + band_rows] = False
+    if not lv.any() or not rv.any():
+        return
+    trace = []
+    r = match(s.left, s.right, -12, 16, lv, rv, MatchConfig(max_band=24), trace=trace)
+    assert np.array_equal(np.isnan(r.disparity), ~lv)
+    assert all(np.where(t["valid"], t["hi"] - t["lo"] + 1, 0).max() <= 24 for t in trace)
+    assert ((r.similarity >= 0) & (r.similarity <= 1)).all()
+
+
+def test_strips_change_results_only_at_their_seams():
+    """SGM paths restart at strip edges (32-row margins), so a budget that cuts the level into
+    strips changes a few pixels; it never changes nodata or the occlusion contract."""
+    s, left, right, lv, rv = satellite_like(isolated=False)
+    gl, gr = _grey(left, lv, right, rv)
+    whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024))
+    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=2))
+    assert np.array_equal(np.isnan(whole.disparity), np.isnan(parts.disparity))
+    diff = np.abs(np.nan_to_num(whole.disparity) - np.nan_to_num(parts.disparity))
+    assert (diff > 1).mean() < 0.01, (diff > 1).mean()
+
+
+def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
+    s, left, right, lv, rv = satellite_like(size=768)
+    for name, img in (("left", left), ("right", right)):
+        tifffile.imwrite(tmp_path / f"{name}.tif", img, extratags=[(GDAL_NODATA, "s", 0, "0", True)])
+    args = [
+        "match",
+        str(tmp_path / "left.tif"),
+        str(tmp_path / "right.tif"),
+        "--disp-min",
+        "-48",
+        "--disp-max",
+        "48",
+        "--memory-mb",
+        "128",
+    ]
+    est = subprocess.run([sys.executable, "-m", "service.cli", *args, "--estimate"], capture_output=True, text=True)
+    assert est.returncode == 0, est.stderr
+    estimate = json.loads(est.stdout)
+    wrapper = (  # VmHWM: this process's own peak (ru_maxrss would keep the forking parent's)
+        "from service.cli import main; import sys; rc = main(sys.argv[1:]);"
+        "print(next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')));"
+        "sys.exit(rc)"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", wrapper, *args, "--out", str(tmp_path / "o"), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stderr
+    peak_mb = int(run.stdout.split()[-1]) / 1024
+    assert abs(estimate["peak_memory_mb"] - peak_mb) <= 0.25 * peak_mb, (estimate, peak_mb)
+    # the budget bounds the strip work: the peak stays under the fixed and whole-image parts plus it
+    from service.pipeline import memory
+
+    bound = memory.BASE_MB + memory.WHOLE_BYTES_PER_PIXEL * 768 * 768 / 2**20 + 128 + 64
+    assert peak_mb < bound, (peak_mb, bound)
+    d = tifffile.imread(tmp_path / "o" / "disparity.tif")
+    assert np.array_equal(np.isnan(d), ~lv)
+
+
+@pytest.mark.parametrize("budget", [0, -1])
+def test_a_budget_must_be_positive(budget):
+    from service.pipeline.matcher import ConfigError
+
+    with pytest.raises(ConfigError, match="memory_budget_mb"):
+        MatchConfig(memory_budget_mb=budget)
