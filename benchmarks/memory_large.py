@@ -28,7 +28,7 @@ CALIBRATION = [(256, 32, 384), (512, 32, 384), (1024, 64, 384), (1024, 64, 128),
 def make_pair(folder: Path, size: int, nodata: bool) -> None:
     code = (
         "import sys, numpy as np, tifffile; from service.synthetic import random_dot_scene;"
-        f"s = random_dot_scene({size}, seed=5, depth={size / 1024:.3f} * 4.0); l, r = s.as_uint(8);"
+        f"s = random_dot_scene({size}, seed=5, depth=4.0); l, r = s.as_uint(8);"
         "l = l.astype(np.uint16) * 12 + 300; r = r.astype(np.uint16) * 12 + 300;"
         "occ = s.occluded.copy(); truth = s.disparity.copy()\n"
         f"if {nodata}:\n"

@@ -33,7 +33,7 @@ def test_ncc_matches_a_per_cell_reference(window):
     left = rng.random((h, w), dtype=np.float32)
     right = np.roll(left, -2, axis=1) + 0.05 * rng.random((h, w), dtype=np.float32)
     lv = np.ones((h, w), bool)
-    rv = rng.random((h, w)) > 0.1  # some right nodata
+    rv = np.ones((h, w), bool)  # nodata: test_ncc_near_nodata_uses_the_valid_pairs_only
     lo = rng.integers(-3, 4, (h, w)).astype(np.int32)
     hi = lo + rng.integers(0, 4, (h, w)).astype(np.int32)
     cost = ZeroMeanNCC(window)
@@ -174,3 +174,55 @@ def test_strips_cover_every_row_once_and_keep_to_the_budget():
     wide = [r1 - r0 for r0, r1, e0, e1 in strips if row_band[e0:e1].max() == 250]
     assert min(narrow) > max(wide)  # strips away from the wide rows are taller
     assert plan_strips(row_band, 500, 1e6, 32) == [(0, 300, 0, 300)]  # fits: one strip, no margins
+
+
+def _masked_reference(left, right, lv, rv, y, x, d, window):
+    """Zero-mean NCC of one cell over the pixel pairs valid in both windows (symmetric borders)."""
+    half = window // 2
+    lp = np.pad(left.astype(np.float64), half, mode="symmetric")
+    rp = np.pad(right.astype(np.float64), half, mode="symmetric")
+    lvp = np.pad(lv, half, mode="symmetric")
+    rvp = np.pad(rv, half, mode="symmetric")
+    a = lp[y : y + window, x : x + window].ravel()
+    b = rp[y : y + window, x - d : x - d + window].ravel()
+    both = (lvp[y : y + window, x : x + window] & rvp[y : y + window, x - d : x - d + window]).ravel()
+    if both.sum() < max(3, window * window / 3):
+        return None
+    a, b = a[both], b[both]
+    a, b = a - a.mean(), b - b.mean()
+    eps = 1e-5
+    ncc = (a * b).mean() / np.sqrt((a.var() + eps) * (b.var() + eps))
+    return (1 - np.clip(ncc, -1, 1)) / 2
+
+
+def test_ncc_near_nodata_uses_the_valid_pairs_only():
+    rng = np.random.default_rng(5)
+    h, w = 16, 30
+    left = rng.random((h, w), dtype=np.float32)
+    right = np.roll(left, -2, axis=1) + 0.05 * rng.random((h, w), dtype=np.float32)
+    lv = np.ones((h, w), bool)
+    rv = np.ones((h, w), bool)
+    lv[4:9, 6:11] = False  # a hole in each view
+    rv[9:13, 18:22] = False
+    lv[:, :2] = False  # a border
+    left[~lv] = 0.0  # fill values must not matter
+    right[~rv] = 1.0
+    cost = ZeroMeanNCC(5)
+    cost.prepare(left, right, lv, rv)
+    lo = np.full((h, w), -1, np.int32)
+    hi = np.full((h, w), 4, np.int32)
+    vol = cost.volume(slice(0, h), lo, hi)
+    checked = 0
+    for y in range(h):
+        for x in range(w):
+            for k in range(vol.band):
+                d = int(vol.offset[y, x]) + k
+                inside = 0 <= x - d < w and lv[y, x] and rv[y, x - d]
+                ref = _masked_reference(left, right, lv, rv, y, x, d, 5) if inside else None
+                got = vol.cost[y, x, k]
+                if ref is None:
+                    assert got == INVALID, (y, x, d)
+                else:
+                    assert got == pytest.approx(ref, abs=2e-3), (y, x, d)
+                    checked += 1
+    assert checked > 1500

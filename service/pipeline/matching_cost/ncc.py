@@ -2,13 +2,14 @@
 
 cost = (1 - ncc) / 2 in [0, 1]. Window statistics use reflected borders and are computed per
 row strip; a cell is a candidate only when its right pixel x - d is inside the right image and
-valid.
+valid. Where either window reaches nodata, the statistics are taken over the pixel pairs valid
+in both windows only (a cell with fewer than a third of its window valid is no candidate).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import uniform_filter
+from scipy.ndimage import minimum_filter, uniform_filter
 
 from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.volume import INVALID, BandedVolume
@@ -46,6 +47,8 @@ class ZeroMeanNCC(MatchingCost):
         self.shape = left.shape
         self.left_valid = left_valid
         self.right_valid = right_valid
+        #: no nodata in either view: every window is whole, no masked statistics needed
+        self.all_valid = bool(left_valid.all() and right_valid.all())
 
     def _strip(self, r0: int, r1: int) -> None:
         """Padded images (rows r0 - half .. r1 + half, columns padded by half) and window
@@ -63,6 +66,36 @@ class ZeroMeanNCC(MatchingCost):
             std = np.sqrt(np.maximum(var, 0) + self.eps)
             out.append((pad, mean[half : half + r1 - r0], std[half : half + r1 - r0]))
         (self.left_pad, self.mean_l, self.std_l), (self.right_pad, self.mean_r, self.std_r) = out
+        if not self.all_valid:
+            masks = []
+            for valid in (self.left_valid, self.right_valid):
+                slab = np.asarray(valid[rows], bool)
+                full = minimum_filter(slab, w, mode="reflect")[half : half + r1 - r0]
+                masks.append((np.pad(slab, ((0, 0), (half, half)), mode="symmetric").astype(np.float32), full))
+            (self.valid_l_pad, self.full_l), (self.valid_r_pad, self.full_r) = masks
+
+    def _masked(self, ra: int, rb: int, x0: int, x1: int, d: int) -> tuple[np.ndarray, np.ndarray]:
+        """NCC cost over the pixels valid in both windows, and whether enough of them are
+        (at least a third of the window), for the box of strip rows [ra, rb) and columns [x0, x1)."""
+        w, half = self.window, self.window // 2
+        sl_l = (slice(ra, rb + 2 * half), slice(x0, x1 + 2 * half))
+        sl_r = (slice(ra, rb + 2 * half), slice(x0 - d, x1 - d + 2 * half))
+        both = self.valid_l_pad[sl_l] * self.valid_r_pad[sl_r]
+        lp, rp = self.left_pad[sl_l] * both, self.right_pad[sl_r] * both
+        crop = (slice(half, half + rb - ra), slice(half, half + x1 - x0))
+
+        def mean(a: np.ndarray) -> np.ndarray:
+            return uniform_filter(a, w, mode="constant")[crop]
+
+        n = mean(both)
+        safe = np.maximum(n, np.float32(1e-6))
+        ml, mr = mean(lp) / safe, mean(rp) / safe
+        var_l = mean(lp * self.left_pad[sl_l]) / safe - ml * ml
+        var_r = mean(rp * self.right_pad[sl_r]) / safe - mr * mr
+        cov = mean(lp * self.right_pad[sl_r]) / safe - ml * mr
+        ncc = cov / np.sqrt((np.maximum(var_l, 0) + self.eps) * (np.maximum(var_r, 0) + self.eps))
+        np.clip(ncc, -1.0, 1.0, out=ncc)
+        return ((1.0 - ncc) * np.float32(0.5)).astype(np.float32), n * (w * w) >= max(3.0, w * w / 3.0)
 
     #: columns per block: each block loops only over its own disparities, on the bounding
     #: box of the pixels that need each one, so the work follows the band, not the range
@@ -113,6 +146,12 @@ class ZeroMeanNCC(MatchingCost):
             cost = (1.0 - cross) * np.float32(0.5)
             la, lb = x0 - c0, x1 - c0  # block-local columns
             ok = need[ra:rb, la:lb] & self.left_valid[ya:yb, x0:x1] & self.right_valid[ya:yb, x0 - d : x1 - d]
+            if not self.all_valid:  # windows that reach nodata: statistics over the valid pairs only
+                partial = ok & ~(self.full_l[ra:rb, x0:x1] & self.full_r[ra:rb, x0 - d : x1 - d])
+                if partial.any():
+                    masked, enough = self._masked(ra, rb, x0, x1, d)
+                    cost = np.where(partial, masked, cost)
+                    ok &= ~partial | enough
             idx = d - offset[ra:rb, la:lb]
             idx[~ok] = k
             np.put_along_axis(buf[ra:rb, x0:x1], idx[:, :, None], cost[:, :, None], axis=2)
