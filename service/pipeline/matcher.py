@@ -91,7 +91,7 @@ class MatchConfig:
     median_size: int = 5
     fill_occlusions: bool = True
     fill_mismatches: bool = True
-    memory_budget_mb: float = 1024.0
+    memory_budget_mb: float = 2048.0
     strip_margin: int = 32
     #: the widest search interval of a pixel, candidates at its level: wider ones (isolated
     #: pixels beside a large depth jump) are narrowed around their middle, and each level's

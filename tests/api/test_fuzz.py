@@ -139,8 +139,7 @@ def test_fuzz_openapi_no_5xx(fuzz_server):
         if r.status_code >= 400:
             assert r.headers["content-type"].startswith("application/problem+json"), r.text[:200]
 
-    # one well-formed job among the random ones, so the check below never depends on luck
-    jobs = next(op for op in ops if op["method"] == "POST" and op["path"] == "/v1/jobs")
+    # one well-formed match and one job among the random ones, so the checks below never depend on luck
     valid = {
         "path": {},
         "query": {},
@@ -148,7 +147,9 @@ def test_fuzz_openapi_no_5xx(fuzz_server):
         "files": {"left": _PNG, "right": _PNG},
         "data": {"disp_min": -4, "disp_max": 4},
     }
-    run = example((jobs, valid))(run)
+    for path in ("/v1/jobs", "/v1/match"):
+        op = next(op for op in ops if op["method"] == "POST" and op["path"] == path)
+        run = example((op, valid))(run)
     run()
     client.close()
     print(seen["by_op"])
