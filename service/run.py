@@ -24,6 +24,7 @@ __all__ = [
     "MatchRequest",
     "SIGN_CONVENTION",
     "config_for",
+    "estimate_for",
     "estimate_match",
     "resolve_model",
     "resolve_range",
@@ -44,7 +45,7 @@ def resolve_range(width: int, disp_min: int | None, disp_max: int | None, label:
     return int(disp_min), int(disp_max)
 
 
-def resolve_model(params: MatchParams, label: Label = str) -> tuple[str, str, registry.ModelCard | None]:
+def resolve_model(params: MatchParams) -> tuple[str, str, registry.ModelCard | None]:
     """(model, similarity, card) of a request: unset fields take the defaults the cards name
     (the default model, then its default similarity). Unknown or corrupt models raise ModelError;
     a similarity or precision the model does not ship raises RequestError naming the field."""
@@ -64,11 +65,17 @@ def resolve_model(params: MatchParams, label: Label = str) -> tuple[str, str, re
     return name, sim, card
 
 
-def config_for(params: MatchParams, base: MatchConfig | None = None, label: Label = str) -> MatchConfig:
+def config_for(params: MatchParams, base: MatchConfig | None = None) -> MatchConfig:
     """The matcher's configuration for ``params``: ``base`` (default MatchConfig()) with the
     resolved model, similarity and precision, the levels and the penalty overrides asked for, and
     the card's default learned levels where neither names them. ``base`` is not modified."""
-    model, similarity, card = resolve_model(params, label)
+    return _config_and_card(params, base)[0]
+
+
+def _config_and_card(
+    params: MatchParams, base: MatchConfig | None = None
+) -> tuple[MatchConfig, registry.ModelCard | None]:
+    model, similarity, card = resolve_model(params)
     base = base or MatchConfig()
     learned = params.learned_levels if params.learned_levels is not None else base.learned_levels
     if learned is None and card is not None:
@@ -79,21 +86,28 @@ def config_for(params: MatchParams, base: MatchConfig | None = None, label: Labe
     if params.levels is not None:
         changes["levels"] = params.levels
     changes.update(params.penalty_overrides())
-    return dataclasses.replace(base, **changes)
+    return dataclasses.replace(base, **changes), card
+
+
+def estimate_for(
+    params: MatchParams, shape: tuple[int, int], base: MatchConfig | None = None, label: Label = str
+) -> dict:
+    """The pre-flight estimate of matching a pair of ``shape`` (H, W) with ``params``: peak
+    resident memory (MiB), seconds and the planned levels (``service.pipeline.memory``)."""
+    disp_min, disp_max = resolve_range(shape[1], params.disp_min, params.disp_max, label)
+    return memory.estimate(shape, disp_min, disp_max, config_for(params, base)).as_dict()
 
 
 def estimate_match(
     req: MatchRequest, config: MatchConfig | None = None, max_pixels: int | None = None, label: Label = str
 ) -> dict:
-    """The pre-flight estimate of ``run_match(req, config)``: peak resident memory (MiB), seconds
-    and the planned levels, from the images' headers only (nothing decoded, nothing matched)."""
-    config = config_for(req, config, label)
+    """The pre-flight estimate of ``run_match(req, config)``, from the images' headers only
+    (nothing decoded, nothing matched)."""
     h, w = images.probe(req.left, max_pixels)
     rh, rw = images.probe(req.right, max_pixels)
     if (rh, rw) != (h, w):
         raise RequestError.one("right", f"left {w}x{h} and right {rw}x{rh} differ in size")
-    disp_min, disp_max = resolve_range(w, req.disp_min, req.disp_max, label)
-    return memory.estimate((h, w), disp_min, disp_max, config).as_dict()
+    return estimate_for(req, (h, w), config, label)
 
 
 def run_match(
@@ -109,8 +123,7 @@ def run_match(
     ``max_pixels`` refuses larger images from their header, before decoding; ``label`` spells
     field names in errors (``service.core.request.cli_flag`` for the command line).
     """
-    config = config_for(req, config, label)
-    card = None if config.model == "ncc" else registry.get(config.model)
+    config, card = _config_and_card(req, config)
     t0 = time.perf_counter()
     left = images.read_image(req.left, max_pixels)
     right = images.read_image(req.right, max_pixels)
@@ -130,7 +143,6 @@ def run_match(
             "right", f"left is {left.data.dtype} but right is {right.data.dtype}; the pair must have one sample type"
         )
     l_img, r_img = images.normalise_pair(left.data, right.data, lv, rv)
-    assert r_img is not None
     t_read = time.perf_counter() - t0
     result = match(l_img, r_img, disp_min, disp_max, lv, rv, config, progress)
     meta = metadata(req, config, result, left, disp_min, disp_max, card)

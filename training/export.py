@@ -21,7 +21,6 @@ import torch
 import torch.nn.functional as F
 
 from service.inference import card as card_schema
-from service.inference.card import sha256_file
 from training import models
 from training.data.tiles import INPUT_MEAN, INPUT_STD
 from training.evaluation import load_checkpoint
@@ -312,10 +311,8 @@ def export_checkpoint(
         "name": name,
         "architecture": arch,
         "files": {
-            feat_path.name: {"sha256": sha256_file(feat_path), "bytes": feat_path.stat().st_size},
-            mlp_path.name: {"sha256": sha256_file(mlp_path), "bytes": mlp_path.stat().st_size},
-            embed_path.name: {"sha256": sha256_file(embed_path), "bytes": embed_path.stat().st_size},
-            head_path.name: {"sha256": sha256_file(head_path), "bytes": head_path.stat().st_size},
+            p.name: card_schema.FileEntry.of(p).model_dump(exclude_none=True)
+            for p in (feat_path, mlp_path, embed_path, head_path)
         },
         "mlp_split": {"embed": embed_path.name, "head": head_path.name},
         "parity_max_abs": {

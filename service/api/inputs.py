@@ -60,14 +60,9 @@ def check_range(params: MatchParams, width: int) -> None:
 def check_fits(params: MatchParams, shape: tuple[int, int], worker_memory_mb: float) -> dict:
     """The job's pre-flight estimate (``service.pipeline.memory``); 413 with the estimate when it
     cannot fit a worker's memory (``DEEPSIM_WORKER_MEMORY_MB``)."""
-    from service.core.request import default_range
-    from service.pipeline import memory
-    from service.run import config_for
+    from service.run import estimate_for
 
-    dmin, dmax = (params.disp_min, params.disp_max)
-    if dmin is None or dmax is None:
-        dmin, dmax = default_range(shape[1])
-    est = memory.estimate(shape, dmin, dmax, config_for(params)).as_dict()
+    est = estimate_for(params, shape)
     if est["peak_memory_mb"] > worker_memory_mb:
         raise Problem(
             413,

@@ -12,17 +12,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 from pydantic_core import PydanticCustomError, PydanticUndefined
 
-from service.core.choices import PRECISIONS, SIMILARITIES
+from service.core.choices import P2_MODES, PRECISIONS, SIMILARITIES, P2Mode, Precision, Similarity
 from service.errors import InputError
 
-Similarity = Literal["cosine", "mlp", "fused"]
-Precision = Literal["fp32", "int8"]
-P2Mode = Literal["adaptive", "constant"]
 #: how a caller spells a field: ``str`` (HTTP, manifest) or ``cli_flag``
 Label = Callable[[str], str]
 
@@ -231,7 +228,7 @@ def field_error(err: Mapping[str, Any], label: Label = str) -> FieldError:
 
 
 def _choices(field: str | None, ctx: Mapping[str, Any]) -> str:
-    options = {"similarity": SIMILARITIES, "precision": PRECISIONS, "p2_mode": ("adaptive", "constant")}
+    options = {"similarity": SIMILARITIES, "precision": PRECISIONS, "p2_mode": P2_MODES}
     if field in options:
         return ", ".join(options[field])
     return str(ctx.get("expected", "?")).replace("'", "")

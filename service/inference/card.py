@@ -28,6 +28,11 @@ class FileEntry(_Entry):
     #: int8 for the statically quantised feature graph
     precision: str | None = None
 
+    @classmethod
+    def of(cls, path: Path, **extra: Any) -> FileEntry:
+        """The entry of the file at ``path``: its SHA-256 and size, and ``extra`` fields."""
+        return cls(sha256=sha256_file(path), bytes=path.stat().st_size, **extra)
+
 
 class SplitEntry(_Entry):
     """The MLP split at its first layer: per-pixel embedding and the rest."""
@@ -96,7 +101,7 @@ class CardDocument(BaseModel):
 
     def record_file(self, path: Path, **extra: Any) -> FileEntry:
         """Add (or refresh) ``path``'s entry: its SHA-256 and size, and ``extra`` fields."""
-        entry = FileEntry(sha256=sha256_file(path), bytes=path.stat().st_size, **extra)
+        entry = FileEntry.of(path, **extra)
         self.files[path.name] = entry
         return entry
 

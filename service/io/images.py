@@ -181,30 +181,33 @@ def normalise(data: np.ndarray, valid: np.ndarray | None, low_pct: float = 0.1, 
     8-bit: x / 255. 16-bit (often 11-12 bits effective) and int16: robust percentiles of the
     valid pixels (None: all pixels) mapped to 0 and 1 (values beyond them are kept, not clipped).
     """
-    return normalise_pair(data, None, valid, None, low_pct, high_pct)[0]
+    return _normalise([data], [valid], low_pct, high_pct)[0]
 
 
 def normalise_pair(
     left: np.ndarray,
-    right: np.ndarray | None,
+    right: np.ndarray,
     left_valid: np.ndarray | None,
     right_valid: np.ndarray | None,
     low_pct: float = 0.1,
     high_pct: float = 99.9,
-) -> tuple[np.ndarray, np.ndarray | None]:
+) -> tuple[np.ndarray, np.ndarray]:
     """Both views of a scene in float32 grey, about 0..1, with one mapping for the pair: 8-bit
     x / 255; 16-bit and int16 the 0.1 and 99.9 percentiles of the valid pixels of both views
     together mapped to 0 and 1 (so equal radiometry stays equal, whatever each view covers)."""
-    images = [im for im in (left, right) if im is not None]
-    if left.dtype == np.uint8:
-        out = [im.astype(np.float32) / np.float32(255.0) for im in images]
-    else:
-        masks = (left_valid, right_valid)
-        vals = np.concatenate([im[m] if m is not None else im.ravel() for im, m in zip(images, masks)])
-        if vals.size == 0:
-            out = [np.zeros(im.shape, np.float32) for im in images]
-        else:
-            lo, hi = np.percentile(vals, [low_pct, high_pct])
-            scale = np.float32(float(hi - lo) if hi > lo else 1.0)
-            out = [((im.astype(np.float32) - np.float32(lo)) / scale).astype(np.float32) for im in images]
-    return out[0], (out[1] if right is not None else None)
+    a, b = _normalise([left, right], [left_valid, right_valid], low_pct, high_pct)
+    return a, b
+
+
+def _normalise(
+    images: list[np.ndarray], masks: list[np.ndarray | None], low_pct: float, high_pct: float
+) -> list[np.ndarray]:
+    """``images`` of one sample type mapped to float32 grey with one mapping (see ``normalise``)."""
+    if images[0].dtype == np.uint8:
+        return [im.astype(np.float32) / np.float32(255.0) for im in images]
+    vals = np.concatenate([im[m] if m is not None else im.ravel() for im, m in zip(images, masks)])
+    if vals.size == 0:
+        return [np.zeros(im.shape, np.float32) for im in images]
+    lo, hi = np.percentile(vals, [low_pct, high_pct])
+    scale = np.float32(float(hi - lo) if hi > lo else 1.0)
+    return [((im.astype(np.float32) - np.float32(lo)) / scale).astype(np.float32) for im in images]

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
-from service.core.choices import PRECISIONS, SIMILARITIES
+from service.core.choices import P2_MODES, PRECISIONS, SIMILARITIES
 from service.core.request import FieldError, RequestError, check_range
 from service.errors import InputError
 from service.pipeline import matching_cost, pyramid
@@ -114,7 +114,7 @@ class MatchConfig:
             v = getattr(self, name)
             if v is not None and not v > 0:
                 problems.append((name, f"{name} must be greater than 0, not {v}"))
-        if self.p2_mode not in (None, "adaptive", "constant"):
+        if self.p2_mode is not None and self.p2_mode not in P2_MODES:
             problems.append(("p2_mode", f"p2_mode must be adaptive or constant, not {self.p2_mode!r}"))
         for pen_name in ("penalties", "learned_penalties"):
             pen = getattr(self, pen_name)
@@ -231,13 +231,13 @@ def match(
                 progress(_done + weights[_i] * f, f"level {_index} {stage}")
 
         pen = _penalties(config, lvl.matcher, cost)
-        widest = int(max(1, (np.where(ok_l, hi - lo + 1, 1)).max(), (np.where(ok_r, hi_r - lo_r + 1, 1)).max()))
-        plan[i] = lvl = replace(lvl, penalties=asdict(pen), widest_band=widest, capped_pixels=capped)
         tau = 0.0 if lvl.matcher == "ncc" else _occlusion_similarity(config, cost)
         views = (
             _View(cost, img_l, ok_l, lo, hi, pen, tau),
             _View(cost_r, img_r[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau),
         )
+        widest = int(max(views[0].row_band.max(), views[1].row_band.max()))
+        plan[i] = lvl = replace(lvl, penalties=asdict(pen), widest_band=widest, capped_pixels=capped)
         out = _match_level(views, config, timings, level_progress)
         done += weights[i]
         disp, disp_r = out[0], out[4]
@@ -361,19 +361,14 @@ class _View:
     #: similarity under which a matched pixel counts as occluded (0: left-right check only)
     occlusion_similarity: float = 0.0
 
+    #: the widest interval of each image row (candidates, at least 1; set from lo and hi)
+    row_band: np.ndarray = field(init=False)
+
     def __post_init__(self) -> None:
         # nodata pixels get an empty interval, in place (the level's own interval arrays)
         self.lo[~self.valid] = 1
         self.hi[~self.valid] = 0
-
-    @property
-    def band(self) -> int:
-        return int(max(1, (self.hi - self.lo + 1).max()))
-
-    @property
-    def row_band(self) -> np.ndarray:
-        """The widest interval of each image row (candidates, at least 1)."""
-        return np.maximum(1, (self.hi - self.lo + 1).max(axis=1))
+        self.row_band = np.maximum(1, (self.hi - self.lo + 1).max(axis=1))
 
     def prior(self, rows: slice) -> np.ndarray:
         """The middle of each pixel's interval over ``rows`` (pixels), float32."""

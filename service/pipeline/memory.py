@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.pipeline import pyramid
+from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 
 #: interpreter, NumPy, SciPy, onnxruntime and the image libraries, loaded (MiB)
 BASE_MB = 60.0
@@ -28,8 +29,6 @@ WHOLE_BYTES_PER_PIXEL = 90.0
 #: for learned levels up to ``WHOLE_FEATURE_SIDE`` px per side
 LEARNED_BYTES_PER_LEVEL_PIXEL = 2 * 64 * 4 + 200.0
 WHOLE_FEATURE_SIDE = 1024
-#: an NCC cost's strip arrays (``ZeroMeanNCC.bytes_per_pixel``)
-NCC_STRIP_BYTES_PER_PIXEL = 8 * 4
 #: the widest interval of a row assumed at levels below the top (candidates; the top level uses
 #: its whole range): typical of scenes with depth jumps, capped by ``MatchConfig.max_band``
 TYPICAL_ROW_BAND = 96
@@ -87,14 +86,13 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     h0, w0 = shape
     fixed = BASE_MB + (LEARNED_FIXED_MB if any(lv.matcher != "ncc" for lv in plan) else 0.0)
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
-    per_cell, per_pixel = _cost_bytes(config)
+    per_cell, per_pixel = _cost_bytes(config) if config.model != "ncc" else (0, 0)
     levels, peak = [], 0.0
     for i, lvl in enumerate(plan):
         h, w = lvl.shape
-        band = lvl.disp_max - lvl.disp_min + 1 if i == 0 else min(TYPICAL_ROW_BAND, config.max_band)
-        band = min(band, config.max_band)
+        band = min(lvl.disp_max - lvl.disp_min + 1 if i == 0 else TYPICAL_ROW_BAND, config.max_band)
         is_learned = lvl.matcher != "ncc"
-        cell, pixel = (per_cell, per_pixel) if is_learned else (0, NCC_STRIP_BYTES_PER_PIXEL)
+        cell, pixel = (per_cell, per_pixel) if is_learned else (0, ZeroMeanNCC.bytes_per_pixel)
         strips = plan_strips(np.full(h, band), w, config.memory_budget_mb, config.strip_margin, pixel, cell)
         strip_mb = max(strip_bytes(e1 - e0, w, band, pixel, cell) for _, _, e0, e1 in strips)
         level_mb = strip_mb / 2**20
@@ -118,16 +116,13 @@ def max_pixels_for(memory_mb: float) -> int:
 
 
 def _cost_bytes(config) -> tuple[int, int]:
-    """(bytes per cell, bytes per pixel) a learned level's cost adds to a strip (its
-    ``MatchingCost.bytes_per_cell`` and ``bytes_per_pixel``)."""
-    if config.model == "ncc":
-        return 0, NCC_STRIP_BYTES_PER_PIXEL
+    """(bytes per cell, bytes per pixel) the cost of a learned level adds to a strip, as the
+    cost classes declare them (``MatchingCost.bytes_per_cell``, ``bytes_per_pixel``)."""
+    from service.pipeline.matching_cost.learned import LearnedCost
+
     if config.similarity == "fused":
-        return 4 * (3 + 2) + 4 * 15, 2 * 64 * 4 + 3 * NCC_STRIP_BYTES_PER_PIXEL
-    return 0, 2 * 64 * 4
+        from service.inference import registry
+        from service.pipeline.matching_cost.fused import FusionSpec, strip_bytes_of
 
-
-def _strip_bytes(rows: int, width: int, band: int, learned: bool, per_cell: int, per_pixel: int) -> float:
-    from service.pipeline.matcher import strip_bytes
-
-    return float(strip_bytes(rows, width, band, per_pixel if learned else 0, per_cell if learned else 0))
+        return strip_bytes_of(FusionSpec.from_card(registry.get(config.model)))
+    return 0, LearnedCost.bytes_per_pixel

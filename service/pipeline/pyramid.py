@@ -113,7 +113,11 @@ def fill_nodata(image: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 def masked_downsample(image: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Half-resolution (image, valid): a coarse pixel is valid when at least 2 of its 4 children
-    are, and its value is the mean of its valid children only (nodata never leaks in)."""
+    are, and its value is the mean of its valid children only (nodata never leaks in). A fully
+    valid image is plain ``downsample``d."""
+    if valid.all():
+        half = downsample(image)
+        return half, np.ones(half.shape, bool)
     h, w = image.shape
     img = np.where(valid, image, 0).astype(np.float32)
     ok = valid.astype(np.float32)
@@ -134,10 +138,6 @@ def build(image: np.ndarray, valid: np.ndarray, top: int) -> list[tuple[np.ndarr
     out = [(fill_nodata(image, valid), valid)]
     raw, ok = image, valid
     for _ in range(top):
-        if ok.all():
-            raw = downsample(raw)
-            ok = np.ones(raw.shape, bool)
-        else:
-            raw, ok = masked_downsample(raw, ok)
+        raw, ok = masked_downsample(raw, ok)
         out.append((fill_nodata(raw, ok), ok))
     return out

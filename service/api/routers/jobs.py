@@ -48,6 +48,21 @@ def _status(job: Job) -> JobStatus:
     )
 
 
+def _key_conflict() -> Problem:
+    return Problem(
+        409,
+        "this Idempotency-Key was used for a different request",
+        field="Idempotency-Key",
+        slug="idempotency-conflict",
+    )
+
+
+def _queue_full(exc: QueueFull) -> Problem:
+    return Problem(
+        429, "the job queue is full; retry later", slug="queue-full", headers={"Retry-After": str(exc.retry_after)}
+    )
+
+
 def _get(backend: JobBackend, job_id: str) -> Job:
     job = backend.store.get(job_id)
     if job is None:
@@ -96,19 +111,12 @@ async def submit_job(
             content = await run_in_threadpool(inputs.hash_uploads, uploads)
             fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
             if existing.fingerprint not in (None, fp):
-                raise Problem(
-                    409,
-                    "this Idempotency-Key was used for a different request",
-                    field="Idempotency-Key",
-                    slug="idempotency-conflict",
-                )
+                raise _key_conflict()
             return _replay(existing)
     try:
         backend.check_capacity()
     except QueueFull as exc:
-        raise Problem(
-            429, "the job queue is full; retry later", slug="queue-full", headers={"Retry-After": str(exc.retry_after)}
-        ) from None
+        raise _queue_full(exc) from None
     paths = {f: inputs.resolve_path(settings.input_root, p, f"{f}_path") for f, p in path_fields.items() if p}
     job_id = backend.new_job_id()
     job_dir = backend.job_dir(job_id)
@@ -138,19 +146,9 @@ async def submit_job(
         try:
             job, created = backend.create(job_id, stored, idempotency_key, fp)
         except IdempotencyConflict:
-            raise Problem(
-                409,
-                "this Idempotency-Key was used for a different request",
-                field="Idempotency-Key",
-                slug="idempotency-conflict",
-            ) from None
+            raise _key_conflict() from None
         except QueueFull as exc:
-            raise Problem(
-                429,
-                "the job queue is full; retry later",
-                slug="queue-full",
-                headers={"Retry-After": str(exc.retry_after)},
-            ) from None
+            raise _queue_full(exc) from None
         except TaskFailed:
             raise Problem(503, "the server is stopping; retry", slug="stopping", headers={"Retry-After": "5"}) from None
     except BaseException:

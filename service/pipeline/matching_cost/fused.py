@@ -65,6 +65,15 @@ def input_count(costs: int) -> int:
     return 3 * costs + CONTEXT_CHANNELS + 3
 
 
+def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
+    """(bytes per cell, bytes per pixel) a fused cost of ``spec`` adds to a strip: the base
+    volumes, SGM's work volume for the aggregated ones and the classifier inputs per cell; the
+    learned features and each NCC window's strip arrays per pixel."""
+    per_cell = 4 * (spec.costs + (2 if spec.aggregated else 0)) + 4 * input_count(spec.costs)
+    per_pixel = LearnedCost.bytes_per_pixel + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel
+    return per_cell, per_pixel
+
+
 def context_features(image: np.ndarray) -> np.ndarray:
     """(H, W, 3) float32 per-pixel context of a grey image in about 0..1: gradient magnitude,
     5 x 5 standard deviation, distance to the nearest strong edge / ``EDGE_DISTANCE_CLIP``."""
@@ -262,11 +271,7 @@ class FusedCost(MatchingCost):
         self.occlusion_similarity = card.occlusion_similarity("fused")
         self.sgm_directions = self.spec.sgm_directions
         self.source = mirrored_of  # the left view's cost, whose context images this one mirrors
-        # the base volumes (and SGM's work volume) and the classifier inputs of a strip
-        self.bytes_per_cell = 4 * (self.spec.costs + (2 if self.spec.aggregated else 0)) + 4 * input_count(
-            self.spec.costs
-        )
-        self.bytes_per_pixel = self.learned.bytes_per_pixel + sum(c.bytes_per_pixel for c in self.nccs)
+        self.bytes_per_cell, self.bytes_per_pixel = strip_bytes_of(self.spec)
 
     @property
     def feature_seconds(self) -> float:

@@ -62,6 +62,9 @@ class _Features:
 class LearnedCost(MatchingCost):
     """Cosine or MLP similarity of a shipped model."""
 
+    #: left and right float32 features (64 channels) of the strip
+    bytes_per_pixel = 2 * 64 * 4
+
     def __init__(
         self,
         card: ModelCard,
@@ -78,7 +81,6 @@ class LearnedCost(MatchingCost):
         if similarity == "mlp" and card.mlp is None:
             raise ValueError(f"model {card.name!r} ships no MLP")
         self.card, self.similarity_kind = card, similarity
-        self.bytes_per_pixel = 2 * 64 * 4  # left and right float32 features of the strip
         self.name = f"{card.name}/{similarity}" + ("/int8" if precision == "int8" else "")
         self.precision = precision
         self.threads = threads
