@@ -1,6 +1,12 @@
-"""The training loop: curriculum of sample-mining stages, triplet loss for the backbone and BCE
-for the MLP alternated on every batch, differential learning rates, bf16 autocast on the CPU,
-checkpoints with resume, a JSON-lines metrics log and a validation JP per stage."""
+"""The training loop: curriculum of sample-mining stages, a backbone loss (the paper's triplet,
+or one over every candidate: ``training.losses.backbone_loss``) and BCE for the MLP alternated on
+every batch, differential learning rates, bf16 autocast (CPU or CUDA: ``device``), tiles with
+context (``left_context``, ``context_rows``), checkpoints with resume and a JSON-lines metrics log.
+
+Config keys beyond the shipped runs' (each defaults to their behaviour): ``curriculum``
+([alpha, b1, b2(, occlusion)] per stage, checked), ``loss`` / ``temperature`` /
+``positive_weight``, ``jumps`` ("steps" for real depth jumps), ``left_context``,
+``context_rows``, ``device``, ``keep_every`` (keep a checkpoint every N steps for selection)."""
 
 from __future__ import annotations
 
@@ -16,8 +22,8 @@ import torch
 
 from training import models
 from training.data.tiles import make_batch
-from training.losses import bce, triplet
-from training.mining import CURRICULUM, Stage, mine
+from training.losses import LOSSES, backbone_loss, bce
+from training.mining import CURRICULUM, Stage, check_curriculum, mine
 from training.sources import build_sources
 
 
@@ -43,13 +49,54 @@ def param_groups(name: str, model: torch.nn.Module, lr: float, factors: list[flo
     ]
 
 
-def stage_at(step: int, steps_per_stage: list[int]) -> tuple[int, Stage]:
+def stage_at(step: int, steps_per_stage: list[int], curriculum: tuple[Stage, ...] = CURRICULUM) -> tuple[int, Stage]:
     total = 0
     for i, n in enumerate(steps_per_stage):
         total += n
         if step < total:
-            return i, CURRICULUM[i]
-    return len(steps_per_stage) - 1, CURRICULUM[len(steps_per_stage) - 1]
+            return i, curriculum[i]
+    return len(steps_per_stage) - 1, curriculum[len(steps_per_stage) - 1]
+
+
+def curriculum_of(config: dict) -> tuple[Stage, ...]:
+    """The config's curriculum (checked) or the shipped one; its length must match
+    ``steps_per_stage``."""
+    stages = check_curriculum(config["curriculum"]) if "curriculum" in config else CURRICULUM
+    if len(config["steps_per_stage"]) > len(stages):
+        raise ValueError(f"steps_per_stage has {len(config['steps_per_stage'])} entries for {len(stages)} stages")
+    return stages
+
+
+def check_config(config: dict) -> None:
+    """Refuse, before any work, a config the loop would fail on later or silently misread."""
+    known = {
+        "model", "seed", "threads", "bf16", "tile", "margin", "batch", "lr", "lr_factors", "mlp_lr",
+        "margin_triplet", "augment", "checkpoint_every", "keep_checkpoints", "keep_every", "negatives",
+        "far_negatives", "boundary_negatives", "boundary_weight", "steps_per_stage", "data", "init",
+        "curriculum", "loss", "temperature", "positive_weight", "jumps", "left_context", "context_rows",
+        "device",
+    }  # fmt: skip
+    unknown = sorted(set(config) - known)
+    if unknown:
+        raise ValueError(f"unknown training config keys: {', '.join(unknown)}")
+    if config.get("loss", "triplet") not in LOSSES:
+        raise ValueError(f"loss must be one of {', '.join(LOSSES)}")
+    if (
+        config.get("loss", "triplet") != "triplet"
+        and int(config.get("negatives", 1)) < 2
+        and not int(config.get("boundary_negatives", 0))
+    ):
+        raise ValueError("a loss over all candidates needs negatives >= 2 or boundary_negatives")
+    curriculum_of(config)
+    multiple = models.facts(config["model"]).multiple
+    th, tw = config.get("tile", (128, 128))
+    margin, rows = int(config.get("margin", 64)), int(config.get("context_rows", 0))
+    width = tw + 2 * margin
+    for what, n in (("tile height + 2 context_rows", th + 2 * rows), ("tile width + 2 margin", width)):
+        if n % multiple:
+            raise ValueError(f"{what} = {n} must be a multiple of {multiple} for {config['model']}")
+    if not config.get("left_context") and tw % multiple:
+        raise ValueError(f"tile width {tw} must be a multiple of {multiple} for {config['model']}")
 
 
 def _save(path: Path, obj: dict) -> None:
@@ -60,15 +107,18 @@ def _save(path: Path, obj: dict) -> None:
 
 def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> Path:
     """Run (or resume) a training run; returns the path of the last checkpoint."""
+    check_config(config)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     name = config["model"]
+    curriculum = curriculum_of(config)
+    device = torch.device(config.get("device", "cpu"))
     torch.set_num_threads(int(config.get("threads", os.cpu_count() or 1)))
     seed = int(config.get("seed", 0))
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = models.create(name)
-    mlp = models.create("mlp")
+    model = models.create(name).to(device)
+    mlp = models.create("mlp").to(device)
     lr = float(config.get("lr", 1e-3))
     opt = torch.optim.Adam(param_groups(name, model, lr, config.get("lr_factors", [1.0, 0.1, 0.01])))
     opt_mlp = torch.optim.Adam(mlp.parameters(), lr=float(config.get("mlp_lr", 1e-3)))
@@ -78,19 +128,19 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     ckpt = out / "last.pt"
     if config.get("init") and not (resume and ckpt.is_file()):
         # fine-tuning: weights from another run's checkpoint, fresh optimisers and step count
-        state = torch.load(config["init"], weights_only=False)
+        state = torch.load(config["init"], weights_only=False, map_location=device)
         model.load_state_dict(state["model"])
         mlp.load_state_dict(state["mlp"])
         log(f"initialised from {config['init']} (its step {state['step']})")
     if resume and ckpt.is_file():
-        state = torch.load(ckpt, weights_only=False)
+        state = torch.load(ckpt, weights_only=False, map_location=device)
         model.load_state_dict(state["model"])
         mlp.load_state_dict(state["mlp"])
         opt.load_state_dict(state["opt"])
         opt_mlp.load_state_dict(state["opt_mlp"])
         step = int(state["step"])
         rng.bit_generator.state = state["numpy_rng"]
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())
         log(f"resumed {ckpt} at step {step}")
         log_path = out / "metrics.jsonl"
         if log_path.is_file():  # drop the steps done after the checkpoint: they are redone
@@ -100,40 +150,58 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     tile = tuple(config.get("tile", (128, 128)))
     margin = int(config.get("margin", 64))
     bf16 = bool(config.get("bf16", True))
-    sources = build_sources(config["data"], rng, tile)
+    rows = int(config.get("context_rows", 0))
+    left_context = bool(config.get("left_context", False))
+    sources = build_sources(config["data"], rng, tile, margin, rows)
     if bf16:
         # nn.Module.to takes memory_format (documented), which torch's type stubs do not list
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     metrics = open(out / "metrics.jsonl", "a")
     every = int(config.get("checkpoint_every", 50))
     keep = {int(k) for k in config.get("keep_checkpoints", [])}
+    keep_every = int(config.get("keep_every", 0))
+    started, start_step = time.perf_counter(), step
     model.train()
     mlp.train()
     while step < total:
-        si, stage = stage_at(step, steps_per_stage)
+        si, stage = stage_at(step, steps_per_stage, curriculum)
         t0 = time.perf_counter()
-        batch = make_batch(sources, rng, int(config.get("batch", 4)), tile, margin, float(config.get("augment", 1.0)))
+        batch = make_batch(
+            sources,
+            rng,
+            int(config.get("batch", 4)),
+            tile,
+            margin,
+            float(config.get("augment", 1.0)),
+            rows,
+            left_context,
+        )
         t_data = time.perf_counter() - t0
-        left = torch.from_numpy(batch.left)
-        right = torch.from_numpy(batch.right)
+        left = torch.from_numpy(batch.left).to(device)
+        right = torch.from_numpy(batch.right).to(device)
         if bf16:
             left, right = left.to(memory_format=torch.channels_last), right.to(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             fl = model(left)
             fr = model(right)
+        th = tile[0]
+        fl = fl[..., batch.rows : batch.rows + th, batch.left_margin : batch.left_margin + tile[1]]
+        fr = fr[..., batch.rows : batch.rows + th, :]
         s = mine(
             fl.float(),
             fr.float(),
-            torch.from_numpy(batch.match_x),
-            torch.from_numpy(batch.occluded),
-            torch.from_numpy(batch.right_real),
+            torch.from_numpy(batch.match_x).to(device),
+            torch.from_numpy(batch.occluded).to(device),
+            torch.from_numpy(batch.right_real).to(device),
             stage,
             negatives=int(config.get("negatives", 1)),
             far=config.get("far_negatives"),
             boundary=int(config.get("boundary_negatives", 0)),
             boundary_weight=float(config.get("boundary_weight", 0.0)),
+            jumps=str(config.get("jumps", "window")),
+            all_candidates=config.get("loss", "triplet") != "triplet",
         )
-        loss = triplet(s, float(config.get("margin_triplet", 0.3)), stage.occlusion)
+        loss = backbone_loss(config, s, stage.occlusion)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -161,11 +229,14 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
         metrics.write(json.dumps(rec) + "\n")
         metrics.flush()
         if step % 10 == 0 or step == total:
+            rate = (time.perf_counter() - started) / max(step - start_step, 1)
             log(
                 f"step {step}/{total} stage {si} a={stage.alpha} b=({stage.b1},{stage.b2}) occ={stage.occlusion} "
-                f"loss {rec['loss']:.4f} mlp {rec['mlp_loss']:.4f} jp {jp:.3f} {rec['seconds']:.2f}s/step"
+                f"loss {rec['loss']:.4f} mlp {rec['mlp_loss']:.4f} jp {jp:.3f} {rec['seconds']:.2f}s/step, "
+                f"about {rate * (total - step) / 60:.0f} min left"
             )
-        if step % every == 0 or step == total or stage_at(step, steps_per_stage)[0] != si or step in keep:
+        kept = step in keep or (keep_every > 0 and step % keep_every == 0)
+        if step % every == 0 or step == total or stage_at(step, steps_per_stage, curriculum)[0] != si or kept:
             state = {
                 "model": model.state_dict(),
                 "mlp": mlp.state_dict(),
@@ -178,7 +249,7 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
                 "torch_rng": torch.get_rng_state(),
             }
             _save(ckpt, state)
-            if step in keep:  # a checkpoint to compare or ship, kept beside last.pt
+            if kept:  # a checkpoint to compare or ship, kept beside last.pt
                 _save(out / f"step{step}.pt", state)
     metrics.close()
     return ckpt

@@ -39,9 +39,13 @@ def _choice(samples: list[StereoSample]) -> Source:
     return draw
 
 
-def build_sources(data: dict, rng: np.random.Generator, tile: tuple[int, int]) -> list[tuple[float, Source]]:
-    """[(weight, source)] from the ``[data]`` table of a training config."""
-    size = (max(tile[0] + 32, 160), max(tile[1] + 96, 256))
+def build_sources(
+    data: dict, rng: np.random.Generator, tile: tuple[int, int], margin: int = 64, rows: int = 0
+) -> list[tuple[float, Source]]:
+    """[(weight, source)] from the ``[data]`` table of a training config; generated scenes are
+    large enough to hold a whole crop (the tile, ``margin`` columns and ``rows`` rows on each
+    side) with room to move."""
+    size = (max(tile[0] + 2 * rows + 32, 160), max(tile[1] + 2 * margin + 64, 256))
     out: list[tuple[float, Source]] = []
     pool, refresh = int(data.get("pool", 12)), float(data.get("refresh", 0.25))
     if data.get("aerial", 0) > 0:
