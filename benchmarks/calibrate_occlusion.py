@@ -21,18 +21,9 @@ import datetime as _dt
 import numpy as np
 
 from service.pipeline.matcher import MatchConfig, match
+from training.data.validation import validation_set
 
 THRESHOLDS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8)
-
-
-def validation_set(count: int = 6) -> list:
-    from training.data.procedural import AerialSceneConfig, aerial_scene
-    from training.data.warping import warped_scene
-
-    rng_a, rng_w = np.random.default_rng(777), np.random.default_rng(778)
-    return [aerial_scene(rng_a, AerialSceneConfig(size=(256, 320))) for _ in range(count)] + [
-        warped_scene(rng_w, (256, 320)) for _ in range(count)
-    ]
 
 
 def scores(samples, config: MatchConfig) -> dict:

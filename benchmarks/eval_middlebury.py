@@ -106,7 +106,8 @@ def main() -> None:
         + "; ".join(f"{r['scene']} " + "/".join(f"{r[m + '_disc']['D1']:.1f}" for m in methods) for r in rows)
     )
     if args.validation:
-        from benchmarks.calibrate_occlusion import scores, validation_set
+        from benchmarks.calibrate_occlusion import scores
+        from training.data.validation import validation_set
 
         samples = validation_set()
         val = {m: round(scores(samples, parse_spec(m))["d1"], 2) for m in args.models}

@@ -14,11 +14,12 @@ import dataclasses
 import datetime as _dt
 import itertools
 
-from benchmarks.calibrate_occlusion import scores, validation_set
+from benchmarks.calibrate_occlusion import scores
 from benchmarks.eval_middlebury import evaluate, parse_spec
 from service.inference import card as card_schema
 from service.inference import registry
 from service.pipeline.sgm import Penalties
+from training.data.validation import validation_set
 
 
 def write_card(model: str, similarity: str, best: Penalties, score: dict, scenes: list[str], command: str) -> None:

@@ -31,6 +31,17 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("checkpoint")
     v.add_argument("--middlebury", help="Middlebury root (evaluates cones)")
     v.add_argument("--out", help="folder for the JSON report and PNG plots")
+    se = sub.add_parser("select", help="rank checkpoints by bad-1 near depth jumps, winner-take-all and after SGM")
+    se.add_argument("paths", nargs="+", help="checkpoints, or run folders (their step*.pt and last.pt)")
+    se.add_argument(
+        "--middlebury",
+        default="../shared/data/middlebury-v2",
+        help="Middlebury root: tsukuba, venus, teddy join the generated validation set ('' for none; never cones)",
+    )
+    se.add_argument(
+        "--reference", nargs="*", default=["ncc"], help="pipeline costs scored the same way (ncc, a shipped model)"
+    )
+    se.add_argument("--out", help="report JSON (default: selection.json in the first run folder)")
     q = sub.add_parser("quantize", help="static int8 (QDQ, per-channel) feature graph, calibrated on our data")
     q.add_argument("model", help="an exported feature graph, e.g. models/msaff.onnx (its card is updated)")
     q.add_argument("--middlebury", help="Middlebury root: adds tsukuba, venus, teddy to the calibration tiles")
@@ -102,6 +113,24 @@ def main(argv: list[str] | None = None) -> int:
         from training.evaluation import evaluate_checkpoint
 
         evaluate_checkpoint(args.checkpoint, args.middlebury, args.out)
+    elif args.command == "select":
+        from pathlib import Path
+
+        from service.inference.registry import models_dir
+        from training.selection import select
+
+        checkpoints: list[Path] = []
+        for p in map(Path, args.paths):
+            if p.is_dir():
+                steps = sorted(p.glob("step*.pt"), key=lambda q: int(q.stem[4:]))
+                checkpoints += steps + ([p / "last.pt"] if (p / "last.pt").is_file() else [])
+            elif p.is_file():
+                checkpoints.append(p)
+            else:
+                ap.error(f"no checkpoint or run folder at {p}")
+        first_dir = next((p for p in map(Path, args.paths) if p.is_dir()), None)
+        out = Path(args.out) if args.out else (first_dir / "selection.json" if first_dir else None)
+        select(checkpoints, args.middlebury or None, args.reference, models_dir(), out)
     elif args.command == "fuse":
         from training.fusion import fuse
 
