@@ -6,7 +6,11 @@ context (``left_context``, ``context_rows``), checkpoints with resume and a JSON
 Config keys beyond the shipped runs' (each defaults to their behaviour): ``curriculum``
 ([alpha, b1, b2(, occlusion)] per stage, checked), ``loss`` / ``temperature`` /
 ``positive_weight``, ``jumps`` ("steps" for real depth jumps), ``left_context``,
-``context_rows``, ``device``, ``keep_every`` (keep a checkpoint every N steps for selection)."""
+``context_rows``, ``device``, ``keep_every`` (keep a checkpoint every N steps for selection),
+``workers`` (processes drawing batches, for an accelerator the generators cannot feed from one
+core; each has its own generator seeded by the run's seed, its index and the step it started at,
+so a resumed run draws fresh batches) and ``max_minutes`` (stop with a checkpoint after that long:
+a time-boxed run, resumable)."""
 
 from __future__ import annotations
 
@@ -74,7 +78,7 @@ def check_config(config: dict) -> None:
         "margin_triplet", "augment", "checkpoint_every", "keep_checkpoints", "keep_every", "negatives",
         "far_negatives", "boundary_negatives", "boundary_weight", "steps_per_stage", "data", "init",
         "curriculum", "loss", "temperature", "positive_weight", "jumps", "left_context", "context_rows",
-        "device",
+        "device", "workers", "max_minutes",
     }  # fmt: skip
     unknown = sorted(set(config) - known)
     if unknown:
@@ -97,6 +101,34 @@ def check_config(config: dict) -> None:
             raise ValueError(f"{what} = {n} must be a multiple of {multiple} for {config['model']}")
     if not config.get("left_context") and tw % multiple:
         raise ValueError(f"tile width {tw} must be a multiple of {multiple} for {config['model']}")
+
+
+def _identity(x):
+    return x
+
+
+class _Batches(torch.utils.data.IterableDataset):
+    """Endless batches from a worker process's own sources (``workers`` > 0)."""
+
+    def __init__(self, config: dict, seed: tuple[int, int], shape: tuple) -> None:
+        self.config, self.seed, self.shape = config, seed, shape
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        rng = np.random.default_rng([*self.seed, info.id if info is not None else 0])
+        tile, margin, rows, left_context = self.shape
+        sources = build_sources(self.config["data"], rng, tile, margin, rows)
+        while True:
+            yield make_batch(
+                sources,
+                rng,
+                int(self.config.get("batch", 4)),
+                tile,
+                margin,
+                float(self.config.get("augment", 1.0)),
+                rows,
+                left_context,
+            )
 
 
 def _save(path: Path, obj: dict) -> None:
@@ -152,7 +184,19 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     bf16 = bool(config.get("bf16", True))
     rows = int(config.get("context_rows", 0))
     left_context = bool(config.get("left_context", False))
-    sources = build_sources(config["data"], rng, tile, margin, rows)
+    workers = int(config.get("workers", 0))
+    if workers > 0:
+        loader = torch.utils.data.DataLoader(
+            _Batches(config, (seed, step), (tile, margin, rows, left_context)),
+            batch_size=None,
+            num_workers=workers,
+            collate_fn=_identity,
+            prefetch_factor=4,
+            persistent_workers=True,
+        )
+        batches = iter(loader)
+    else:
+        sources = build_sources(config["data"], rng, tile, margin, rows)
     if bf16:
         # nn.Module.to takes memory_format (documented), which torch's type stubs do not list
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -161,21 +205,25 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     keep = {int(k) for k in config.get("keep_checkpoints", [])}
     keep_every = int(config.get("keep_every", 0))
     started, start_step = time.perf_counter(), step
+    max_seconds = float(config["max_minutes"]) * 60 if "max_minutes" in config else None
     model.train()
     mlp.train()
     while step < total:
         si, stage = stage_at(step, steps_per_stage, curriculum)
         t0 = time.perf_counter()
-        batch = make_batch(
-            sources,
-            rng,
-            int(config.get("batch", 4)),
-            tile,
-            margin,
-            float(config.get("augment", 1.0)),
-            rows,
-            left_context,
-        )
+        if workers > 0:
+            batch = next(batches)
+        else:
+            batch = make_batch(
+                sources,
+                rng,
+                int(config.get("batch", 4)),
+                tile,
+                margin,
+                float(config.get("augment", 1.0)),
+                rows,
+                left_context,
+            )
         t_data = time.perf_counter() - t0
         left = torch.from_numpy(batch.left).to(device)
         right = torch.from_numpy(batch.right).to(device)
@@ -236,7 +284,14 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
                 f"about {rate * (total - step) / 60:.0f} min left"
             )
         kept = step in keep or (keep_every > 0 and step % keep_every == 0)
-        if step % every == 0 or step == total or stage_at(step, steps_per_stage, curriculum)[0] != si or kept:
+        out_of_time = max_seconds is not None and time.perf_counter() - started > max_seconds
+        if (
+            step % every == 0
+            or step == total
+            or stage_at(step, steps_per_stage, curriculum)[0] != si
+            or kept
+            or out_of_time
+        ):
             state = {
                 "model": model.state_dict(),
                 "mlp": mlp.state_dict(),
@@ -251,5 +306,8 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
             _save(ckpt, state)
             if kept:  # a checkpoint to compare or ship, kept beside last.pt
                 _save(out / f"step{step}.pt", state)
+        if out_of_time:
+            log(f"stopped at step {step}/{total} after max_minutes = {config['max_minutes']}; rerun to resume")
+            break
     metrics.close()
     return ckpt

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -174,7 +175,7 @@ def select(
         model, _, state = load_checkpoint(path)
         candidates.append((f"{path} (step {state['step']})", checkpoint_cost(model), penalties))
     for label, fn, pen in candidates:
-        row = {name: score(fn, samples, pen) for name, samples in sets.items()}
+        row: dict[str, Any] = {name: score(fn, samples, pen) for name, samples in sets.items()}
         row["mean_sgm"] = round(float(np.mean([r["sgm"]["all"] for r in row.values()])), 2)
         report["rows"][label] = row
         log(_line(label, row))

@@ -208,3 +208,15 @@ def test_a_run_with_every_fix_lowers_its_loss(tmp_path):
     assert len(rows) == 16
     assert np.mean([r["loss"] for r in rows[-4:]]) < np.mean([r["loss"] for r in rows[:4]])
     assert sorted(p.name for p in (tmp_path / "run").glob("step*.pt")) == ["step12.pt", "step6.pt"]
+
+
+def test_worker_processes_feed_a_time_boxed_run_that_resumes(tmp_path):
+    from training.loop import train
+
+    cfg = _config(seed=1, threads=1, batch=1, workers=1, max_minutes=0.0, steps_per_stage=[50], checkpoint_every=1000)
+    lines: list[str] = []
+    train(cfg, tmp_path / "run", log=lines.append)
+    state = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    assert state["step"] == 1 and any("max_minutes" in line for line in lines)  # stopped after one step
+    train({**cfg, "max_minutes": 10.0, "steps_per_stage": [3]}, tmp_path / "run", log=lines.append)
+    assert torch.load(tmp_path / "run" / "last.pt", weights_only=False)["step"] == 3
