@@ -1,10 +1,12 @@
 """Grid search of SGM penalties for one of our models on the Middlebury training scenes (never
 cones, which is held out) and on the generated validation set of ``benchmarks.calibrate_occlusion``
 (never the held-out aerial set): the score is the mean of the two sets' D1, so that the choice
-does not fit three Middlebury pairs alone. The grid is over P1, the P2 scale and the adaptive P2's
-edge shape (``Penalties.edge_adaptive``: ``beta``, ``floor``); the defaults of the last two are the NCC
-shape. Run: ``python -m benchmarks.tune_penalties --model msaff
-[--similarity mlp] [--write-card]``; ``--write-card`` records the best in the model's card
+does not fit three Middlebury pairs alone. The grid is over P1, the P2 scale and, with
+``--form adaptive`` (the default), the adaptive P2's edge shape (``Penalties.edge_adaptive``:
+``beta``, ``floor``; their defaults are the NCC shape), or with ``--form edges`` MC-CNN's
+two-image form (``Penalties.two_image_edges``: ``tau``, ``q1``, ``q2``, ``vertical``).
+Run: ``python -m benchmarks.tune_penalties --model msaff [--similarity mlp] [--write-card]``;
+``--write-card`` records the best in the model's card
 (``sgm``), where the matcher takes the learned levels' penalties from unless a request sets its own."""
 
 from __future__ import annotations
@@ -53,6 +55,11 @@ def main() -> None:
     ap.add_argument("--p2", nargs="*", type=float, default=[1.0, 2.0, 3.0])
     ap.add_argument("--beta", nargs="*", type=float, default=[0.1], help="edge sharpness of the adaptive P2")
     ap.add_argument("--floor", nargs="*", type=float, default=[0.3], help="P2 across strong edges, as a share of P2")
+    ap.add_argument("--form", choices=["adaptive", "edges"], default="adaptive", help="the penalties' form")
+    ap.add_argument("--tau", nargs="*", type=float, default=[0.05], help="edges: grey step that counts as an edge")
+    ap.add_argument("--q1", nargs="*", type=float, default=[2.0], help="edges: divisor where one image has an edge")
+    ap.add_argument("--q2", nargs="*", type=float, default=[2.0], help="edges: further divisor where both have")
+    ap.add_argument("--vertical", nargs="*", type=float, default=[1.0], help="edges: P1 divisor on vertical paths")
     ap.add_argument("--no-validation", action="store_true", help="score on the Middlebury scenes alone")
     ap.add_argument("--write-card", action="store_true", help="record the best penalties in the model's card")
     args = ap.parse_args()
@@ -63,10 +70,22 @@ def main() -> None:
         ap.error("--write-card is for learned models (NCC's penalties live in MatchConfig)")
     samples = None if args.no_validation else validation_set()
     results = []
-    for p1, p2, beta, floor in itertools.product(args.p1, args.p2, args.beta, args.floor):
+    if args.form == "edges":
+        shapes = [
+            ({"tau": t, "q1": a, "q2": b, "vertical": v}, f"tau {t:<5} q1 {a:<4} q2 {b:<4} vertical {v:<4}")
+            for t, a, b, v in itertools.product(args.tau, args.q1, args.q2, args.vertical)
+        ]
+    else:
+        shapes = [
+            ({"beta": b, "floor": f}, f"beta {b:<5} floor {f:<5}") for b, f in itertools.product(args.beta, args.floor)
+        ]
+    for p1, p2, (shape, shape_text) in itertools.product(args.p1, args.p2, shapes):
         if p2 < p1:
             continue
-        pen = Penalties.edge_adaptive(p1, p2, beta, floor)
+        if args.form == "edges":
+            pen = Penalties.two_image_edges(p1, p2, **shape)
+        else:
+            pen = Penalties.edge_adaptive(p1, p2, **shape)
         spec = args.model if not learned else f"{args.model}/{args.similarity}"
         if learned and args.learned_levels:
             spec += f":{args.learned_levels}"
@@ -80,7 +99,7 @@ def main() -> None:
         mean = sum(score.values()) / len(score)
         results.append((mean, pen, score))
         print(
-            f"P1 {p1:<5} P2 {p2:<5} beta {beta:<5} floor {floor:<5} Middlebury D1 {d1} mean {score['middlebury']:.2f}"
+            f"P1 {p1:<5} P2 {p2:<5} {shape_text} Middlebury D1 {d1} mean {score['middlebury']:.2f}"
             + (f", validation D1 {score['validation']:.2f}" if samples is not None else "")
             + f"; score {mean:.2f}",
             flush=True,
@@ -92,7 +111,12 @@ def main() -> None:
         command = (
             f"python -m benchmarks.tune_penalties --model {args.model} --similarity {args.similarity} {levels}"
             f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} "
-            f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card"
+            + (
+                f"--form edges --tau {' '.join(map(str, args.tau))} --q1 {' '.join(map(str, args.q1))} "
+                f"--q2 {' '.join(map(str, args.q2))} --vertical {' '.join(map(str, args.vertical))} --write-card"
+                if args.form == "edges"
+                else f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card"
+            )
         )
         write_card(args.model, args.similarity, best[1], best[2], args.scenes, command)
 

@@ -51,6 +51,11 @@ class PenaltiesEntry(_Entry):
     alpha: float = 0.05
     beta: float = 0.1
     gamma: float = 0.2
+    edges: bool = False
+    tau: float = 0.05
+    q1: float = Field(default=2.0, ge=1)
+    q2: float = Field(default=2.0, ge=1)
+    vertical: float = Field(default=1.0, ge=1)
 
 
 class SgmEntry(_Entry):

@@ -233,8 +233,8 @@ def match(
         pen = _penalties(config, lvl.matcher, cost)
         tau = 0.0 if lvl.matcher == "ncc" else _occlusion_similarity(config, cost)
         views = (
-            _View(cost, img_l, ok_l, lo, hi, pen, tau),
-            _View(cost_r, img_r[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau),
+            _View(cost, img_l, img_r, ok_l, lo, hi, pen, tau),
+            _View(cost_r, img_r[:, ::-1], img_l[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau),
         )
         widest = int(max(views[0].row_band.max(), views[1].row_band.max()))
         plan[i] = lvl = replace(lvl, penalties=asdict(pen), widest_band=widest, capped_pixels=capped)
@@ -354,6 +354,8 @@ class _View:
 
     cost: matching_cost.MatchingCost
     guide: np.ndarray
+    #: the other view's image in this view's frame (edge penalties read its grey steps)
+    other: np.ndarray
     valid: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
@@ -387,7 +389,8 @@ def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float
         timings["features"] += features
     timings["cost"] += time.perf_counter() - t - features
     t = time.perf_counter()
-    agg = aggregate(vol, view.penalties, view.guide[rows], directions)
+    other = view.other[rows] if view.penalties.edges else None
+    agg = aggregate(vol, view.penalties, view.guide[rows], directions, other)
     timings["sgm"] += time.perf_counter() - t
     t = time.perf_counter()
     d, _, has = winner_take_all(agg, vol.offset)

@@ -30,6 +30,12 @@ class Penalties:
     ``p2`` is the fixed penalty for jumps over one disparity; with ``adaptive`` it becomes
     Pandora's inverse gradient form ``alpha / (|I(p) - I(p-r)| + beta) + gamma`` on the
     guide image's grey values (0..1 after normalisation), never below ``p1``.
+
+    With ``edges`` (MC-CNN's form, Zbontar and LeCun 2016) both penalties depend on both images,
+    per pixel and disparity: with D1 = |I(p) - I(p-r)| on the guide and D2 = |J(p-d) - J(p-r-d)|
+    on the other image (``aggregate``'s ``other``), P1 and P2 are divided by ``q1`` where one of
+    D1, D2 reaches ``tau`` and by ``q1 * q2`` where both do; P1 is further divided by
+    ``vertical`` on the vertical paths. Exclusive with ``adaptive``.
     """
 
     p1: float = 0.1
@@ -38,6 +44,25 @@ class Penalties:
     alpha: float = 0.05
     beta: float = 0.1
     gamma: float = 0.2
+    edges: bool = False
+    tau: float = 0.05
+    q1: float = 2.0
+    q2: float = 2.0
+    vertical: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.adaptive and self.edges:
+            raise ValueError("SGM penalties are either adaptive (left image) or edges (both images), not both")
+        if self.edges and (self.q1 < 1 or self.q2 < 1 or self.vertical < 1 or self.tau < 0):
+            raise ValueError("edge penalties need q1, q2, vertical >= 1 and tau >= 0")
+
+    @classmethod
+    def two_image_edges(
+        cls, p1: float, p2: float, tau: float = 0.05, q1: float = 2.0, q2: float = 2.0, vertical: float = 1.0
+    ) -> Penalties:
+        """MC-CNN's penalties: ``p1``, ``p2`` in flat areas, divided across grey steps of at
+        least ``tau`` in one image (``q1``) or both (``q1 * q2``)."""
+        return cls(p1=p1, p2=p2, edges=True, tau=tau, q1=q1, q2=q2, vertical=vertical)
 
     @classmethod
     def edge_adaptive(cls, p1: float, p2: float, beta: float = 0.1, floor: float = 0.3) -> Penalties:
@@ -70,14 +95,18 @@ def aggregate(
     penalties: Penalties = Penalties(),
     guide: np.ndarray | None = None,
     directions: tuple[tuple[int, int], ...] = DIRECTIONS_8,
+    other: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sum of the SGM path costs over ``directions``: float32 (H, W, K), same offsets.
 
     ``guide`` is the left grey image (H, W), float32 in 0..1, required when the
-    penalties are adaptive.
+    penalties are adaptive or ``edges``; ``other`` is the right image in the same frame
+    (pixel (y, x) at disparity d sees other[y, x - d]), required with ``edges``.
     """
-    if penalties.adaptive and guide is None:
-        raise ValueError("adaptive P2 needs the guide image")
+    if (penalties.adaptive or penalties.edges) and guide is None:
+        raise ValueError("adaptive or edge penalties need the guide image")
+    if penalties.edges and (other is None or other.shape != guide.shape):  # type: ignore[union-attr]
+        raise ValueError("edge penalties need the other image, shaped as the guide")
     cost, offset = volume.cost, volume.offset
     total = np.zeros_like(cost)
     dense = bool((offset == offset.flat[0]).all()) if offset.size else True
@@ -86,11 +115,52 @@ def aggregate(
             c = cost.transpose(1, 0, 2)
             o = offset.T
             g = guide.T if guide is not None else None
+            j = other.T if other is not None else None
             out = total.transpose(1, 0, 2)
         else:
-            c, o, g, out = cost, offset, guide, total
-        _scan(c, o, g, out, step, shifts, penalties, dense)
+            c, o, g, j, out = cost, offset, guide, other, total
+        edges = _OtherEdges(j, o, step, transposed, penalties.tau) if j is not None and penalties.edges else None
+        _scan(c, o, g, out, step, shifts, penalties, dense, edges)
     return total
+
+
+class _OtherEdges:
+    """Where the other image has a grey step of at least ``tau`` along a scan, per cell of a row
+    of the scan: D2(i, j, d) = |J(p - d) - J(p - r - d)| >= tau; cells whose right pixel (or the
+    one before it) lies outside the image count as flat."""
+
+    def __init__(self, other: np.ndarray, offset: np.ndarray, step: int, transposed: bool, tau: float) -> None:
+        self.other, self.offset, self.step, self.transposed, self.tau = other, offset, step, transposed, tau
+        n0, n1 = other.shape
+        if transposed:
+            # the scan runs along x (axis 0): the step of J between x - step and x, per column x
+            edge = np.zeros((n0 + 2, n1), bool)  # row a + 1 holds position a; rows 0, n0 + 1 flat
+            a = np.arange(n0)
+            prev = a - step
+            have = (prev >= 0) & (prev < n0)
+            edge[a[have] + 1] = np.abs(other[a[have]] - other[prev[have]]) >= tau
+            self.edge = edge
+            self.cols = np.arange(n1)[:, None]
+
+    def at(self, i: int, k: int, shifts: list[int], out: np.ndarray) -> None:
+        """``out`` (npath, n1, k) = D2 >= tau for row ``i`` of the scan, one path per shift."""
+        n0, n1 = self.other.shape
+        d = self.offset[i][:, None] + np.arange(k, dtype=np.int32)[None, :]  # (n1, k)
+        if self.transposed:
+            pos = i - d  # the right pixel's place along the scan
+            np.clip(pos + 1, 0, n0 + 1, out=pos)
+            out[0] = self.edge[pos, self.cols]
+            return
+        ip = i - self.step
+        x = np.arange(n1, dtype=np.int32)[:, None] - d  # the right pixel's column
+        inside = (x >= 0) & (x < n1)
+        xc = np.clip(x, 0, n1 - 1)
+        for q, t in enumerate(shifts):
+            prev = np.empty(n1, np.float32)
+            _shift_rows(self.other[ip], t, np.nan, prev)
+            with np.errstate(invalid="ignore"):
+                row = np.abs(self.other[i] - prev) >= self.tau  # NaN (before the image) is flat
+            out[q] = row[xc] & inside
 
 
 def _shift_rows(src: np.ndarray, shift: int, fill, dst: np.ndarray) -> None:
@@ -114,6 +184,7 @@ def _scan(
     shifts: list[int],
     pen: Penalties,
     dense: bool,
+    edges: _OtherEdges | None = None,
 ) -> None:
     """Advance the paths of one scan order over axis 0, adding each L_r into ``total``."""
     n0, n1, k = cost.shape
@@ -130,6 +201,14 @@ def _scan(
     malign = np.empty_like(mprev)
     p2 = np.empty((npath, n1, 1), f32)
     p2.fill(pen.p2)
+    if edges is not None:
+        # per-cell penalties: P = base / divisor, divisor 1, q1 or q1 * q2
+        p1c = np.empty((npath, n1, k), f32)
+        p2c = np.empty((npath, n1, k), f32)
+        left_edge = np.empty((npath, n1, 1), bool)
+        right_edge = np.empty((npath, n1, k), bool)
+        div = np.empty((npath, n1, k), f32)
+        vertical = np.array([t == 0 and not edges.transposed for t in shifts])
     if not dense:
         # prev_pad[..., M + 1 + j] = shifted L at band index j; INVALID around it, so that
         # the K + 2 cells for an offset change delta start at M + delta (|delta| <= M).
@@ -178,13 +257,33 @@ def _scan(
                 np.divide(f32(pen.alpha), gp, out=gp)
                 gp += f32(pen.gamma)
                 np.maximum(gp, p1, out=gp)
+        if edges is not None and not first:
+            assert guide is not None  # checked by aggregate()
+            ip = i - step
+            for q, t in enumerate(shifts):
+                gp = p2[q, :, 0]  # scratch
+                _shift_rows(guide[ip], t, np.nan, gp)
+                np.subtract(guide[i], gp, out=gp)
+                with np.errstate(invalid="ignore"):
+                    np.greater_equal(np.abs(gp), f32(pen.tau), out=left_edge[q, :, 0])
+            edges.at(i, k, shifts, right_edge)
+            # both: q1 * q2; one: q1; neither: 1
+            np.add(left_edge, right_edge, out=div, dtype=f32)
+            div_one, div_both = f32(pen.q1), f32(pen.q1 * pen.q2)
+            np.copyto(div, np.where(div == 2, div_both, np.where(div == 1, div_one, f32(1))))
+            np.divide(f32(pen.p2), div, out=p2c)
+            np.divide(p1, div, out=p1c)
+            if vertical.any():
+                p1c[vertical] /= f32(pen.vertical)
+        pen1 = p1c if edges is not None and not first else p1
+        pen2 = p2c if edges is not None and not first else p2
         # cur = min(L[d], L[d - 1] + P1, L[d + 1] + P1, m + P2) - m + C
-        np.add(ext[:, :, :k], p1, out=cur)
-        np.add(ext[:, :, 2:], p1, out=tmp)
+        np.add(ext[:, :, :k], pen1, out=cur)
+        np.add(ext[:, :, 2:], pen1, out=tmp)
         np.minimum(cur, tmp, out=cur)
         np.minimum(cur, mid, out=cur)
-        np.add(malign, p2, out=mprev)
-        np.minimum(cur, mprev, out=cur)
+        np.add(malign, pen2, out=tmp)
+        np.minimum(cur, tmp, out=cur)
         cur -= malign
         cur += cost[i]
         total[i] += cur.sum(axis=0) if npath > 1 else cur[0]

@@ -1,6 +1,7 @@
 """The vectorised SGM against a slow, obviously-correct per-pixel implementation."""
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,7 +10,19 @@ from service.pipeline.sgm import DIRECTIONS_8, Penalties, aggregate
 from service.pipeline.volume import INVALID, BandedVolume
 
 
-def reference_path(cost, offset, direction, pen: Penalties, guide=None):
+def _edge_penalties(pen: Penalties, guide, other, y, x, py, px, d, direction):
+    """MC-CNN's P1, P2 at one cell, by its definition."""
+    w = guide.shape[1]
+    d1 = abs(float(guide[y, x]) - float(guide[py, px]))
+    xr, pxr = x - d, px - d
+    d2 = abs(float(other[y, xr]) - float(other[py, pxr])) if 0 <= xr < w and 0 <= pxr < w else 0.0
+    n = int(d1 >= pen.tau) + int(d2 >= pen.tau)
+    div = (1.0, pen.q1, pen.q1 * pen.q2)[n]
+    p1 = pen.p1 / div / (pen.vertical if direction[1] == 0 else 1.0)
+    return p1, pen.p2 / div
+
+
+def reference_path(cost, offset, direction, pen: Penalties, guide=None, other=None):
     """L_r by the textbook recurrence, one pixel and one disparity at a time (float64)."""
     h, w, k = cost.shape
     dy, dx = direction
@@ -30,10 +43,13 @@ def reference_path(cost, offset, direction, pen: Penalties, guide=None):
             p2 = max(pen.p1, pen.alpha / (grad + pen.beta) + pen.gamma)
         for j in range(k):
             d = int(offset[y, x]) + j
+            p1 = pen.p1
+            if pen.edges:
+                p1, p2 = _edge_penalties(pen, guide, other, y, x, py, px, d, direction)
             best = min(
                 prev.get(d, np.inf),
-                prev.get(d - 1, np.inf) + pen.p1,
-                prev.get(d + 1, np.inf) + pen.p1,
+                prev.get(d - 1, np.inf) + p1,
+                prev.get(d + 1, np.inf) + p1,
                 m + p2,
             )
             out[y, x, j] = cost[y, x, j] + best - m
@@ -70,6 +86,29 @@ def test_adaptive_p2_matches_reference():
         ref = reference_path(vol.cost.astype(np.float64), vol.offset, direction, pen, guide)
         valid = vol.cost < 1e29
         np.testing.assert_allclose(ours[valid], ref[valid], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("banded", [False, True])
+def test_two_image_edge_penalties_match_reference(banded):
+    rng = np.random.default_rng(11 + banded)
+    vol = random_volume(rng, h=6, w=9, k=5, banded=banded)
+    guide = rng.random((6, 9)).astype(np.float32)
+    other = rng.random((6, 9)).astype(np.float32)
+    pen = Penalties.two_image_edges(p1=0.2, p2=0.9, tau=0.4, q1=3.0, q2=2.0, vertical=1.5)
+    for direction in DIRECTIONS_8:
+        ours = aggregate(vol, pen, guide=guide, directions=(direction,), other=other)
+        ref = reference_path(vol.cost.astype(np.float64), vol.offset, direction, pen, guide, other)
+        valid = vol.cost < 1e29
+        np.testing.assert_allclose(ours[valid], ref[valid], rtol=1e-5, atol=1e-5, err_msg=str(direction))
+    # flat images: the plain penalties
+    flat = np.zeros((6, 9), np.float32)
+    plain = aggregate(vol, Penalties(p1=0.2, p2=0.9), directions=DIRECTIONS_8)
+    same = aggregate(vol, replace(pen, vertical=1.0), guide=flat, directions=DIRECTIONS_8, other=flat)
+    np.testing.assert_allclose(same, plain, rtol=1e-6)
+    with pytest.raises(ValueError, match="other image"):
+        aggregate(vol, pen, guide=guide)
+    with pytest.raises(ValueError, match="not both"):
+        Penalties(adaptive=True, edges=True)
 
 
 def test_edge_adaptive_penalties_have_the_documented_shape():
