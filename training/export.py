@@ -24,7 +24,7 @@ from service.inference import card as card_schema
 from training import models
 from training.data.tiles import INPUT_MEAN, INPUT_STD
 from training.evaluation import load_checkpoint
-from training.mining import CURRICULUM
+from training.mining import CURRICULUM, Stage, check_curriculum
 from training.models.mlp import DecisionMLP
 
 OPSET = 17
@@ -234,12 +234,14 @@ def parity_images() -> list[np.ndarray]:
     return out
 
 
-def curriculum_text(steps_per_stage: list[int], done: int | None = None) -> str:
+def curriculum_text(
+    steps_per_stage: list[int], done: int | None = None, curriculum: tuple[Stage, ...] = CURRICULUM
+) -> str:
     """The stages a run went through: "steps x (alpha, b1, b2[, occlusion])", in order; with
     ``done`` (the checkpoint's step), only its first ``done`` steps (a checkpoint from mid-run)."""
     parts = []
     left = sum(steps_per_stage) if done is None else done
-    for n, s in zip(steps_per_stage, CURRICULUM):
+    for n, s in zip(steps_per_stage, curriculum):
         n = min(n, left)
         left -= n
         if n:
@@ -326,13 +328,23 @@ def export_checkpoint(
             "checkpoint": Path(checkpoint).name,
             "steps": int(state["step"]),
             "steps_per_stage": cfg.get("steps_per_stage"),
-            "curriculum": curriculum_text(cfg.get("steps_per_stage") or [], int(state["step"])),
+            "curriculum": curriculum_text(
+                cfg.get("steps_per_stage") or [],
+                int(state["step"]),
+                check_curriculum(cfg["curriculum"]) if "curriculum" in cfg else CURRICULUM,
+            ),
             "negatives": {"candidates": int(cfg.get("negatives", 1)), "far_px": cfg.get("far_negatives")},
             "config": cfg,
             "hardware": hardware or platform_description(),
         },
     }
-    if cfg.get("init"):
+    if cfg.get("init") and str(cfg["init"]).endswith(".onnx"):
+        graph = Path(cfg["init"])
+        card["training"]["initialised_from"] = {
+            "graph": str(cfg["init"]),
+            "sha256": card_schema.sha256_file(graph) if graph.is_file() else None,
+        }
+    elif cfg.get("init"):
         card["training"]["initialised_from"] = {"checkpoint": cfg["init"], "steps": _steps_of(cfg["init"])}
     if report:
         card["evaluation"] = json.loads(Path(report).read_text())

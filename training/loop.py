@@ -10,7 +10,9 @@ Config keys beyond the shipped runs' (each defaults to their behaviour): ``curri
 ``workers`` (processes drawing batches, for an accelerator the generators cannot feed from one
 core; each has its own generator seeded by the run's seed, its index and the step it started at,
 so a resumed run draws fresh batches) and ``max_minutes`` (stop with a checkpoint after that long:
-a time-boxed run, resumable)."""
+a time-boxed run, resumable). ``init`` may name a shipped feature graph (``models/NAME.onnx``):
+its weights are loaded back (``training.onnx_import``) and the batch norms stay frozen
+(``freeze_batch_norm``, also available for checkpoint inits)."""
 
 from __future__ import annotations
 
@@ -78,7 +80,7 @@ def check_config(config: dict) -> None:
         "margin_triplet", "augment", "checkpoint_every", "keep_checkpoints", "keep_every", "negatives",
         "far_negatives", "boundary_negatives", "boundary_weight", "steps_per_stage", "data", "init",
         "curriculum", "loss", "temperature", "positive_weight", "jumps", "left_context", "context_rows",
-        "device", "workers", "max_minutes",
+        "device", "workers", "max_minutes", "freeze_batch_norm",
     }  # fmt: skip
     unknown = sorted(set(config) - known)
     if unknown:
@@ -92,6 +94,8 @@ def check_config(config: dict) -> None:
     ):
         raise ValueError("a loss over all candidates needs negatives >= 2 or boundary_negatives")
     curriculum_of(config)
+    if str(config.get("init", "")).endswith(".onnx") and config.get("freeze_batch_norm") is False:
+        raise ValueError("a feature graph's folded batch norms hold no statistics: keep freeze_batch_norm")
     multiple = models.facts(config["model"]).multiple
     th, tw = config.get("tile", (128, 128))
     margin, rows = int(config.get("margin", 64)), int(config.get("context_rows", 0))
@@ -158,12 +162,21 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     total = sum(steps_per_stage)
     step = 0
     ckpt = out / "last.pt"
+    frozen_bn = bool(config.get("freeze_batch_norm", str(config.get("init", "")).endswith(".onnx")))
     if config.get("init") and not (resume and ckpt.is_file()):
         # fine-tuning: weights from another run's checkpoint, fresh optimisers and step count
-        state = torch.load(config["init"], weights_only=False, map_location=device)
-        model.load_state_dict(state["model"])
-        mlp.load_state_dict(state["mlp"])
-        log(f"initialised from {config['init']} (its step {state['step']})")
+        if str(config["init"]).endswith(".onnx"):
+            # a shipped feature graph: its folded weights, batch norms frozen (training.onnx_import)
+            from training.onnx_import import load_feature_graph
+
+            load_feature_graph(model, config["init"])
+            model.to(device)
+            log(f"initialised from the feature graph {config['init']} (batch norms frozen; a fresh MLP)")
+        else:
+            state = torch.load(config["init"], weights_only=False, map_location=device)
+            model.load_state_dict(state["model"])
+            mlp.load_state_dict(state["mlp"])
+            log(f"initialised from {config['init']} (its step {state['step']})")
     if resume and ckpt.is_file():
         state = torch.load(ckpt, weights_only=False, map_location=device)
         model.load_state_dict(state["model"])
@@ -208,6 +221,10 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     max_seconds = float(config["max_minutes"]) * 60 if "max_minutes" in config else None
     model.train()
     mlp.train()
+    if frozen_bn:
+        from training.onnx_import import freeze_batch_norm
+
+        freeze_batch_norm(model)
     while step < total:
         si, stage = stage_at(step, steps_per_stage, curriculum)
         t0 = time.perf_counter()
