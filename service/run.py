@@ -8,6 +8,7 @@ import dataclasses
 import datetime as _dt
 import platform
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -110,6 +111,46 @@ def estimate_match(
     return estimate_for(req, (h, w), config, label)
 
 
+@dataclass(frozen=True)
+class Pair:
+    """A pair as the matcher takes it: grey images normalised together (0..1), valid masks."""
+
+    left: images.Image
+    left_grey: np.ndarray
+    right_grey: np.ndarray
+    left_valid: np.ndarray
+    right_valid: np.ndarray
+
+
+def read_pair(
+    left_path: str | Path,
+    right_path: str | Path,
+    left_mask: str | Path | None = None,
+    right_mask: str | Path | None = None,
+    max_pixels: int | None = None,
+) -> Pair:
+    """Read, check and normalise a pair; ``RequestError`` (naming the field) for pairs of other
+    sizes or sample types, and for masks that do not fit."""
+    left = images.read_image(left_path, max_pixels)
+    right = images.read_image(right_path, max_pixels)
+    if left.shape != right.shape:
+        raise RequestError.one(
+            "right", f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
+        )
+    lv = images.valid_pixels(left)
+    rv = images.valid_pixels(right)
+    if left_mask:
+        lv &= images.read_mask(left_mask, left.shape)
+    if right_mask:
+        rv &= images.read_mask(right_mask, right.shape)
+    if left.data.dtype != right.data.dtype:
+        raise RequestError.one(
+            "right", f"left is {left.data.dtype} but right is {right.data.dtype}; the pair must have one sample type"
+        )
+    l_img, r_img = images.normalise_pair(left.data, right.data, lv, rv)
+    return Pair(left, l_img, r_img, lv, rv)
+
+
 def run_match(
     req: MatchRequest,
     config: MatchConfig | None = None,
@@ -125,24 +166,9 @@ def run_match(
     """
     config, card = _config_and_card(req, config)
     t0 = time.perf_counter()
-    left = images.read_image(req.left, max_pixels)
-    right = images.read_image(req.right, max_pixels)
-    if left.shape != right.shape:
-        raise RequestError.one(
-            "right", f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
-        )
-    lv = images.valid_pixels(left)
-    rv = images.valid_pixels(right)
-    if req.left_mask:
-        lv &= images.read_mask(req.left_mask, left.shape)
-    if req.right_mask:
-        rv &= images.read_mask(req.right_mask, right.shape)
+    pair = read_pair(req.left, req.right, req.left_mask, req.right_mask, max_pixels)
+    left, l_img, r_img, lv, rv = pair.left, pair.left_grey, pair.right_grey, pair.left_valid, pair.right_valid
     disp_min, disp_max = resolve_range(left.shape[1], req.disp_min, req.disp_max, label)
-    if left.data.dtype != right.data.dtype:
-        raise RequestError.one(
-            "right", f"left is {left.data.dtype} but right is {right.data.dtype}; the pair must have one sample type"
-        )
-    l_img, r_img = images.normalise_pair(left.data, right.data, lv, rv)
     t_read = time.perf_counter() - t0
     result = match(l_img, r_img, disp_min, disp_max, lv, rv, config, progress)
     meta = metadata(req, config, result, left, disp_min, disp_max, card)

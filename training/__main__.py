@@ -42,6 +42,21 @@ def main(argv: list[str] | None = None) -> int:
         "--reference", nargs="*", default=["ncc"], help="pipeline costs scored the same way (ncc, a shipped model)"
     )
     se.add_argument("--out", help="report JSON (default: selection.json in the first run folder)")
+    ad = sub.add_parser("adapt", help="adapt a shipped model to your own pairs, without ground truth (self-training)")
+    ad.add_argument("manifest", help="the batch client's manifest (CSV or JSON Lines: id, left, right, ...)")
+    ad.add_argument("--base", default="msaff", help="the shipped model to start from (default msaff)")
+    ad.add_argument("--out", required=True, help="folder for labels, the run and the adapted model")
+    ad.add_argument("--name", help="the adapted model's name (default BASE-adapted)")
+    ad.add_argument("--steps", type=int, default=300, help="fine-tuning steps (default 300)")
+    ad.add_argument("--minutes", type=float, help="stop (resumably) after this long; rerun to go on")
+    ad.add_argument("--similarity", default="cosine", help="the base's similarity that labels (default cosine)")
+    ad.add_argument("--agree-px", type=float, default=1.0, help="learned and NCC disparities within this (px)")
+    ad.add_argument("--min-similarity", type=float, default=0.75, help="least learned similarity of a label")
+    ad.add_argument(
+        "--generated-share", type=float, default=0.4, help="share of generated scenes in the batches (default 0.4)"
+    )
+    ad.add_argument("--no-int8", action="store_true", help="skip the int8 graph even when the base has one")
+    ad.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training config value")
     q = sub.add_parser("quantize", help="static int8 (QDQ, per-channel) feature graph, calibrated on our data")
     q.add_argument("model", help="an exported feature graph, e.g. models/msaff.onnx (its card is updated)")
     q.add_argument("--middlebury", help="Middlebury root: adds tsukuba, venus, teddy to the calibration tiles")
@@ -113,6 +128,29 @@ def main(argv: list[str] | None = None) -> int:
         from training.evaluation import evaluate_checkpoint
 
         evaluate_checkpoint(args.checkpoint, args.middlebury, args.out)
+    elif args.command == "adapt":
+        import tomllib
+
+        from training.adaptation import adapt
+
+        overrides = {}
+        for item in args.set:
+            key, _, value = item.partition("=")
+            overrides[key] = tomllib.loads(f"v = {value}")["v"]
+        adapt(
+            args.manifest,
+            args.base,
+            args.out,
+            args.name,
+            args.steps,
+            args.minutes,
+            args.similarity,
+            args.agree_px,
+            args.min_similarity,
+            args.generated_share,
+            int8=not args.no_int8,
+            overrides=overrides,
+        )
     elif args.command == "select":
         from pathlib import Path
 

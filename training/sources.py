@@ -10,6 +10,7 @@ import numpy as np
 
 from training.data import folder as folder_data
 from training.data import middlebury as middlebury_data
+from training.data import pseudo
 from training.data.procedural import AerialSceneConfig, aerial_scene
 from training.data.sample import StereoSample
 from training.data.warping import warped_scene
@@ -61,6 +62,9 @@ def build_sources(
         samples = [folder_data.load(p) for p in folder_data.pairs(data["folder"])]
         if samples:
             out.append((float(data.get("folder_weight", 1.0)), _choice(samples)))
+    if data.get("labels"):  # pseudo-labelled pairs (training.adaptation): a list of .npz files
+        labelled = [pseudo.load(p) for p in data["labels"]]
+        out.append((float(data.get("labels_weight", 1.0)), _choice(labelled)))
     if not out:
         raise ValueError("the [data] table selects no source")
     return out

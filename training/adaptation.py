@@ -1,0 +1,269 @@
+"""Adapt a shipped model to a user's own pairs without ground truth (``python -m training adapt``).
+
+Self-training after Tonioni et al. (ICCV 2017), who adapted stereo networks with confidence-
+filtered classic stereo as labels:
+
+1. Pseudo-labels: the pipeline runs on each pair of the manifest (the batch client's format)
+   twice, with the base model and with NCC, both views and the left-right check each time. A
+   pixel is kept where both runs find it consistent (neither occluded nor mismatched), the two
+   disparities agree within ``agree_px``, and the learned similarity reaches
+   ``min_similarity``. Labels are stored under ``OUT/labels/<id>.npz`` with their statistics
+   (``OUT/labels/stats.json``); a rerun reuses them while the pair's files are unchanged.
+2. Fine-tuning: the training loop (``training.loop``) starts from the base's feature graph
+   (``training.onnx_import``, batch norms frozen) and trains on the labelled pixels mixed with
+   generated scenes (``generated_share``), which keep what pseudo-labels lack (occlusions,
+   depth jumps, textureless areas, where the filters leave no label). Checkpoints under
+   ``OUT/run``; a rerun resumes.
+3. Export: ``OUT/NEW.onnx`` and its MLP graphs through ``training.export``; the base's fusion
+   classifier, SGM penalties and occlusion thresholds are carried over (they were fitted to the
+   base's features, which adaptation moves a little), the int8 graph is quantised again when the
+   base ships one; the card records the base and its SHA-256, every pair with its files'
+   SHA-256, the label statistics, the steps and the wall time.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from service.client import manifest as manifest_io
+from service.inference import card as card_schema
+from service.inference import registry
+from service.pipeline.matcher import match
+from service.run import config_for, read_pair, resolve_range
+from training.data import pseudo
+from training.data.sample import StereoSample
+
+#: the shared fine-tuning recipe; ``adapt`` sets init, steps and the data mix
+BASE_CONFIG: dict = {
+    "model": "msaff",
+    "seed": 5,
+    "threads": 2,
+    "bf16": True,
+    "tile": [128, 128],
+    "margin": 64,
+    "context_rows": 16,
+    "left_context": True,
+    "batch": 4,
+    "lr": 2.5e-4,
+    "lr_factors": [1.0, 1.0, 1.0],
+    "mlp_lr": 1e-3,
+    "loss": "infonce",
+    "temperature": 0.1,
+    "positive_weight": 0.5,
+    "negatives": 6,
+    "far_negatives": 24.0,
+    "boundary_negatives": 8,
+    "boundary_weight": 2.0,
+    "jumps": "steps",
+    "checkpoint_every": 20,
+    "curriculum": [[0, 1, 4]],
+}
+
+
+LABEL_FIELDS = ("id", "pixels", "consistent", "agreeing", "kept", "share")
+
+
+@dataclass(frozen=True)
+class LabelStats:
+    """How many pixels of a pair each filter kept (counts over the pair's valid left pixels)."""
+
+    id: str
+    pixels: int
+    consistent: int  # both runs: neither occluded nor mismatched
+    agreeing: int  # ... and the two disparities within agree_px
+    kept: int  # ... and the learned similarity at least min_similarity
+    seconds: float
+
+    @property
+    def share(self) -> float:
+        return self.kept / max(self.pixels, 1)
+
+
+def _file_sha(row: manifest_io.Row) -> dict[str, str]:
+    return {k: card_schema.sha256_file(p) for k, p in row.files().items()}
+
+
+def pseudo_labels(
+    row: manifest_io.Row,
+    base: str,
+    similarity: str,
+    agree_px: float = 1.0,
+    min_similarity: float = 0.75,
+) -> tuple[StereoSample, LabelStats]:
+    """The pair of ``row`` with its pseudo-labels (NaN where no label) and their statistics."""
+    t0 = time.perf_counter()
+    pair = read_pair(row.left, row.right, row.left_mask, row.right_mask)
+    lo, hi = resolve_range(pair.left.shape[1], row.params.disp_min, row.params.disp_max)
+    learned = config_for(row.params.model_copy(update={"model": base, "similarity": similarity}))
+    ncc = config_for(row.params.model_copy(update={"model": "ncc"}))
+    a = match(pair.left_grey, pair.right_grey, lo, hi, pair.left_valid, pair.right_valid, learned)
+    b = match(pair.left_grey, pair.right_grey, lo, hi, pair.left_valid, pair.right_valid, ncc)
+    valid = pair.left_valid & np.isfinite(a.disparity) & np.isfinite(b.disparity)
+    consistent = valid & (a.occlusion == 0) & ~a.mismatch & (b.occlusion == 0) & ~b.mismatch
+    with np.errstate(invalid="ignore"):
+        agreeing = consistent & (np.abs(a.disparity - b.disparity) <= agree_px)
+        kept = agreeing & (a.similarity >= min_similarity)
+    labels = np.where(kept, a.disparity, np.nan).astype(np.float32)
+    sample = StereoSample(
+        pair.left_grey.astype(np.float32),
+        pair.right_grey.astype(np.float32),
+        labels,
+        np.zeros(labels.shape, bool),  # no occlusion labels: unlabelled pixels are only unknown
+        source=f"pseudo/{row.id}",
+    )
+    stats = LabelStats(
+        row.id,
+        int(pair.left_valid.sum()),
+        int(consistent.sum()),
+        int(agreeing.sum()),
+        int(kept.sum()),
+        round(time.perf_counter() - t0, 2),
+    )
+    return sample, stats
+
+
+def label_all(
+    rows: list[manifest_io.Row],
+    out: Path,
+    base: str,
+    similarity: str,
+    agree_px: float,
+    min_similarity: float,
+    log=print,
+) -> list[dict]:
+    """Labels of every row under ``out/labels`` (reused while a pair's files and the filters are
+    unchanged); returns the statistics, one dict per pair."""
+    folder = out / "labels"
+    folder.mkdir(parents=True, exist_ok=True)
+    stats_path = folder / "stats.json"
+    done = {s["id"]: s for s in json.loads(stats_path.read_text())} if stats_path.is_file() else {}
+    filters = {"base": base, "similarity": similarity, "agree_px": agree_px, "min_similarity": min_similarity}
+    stats: list[dict] = []
+    for i, row in enumerate(rows, 1):
+        sha = _file_sha(row)
+        old = done.get(row.id)
+        if old and old.get("sha256") == sha and old.get("filters") == filters and (folder / f"{row.id}.npz").is_file():
+            stats.append(old)
+            log(f"[{i}/{len(rows)}] {row.id}: labels kept from an earlier run ({100 * old['share']:.1f}% labelled)")
+            continue
+        sample, st = pseudo_labels(row, base, similarity, agree_px, min_similarity)
+        pseudo.save(folder / f"{row.id}.npz", sample)
+        entry = {**asdict(st), "share": round(st.share, 4), "sha256": sha, "filters": filters}
+        stats.append(entry)
+        done[row.id] = entry
+        stats_path.write_text(json.dumps(list(done.values()), indent=2) + "\n")
+        log(
+            f"[{i}/{len(rows)}] {row.id}: {100 * st.share:.1f}% of {st.pixels} px labelled "
+            f"(consistent {100 * st.consistent / max(st.pixels, 1):.1f}%, agreeing "
+            f"{100 * st.agreeing / max(st.pixels, 1):.1f}%), {st.seconds:.1f} s"
+        )
+    return stats
+
+
+def adapt(
+    manifest: str | Path,
+    base: str,
+    out: str | Path,
+    name: str | None = None,
+    steps: int = 300,
+    minutes: float | None = None,
+    similarity: str = "cosine",
+    agree_px: float = 1.0,
+    min_similarity: float = 0.75,
+    generated_share: float = 0.4,
+    int8: bool = True,
+    overrides: dict | None = None,
+    log=print,
+) -> Path:
+    """Label, fine-tune and export; returns the new card's path. Resumable at every stage."""
+    from training.export import export_checkpoint
+    from training.loop import train
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    rows = manifest_io.load(manifest)
+    card = registry.get(base)
+    name = name or f"{base}-adapted"
+    if name == base:
+        raise ValueError("the adapted model needs a name of its own (--name)")
+    if not 0 <= generated_share < 1:
+        raise ValueError("generated_share must be in [0, 1)")
+    stats = label_all(rows, out, base, similarity, agree_px, min_similarity, log)
+    labelled = [out / "labels" / f"{s['id']}.npz" for s in stats if s["kept"] > 0]
+    if not labelled:
+        raise ValueError("no pixel of any pair passed the filters: nothing to adapt on (lower --min-similarity?)")
+    data: dict = {"labels": [str(p) for p in labelled], "labels_weight": 1.0 - generated_share}
+    if generated_share > 0:
+        data.update({"aerial": generated_share / 2, "warped": generated_share / 2, "pool": 8, "refresh": 0.2})
+    config = {
+        **BASE_CONFIG,
+        "model": card.architecture,
+        "init": str(card.features),
+        "steps_per_stage": [int(steps)],
+        "data": data,
+    }
+    if minutes is not None:
+        config["max_minutes"] = float(minutes)
+    config.update(overrides or {})
+    t_train = time.perf_counter()
+    last = train(config, out / "run", log=log)
+    train_seconds = time.perf_counter() - t_train
+    import torch
+
+    done_steps = int(torch.load(last, weights_only=False, map_location="cpu")["step"])
+    if done_steps < steps:
+        log(f"stopped at step {done_steps} of {steps}: rerun the same command to finish, then it exports")
+        return out / f"{name}.card.json"
+    export_checkpoint(str(last), str(out), name, hardware=None)
+    path = card_schema.card_path(out, name)
+    new = card_schema.load(path)
+    _inherit(new, card, out)
+    new.training["adaptation"] = {
+        "base": {"name": base, "sha256": card.sha256.get(card.features.name)},
+        "manifest": str(manifest),
+        "pairs": [
+            {"id": r.id, "files": {k: p.name for k, p in r.files().items()}, "sha256": _file_sha(r)} for r in rows
+        ],
+        "pseudo_labels": [
+            {k: s[k] for k in ("id", "pixels", "consistent", "agreeing", "kept", "share")} for s in stats
+        ],
+        "filters": {"similarity": similarity, "agree_px": agree_px, "min_similarity": min_similarity},
+        "generated_share": generated_share,
+        "steps": done_steps,
+        "train_seconds": round(train_seconds, 1),
+        "wall_seconds": round(time.perf_counter() - t0, 1),
+        "date": dt.date.today().isoformat(),
+    }
+    card_schema.save(new, path)
+    if card.int8 is not None and int8:
+        from training.quantize import quantize
+
+        log(quantize(out / f"{name}.onnx", None, 16))
+    registry.get(name, out)  # the new card checks like a shipped one
+    log(f"adapted model {name} in {out} ({done_steps} steps, {time.perf_counter() - t0:.0f} s)")
+    return path
+
+
+def _inherit(new: card_schema.CardDocument, base: registry.ModelCard, out: Path) -> None:
+    """Carry the base's fusion classifier, SGM penalties and occlusion thresholds over."""
+    doc = card_schema.CardDocument.model_validate(base.card)
+    new.sgm = dict(doc.sgm)
+    new.occlusion = dict(doc.occlusion)
+    new.default_similarity = doc.default_similarity
+    new.default_learned_levels = doc.default_learned_levels
+    if doc.fusion is not None and base.fusion is not None:
+        target = out / base.fusion.name
+        if base.fusion.resolve() != target.resolve():
+            shutil.copyfile(base.fusion, target)
+        new.fusion = doc.fusion
+        new.record_file(target)
+    new.training["inherited_from_base"] = [
+        k for k, v in (("sgm", doc.sgm), ("occlusion", doc.occlusion), ("fusion", doc.fusion)) if v
+    ]
