@@ -29,6 +29,10 @@ class AerialSceneConfig:
     noise: tuple[float, float] = (0.003, 0.02)
     sixteen_bit: float = 0.3  # probability of a 12-bit-in-16 simulation
     radiometry: bool = True  # per-view gain, gamma, noise and quantisation (off: exact renders)
+    sun_elevation_deg: tuple[float, float] = (25.0, 65.0)
+    shadow_strength: tuple[float, float] = (0.35, 0.65)  # light left in cast shadows
+    gamma: tuple[float, float] = (0.85, 1.15)  # per view
+    blur_px: float = 0.0  # Gaussian sensor blur (sigma, px) before the noise
 
 
 def _rotated_box(xs, ys, cx, cy, hw, hh, ang):
@@ -123,7 +127,7 @@ def aerial_scene(rng: np.random.Generator, cfg: AerialSceneConfig = AerialSceneC
         albedo = np.where(higher, foliage, albedo)
         kind[higher] = 3
 
-    albedo = albedo * _shadows(rng, height, k)
+    albedo = albedo * _shadows(rng, height, k, cfg)
     height = height - height.min()
     height = np.minimum(height, max_z)
 
@@ -140,18 +144,18 @@ def aerial_scene(rng: np.random.Generator, cfg: AerialSceneConfig = AerialSceneC
     return StereoSample(left, right, disp, occ, source="aerial")
 
 
-def _shadows(rng: np.random.Generator, height: np.ndarray, k: float) -> np.ndarray:
+def _shadows(rng: np.random.Generator, height: np.ndarray, k: float, cfg: AerialSceneConfig) -> np.ndarray:
     """Multiplicative shading: cast shadows by ray marching towards the sun, plus sky light."""
     h, n = height.shape
     az = rng.uniform(0, 2 * np.pi)
-    elev = np.deg2rad(rng.uniform(25, 65))
+    elev = np.deg2rad(rng.uniform(*cfg.sun_elevation_deg))
     dy, dx = np.sin(az), np.cos(az) * SUB  # world columns are SUB per pixel
     ys, xs = np.mgrid[0:h, 0:n].astype(np.float64)
     lit = np.ones((h, n), bool)
     for t in np.arange(1.0, 40.0, 1.0):
         zt = map_coordinates(height, [ys + t * dy, xs + t * dx], order=1, mode="nearest")
         lit &= zt <= height + t * np.tan(elev)
-    strength = rng.uniform(0.35, 0.65)
+    strength = rng.uniform(*cfg.shadow_strength)
     shade = np.where(lit, 1.0, strength)
     return gaussian_filter(shade, (0.6, 0.6 * SUB))
 
@@ -162,7 +166,9 @@ def _radiometry(rng: np.random.Generator, left: np.ndarray, right: np.ndarray, c
     sixteen = rng.random() < cfg.sixteen_bit
     for img in (left, right):
         img = np.clip(img, 0, None) * rng.uniform(0.85, 1.15)
-        img = np.power(np.clip(img, 1e-4, None), rng.uniform(0.85, 1.15))
+        img = np.power(np.clip(img, 1e-4, None), rng.uniform(*cfg.gamma))
+        if cfg.blur_px > 0:
+            img = gaussian_filter(img, cfg.blur_px)
         img = img + rng.normal(0, rng.uniform(*cfg.noise), img.shape)
         if sixteen:
             dn = np.clip(np.rint(img * rng.uniform(1200, 3800) + rng.uniform(50, 300)), 0, 4095)
