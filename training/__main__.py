@@ -6,6 +6,17 @@ import argparse
 import sys
 
 
+def _overrides(items: list[str]) -> dict:
+    """``--set KEY=VALUE`` items (VALUE in TOML syntax) as a dict."""
+    import tomllib
+
+    out = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        out[key] = tomllib.loads(f"v = {value}")["v"]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m training", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -109,14 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     if args.command == "train":
-        import tomllib
-
         from training.loop import load_config, train
 
-        config = load_config(args.config)
-        for item in args.set:
-            key, _, value = item.partition("=")
-            config[key] = tomllib.loads(f"v = {value}")["v"]
+        config = {**load_config(args.config), **_overrides(args.set)}
         train(config, args.out, resume=not args.no_resume)
     elif args.command == "export":
         from training.export import export_checkpoint
@@ -129,14 +135,8 @@ def main(argv: list[str] | None = None) -> int:
 
         evaluate_checkpoint(args.checkpoint, args.middlebury, args.out)
     elif args.command == "adapt":
-        import tomllib
-
         from training.adaptation import adapt
 
-        overrides = {}
-        for item in args.set:
-            key, _, value = item.partition("=")
-            overrides[key] = tomllib.loads(f"v = {value}")["v"]
         adapt(
             args.manifest,
             args.base,
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             args.min_similarity,
             args.generated_share,
             int8=not args.no_int8,
-            overrides=overrides,
+            overrides=_overrides(args.set),
         )
     elif args.command == "select":
         from pathlib import Path
