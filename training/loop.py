@@ -213,7 +213,8 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     if bf16:
         # nn.Module.to takes memory_format (documented), which torch's type stubs do not list
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    metrics = open(out / "metrics.jsonl", "a")
+    # a run that starts afresh starts its log afresh (a resumed one was trimmed to its checkpoint)
+    metrics = open(out / "metrics.jsonl", "a" if step > 0 else "w")
     every = int(config.get("checkpoint_every", 50))
     keep = {int(k) for k in config.get("keep_checkpoints", [])}
     keep_every = int(config.get("keep_every", 0))
