@@ -195,6 +195,31 @@ def test_right_view_reuses_the_left_features(card):
     np.testing.assert_array_equal(mr, fl[:, ::-1])
 
 
+@pytest.mark.parametrize("split", [False, True])
+def test_the_mirrored_mlp_cost_keeps_the_left_image_first(card, split):
+    """The right view's cell (x, d) is the left view's cell (x + d, d): the same pair of pixels,
+    so the same MLP cost, although the MLP is not symmetric in its two inputs."""
+    _, left, right, lo, hi = _prepared(card, "mlp", h=16, w=40)
+    ok = np.ones(left.shape, bool)
+    cost = LearnedCost(card, "mlp", mlp_split=split)
+    cost.prepare(left, right, ok, ok)
+    mirrored = cost.mirror()
+    mirrored.prepare(right[:, ::-1].copy(), left[:, ::-1].copy(), ok, ok)
+    h, w = left.shape
+    d_lo, d_hi = int(lo.min()), int(hi.max())
+    full_lo, full_hi = np.full((h, w), d_lo, np.int32), np.full((h, w), d_hi, np.int32)
+    vl = cost.volume(slice(0, h), full_lo, full_hi).cost
+    vr = mirrored.volume(slice(0, h), full_lo, full_hi).cost[:, ::-1]  # back to image columns
+    checked = 0
+    for k, d in enumerate(range(d_lo, d_hi + 1)):
+        for xr in range(w):
+            xl = xr + d  # the right pixel xr matches left pixel xr + d
+            if 0 <= xl < w and vl[0, xl, k] < 1e29 and vr[0, xr, k] < 1e29:
+                assert vr[0, xr, k] == pytest.approx(vl[0, xl, k], abs=1e-5)
+                checked += 1
+    assert checked > 100
+
+
 def test_learned_pipeline_recovers_a_synthetic_aerial_pair(card):
     """The shipped model on a generated aerial pair (seed 2024, not in any training run): D1 under 5%
     on non-occluded pixels (4.54% with the shipped weights and card penalties) and most

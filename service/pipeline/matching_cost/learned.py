@@ -182,10 +182,15 @@ class LearnedCost(MatchingCost):
         return out
 
     def _mlp(self, fl: np.ndarray, fr: np.ndarray, rcc: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """sigmoid(MLP([left, right])) for the candidate cells, by batches through onnxruntime."""
+        """sigmoid(MLP([left image, right image])) for the candidate cells, by batches through
+        onnxruntime. The MLP is not symmetric: the mirrored (right) view, whose own features are
+        the right image's, still puts the left image's feature first."""
+        mirrored = self.source is not None
 
         def logits(r, c, kk):
-            pairs = np.concatenate([fl[r, c], fr[r, rcc[r, c, kk]]], axis=1).astype(np.float32)
+            own, other = fl[r, c], fr[r, rcc[r, c, kk]]
+            halves = [other, own] if mirrored else [own, other]
+            pairs = np.concatenate(halves, axis=1).astype(np.float32)
             return sessions.run(self.mlp_sess, {"pairs": pairs})[0]
 
         return self._by_batches(rcc, ok, logits)
@@ -194,8 +199,12 @@ class LearnedCost(MatchingCost):
         """The same as ``_mlp`` with the first layer computed once per pixel of each view."""
         n, bw, _ = rcc.shape
         f = fl.shape[2]
-        el = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fl.reshape(-1, f))})[0].reshape(n, bw, -1)
-        er = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fr.reshape(-1, f))})[1]
+        # outputs 0 and 1 are the first layer's left-image and right-image halves; the mirrored
+        # view's own features are the right image's
+        own_half, other_half = (1, 0) if self.source is not None else (0, 1)
+        el = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fl.reshape(-1, f))})[own_half]
+        el = el.reshape(n, bw, -1)
+        er = sessions.run(self.embed_sess, {"features": np.ascontiguousarray(fr.reshape(-1, f))})[other_half]
         er = er.reshape(n, fr.shape[1], -1)
 
         def logits(r, c, kk):
