@@ -220,3 +220,16 @@ def test_worker_processes_feed_a_time_boxed_run_that_resumes(tmp_path):
     assert state["step"] == 1 and any("max_minutes" in line for line in lines)  # stopped after one step
     train({**cfg, "max_minutes": 10.0, "steps_per_stage": [3]}, tmp_path / "run", log=lines.append)
     assert torch.load(tmp_path / "run" / "last.pt", weights_only=False)["step"] == 3
+
+
+def test_occlusions_come_from_the_disparity_when_a_folder_has_no_mask():
+    from training.data.folder import occlusion_from_disparity
+
+    d = np.full((4, 40), 2.0, np.float32)
+    d[:, 20:30] = 8.0  # a foreground block, 6 px closer than the background
+    d[1, 5] = np.nan
+    occ = occlusion_from_disparity(d)
+    # the background just left of the block lands under it in the right view: 6 columns hidden
+    assert np.array_equal(np.nonzero(occ[0])[0], np.arange(14, 20))
+    assert not occ[1, 5] and np.array_equal(occ[2], occ[0])
+    assert not occlusion_from_disparity(np.full((3, 10), 3.0, np.float32)).any()

@@ -5,7 +5,8 @@ Layout, one sub-folder per pair::
     ROOT/<pair>/left.{tif,png,jpg}      8- or 16-bit, grey or RGB
     ROOT/<pair>/right.{tif,png,jpg}
     ROOT/<pair>/disparity.{tif,png,pfm} left-view disparity, left (x, y) <-> right (x - d, y)
-    ROOT/<pair>/nonocc.{tif,png}        optional: non-zero = visible in both views
+    ROOT/<pair>/nonocc.{tif,png}        optional: non-zero = visible in both views (without it the
+                                        occlusions are derived from the disparity by z-buffering)
     ROOT/<pair>/meta.json               optional: {"disparity_scale": 256, "invalid": 0, "sign": 1}
 
 The stored disparity is divided by ``disparity_scale`` (default 1; KITTI-style 16-bit PNGs use
@@ -40,6 +41,21 @@ def read_pfm(path: Path) -> np.ndarray:
     chans = 3 if kind == b"PF" else 1
     arr = data[: w * h * chans].reshape(h, w, chans)[..., 0]
     return np.flipud(arr).astype(np.float32)
+
+
+def occlusion_from_disparity(disparity: np.ndarray, tolerance: float = 1.0) -> np.ndarray:
+    """Left pixels hidden in the right view, by z-buffering the left disparity: pixel (y, x)
+    lands on right column round(x - d); it is occluded when another left pixel landing there has
+    a disparity more than ``tolerance`` px larger (closer). Unknown disparities hide nothing and
+    are never occluded."""
+    h, w = disparity.shape
+    known = np.isfinite(disparity)
+    cols = np.rint(np.arange(w)[None, :] - np.where(known, disparity, 0)).astype(np.int64)
+    lands = known & (cols >= 0) & (cols < w)
+    flat = (np.arange(h)[:, None] * w + np.clip(cols, 0, w - 1)).ravel()
+    nearest = np.full(h * w, -np.inf)
+    np.maximum.at(nearest, flat[lands.ravel()], disparity.ravel()[lands.ravel()])
+    return lands & (disparity < nearest[flat].reshape(h, w) - tolerance)
 
 
 def _find(folder: Path, stem: str) -> Path | None:
@@ -79,7 +95,10 @@ def load(folder: str | Path) -> StereoSample:
     unknown = ~np.isfinite(raw) | ((raw == invalid) if invalid is not None else False)
     disp = np.where(unknown, np.nan, raw / float(meta.get("disparity_scale", 1.0)) * float(meta.get("sign", 1)))
     nonocc_path = _find(folder, "nonocc")
-    occluded = ~read_mask(nonocc_path, left.shape) & ~unknown if nonocc_path else np.zeros(left.shape, bool)
+    if nonocc_path:
+        occluded = ~read_mask(nonocc_path, left.shape) & ~unknown
+    else:
+        occluded = occlusion_from_disparity(disp.astype(np.float32))
     valid = np.ones(left.shape, bool)
     return StereoSample(
         normalise(left.data, valid),
