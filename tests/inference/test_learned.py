@@ -389,7 +389,7 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
         return {lv.index: lv.penalties for lv in r.levels}
 
     by_level = used(base)
-    assert by_level[0] == tuned
+    assert by_level[0] == dataclasses.asdict(Penalties(**tuned))  # the card's, other fields at their defaults
     assert by_level[1] == by_level[2] == dataclasses.asdict(base.penalties)
     own = Penalties(p1=0.3, p2=0.9)
     assert used(dataclasses.replace(base, learned_penalties=own))[0] == dataclasses.asdict(own)
@@ -426,7 +426,7 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
         == 0
     )
     levels = {lv["index"]: lv for lv in json.loads((tmp_path / "o" / "metadata.json").read_text())["levels"]}
-    assert levels[0]["penalties"] == {**tuned, "p1": 0.9}
+    assert levels[0]["penalties"] == dataclasses.asdict(Penalties(**{**tuned, "p1": 0.9}))
     assert levels[1]["penalties"]["p1"] == 0.9 and levels[1]["penalties"]["p2"] == base.penalties.p2
     # --p2 rescales the tuned penalties and keeps their edge shape (beta, alpha / P2, gamma / P2)
     assert (
@@ -455,7 +455,8 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
         == 0
     )
     levels = {lv["index"]: lv for lv in json.loads((tmp_path / "o2" / "metadata.json").read_text())["levels"]}
-    assert levels[0]["penalties"] == pytest.approx({**tuned, "p2": 3.8, "alpha": 0.19, "gamma": 0.38})
+    expected = dataclasses.asdict(Penalties(**{**tuned, "p2": 3.8, "alpha": 0.19, "gamma": 0.38}))
+    assert levels[0]["penalties"] == pytest.approx(expected)
     assert levels[1]["penalties"] == pytest.approx(dataclasses.asdict(base.penalties.with_p2(3.8)))
     card["sgm"] = {"cosine": {"penalties": {"p1": 0.5}}}
     card_path.write_text(json.dumps(card))

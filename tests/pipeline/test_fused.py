@@ -283,9 +283,9 @@ def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
     used = []
     real = matcher.aggregate
 
-    def spy(volume, penalties, guide, directions):
+    def spy(volume, penalties, guide, directions, other=None):
         used.append(len(directions))
-        return real(volume, penalties, guide, directions)
+        return real(volume, penalties, guide, directions, other)
 
     monkeypatch.setattr(matcher, "aggregate", spy)
     left = _texture(48, 80)
