@@ -126,41 +126,75 @@ def aggregate(
 
 class _OtherEdges:
     """Where the other image has a grey step of at least ``tau`` along a scan, per cell of a row
-    of the scan: D2(i, j, d) = |J(p - d) - J(p - r - d)| >= tau; cells whose right pixel (or the
-    one before it) lies outside the image count as flat."""
+    of the scan: D2(i, j, d) = |J(p - d) - J(p - r - d)| >= tau (uint8 0 or 1); cells whose
+    right pixel (or the one before it) lies outside the image count as flat. The steps are kept
+    in zero-padded arrays, so that each row's cells are one ``np.take``, with the cells' indices
+    cached while a row's offsets repeat (dense volumes)."""
 
     def __init__(self, other: np.ndarray, offset: np.ndarray, step: int, transposed: bool, tau: float) -> None:
         self.other, self.offset, self.step, self.transposed, self.tau = other, offset, step, transposed, tau
         n0, n1 = other.shape
+        reach = int(np.abs(offset).max(initial=0)) if offset.size else 0
+        self.k = 0
+        self.pad = 0
+        self.reach = reach
+        self._key: np.ndarray | None = None
+        self._index: np.ndarray | None = None
         if transposed:
-            # the scan runs along x (axis 0): the step of J between x - step and x, per column x
-            edge = np.zeros((n0 + 2, n1), bool)  # row a + 1 holds position a; rows 0, n0 + 1 flat
+            self.flat: np.ndarray | None = None
+            self.n1 = n1
+
+    def _prepare(self, k: int) -> None:
+        """Padded step arrays for bands of ``k`` candidates."""
+        n0, n1 = self.other.shape
+        self.k, self.pad = k, self.reach + k + 1
+        if self.transposed:
+            # the scan runs along x (axis 0): the step of J between x - step and x, per position x
+            edge = np.zeros((n0 + 2 * self.pad, n1), np.uint8)
             a = np.arange(n0)
-            prev = a - step
+            prev = a - self.step
             have = (prev >= 0) & (prev < n0)
-            edge[a[have] + 1] = np.abs(other[a[have]] - other[prev[have]]) >= tau
-            self.edge = edge
-            self.cols = np.arange(n1)[:, None]
+            edge[a[have] + self.pad] = np.abs(self.other[a[have]] - self.other[prev[have]]) >= self.tau
+            self.flat = edge.ravel()
+            self._rows = np.empty((n1, k), np.intp)
+        else:
+            self._row = np.zeros(n1 + 2 * self.pad, np.uint8)
+            self._prev = np.empty(n1, np.float32)
+
+    def _cell_index(self, i: int, k: int) -> np.ndarray:
+        """Per cell (n1, k): the padded place of its right pixel, relative to the scan position
+        (transposed) or absolute (rows); cached while the row's offsets repeat."""
+        off = self.offset[i]
+        if self._key is None or not np.array_equal(off, self._key):
+            n1 = off.shape[0]
+            d = off[:, None].astype(np.intp) + np.arange(k, dtype=np.intp)[None, :]
+            if self.transposed:
+                self._index = (self.pad - d) * self.n1 + np.arange(n1, dtype=np.intp)[:, None]
+            else:
+                self._index = np.arange(n1, dtype=np.intp)[:, None] - d + self.pad
+            self._key = off.copy()
+        assert self._index is not None
+        return self._index
 
     def at(self, i: int, k: int, shifts: list[int], out: np.ndarray) -> None:
-        """``out`` (npath, n1, k) = D2 >= tau for row ``i`` of the scan, one path per shift."""
-        n0, n1 = self.other.shape
-        d = self.offset[i][:, None] + np.arange(k, dtype=np.int32)[None, :]  # (n1, k)
+        """``out`` (npath, n1, k) uint8 = D2 >= tau for row ``i`` of the scan, one path per shift."""
+        if k != self.k:
+            self._prepare(k)
+        index = self._cell_index(i, k)
         if self.transposed:
-            pos = i - d  # the right pixel's place along the scan
-            np.clip(pos + 1, 0, n0 + 1, out=pos)
-            out[0] = self.edge[pos, self.cols]
+            assert self.flat is not None
+            np.add(index, i * self.n1, out=self._rows)
+            np.take(self.flat, self._rows, out=out[0])
             return
         ip = i - self.step
-        x = np.arange(n1, dtype=np.int32)[:, None] - d  # the right pixel's column
-        inside = (x >= 0) & (x < n1)
-        xc = np.clip(x, 0, n1 - 1)
+        n1 = self.other.shape[1]
+        core = self._row[self.pad : self.pad + n1]
         for q, t in enumerate(shifts):
-            prev = np.empty(n1, np.float32)
-            _shift_rows(self.other[ip], t, np.nan, prev)
-            with np.errstate(invalid="ignore"):
-                row = np.abs(self.other[i] - prev) >= self.tau  # NaN (before the image) is flat
-            out[q] = row[xc] & inside
+            _shift_rows(self.other[ip], t, np.nan, self._prev)
+            np.subtract(self.other[i], self._prev, out=self._prev)
+            with np.errstate(invalid="ignore"):  # NaN (before the image) is flat
+                np.greater_equal(np.abs(self._prev, out=self._prev), self.tau, out=core, casting="unsafe")
+            np.take(self._row, index, out=out[q])
 
 
 def _shift_rows(src: np.ndarray, shift: int, fill, dst: np.ndarray) -> None:
@@ -202,12 +236,16 @@ def _scan(
     p2 = np.empty((npath, n1, 1), f32)
     p2.fill(pen.p2)
     if edges is not None:
-        # per-cell penalties: P = base / divisor, divisor 1, q1 or q1 * q2
+        # per-cell penalties from a table: index = left step + right step (0, 1, 2), plus 3 on
+        # vertical paths (P1 further divided there)
         p1c = np.empty((npath, n1, k), f32)
         p2c = np.empty((npath, n1, k), f32)
         left_edge = np.empty((npath, n1, 1), bool)
-        right_edge = np.empty((npath, n1, k), bool)
-        div = np.empty((npath, n1, k), f32)
+        right_edge = np.empty((npath, n1, k), np.uint8)
+        table = np.empty((npath, n1, k), np.uint8)
+        div = np.array([1.0, pen.q1, pen.q1 * pen.q2], np.float64)
+        lut1 = np.concatenate([pen.p1 / div, pen.p1 / div / pen.vertical]).astype(f32)
+        lut2 = np.concatenate([pen.p2 / div, pen.p2 / div]).astype(f32)
         vertical = np.array([t == 0 and not edges.transposed for t in shifts])
     if not dense:
         # prev_pad[..., M + 1 + j] = shifted L at band index j; INVALID around it, so that
@@ -267,14 +305,11 @@ def _scan(
                 with np.errstate(invalid="ignore"):
                     np.greater_equal(np.abs(gp), f32(pen.tau), out=left_edge[q, :, 0])
             edges.at(i, k, shifts, right_edge)
-            # both: q1 * q2; one: q1; neither: 1
-            np.add(left_edge, right_edge, out=div, dtype=f32)
-            div_one, div_both = f32(pen.q1), f32(pen.q1 * pen.q2)
-            np.copyto(div, np.where(div == 2, div_both, np.where(div == 1, div_one, f32(1))))
-            np.divide(f32(pen.p2), div, out=p2c)
-            np.divide(p1, div, out=p1c)
+            np.add(right_edge, left_edge, out=table)
             if vertical.any():
-                p1c[vertical] /= f32(pen.vertical)
+                table[vertical] += 3
+            np.take(lut1, table, out=p1c)
+            np.take(lut2, table, out=p2c)
         pen1 = p1c if edges is not None and not first else p1
         pen2 = p2c if edges is not None and not first else p2
         # cur = min(L[d], L[d - 1] + P1, L[d + 1] + P1, m + P2) - m + C
