@@ -119,9 +119,22 @@ def aggregate(
             out = total.transpose(1, 0, 2)
         else:
             c, o, g, j, out = cost, offset, guide, other, total
-        edges = _OtherEdges(j, o, step, transposed, penalties.tau) if j is not None and penalties.edges else None
+        edges = (
+            _OtherEdges(j, o, c.shape[2], step, transposed, penalties.tau)
+            if j is not None and penalties.edges
+            else None
+        )
         _scan(c, o, g, out, step, shifts, penalties, dense, edges)
     return total
+
+
+def _grey_steps(img: np.ndarray, i: int, ip: int, shift: int, tau: float, scratch: np.ndarray, out: np.ndarray) -> None:
+    """``out`` (n1,) = |img[i, j] - img[ip, j - shift]| >= tau: a grey step along a path between
+    a row's pixels and the previous ones; a previous pixel outside the image makes no step."""
+    _shift_rows(img[ip], shift, np.nan, scratch)
+    np.subtract(img[i], scratch, out=scratch)
+    with np.errstate(invalid="ignore"):  # NaN (before the image) compares False
+        np.greater_equal(np.abs(scratch, out=scratch), tau, out=out, casting="unsafe")
 
 
 class _OtherEdges:
@@ -131,69 +144,49 @@ class _OtherEdges:
     in zero-padded arrays, so that each row's cells are one ``np.take``, with the cells' indices
     cached while a row's offsets repeat (dense volumes)."""
 
-    def __init__(self, other: np.ndarray, offset: np.ndarray, step: int, transposed: bool, tau: float) -> None:
-        self.other, self.offset, self.step, self.transposed, self.tau = other, offset, step, transposed, tau
+    def __init__(self, other: np.ndarray, offset: np.ndarray, k: int, step: int, transposed: bool, tau: float) -> None:
+        self.other, self.offset, self.k, self.step, self.transposed, self.tau = other, offset, k, step, transposed, tau
         n0, n1 = other.shape
-        reach = int(np.abs(offset).max(initial=0)) if offset.size else 0
-        self.k = 0
-        self.pad = 0
-        self.reach = reach
+        # a cell's right pixel lies within reach + k of the image (|offset| <= reach)
+        self.pad = (int(np.abs(offset).max()) if offset.size else 0) + k + 1
         self._key: np.ndarray | None = None
-        self._index: np.ndarray | None = None
+        self._index = np.empty((n1, k), np.intp)
         if transposed:
-            self.flat: np.ndarray | None = None
-            self.n1 = n1
-
-    def _prepare(self, k: int) -> None:
-        """Padded step arrays for bands of ``k`` candidates."""
-        n0, n1 = self.other.shape
-        self.k, self.pad = k, self.reach + k + 1
-        if self.transposed:
             # the scan runs along x (axis 0): the step of J between x - step and x, per position x
             edge = np.zeros((n0 + 2 * self.pad, n1), np.uint8)
             a = np.arange(n0)
-            prev = a - self.step
+            prev = a - step
             have = (prev >= 0) & (prev < n0)
-            edge[a[have] + self.pad] = np.abs(self.other[a[have]] - self.other[prev[have]]) >= self.tau
-            self.flat = edge.ravel()
+            edge[a[have] + self.pad] = np.abs(other[a[have]] - other[prev[have]]) >= tau
+            self._flat = edge.ravel()
             self._rows = np.empty((n1, k), np.intp)
         else:
             self._row = np.zeros(n1 + 2 * self.pad, np.uint8)
-            self._prev = np.empty(n1, np.float32)
+            self._scratch = np.empty(n1, np.float32)
 
-    def _cell_index(self, i: int, k: int) -> np.ndarray:
+    def _cell_index(self, i: int) -> np.ndarray:
         """Per cell (n1, k): the padded place of its right pixel, relative to the scan position
-        (transposed) or absolute (rows); cached while the row's offsets repeat."""
+        (transposed) or absolute (rows); recomputed only when the row's offsets change."""
         off = self.offset[i]
         if self._key is None or not np.array_equal(off, self._key):
             n1 = off.shape[0]
-            d = off[:, None].astype(np.intp) + np.arange(k, dtype=np.intp)[None, :]
-            if self.transposed:
-                self._index = (self.pad - d) * self.n1 + np.arange(n1, dtype=np.intp)[:, None]
-            else:
-                self._index = np.arange(n1, dtype=np.intp)[:, None] - d + self.pad
+            d = off[:, None].astype(np.intp) + np.arange(self.k, dtype=np.intp)[None, :]
+            cols = np.arange(n1, dtype=np.intp)[:, None]
+            self._index[...] = (self.pad - d) * n1 + cols if self.transposed else cols - d + self.pad
             self._key = off.copy()
-        assert self._index is not None
         return self._index
 
-    def at(self, i: int, k: int, shifts: list[int], out: np.ndarray) -> None:
+    def at(self, i: int, shifts: list[int], out: np.ndarray) -> None:
         """``out`` (npath, n1, k) uint8 = D2 >= tau for row ``i`` of the scan, one path per shift."""
-        if k != self.k:
-            self._prepare(k)
-        index = self._cell_index(i, k)
+        index = self._cell_index(i)
         if self.transposed:
-            assert self.flat is not None
-            np.add(index, i * self.n1, out=self._rows)
-            np.take(self.flat, self._rows, out=out[0])
+            np.add(index, i * self.other.shape[1], out=self._rows)
+            np.take(self._flat, self._rows, out=out[0])
             return
-        ip = i - self.step
         n1 = self.other.shape[1]
         core = self._row[self.pad : self.pad + n1]
         for q, t in enumerate(shifts):
-            _shift_rows(self.other[ip], t, np.nan, self._prev)
-            np.subtract(self.other[i], self._prev, out=self._prev)
-            with np.errstate(invalid="ignore"):  # NaN (before the image) is flat
-                np.greater_equal(np.abs(self._prev, out=self._prev), self.tau, out=core, casting="unsafe")
+            _grey_steps(self.other, i, i - self.step, t, self.tau, self._scratch, core)
             np.take(self._row, index, out=out[q])
 
 
@@ -299,12 +292,8 @@ def _scan(
             assert guide is not None  # checked by aggregate()
             ip = i - step
             for q, t in enumerate(shifts):
-                gp = p2[q, :, 0]  # scratch
-                _shift_rows(guide[ip], t, np.nan, gp)
-                np.subtract(guide[i], gp, out=gp)
-                with np.errstate(invalid="ignore"):
-                    np.greater_equal(np.abs(gp), f32(pen.tau), out=left_edge[q, :, 0])
-            edges.at(i, k, shifts, right_edge)
+                _grey_steps(guide, i, ip, t, pen.tau, p2[q, :, 0], left_edge[q, :, 0])  # p2: scratch here
+            edges.at(i, shifts, right_edge)
             np.add(right_edge, left_edge, out=table)
             if vertical.any():
                 table[vertical] += 3
@@ -317,8 +306,10 @@ def _scan(
         np.add(ext[:, :, 2:], pen1, out=tmp)
         np.minimum(cur, tmp, out=cur)
         np.minimum(cur, mid, out=cur)
-        np.add(malign, pen2, out=tmp)
-        np.minimum(cur, tmp, out=cur)
+        # m + P2: per pixel (npath, n1, 1), or per cell with edge penalties
+        jump = mprev if pen2 is p2 else tmp
+        np.add(malign, pen2, out=jump)
+        np.minimum(cur, jump, out=cur)
         cur -= malign
         cur += cost[i]
         total[i] += cur.sum(axis=0) if npath > 1 else cur[0]
