@@ -107,6 +107,23 @@ def check_config(config: dict) -> None:
         raise ValueError(f"tile width {tw} must be a multiple of {multiple} for {config['model']}")
 
 
+def _stream(config: dict, sources, rng: np.random.Generator, shape: tuple):
+    """Endless batches of ``config``'s size and augmentation; ``shape`` is (tile, margin,
+    context rows, left context)."""
+    tile, margin, rows, left_context = shape
+    while True:
+        yield make_batch(
+            sources,
+            rng,
+            int(config.get("batch", 4)),
+            tile,
+            margin,
+            float(config.get("augment", 1.0)),
+            rows,
+            left_context,
+        )
+
+
 def _identity(x):
     return x
 
@@ -120,19 +137,8 @@ class _Batches(torch.utils.data.IterableDataset):
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
         rng = np.random.default_rng([*self.seed, info.id if info is not None else 0])
-        tile, margin, rows, left_context = self.shape
-        sources = build_sources(self.config["data"], rng, tile, margin, rows)
-        while True:
-            yield make_batch(
-                sources,
-                rng,
-                int(self.config.get("batch", 4)),
-                tile,
-                margin,
-                float(self.config.get("augment", 1.0)),
-                rows,
-                left_context,
-            )
+        tile, margin, rows, _ = self.shape
+        yield from _stream(self.config, build_sources(self.config["data"], rng, tile, margin, rows), rng, self.shape)
 
 
 def _save(path: Path, obj: dict) -> None:
@@ -198,9 +204,10 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     rows = int(config.get("context_rows", 0))
     left_context = bool(config.get("left_context", False))
     workers = int(config.get("workers", 0))
+    shape = (tile, margin, rows, left_context)
     if workers > 0:
         loader = torch.utils.data.DataLoader(
-            _Batches(config, (seed, step), (tile, margin, rows, left_context)),
+            _Batches(config, (seed, step), shape),
             batch_size=None,
             num_workers=workers,
             collate_fn=_identity,
@@ -209,7 +216,7 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
         )
         batches = iter(loader)
     else:
-        sources = build_sources(config["data"], rng, tile, margin, rows)
+        batches = _stream(config, build_sources(config["data"], rng, tile, margin, rows), rng, shape)
     if bf16:
         # nn.Module.to takes memory_format (documented), which torch's type stubs do not list
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -229,19 +236,7 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     while step < total:
         si, stage = stage_at(step, steps_per_stage, curriculum)
         t0 = time.perf_counter()
-        if workers > 0:
-            batch = next(batches)
-        else:
-            batch = make_batch(
-                sources,
-                rng,
-                int(config.get("batch", 4)),
-                tile,
-                margin,
-                float(config.get("augment", 1.0)),
-                rows,
-                left_context,
-            )
+        batch = next(batches)
         t_data = time.perf_counter() - t0
         left = torch.from_numpy(batch.left).to(device)
         right = torch.from_numpy(batch.right).to(device)
