@@ -196,6 +196,7 @@ def adapt(
     if not 0 <= generated_share < 1:
         raise ValueError("generated_share must be in [0, 1)")
     stats = label_all(rows, out, base, similarity, agree_px, min_similarity, log)
+    sha = {s["id"]: s["sha256"] for s in stats}
     labelled = [out / "labels" / f"{s['id']}.npz" for s in stats if s["kept"] > 0]
     if not labelled:
         raise ValueError("no pixel of any pair passed the filters: nothing to adapt on (lower --min-similarity?)")
@@ -228,12 +229,10 @@ def adapt(
     new.training["adaptation"] = {
         "base": {"name": base, "sha256": card.sha256.get(card.features.name)},
         "manifest": str(manifest),
-        "pairs": [
-            {"id": r.id, "files": {k: p.name for k, p in r.files().items()}, "sha256": _file_sha(r)} for r in rows
+        "pairs": [  # the files' SHA-256 as labelling hashed them (label_all), not read again
+            {"id": r.id, "files": {k: p.name for k, p in r.files().items()}, "sha256": sha[r.id]} for r in rows
         ],
-        "pseudo_labels": [
-            {k: s[k] for k in ("id", "pixels", "consistent", "agreeing", "kept", "share")} for s in stats
-        ],
+        "pseudo_labels": [{k: s[k] for k in LABEL_FIELDS} for s in stats],
         "filters": {"similarity": similarity, "agree_px": agree_px, "min_similarity": min_similarity},
         "generated_share": generated_share,
         "steps": done_steps,
