@@ -94,10 +94,11 @@ def main() -> None:
     before = {r.id: _disparity(args.base, args.similarity, r.left, r.right, *_range(r)) for r in rows}
     os.environ["DEEPSIM_MODELS_DIR"] = str(models_view(out / "models", registry.models_dir(), out / "adapted"))
     (out / "previews").mkdir(exist_ok=True)
+    moved = {}
     for r in rows:
         after = _disparity(name, args.similarity, r.left, r.right, *_range(r))
         labels = pseudo.load(out / "adapted" / "labels" / f"{r.id}.npz")
-        changed = float(np.nanmean(np.abs(after - before[r.id]) > 1))
+        changed = moved[r.id] = float(np.nanmean(np.abs(after - before[r.id]) > 1))
         preview(
             out / "previews" / f"{r.id}.png",
             labels.left,
@@ -114,6 +115,7 @@ def main() -> None:
         "steps": args.steps,
         "adapt_seconds": round(seconds, 1),
         "pseudo_labels": [{k: s[k] for k in ("id", "pixels", "kept", "share", "seconds")} for s in stats],
+        "moved_more_than_1px": {k: round(v, 4) for k, v in moved.items()},
     }
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps(report, indent=2))

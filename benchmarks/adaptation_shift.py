@@ -104,8 +104,7 @@ def main() -> None:
     print(f"shifted test set, D1 after: {after}", flush=True)
     cones = {}
     for spec in (f"{args.base}/fused:0", f"{name}/fused:0", f"{args.base}/cosine:0", f"{name}/cosine:0"):
-        cfg = dataclasses.replace(parse_spec(spec))
-        cones[spec] = evaluate(args.data, ["cones"], cfg, models=(spec,))[0][f"deepsim_{spec}"]["D1"]
+        cones[spec] = evaluate(args.data, ["cones"], parse_spec(spec), models=(spec,))[0][f"deepsim_{spec}"]["D1"]
     print(f"cones D1: {cones}")
     report = {
         "shift": dataclasses.asdict(SHIFTED),
