@@ -19,8 +19,10 @@ from service.errors import InputError
 
 _PILImage.MAX_IMAGE_PIXELS = None  # probe() applies our own limit; PIL's would refuse large aerial frames
 
-#: GeoTIFF and GDAL tags copied from the left image to the outputs.
-GEO_TAGS = (33550, 33922, 34264, 34735, 34736, 34737, 42112, 50844)
+#: Georeferencing tags copied from the left image to the outputs: ModelPixelScale, ModelTiepoint,
+#: ModelTransformation, the three GeoKey tags and RPCs. GDAL_METADATA (42112) is left out: its
+#: statistics, scale and offset describe the image's band, not a disparity.
+GEO_TAGS = (33550, 33922, 34264, 34735, 34736, 34737, 50844)
 SUPPORTED_DTYPES = (np.uint8, np.uint16, np.int16)
 TIFF_SUFFIXES = {".tif", ".tiff"}
 

@@ -1,8 +1,11 @@
 """Writing a match's outputs: disparity.tif, similarity.tif, occlusion.tif, metadata.json.
 
-Float rasters are float32 TIFF (deflate) declaring NaN as GDAL nodata (tag 42113); the
-left image's GeoTIFF tags are copied so the outputs stay georeferenced. Every file is
-written under a temporary name and renamed, so a crash never leaves a half-written output.
+The rasters are Cloud Optimized GeoTIFFs (``service.io.cog``: 256 px deflated tiles, internal
+overviews); the float32 ones use the floating-point predictor and declare NaN as GDAL nodata
+(tag 42113). The left image's georeferencing tags (CRS, transform or tie points, RPCs) are
+copied so the outputs stay georeferenced; its GDAL metadata (statistics, scale and offset of
+the image's own band) is not, being wrong for a disparity. Every file is written under a
+temporary name and renamed, so a crash never leaves a half-written output.
 """
 
 from __future__ import annotations
@@ -12,9 +15,8 @@ import os
 from pathlib import Path
 
 import numpy as np
-import tifffile
 
-GDAL_NODATA = 42113
+from service.io.cog import tags_from_tifffile, write_cog
 
 
 def _atomic_path(path: Path) -> Path:
@@ -24,13 +26,11 @@ def _atomic_path(path: Path) -> Path:
 def write_tiff(
     path: str | Path, data: np.ndarray, geo_tags: list[tuple] | None = None, nodata: str | None = None
 ) -> None:
-    """Write a single-band TIFF atomically, with ``geo_tags`` (tifffile extratags) and nodata."""
+    """Write a one-band COG atomically, with ``geo_tags`` (tifffile extratags) and GDAL nodata."""
     path = Path(path)
-    extratags = list(geo_tags or [])
-    if nodata is not None:
-        extratags.append((GDAL_NODATA, 2, 0, nodata, True))
     tmp = _atomic_path(path)
-    tifffile.imwrite(tmp, data, compression="zlib", metadata=None, extratags=extratags, photometric="minisblack")
+    with open(tmp, "wb") as f:
+        write_cog(f, data, tags_from_tifffile(geo_tags or []), nodata)
     os.replace(tmp, path)
 
 
