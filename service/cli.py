@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 from service import __version__
 from service.client.manifest import COLUMNS
@@ -39,6 +40,7 @@ def _parser() -> argparse.ArgumentParser:
         "stdout and exit without matching (reads the image headers only)",
     )
     m.add_argument("--memory-mb", type=float, help="memory budget per row strip, MiB")
+    m.add_argument("--no-preview", action="store_true", help="do not draw preview.png")
     m.add_argument("--quiet", action="store_true", help="no progress on stderr")
     m.add_argument("--debug", action="store_true", help="show tracebacks")
     s = sub.add_parser(
@@ -187,21 +189,24 @@ def _serve(args) -> int:
     return 0
 
 
-def _progress_printer(quiet: bool):
+@contextmanager
+def _progress_bar(quiet: bool) -> Iterator[Callable[[float, str], None] | None]:
+    """A rich progress bar on stderr for the match's progress callback (None when quiet or
+    when stderr is not a terminal)."""
     if quiet or not sys.stderr.isatty():
-        return None
-    last = [0.0]
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 
-    def show(fraction: float, stage: str) -> None:
-        now = time.monotonic()
-        if now - last[0] > 0.2 or fraction >= 1.0:
-            last[0] = now
-            sys.stderr.write(f"\r{100 * fraction:5.1f}%  {stage:<28}")
-            if fraction >= 1.0:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
+    columns = (TextColumn("{task.description:<30}"), BarColumn(), TaskProgressColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=Console(stderr=True)) as bar:
+        task = bar.add_task("reading", total=1.0)
 
-    return show
+        def show(fraction: float, stage: str) -> None:
+            bar.update(task, completed=fraction, description=stage)
+
+        yield show
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -225,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
                 out_dir=args.out or "",
                 left_mask=args.left_mask,
                 right_mask=args.right_mask,
+                preview=not args.no_preview,
             ),
             label=cli_flag,
         )
@@ -234,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
 
             print(json.dumps(estimate_match(req, base, label=cli_flag)))
             return 0
-        meta = run_match(req, base, _progress_printer(args.quiet), label=cli_flag)
+        with _progress_bar(args.quiet) as show:
+            meta = run_match(req, base, show, label=cli_flag)
         if not args.quiet:
             t = meta["timings_s"]["total"]
             print(f"wrote {args.out} ({meta['inputs']['size']['width']}x{meta['inputs']['size']['height']}, {t:.2f} s)")

@@ -17,7 +17,7 @@ import numpy as np
 from service import __version__
 from service.core.request import Label, MatchParams, MatchRequest, RequestError, check_range, default_range
 from service.inference import registry
-from service.io import images, outputs
+from service.io import images, outputs, preview
 from service.pipeline import memory
 from service.pipeline.matcher import MatchConfig, MatchResult, Progress, match
 
@@ -176,6 +176,14 @@ def run_match(
     t = time.perf_counter()
     outputs.write_outputs(req.out_dir, result.disparity, result.similarity, result.occlusion, meta, left.geo_tags)
     meta["timings_s"]["write"] = round(time.perf_counter() - t, 4)
+    if req.preview:
+        t = time.perf_counter()
+        title = f"{config.model}" + (f" {config.similarity}" if card else "") + f", range {disp_min}..{disp_max}"
+        preview.render(
+            Path(req.out_dir) / "preview.png", l_img, result.disparity, result.similarity, result.occlusion, title
+        )
+        meta["outputs"]["preview.png"] = "the left image, disparity (px), similarity and occlusion, for looking"
+        meta["timings_s"]["preview"] = round(time.perf_counter() - t, 4)
     meta["timings_s"]["total"] = round(time.perf_counter() - t0, 4)
     outputs.write_json(Path(req.out_dir) / "metadata.json", meta)
     return meta

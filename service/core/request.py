@@ -171,6 +171,8 @@ class MatchRequest(MatchParams):
     out_dir: str
     left_mask: str | None = None
     right_mask: str | None = None
+    #: also draw preview.png (left image, disparity, similarity, occlusion) beside the rasters
+    preview: bool = True
 
     @classmethod
     def of(cls, params: MatchParams, **files: str | None) -> MatchRequest:

@@ -1,4 +1,5 @@
-"""A match's four output files as one download: ZIP (the files as written) or NPZ (arrays)."""
+"""A match's output files as one download: ZIP (the files as written, preview.png when the match
+drew one) or NPZ (the arrays and the metadata)."""
 
 from __future__ import annotations
 
@@ -12,12 +13,15 @@ import numpy as np
 import tifffile
 
 FILES = ("disparity.tif", "similarity.tif", "occlusion.tif", "metadata.json")
+PREVIEW = "preview.png"
 
 
 def _write_zip(out_dir: Path, target) -> None:
     with zipfile.ZipFile(target, "w") as zf:
-        for name in FILES:
-            # the TIFFs are deflated already: store them; compress the JSON
+        for name in (*FILES, PREVIEW):
+            if name == PREVIEW and not (out_dir / name).is_file():
+                continue
+            # the TIFFs and the PNG are deflated already: store them; compress the JSON
             method = zipfile.ZIP_DEFLATED if name.endswith(".json") else zipfile.ZIP_STORED
             zf.write(out_dir / name, name, compress_type=method)
 

@@ -33,7 +33,14 @@ def test_job_lifecycle_to_success(server, small_pair):
         progress = [p for _, p, _ in seen]
         assert progress == sorted(progress)
         hrefs = {link["href"].rsplit("/", 1)[1] for link in body["links"] if link["rel"] == "results"}
-        assert hrefs == {"disparity.tif", "similarity.tif", "occlusion.tif", "metadata.json", "bundle.zip"}
+        assert hrefs == {
+            "disparity.tif",
+            "similarity.tif",
+            "occlusion.tif",
+            "metadata.json",
+            "preview.png",
+            "bundle.zip",
+        }
         disp = tifffile.imread(io.BytesIO(c.get(f"/v1/jobs/{jid}/results/disparity.tif").content))
         assert disp.shape == (96, 96) and disp.dtype == np.float32
         meta = c.get(f"/v1/jobs/{jid}/results/metadata.json").json()
@@ -48,6 +55,9 @@ def test_job_lifecycle_to_success(server, small_pair):
         assert first.content + rest.content == full.content
         zf = zipfile.ZipFile(io.BytesIO(full.content))
         np.testing.assert_array_equal(tifffile.imread(io.BytesIO(zf.read("disparity.tif"))), disp)
+        png = c.get(f"/v1/jobs/{jid}/results/preview.png")
+        assert png.headers["content-type"] == "image/png" and png.headers["content-disposition"].startswith("inline")
+        assert png.content.startswith(b"\x89PNG") and zf.read("preview.png") == png.content
 
 
 def test_job_from_paths_under_data_root(server, small_pair):

@@ -23,7 +23,7 @@ def test_sync_match_bundle_equals_command_line(server, small_pair, tmp_path):
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "application/zip"
     zf = zipfile.ZipFile(io.BytesIO(r.content))
-    assert sorted(zf.namelist()) == ["disparity.tif", "metadata.json", "occlusion.tif", "similarity.tif"]
+    assert sorted(zf.namelist()) == ["disparity.tif", "metadata.json", "occlusion.tif", "preview.png", "similarity.tif"]
     disp = tifffile.imread(io.BytesIO(zf.read("disparity.tif")))
     sim = tifffile.imread(io.BytesIO(zf.read("similarity.tif")))
     occ = tifffile.imread(io.BytesIO(zf.read("occlusion.tif")))

@@ -51,6 +51,24 @@ def test_console_script_runs(pair, tmp_path):
     assert tifffile.imread(out / "disparity.tif").shape == (96, 96)
 
 
+def test_preview_sheet(pair, tmp_path, capsys):
+    """preview.png by default (a sheet larger than the image, with colour), none with --no-preview."""
+    import json
+
+    rc, err = run(match_args(pair, tmp_path / "o", "--disp-min", "-12", "--disp-max", "16"), capsys)
+    assert rc == 0, err
+    png = imagecodecs.imread(str(tmp_path / "o" / "preview.png"))
+    assert png.ndim == 3 and png.shape[0] > 96 * 2 and png.shape[1] > 96 * 2
+    rgb = png[..., :3].astype(int)
+    assert (np.abs(rgb[..., 0] - rgb[..., 2]) > 60).mean() > 0.02, "the disparity panel is in colour"
+    meta = json.loads((tmp_path / "o" / "metadata.json").read_text())
+    assert "preview.png" in meta["outputs"] and meta["timings_s"]["preview"] > 0
+    rc, err = run(match_args(pair, tmp_path / "n", "--disp-min", "-12", "--disp-max", "16", "--no-preview"), capsys)
+    assert rc == 0, err
+    assert not (tmp_path / "n" / "preview.png").exists() and (tmp_path / "n" / "disparity.tif").is_file()
+    assert "preview.png" not in json.loads((tmp_path / "n" / "metadata.json").read_text())["outputs"]
+
+
 def test_default_range(pair, tmp_path, capsys):
     """No range given: [-width/8, width/8], recorded, and the pixels whose truth lies inside it match."""
     import json

@@ -14,14 +14,14 @@ from service.api.problems import Problem
 from service.api.schemas import PROBLEM_RESPONSES, JobList, JobStatus, Link, Status
 from service.core.request import MatchParams
 from service.core.settings import Settings
-from service.io.bundle import FILES
+from service.io.bundle import FILES, PREVIEW
 from service.jobs.backend import JobBackend
 from service.jobs.errors import QueueFull, TaskFailed
 from service.jobs.store import IdempotencyConflict, Job
 
 router = APIRouter(tags=["jobs"])
-RESULT_FILES = (*FILES, "bundle.zip")
-_MEDIA = {".tif": "image/tiff", ".json": "application/json", ".zip": "application/zip"}
+RESULT_FILES = (*FILES, PREVIEW, "bundle.zip")
+_MEDIA = {".tif": "image/tiff", ".json": "application/json", ".zip": "application/zip", ".png": "image/png"}
 
 
 def _status(job: Job) -> JobStatus:
@@ -198,7 +198,7 @@ def get_job(job_id: str, backend: JobBackend = Depends(deps.backend)) -> JobStat
     summary="one result file, or bundle.zip (Range requests work)",
     response_class=FileResponse,
     responses={
-        200: {"content": {"image/tiff": {}, "application/json": {}, "application/zip": {}}},
+        200: {"content": {"image/tiff": {}, "application/json": {}, "application/zip": {}, "image/png": {}}},
         **PROBLEM_RESPONSES,
     },
 )
@@ -218,7 +218,10 @@ def get_result(job_id: str, name: str, backend: JobBackend = Depends(deps.backen
     path = backend.results_dir(job_id) / name
     if not path.is_file():
         raise Problem(404, f"result {name} of job {job_id} is missing on disk", field="name", slug="missing-result")
-    return FileResponse(path, media_type=_MEDIA[path.suffix], filename=f"{job_id}-{name}")
+    inline = "inline" if path.suffix == ".png" else "attachment"
+    return FileResponse(
+        path, media_type=_MEDIA[path.suffix], filename=f"{job_id}-{name}", content_disposition_type=inline
+    )
 
 
 @router.delete(
