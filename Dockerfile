@@ -4,8 +4,11 @@
 FROM python:3.11-slim-bookworm AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY service ./service
+# the shipped models travel inside the wheel (the deepsim_models package); `deepsim serve` and
+# `deepsim worker` check them against their cards' SHA-256 at start (`deepsim models` lists them)
+COPY models/__init__.py models/*.onnx models/*.card.json ./models/
 RUN python -m venv /opt/venv && /opt/venv/bin/pip install '.[scale]'
 
 FROM python:3.11-slim-bookworm
@@ -15,15 +18,12 @@ RUN apt-get update \
     && useradd --system --uid 10001 --user-group --home-dir /data --shell /usr/sbin/nologin deepsim \
     && mkdir -p /data && chown deepsim:deepsim /data
 COPY --from=build /opt/venv /opt/venv
-# the shipped models; `deepsim serve` and `deepsim worker` check them against their cards' SHA-256 at start
-COPY models/*.onnx models/*.card.json /opt/deepsim/models/
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     DEEPSIM_HOST=0.0.0.0 \
     DEEPSIM_PORT=8000 \
     DEEPSIM_DATA_DIR=/data \
-    DEEPSIM_MODELS_DIR=/opt/deepsim/models \
     TMPDIR=/data/tmp
 VOLUME ["/data"]
 USER deepsim

@@ -80,7 +80,49 @@ def _parser() -> argparse.ArgumentParser:
         "shared storage) instead of uploading the files",
     )
     b.add_argument("--json", action="store_true", help="JSON lines on stdout instead of progress")
+    ls = sub.add_parser(
+        "models",
+        help="list the installed models and check their files",
+        description="List the models (DEEPSIM_MODELS_DIR, else the installed deepsim_models package) with "
+        "each graph's SHA-256, recomputed and checked against the model card. Exit status 1 if any fails.",
+    )
+    ls.add_argument("--json", action="store_true", help="the report as JSON on stdout")
     return p
+
+
+def _models(args) -> int:
+    import json
+
+    from rich.console import Console
+
+    from service.inference import registry
+
+    try:
+        rep = registry.report()
+    except InputError as exc:
+        print(f"deepsim: error: {exc}", file=sys.stderr)
+        return 2
+    ok = all(m["ok"] for m in rep["models"])
+    if args.json:
+        print(json.dumps(rep, indent=2))
+        return 0 if ok else 1
+    console = Console(highlight=False)
+    console.print(f"models in {rep['folder']}; default model: [bold]{rep['default']}[/bold]")
+    for m in rep["models"]:
+        mark = " (default)" if m["default"] else ""
+        arch = f" ({m['architecture']})" if m["architecture"] != m["name"] else ""
+        console.print(
+            f"\n[bold]{m['name']}[/bold]{arch}{mark}: similarities {', '.join(m['similarities'])}; "
+            f"precisions {', '.join(m['precisions'])}"
+        )
+        for f in m["files"]:
+            status = "[green]ok[/green]" if f["ok"] else f"[red]FAILED: {f['problem']}[/red]"
+            n = f["bytes"]
+            size = "missing" if n is None else f"{n / 1e6:.2f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"
+            console.print(f"  {status}  {f['file']:<24} {size:>9}  sha256 {f['sha256']}", soft_wrap=True)
+    if not rep["models"]:
+        console.print("no model cards in that folder: only --model ncc is available")
+    return 0 if ok else 1
 
 
 def _batch(args) -> int:
@@ -217,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         return _batch(args)
     if args.command == "worker":
         return _worker(args)
+    if args.command == "models":
+        return _models(args)
     if not args.out and not args.estimate:
         print("deepsim: error: --out is required (or --estimate)", file=sys.stderr)
         return 2

@@ -1,8 +1,13 @@
-"""The models shipped in ``models/``: one ``<name>.card.json`` per model, naming its ONNX graphs
-and their SHA-256. A graph whose checksum differs from its card is refused."""
+"""The shipped models: one ``<name>.card.json`` per model, naming its ONNX graphs and their
+SHA-256. A graph whose checksum differs from its card is refused.
+
+Where they are: ``DEEPSIM_MODELS_DIR`` when set, else the installed ``deepsim_models`` package
+(``models/`` of the source tree, carried by the wheel). A folder that does not exist is an
+error naming where it looked; ``ncc`` alone needs no models."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -12,7 +17,8 @@ from service.errors import InputError
 from service.inference import card as card_schema
 from service.inference.card import sha256_file
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "models"
+#: ``models/`` of a source checkout run without installing (no ``deepsim_models`` package)
+SOURCE_DIR = Path(__file__).resolve().parents[2] / "models"
 
 
 class ModelError(InputError):
@@ -93,14 +99,37 @@ class ModelCard:
 
 
 def models_dir() -> Path:
-    return Path(os.environ.get("DEEPSIM_MODELS_DIR", DEFAULT_DIR))
+    """``DEEPSIM_MODELS_DIR``, else the installed models package, else the source tree's models/."""
+    env = os.environ.get("DEEPSIM_MODELS_DIR")
+    if env:
+        return Path(env)
+    spec = importlib.util.find_spec("deepsim_models")
+    if spec is not None and spec.submodule_search_locations:
+        return Path(next(iter(spec.submodule_search_locations)))
+    return SOURCE_DIR
+
+
+def _where(root: Path) -> str:
+    if os.environ.get("DEEPSIM_MODELS_DIR"):
+        how = "DEEPSIM_MODELS_DIR"
+    elif root == SOURCE_DIR:
+        how = "the source tree; deepsim_models is not installed"
+    else:
+        how = "the installed deepsim_models package"
+    return f"{root} (from {how})"
 
 
 def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
-    """All model cards in ``directory`` (default ``DEEPSIM_MODELS_DIR`` or the repository's models/)."""
+    """All model cards in ``directory`` (default: ``models_dir()``); ModelError when the folder
+    does not exist."""
     root = Path(directory) if directory else models_dir()
+    if not root.is_dir():
+        raise ModelError(
+            f"no models folder at {_where(root) if directory is None else root}; set DEEPSIM_MODELS_DIR "
+            "to a folder of model cards, or use --model ncc"
+        )
     out: dict[str, ModelCard] = {}
-    for path in sorted(root.glob("*.card.json")) if root.is_dir() else []:
+    for path in sorted(root.glob("*.card.json")):
         try:
             doc = card_schema.load(path)
         except card_schema.CardError as exc:
@@ -150,7 +179,8 @@ def get(name: str, directory: str | Path | None = None) -> ModelCard:
     cards = discover(directory)
     if name not in cards:
         known = ", ".join(["ncc", *sorted(cards)])
-        raise ModelError(f"unknown model {name!r}; available: {known}")
+        root = Path(directory) if directory else models_dir()
+        raise ModelError(f"unknown model {name!r}; available: {known} (model cards in {root})")
     card = cards[name]
     verify(card)
     return card
@@ -164,3 +194,43 @@ def default_model(directory: str | Path | None = None) -> str:
         if card.card.get("default"):
             return name
     return "ncc"
+
+
+def report(directory: str | Path | None = None) -> dict:
+    """Every model of the folder with each graph's SHA-256 recomputed against its card:
+    ``{"folder", "default", "models": [{"name", "default", "architecture", "similarities",
+    "precisions", "ok", "files": [{"file", "sha256", "bytes", "ok", "problem"}]}]}``."""
+    root = Path(directory) if directory else models_dir()
+    cards = discover(directory)
+    default = next((n for n, c in cards.items() if c.card.get("default")), "ncc")
+    models = []
+    for name, card in cards.items():
+        files = []
+        for path in card.graphs():
+            expected = card.sha256[path.name]
+            if not path.is_file():
+                files.append({"file": path.name, "sha256": expected, "bytes": None, "ok": False, "problem": "missing"})
+                continue
+            actual = sha256_file(path)
+            problem = None if actual == expected else f"SHA-256 is {actual}, the card says {expected}"
+            files.append(
+                {
+                    "file": path.name,
+                    "sha256": expected,
+                    "bytes": path.stat().st_size,
+                    "ok": problem is None,
+                    "problem": problem,
+                }
+            )
+        models.append(
+            {
+                "name": name,
+                "default": name == default,
+                "architecture": card.architecture,
+                "similarities": card.similarities,
+                "precisions": ["fp32"] + (["int8"] if card.int8 else []),
+                "ok": all(f["ok"] for f in files),
+                "files": files,
+            }
+        )
+    return {"folder": str(root), "default": default, "models": models}

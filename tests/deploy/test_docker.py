@@ -60,12 +60,12 @@ def test_dockerfile_contract():
     for item in (
         "DEEPSIM_DATA_DIR=/data",
         "DEEPSIM_HOST=0.0.0.0",
-        "DEEPSIM_MODELS_DIR=/opt/deepsim/models",
         "TMPDIR=/data/tmp",
     ):
         assert item in env
     assert json.loads(words["VOLUME"]) == ["/data"]
-    assert any(w == "COPY" and "models/" in r for w, r in final)
+    assert "DEEPSIM_MODELS_DIR" not in words["ENV"], "the models come with the package"
+    assert any(w == "COPY" and "models/" in r for w, r in _instructions()), "the build context carries models/"
     spec = _pip_spec()
     assert "training" not in spec and "torch" not in DOCKERFILE.read_text().split("FROM")[1]
     ignore = (ROOT / ".dockerignore").read_text().split()
@@ -83,12 +83,15 @@ def test_healthcheck_command_against_a_server(server):
 
 
 def test_image_dependency_set_in_a_clean_venv(tmp_path, small_pair):
-    """What the image installs (the Dockerfile's pip line on its build context) serves without torch."""
+    """What the image installs (the Dockerfile's pip line on its build context, a non-editable
+    ``pip install``) carries the models and, outside the source tree, lists them, matches with
+    ``--model msaff`` and serves, all without torch and without DEEPSIM_MODELS_DIR."""
     context = tmp_path / "context"
     context.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "setup.py", "README.md"):
         shutil.copy(ROOT / name, context / name)
     shutil.copytree(ROOT / "service", context / "service", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "models", context / "models", ignore=shutil.ignore_patterns("__pycache__"))
     env_dir = tmp_path / "venv"
     venv.create(env_dir, with_pip=True)
     py = env_dir / "bin" / "python"
@@ -102,7 +105,30 @@ def test_image_dependency_set_in_a_clean_venv(tmp_path, small_pair):
     assert res.returncode == 0, res.stderr[-3000:]
     no_torch = subprocess.run([str(py), "-c", "import torch"], capture_output=True)
     assert no_torch.returncode != 0, "torch must not be in the service image"
-    srv = Server(tmp_path / "data", models_dir=ROOT / "models")
+    shutil.rmtree(context)  # nothing may still read the build context
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("DEEPSIM_MODELS_DIR", "PYTHONPATH")}
+    deepsim = str(env_dir / "bin" / "deepsim")
+    listed = subprocess.run([deepsim, "models", "--json"], cwd=outside, env=env, capture_output=True, text=True)
+    assert listed.returncode == 0, listed.stderr
+    rep = json.loads(listed.stdout)
+    assert str(env_dir) in rep["folder"] and [m["name"] for m in rep["models"]] == ["msaff"]
+    assert all(m["ok"] for m in rep["models"])
+    cmd = [deepsim, "match", str(small_pair["left"]), str(small_pair["right"]), "--out", "O", "--model", "msaff"]
+    matched = subprocess.run(
+        [*cmd, "--disp-min", "-12", "--disp-max", "16"],
+        cwd=outside,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert matched.returncode == 0, matched.stderr
+    assert json.loads((outside / "O" / "metadata.json").read_text())["model"]["name"] == "msaff"
+    assert (outside / "O" / "preview.png").is_file()
+    srv = Server(tmp_path / "data")
+    srv.env.pop("DEEPSIM_MODELS_DIR", None)
     srv.env["PATH"] = f"{env_dir / 'bin'}{os.pathsep}{srv.env.get('PATH', '')}"
     srv.env.pop("PYTHONPATH", None)
     srv.command = [str(env_dir / "bin" / "deepsim"), "serve"]

@@ -185,7 +185,7 @@ def _models_with(tmp_path, **card_fields):
     from service.inference import registry
 
     dest = tmp_path / "models"
-    shutil.copytree(registry.DEFAULT_DIR, dest)
+    shutil.copytree(registry.models_dir(), dest)
     path = dest / "msaff.card.json"
     doc = json.loads(path.read_text())
     doc.update(card_fields)

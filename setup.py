@@ -1,0 +1,11 @@
+"""Packaging beyond what pyproject.toml can say: ``models/`` ships inside the wheel as the
+``deepsim_models`` package (its ONNX graphs and cards as package data), so ``pip install .``
+carries the models and ``service.inference.registry`` finds them outside the source tree."""
+
+from setuptools import find_packages, setup
+
+setup(
+    packages=[*find_packages(include=["service*", "training*"]), "deepsim_models"],
+    package_dir={"deepsim_models": "models"},
+    package_data={"deepsim_models": ["*.onnx", "*.card.json"]},
+)
