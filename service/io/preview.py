@@ -48,7 +48,7 @@ def render(
     nodata = np.isnan(disp)
 
     finite = disp[~nodata]
-    lo, hi = (np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0))
+    lo, hi = np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0)
     if hi <= lo:
         lo, hi = lo - 0.5, hi + 0.5
     g_lo, g_hi = np.percentile(grey, [1, 99]) if grey.size else (0.0, 1.0)

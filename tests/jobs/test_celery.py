@@ -79,7 +79,7 @@ def test_sync_match_and_cancel_through_celery(cluster, small_pair, slow_pair):
         files = {n: (small_pair[n].name, small_pair[n].read_bytes()) for n in ("left", "right")}
         r = c.post("/v1/match", files=files, data=FORM)
         assert r.status_code == 200, r.text
-        assert len(zipfile.ZipFile(io.BytesIO(r.content)).namelist()) == 5, "three rasters, metadata.json and preview.png"
+        assert len(zipfile.ZipFile(io.BytesIO(r.content)).namelist()) == 5, "3 rasters, metadata, preview"
         bad = c.post("/v1/match", files={"left": ("l.png", files["left"][1][:300]), "right": files["right"]}, data=FORM)
         assert bad.status_code == 422 and bad.json()["field"] == "left"
         jid = _post(c, slow_pair, {"disp_min": "-40", "disp_max": "48"})
