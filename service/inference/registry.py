@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 from service.errors import InputError
 from service.inference import card as card_schema
@@ -205,7 +206,7 @@ def report(directory: str | Path | None = None) -> dict:
     default = next((n for n, c in cards.items() if c.card.get("default")), "ncc")
     models = []
     for name, card in cards.items():
-        files = []
+        files: list[dict[str, Any]] = []
         for path in card.graphs():
             expected = card.sha256[path.name]
             if not path.is_file():
