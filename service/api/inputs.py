@@ -16,7 +16,7 @@ from service.api.problems import Problem
 from service.core import request
 from service.core.request import MatchParams, MatchRequest, RequestError
 from service.errors import InputError, with_field_names
-from service.io import images
+from service.io import gdal, images
 from service.run import resolve_model
 
 IMAGE_FIELDS = ("left", "right", "left_mask", "right_mask")
@@ -27,7 +27,11 @@ _MAGIC = (
     (b"MM\x00+", ".tif"),
     (b"\x89PNG", ".png"),
     (b"\xff\xd8\xff", ".jpg"),
+    (b"\x00\x00\x00\x0cjP", ".jp2"),
+    (b"\xffO\xffQ", ".j2k"),
 )
+#: read through GDAL, so only with the geo extra
+_GDAL_MAGIC = ((b"NITF", ".ntf"), (b"NSIF", ".ntf"))
 _CHUNK = 1 << 20
 
 
@@ -80,9 +84,15 @@ def save_upload(upload: UploadFile, dest_stem: Path, field: str, hasher: hashlib
     head = upload.file.read(8)
     if not head:
         raise Problem(422, f"{field}: empty file", field=field)
-    suffix = next((s for magic, s in _MAGIC if head.startswith(magic)), None)
+    known = _MAGIC + (_GDAL_MAGIC if gdal.available() else ())
+    suffix = next((s for magic, s in known if head.startswith(magic)), None)
     if suffix is None:
-        raise Problem(422, f"{field}: not a TIFF, PNG or JPEG image", field=field, slug="not-an-image")
+        what = (
+            "a TIFF, PNG, JPEG, JPEG 2000 or NITF image"
+            if gdal.available()
+            else f"a TIFF, PNG, JPEG or JPEG 2000 image ({gdal.HINT})"
+        )
+        raise Problem(422, f"{field}: not {what}", field=field, slug="not-an-image")
     dest = dest_stem.with_suffix(suffix)
     hasher.update(field.encode())
     with open(dest, "wb") as out:

@@ -1,8 +1,10 @@
-"""Image and mask reading: PNG, JPEG, TIFF (8/16-bit, one band or RGB, LZW/predictor GeoTIFF).
+"""Image and mask reading: PNG, JPEG, TIFF (8/16-bit, one band or RGB, LZW/predictor GeoTIFF),
+and with the ``geo`` extra any raster GDAL opens (``service.io.gdal``: JPEG 2000, VRT, NITF...).
 
 TIFF goes through tifffile (with imagecodecs for LZW, deflate and predictors); PNG and
-JPEG through imagecodecs. RGB is converted to grey (Rec. 601 luma). Supported sample
-types: uint8, uint16, int16; anything else is refused.
+JPEG through imagecodecs; other formats, and TIFFs tifffile cannot decode, through GDAL when
+rasterio is installed. RGB is converted to grey (Rec. 601 luma). Supported sample types:
+uint8, uint16, int16; anything else is refused.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import tifffile
 from PIL import Image as _PILImage
 
 from service.errors import InputError
+from service.io import gdal
 
 _PILImage.MAX_IMAGE_PIXELS = None  # probe() applies our own limit; PIL's would refuse large aerial frames
 
@@ -25,6 +28,12 @@ _PILImage.MAX_IMAGE_PIXELS = None  # probe() applies our own limit; PIL's would 
 GEO_TAGS = (33550, 33922, 34264, 34735, 34736, 34737, 50844)
 SUPPORTED_DTYPES = (np.uint8, np.uint16, np.int16)
 TIFF_SUFFIXES = {".tif", ".tiff"}
+#: read without GDAL; other suffixes go through GDAL when the geo extra is installed
+NATIVE_SUFFIXES = TIFF_SUFFIXES | {".png", ".jpg", ".jpeg"}
+
+
+def _through_gdal(p: Path) -> bool:
+    return p.suffix.lower() not in NATIVE_SUFFIXES and gdal.available()
 
 
 @dataclass
@@ -101,7 +110,9 @@ def probe(path: str | Path, max_pixels: int | None = None) -> tuple[int, int]:
     try:
         with open(p, "rb") as fh:
             magic = fh.read(4)
-        if magic[:2] in (b"II", b"MM"):
+        if _through_gdal(p):
+            h, w = gdal.probe(p)
+        elif magic[:2] in (b"II", b"MM"):
             with tifffile.TiffFile(p) as tif:
                 if not tif.pages:
                     raise InputError(f"{p}: TIFF without images")
@@ -113,7 +124,8 @@ def probe(path: str | Path, max_pixels: int | None = None) -> tuple[int, int]:
     except InputError:
         raise
     except Exception as exc:
-        raise InputError(f"{p}: not a readable image ({type(exc).__name__})") from None
+        hint = f"; {gdal.HINT}" if p.suffix.lower() not in NATIVE_SUFFIXES else ""
+        raise InputError(f"{p}: not a readable image ({type(exc).__name__}){hint}") from None
     if h <= 0 or w <= 0:
         raise InputError(f"{p}: image has no pixels")
     if max_pixels is not None and h * w > max_pixels:
@@ -134,14 +146,23 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> Image:
     tags: list[tuple] = []
     nodata = None
     try:
-        if p.suffix.lower() in TIFF_SUFFIXES:
-            data, tags, nodata = _read_tiff(p)
+        if _through_gdal(p):
+            data, tags, nodata = gdal.read(p, GEO_TAGS)
+        elif p.suffix.lower() in TIFF_SUFFIXES:
+            try:
+                data, tags, nodata = _read_tiff(p)
+            except Exception:
+                if not gdal.available():
+                    raise
+                data, tags, nodata = gdal.read(p, GEO_TAGS)  # a TIFF layout tifffile cannot decode
         else:
             data = imagecodecs.imread(str(p))
     except InputError:
         raise
     except Exception as exc:  # codecs raise many types for corrupt or foreign files
-        raise InputError(f"{p}: cannot be read as an image ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+        hint = f"; {gdal.HINT}" if p.suffix.lower() not in NATIVE_SUFFIXES else ""
+        message = f"{p}: cannot be read as an image ({type(exc).__name__}: {exc})".splitlines()[0]
+        raise InputError(message + hint) from None
     data = np.asarray(data)
     if data.dtype == np.bool_ or data.dtype not in SUPPORTED_DTYPES:
         raise InputError(f"{p}: unsupported sample type {data.dtype}; use 8-bit or 16-bit integer images")
@@ -159,7 +180,12 @@ def read_mask(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
     if (mh, mw) != tuple(shape):
         raise InputError(f"{p}: mask is {mw}x{mh} but the image is {shape[1]}x{shape[0]}")
     try:
-        data = tifffile.imread(p) if p.suffix.lower() in TIFF_SUFFIXES else imagecodecs.imread(str(p))
+        if _through_gdal(p):
+            data = gdal.read(p, ())[0]
+        else:
+            data = tifffile.imread(p) if p.suffix.lower() in TIFF_SUFFIXES else imagecodecs.imread(str(p))
+    except InputError:
+        raise
     except Exception as exc:
         raise InputError(f"{p}: cannot be read as a mask ({type(exc).__name__})") from None
     data = np.asarray(data)

@@ -89,9 +89,7 @@ def test_empty_file(server, blobs):
 
 
 def test_not_an_image(server, blobs):
-    problem(
-        post_match(server, {"left": blobs["text"], "right": blobs["right"]}), 422, "left", "not a TIFF, PNG or JPEG"
-    )
+    problem(post_match(server, {"left": blobs["text"], "right": blobs["right"]}), 422, "left", "not a TIFF, PNG, JPEG")
 
 
 def test_truncated_png(server, blobs):
