@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 SHARED ?= ../shared
 OUT ?= out
 
-.PHONY: venv lint format test demo eval bench bench-scale serve train-msaff clean
+.PHONY: venv lint format test demo eval bench bench-scale serve train-msaff screenshots lock clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,14 @@ demo: venv
 	$(PY) -m benchmarks.make_demo_pair $(OUT)/demo
 	$(VENV)/bin/deepsim match $(OUT)/demo/left.tif $(OUT)/demo/right.tif --out $(OUT)/demo/result --disp-min -12 --disp-max 14 --model ncc
 	@echo "outputs in $(OUT)/demo/result"
+
+# the README's pictures: a preview of cones (NCC) and the web page, shot by its browser test
+screenshots: venv
+	$(VENV)/bin/deepsim match $(SHARED)/data/middlebury-v2/cones/imL.png $(SHARED)/data/middlebury-v2/cones/imR.png \
+	  --out $(OUT)/cones --disp-min 0 --disp-max 58 --model ncc --quiet
+	mkdir -p docs/images
+	cp $(OUT)/cones/preview.png docs/images/preview-cones.png
+	DEEPSIM_ARTEFACTS=docs/images $(PY) -m pytest -q tests/api/test_page.py
 
 eval: venv
 	$(PY) -m benchmarks.eval_middlebury --data $(SHARED)/data/middlebury-v2 --validation \

@@ -1,11 +1,12 @@
 """Packaging beyond what pyproject.toml can say: ``models/`` ships inside the wheel as the
 ``deepsim_models`` package (its ONNX graphs and cards as package data), so ``pip install .``
-carries the models and ``service.inference.registry`` finds them outside the source tree."""
+carries the models and ``service.inference.registry`` finds them outside the source tree; the
+web page's static files ride along as package data of ``service.api``."""
 
 from setuptools import find_packages, setup
 
 setup(
     packages=[*find_packages(include=["service*", "training*"]), "deepsim_models"],
     package_dir={"deepsim_models": "models"},
-    package_data={"deepsim_models": ["*.onnx", "*.card.json"]},
+    package_data={"deepsim_models": ["*.onnx", "*.card.json"], "service.api": ["ui/*.html", "ui/*.js", "ui/*.css"]},
 )

@@ -1,5 +1,6 @@
 """The FastAPI application: settings, logging, the worker pool and job store started in the
-lifespan, routers mounted with the API key dependency (health excepted)."""
+lifespan, routers mounted with the API key dependency (health and the web page's static files
+excepted)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from fastapi import Depends, FastAPI
 from service import __version__
 from service.api import deps, problems
 from service.api.middleware import RequestMiddleware
-from service.api.routers import health, jobs, match, models, ops
+from service.api.routers import health, jobs, match, models, ops, ui
 from service.core import logs
 from service.core.metrics import Metrics
 from service.core.settings import Settings
@@ -64,6 +65,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     problems.install(app)
     guarded = [Depends(deps.require_api_key)]
     app.include_router(health.router)
+    app.include_router(ui.router)
     for r in (models.router, match.router, jobs.router, ops.router):
         app.include_router(r, dependencies=guarded)
     app.add_middleware(RequestMiddleware, max_body=settings.max_upload_bytes, metrics=metrics)

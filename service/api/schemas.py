@@ -47,6 +47,8 @@ class ModelInfo(BaseModel):
     similarities: list[str]
     #: the similarity a request that names none gets
     default_similarity: str = "cosine"
+    #: the feature graphs shipped: fp32, and int8 when quantised
+    precisions: list[str] = ["fp32"]
     sha256: dict[str, str] = {}
     metadata: dict = {}
 
