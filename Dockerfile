@@ -9,7 +9,12 @@ COPY service ./service
 # the shipped models travel inside the wheel (the deepsim_models package); `deepsim serve` and
 # `deepsim worker` check them against their cards' SHA-256 at start (`deepsim models` lists them)
 COPY models/__init__.py models/*.onnx models/*.card.json ./models/
-RUN python -m venv /opt/venv && /opt/venv/bin/pip install '.[scale]'
+# the pinned, hashed dependency set first (requirements/service.lock, `make lock`), then the
+# project itself without resolving anything again: the image is reproducible
+COPY requirements/service.lock ./requirements/
+RUN python -m venv /opt/venv \
+    && /opt/venv/bin/pip install --require-hashes -r requirements/service.lock \
+    && /opt/venv/bin/pip install --no-deps '.[scale]'
 
 FROM python:3.11-slim-bookworm
 RUN apt-get update \

@@ -52,6 +52,13 @@ screenshots: venv
 	cp $(OUT)/cones/preview.png docs/images/preview-cones.png
 	DEEPSIM_ARTEFACTS=docs/images $(PY) -m pytest -q tests/api/test_page.py
 
+# the service image's pinned, hashed dependency set (the Dockerfile installs it); rerun after
+# changing the dependencies in pyproject.toml
+lock: venv
+	$(VENV)/bin/python -m pip install --quiet pip-tools
+	$(VENV)/bin/pip-compile --quiet --extra scale --generate-hashes --strip-extras --allow-unsafe \
+	  --no-emit-index-url --no-emit-find-links -o requirements/service.lock pyproject.toml
+
 eval: venv
 	$(PY) -m benchmarks.eval_middlebury --data $(SHARED)/data/middlebury-v2 --validation \
 	  --models ncc msaff/cosine msaff/cosine:0 msaff/fused msaff/fused:0

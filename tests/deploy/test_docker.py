@@ -41,7 +41,21 @@ def _healthcheck_cmd() -> list[str]:
 
 def _pip_spec() -> str:
     run = next(r for w, r in _instructions() if w == "RUN" and "pip install" in r)
-    return re.search(r"pip install\s+'([^']+)'", run).group(1)
+    return re.search(r"pip install\s+--no-deps\s+'([^']+)'", run).group(1)
+
+
+def _pip_commands(pip: str, context: Path) -> list[list[str]]:
+    """The build stage's pip commands, run with ``pip`` on the build ``context``."""
+    run = next(r for w, r in _instructions() if w == "RUN" and "pip install" in r)
+    out = []
+    for part in run.split("&&"):
+        words = part.split()
+        if "pip" in (words[0] if words else "") and "install" in words:
+            args = [w.strip("'") for w in words[1:]]
+            args = [str(context / a) if a.startswith("requirements/") else a for a in args]
+            args = [a.replace(".", str(context), 1) if a.startswith(".[") or a == "." else a for a in args]
+            out.append([pip, *args])
+    return out
 
 
 def test_dockerfile_contract():
@@ -67,6 +81,7 @@ def test_dockerfile_contract():
     assert "DEEPSIM_MODELS_DIR" not in words["ENV"], "the models come with the package"
     assert any(w == "COPY" and "models/" in r for w, r in _instructions()), "the build context carries models/"
     spec = _pip_spec()
+    assert "--require-hashes -r requirements/service.lock" in DOCKERFILE.read_text()
     assert "training" not in spec and "torch" not in DOCKERFILE.read_text().split("FROM")[1]
     ignore = (ROOT / ".dockerignore").read_text().split()
     for entry in (".git", ".venv", "runs", "training", "tests"):
@@ -83,26 +98,27 @@ def test_healthcheck_command_against_a_server(server):
 
 
 def test_image_dependency_set_in_a_clean_venv(tmp_path, small_pair):
-    """What the image installs (the Dockerfile's pip line on its build context, a non-editable
-    ``pip install``) carries the models and, outside the source tree, lists them, matches with
-    ``--model msaff`` and serves, all without torch and without DEEPSIM_MODELS_DIR."""
+    """What the image installs (the Dockerfile's pip lines on its build context: the hashed lock,
+    then a non-editable ``pip install --no-deps``) carries the models and, outside the source
+    tree, lists them, matches with ``--model msaff`` and serves, all without torch and without
+    DEEPSIM_MODELS_DIR."""
     context = tmp_path / "context"
     context.mkdir()
     for name in ("pyproject.toml", "setup.py", "README.md"):
         shutil.copy(ROOT / name, context / name)
+    shutil.copytree(ROOT / "requirements", context / "requirements")
     shutil.copytree(ROOT / "service", context / "service", ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copytree(ROOT / "models", context / "models", ignore=shutil.ignore_patterns("__pycache__"))
     env_dir = tmp_path / "venv"
     venv.create(env_dir, with_pip=True)
     py = env_dir / "bin" / "python"
-    spec = _pip_spec().replace(".", str(context), 1)
-    res = subprocess.run(
-        [str(py), "-m", "pip", "install", "--quiet", "--disable-pip-version-check", spec],
-        capture_output=True,
-        text=True,
-        timeout=1500,
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
+    commands = _pip_commands(str(env_dir / "bin" / "pip"), context)
+    assert len(commands) == 2, commands
+    for cmd in commands:
+        res = subprocess.run(
+            [*cmd, "--quiet", "--disable-pip-version-check"], capture_output=True, text=True, timeout=1500
+        )
+        assert res.returncode == 0, res.stderr[-3000:]
     no_torch = subprocess.run([str(py), "-c", "import torch"], capture_output=True)
     assert no_torch.returncode != 0, "torch must not be in the service image"
     shutil.rmtree(context)  # nothing may still read the build context
