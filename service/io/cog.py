@@ -75,30 +75,42 @@ def tags_from_tifffile(extratags: Sequence[tuple]) -> list[Tag]:
     return out
 
 
+_CHUNK_ROWS = 512  # rows of the finer level halved at once: bounds the temporaries of a large raster
+
+
+def _halve(cur: np.ndarray, mask: bool) -> np.ndarray:
+    """One overview level: 2x2 blocks (the last row or column alone when the side is odd) to
+    the mean of their valid (non-NaN) pixels, NaN where none is; masks take the top-left pixel."""
+    if mask:
+        return cur[::2, ::2].copy()
+    h, w = cur.shape
+    out = np.empty(((h + 1) // 2, (w + 1) // 2), np.float32)
+    for y in range(0, h, _CHUNK_ROWS):
+        part = cur[y : y + _CHUNK_ROWS]
+        ph, pw = part.shape
+        pad = np.full((ph + ph % 2, pw + pw % 2), np.nan, np.float32)
+        pad[:ph, :pw] = part
+        blocks = pad.reshape(pad.shape[0] // 2, 2, pad.shape[1] // 2, 2)
+        valid = ~np.isnan(blocks)
+        count = valid.sum(axis=(1, 3), dtype=np.float32)
+        total = np.where(valid, blocks, np.float32(0)).sum(axis=(1, 3), dtype=np.float32)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            np.divide(total, count, out=out[y // 2 : y // 2 + blocks.shape[0]])
+    return out
+
+
 def overviews(data: np.ndarray, mask: bool) -> list[np.ndarray]:
     """The pyramid above ``data``: halve (ceil) until both sides fit in one tile."""
     levels: list[np.ndarray] = []
     cur = data
     while max(cur.shape) > TILE:
-        h, w = cur.shape
-        if mask:
-            nxt = cur[::2, ::2].copy()
-        else:
-            pad = np.full((h + h % 2, w + w % 2), np.nan, np.float32)
-            pad[:h, :w] = cur
-            blocks = pad.reshape(pad.shape[0] // 2, 2, pad.shape[1] // 2, 2)
-            valid = ~np.isnan(blocks)
-            count = valid.sum(axis=(1, 3))
-            total = np.where(valid, blocks, 0.0).sum(axis=(1, 3), dtype=np.float32)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                nxt = np.where(count > 0, total / np.maximum(count, 1), np.nan).astype(np.float32)
-        levels.append(nxt)
-        cur = nxt
+        cur = _halve(cur, mask)
+        levels.append(cur)
     return levels
 
 
 def _tiles(data: np.ndarray, floating: bool) -> Iterator[bytes]:
-    """The image's tiles in row-major order, padded to whole tiles, predicted and deflated."""
+    """The image's tiles in row-major order, padded to whole tiles, predicted and deflated (libdeflate, zlib format)."""
     h, w = data.shape
     fill = np.nan if floating else 0
     for y in range(0, h, TILE):
@@ -107,7 +119,7 @@ def _tiles(data: np.ndarray, floating: bool) -> Iterator[bytes]:
             part = data[y : y + TILE, x : x + TILE]
             tile[: part.shape[0], : part.shape[1]] = part
             raw = imagecodecs.floatpred_encode(tile[..., None], axis=-2) if floating else tile
-            yield bytes(imagecodecs.zlib_encode(np.ascontiguousarray(raw).tobytes(), level=6))
+            yield bytes(imagecodecs.deflate_encode(np.ascontiguousarray(raw).tobytes(), level=6))
 
 
 class _Layout:

@@ -40,8 +40,9 @@ def test_damaged_graph_fails_the_check(tmp_path, monkeypatch, capsys):
     assert "FAILED" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("command", [["models"], ["match", "l.png", "r.png", "--out", "o", "--model", "msaff"]])
+@pytest.mark.parametrize("command", [["models"], ["match", "l.png", "r.png", "--model", "msaff", "--out"]])
 def test_missing_folder_names_where_it_looked(tmp_path, monkeypatch, capsys, command):
+    command = [*command, str(tmp_path / "o")] if command[0] == "match" else command
     missing = tmp_path / "no-such-folder"
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(missing))
     assert main(command) == 2

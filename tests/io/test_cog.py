@@ -41,26 +41,19 @@ def _geotiff(path, data, crs="EPSG:32631", transform=TRANSFORM):
         ds.scales, ds.offsets = (0.01,), (5.0,)
 
 
+def _match(tmp_path):
+    """deepsim match left.tif right.tif in ``tmp_path``; returns the output folder."""
+    out = tmp_path / "out"
+    args = ["match", str(tmp_path / "left.tif"), str(tmp_path / "right.tif"), "--out", str(out), "--quiet"]
+    assert main([*args, "--disp-min", "-12", "--disp-max", "16"]) == 0
+    return out
+
+
 def test_match_outputs_are_georeferenced_cogs(tmp_path):
     left, right = random_dot_scene(300, seed=4).as_uint(16)
     _geotiff(tmp_path / "left.tif", left)
     tifffile.imwrite(tmp_path / "right.tif", right)
-    out = tmp_path / "out"
-    rc = main(
-        [
-            "match",
-            str(tmp_path / "left.tif"),
-            str(tmp_path / "right.tif"),
-            "--out",
-            str(out),
-            "--quiet",
-            "--disp-min",
-            "-12",
-            "--disp-max",
-            "16",
-        ]
-    )
-    assert rc == 0
+    out = _match(tmp_path)
     for name, nodata in (("disparity", True), ("similarity", True), ("occlusion", False)):
         path = out / f"{name}.tif"
         _check_cog(path)
@@ -144,24 +137,22 @@ def test_rotated_transform_and_rpcs_survive(tmp_path):
     with rasterio.open(tmp_path / "left.tif", "r+") as ds:
         ds.rpcs = rpc
     tifffile.imwrite(tmp_path / "right.tif", right)
-    out = tmp_path / "out"
-    assert (
-        main(
-            [
-                "match",
-                str(tmp_path / "left.tif"),
-                str(tmp_path / "right.tif"),
-                "--out",
-                str(out),
-                "--quiet",
-                "--disp-min",
-                "-12",
-                "--disp-max",
-                "16",
-            ]
-        )
-        == 0
-    )
+    out = _match(tmp_path)
     with rasterio.open(out / "disparity.tif") as r, rasterio.open(tmp_path / "left.tif") as src:
         assert r.transform.almost_equals(rotated) and r.crs == src.crs
         assert r.rpcs is not None and r.rpcs.to_dict() == src.rpcs.to_dict()
+
+
+def test_odd_sides_keep_their_last_row_and_column(tmp_path):
+    """1031 x 517: the halved level is 516 x 259, its last row and column from the lone pixels."""
+    data = np.arange(1031 * 517, dtype=np.float32).reshape(1031, 517)
+    path = tmp_path / "odd.tif"
+    with open(path, "wb") as f:
+        write_cog(f, data, nodata="nan")
+    _check_cog(path)
+    with rasterio.open(path) as r:
+        assert r.overviews(1) == [2, 4, 8]
+        half = r.read(1, out_shape=(516, 259))
+    pad = np.full((1032, 518), np.nan, np.float32)
+    pad[:1031, :517] = data
+    np.testing.assert_allclose(half, np.nanmean(pad.reshape(516, 2, 259, 2), axis=(1, 3)), rtol=1e-6)

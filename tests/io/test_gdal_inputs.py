@@ -87,10 +87,10 @@ def test_rgb_raster_becomes_grey(tmp_path):
     assert grey.shape == (40, 50) and np.array_equal(grey, images.to_grey(rgb))
 
 
-def test_without_the_geo_extra_other_formats_are_refused_with_a_hint(pair, monkeypatch, capsys):
+def test_without_the_geo_extra_other_formats_are_refused_with_a_hint(pair, monkeypatch, capsys, tmp_path):
     d, _, _ = pair
     monkeypatch.setattr(gdal, "available", lambda: False)
-    rc = main(["match", str(d / "left.tif"), str(d / "right.vrt"), "--out", "o", *RANGE])
+    rc = main(["match", str(d / "left.tif"), str(d / "right.vrt"), "--out", str(tmp_path / "o"), *RANGE])
     assert rc == 2
     err = capsys.readouterr().err
     assert "right.vrt" in err and "deepsim[geo]" in err, err
