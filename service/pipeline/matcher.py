@@ -21,7 +21,7 @@ from service.core.request import FieldError, RequestError, check_range
 from service.errors import InputError
 from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all
-from service.pipeline.filters import median
+from service.pipeline.filters import median, weighted_median
 from service.pipeline.intervals import propagate
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate
 from service.pipeline.validation import fill_invalid, left_right_check
@@ -89,6 +89,14 @@ class MatchConfig:
     #: uses: ``python -m benchmarks.calibrate_occlusion``), else ``UNCALIBRATED_OCCLUSION_SIMILARITY``
     learned_occlusion_similarity: float | None = None
     median_size: int = 5
+    #: each level's final filter: a joint weighted median guided by the grey image
+    #: (``filters.weighted_median``: window radius px, grey scale in 0..1 units, distance scale
+    #: px) instead of the plain ``median_size`` median. Chosen on tsukuba, venus, teddy and the
+    #: generated validation set, never cones (``python -m benchmarks.eval_middlebury``)
+    weighted_median: bool = True
+    wm_radius: int = 3
+    wm_sigma_grey: float = 0.03
+    wm_sigma_px: float = 4.0
     fill_occlusions: bool = True
     fill_mismatches: bool = True
     memory_budget_mb: float = 2048.0
@@ -135,6 +143,11 @@ class MatchConfig:
                 problems.append((name, f"{name} must be 0 or more"))
         if self.lr_threshold < 0:
             problems.append(("lr_threshold", "lr_threshold must be 0 or more"))
+        if not isinstance(self.wm_radius, int) or not 1 <= self.wm_radius <= 15:
+            problems.append(("wm_radius", f"wm_radius must be 1 to 15 pixels, not {self.wm_radius!r}"))
+        for name in ("wm_sigma_grey", "wm_sigma_px"):
+            if not getattr(self, name) > 0:
+                problems.append((name, f"{name} must be greater than 0, not {getattr(self, name)}"))
         if problems:
             raise ConfigError([FieldError(f, m) for f, m in problems])
 
@@ -238,7 +251,7 @@ def match(
         )
         widest = int(max(views[0].row_band.max(), views[1].row_band.max()))
         plan[i] = lvl = replace(lvl, penalties=asdict(pen), widest_band=widest, capped_pixels=capped)
-        out = _match_level(views, config, timings, level_progress)
+        out = _match_level(views, config, timings, level_progress, last=i == len(plan) - 1)
         done += weights[i]
         disp, disp_r = out[0], out[4]
         if trace is not None:
@@ -399,9 +412,16 @@ def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float
 
 
 def _finish(
-    d: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, ok: np.ndarray, prior: np.ndarray, config: MatchConfig
+    d: np.ndarray,
+    occluded: np.ndarray,
+    mismatched: np.ndarray,
+    ok: np.ndarray,
+    prior: np.ndarray,
+    guide: np.ndarray,
+    config: MatchConfig,
 ) -> np.ndarray:
-    """Filled, median-filtered disparity: a value at every valid pixel, NaN exactly at nodata.
+    """Filled and filtered (guided weighted median, or plain median) disparity: a value at every
+    valid pixel, NaN exactly at nodata.
 
     Valid pixels that nothing fills along their row (a row whose right image is all nodata)
     take the nearest filled pixel's value, else ``prior`` (their interval's middle)."""
@@ -415,7 +435,10 @@ def _finish(
             d = np.where(missing, d[iy, ix], d)
         else:
             d = np.where(missing, prior, d)
-    d = median(d, config.median_size)
+    if config.weighted_median:
+        d = weighted_median(d, guide, config.wm_radius, config.wm_sigma_grey, config.wm_sigma_px)
+    else:
+        d = median(d, config.median_size)
     d[~ok] = np.nan
     return d
 
@@ -429,9 +452,13 @@ def _similarity_at(vol, d: np.ndarray, cost) -> np.ndarray:
     return np.where(usable, cost.similarity(np.where(usable, raw, 1.0)), 0.0)
 
 
-def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[str, float], progress: Progress):
+def _match_level(
+    views: tuple[_View, _View], config: MatchConfig, timings: dict[str, float], progress: Progress, last: bool = False
+):
     """Disparity, similarity, occlusion, mismatch of the left view and the (mirrored) right
-    disparity of one level, computed in row strips."""
+    disparity of one level, computed in row strips. At the ``last`` (full-resolution) level
+    nothing reads the right disparity after the left-right check, so it is not filled or
+    filtered."""
     left, right = views
     h, w = left.guide.shape
     row_band = np.maximum(left.row_band, right.row_band)
@@ -468,8 +495,9 @@ def _match_level(views: tuple[_View, _View], config: MatchConfig, timings: dict[
             tau = left.occlusion_similarity
             o |= ok & has & ~m & (_similarity_at(vol, d, left.cost) < tau)
             o_r |= ok_r & has_r & ~m_r[:, ::-1] & (_similarity_at(vol_r, dm, right.cost) < tau)[:, ::-1]
-        d = _finish(d, o, m, ok, left.prior(ext), config)
-        dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, right.prior(ext)[:, ::-1], config)
+        d = _finish(d, o, m, ok, left.prior(ext), left.guide[ext], config)
+        if not last:
+            dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, right.prior(ext)[:, ::-1], right.guide[ext][:, ::-1], config)
         s = _similarity_at(vol, d, left.cost)
         disp[r0:r1] = d[core]
         disp_r[r0:r1] = dr[core]
