@@ -28,7 +28,7 @@ def weighted_median(
     radius: int = 3,
     sigma_grey: float = 0.04,
     sigma_px: float = 3.0,
-    rows_per_chunk: int = 32,
+    pixels_per_chunk: int = 65536,
 ) -> np.ndarray:
     """Joint weighted median of ``disp`` over (2 radius + 1)² windows, each neighbour weighted
     by exp(-|guide(p) - guide(q)| / sigma_grey - |p - q| / sigma_px) (guide in 0..1 grey).
@@ -36,8 +36,10 @@ def weighted_median(
     At a depth jump the pixels of the other surface differ in grey, so they weigh little and
     the jump stays on the image edge instead of spreading by half a window (Ma et al., CVPR
     2013, "Constant time weighted median filtering for stereo matching"). NaN neighbours have
-    no weight; NaN pixels stay NaN. Vectorised over row chunks: each pixel's window is one
-    row of (value, neighbour) keys sorted as int64."""
+    no weight; NaN pixels stay NaN. Vectorised over chunks of whole rows, about
+    ``pixels_per_chunk`` pixels each (28 bytes per pixel and neighbour: 90 MB at the default
+    7 x 7, whatever the image size); each pixel's window is one row of (value, neighbour) keys
+    sorted as int64."""
     if radius < 1:
         return disp
     h, w = disp.shape
@@ -49,6 +51,7 @@ def weighted_median(
     spatial = np.array([np.hypot(dy, dx) / sigma_px for dy, dx in offsets], np.float32)
     slot = np.arange(k, dtype=np.int64)
     out = disp.astype(np.float32, copy=True)
+    rows_per_chunk = max(1, pixels_per_chunk // w)
     for y0 in range(0, h, rows_per_chunk):
         y1 = min(h, y0 + rows_per_chunk)
         n = y1 - y0

@@ -30,7 +30,7 @@ def test_weighted_median_equals_the_per_pixel_reference(seed, r, h, w):
     d = (rng.random((h, w)) * 30 - 10).astype(np.float32)
     d[rng.random((h, w)) < 0.15] = np.nan
     g = rng.random((h, w)).astype(np.float32)
-    out = weighted_median(d, g, r, 0.05, 3.0, rows_per_chunk=7)
+    out = weighted_median(d, g, r, 0.05, 3.0, pixels_per_chunk=7 * w)
     assert np.array_equal(np.isnan(out), np.isnan(d)), "NaN stays NaN, nothing else becomes NaN"
     for y, x in zip(*np.nonzero(np.isfinite(d))):
         assert out[y, x] == _reference(d, g, r, 0.05, 3.0, y, x)
