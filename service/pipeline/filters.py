@@ -28,7 +28,7 @@ def weighted_median(
     radius: int = 3,
     sigma_grey: float = 0.04,
     sigma_px: float = 3.0,
-    pixels_per_chunk: int = 65536,
+    pixels_per_chunk: int = 8192,
 ) -> np.ndarray:
     """Joint weighted median of ``disp`` over (2 radius + 1)² windows, each neighbour weighted
     by exp(-|guide(p) - guide(q)| / sigma_grey - |p - q| / sigma_px) (guide in 0..1 grey).
@@ -37,7 +37,7 @@ def weighted_median(
     the jump stays on the image edge instead of spreading by half a window (Ma et al., CVPR
     2013, "Constant time weighted median filtering for stereo matching"). NaN neighbours have
     no weight; NaN pixels stay NaN. Vectorised over chunks of whole rows, about
-    ``pixels_per_chunk`` pixels each (28 bytes per pixel and neighbour: 90 MB at the default
+    ``pixels_per_chunk`` pixels each (about 45 bytes per pixel and neighbour: 18 MB at the default
     7 x 7, whatever the image size); each pixel's window is one row of (value, neighbour) keys
     sorted as int64."""
     if radius < 1:
