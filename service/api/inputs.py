@@ -84,12 +84,13 @@ def save_upload(upload: UploadFile, dest_stem: Path, field: str, hasher: hashlib
     head = upload.file.read(8)
     if not head:
         raise Problem(422, f"{field}: empty file", field=field)
-    known = _MAGIC + (_GDAL_MAGIC if gdal.available() else ())
+    with_gdal = gdal.available()
+    known = _MAGIC + (_GDAL_MAGIC if with_gdal else ())
     suffix = next((s for magic, s in known if head.startswith(magic)), None)
     if suffix is None:
         what = (
             "a TIFF, PNG, JPEG, JPEG 2000 or NITF image"
-            if gdal.available()
+            if with_gdal
             else f"a TIFF, PNG, JPEG or JPEG 2000 image ({gdal.HINT})"
         )
         raise Problem(422, f"{field}: not {what}", field=field, slug="not-an-image")

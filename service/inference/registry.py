@@ -56,6 +56,11 @@ class ModelCard:
         return ["cosine"] + (["mlp"] if self.mlp else []) + (["fused"] if self.fusion else [])
 
     @property
+    def precisions(self) -> list[str]:
+        """The feature graphs shipped: fp32, and int8 when quantised."""
+        return ["fp32"] + (["int8"] if self.int8 else [])
+
+    @property
     def default_similarity(self) -> str:
         """The similarity the card names as its default (``default_similarity``), else cosine."""
         return str(self.card.get("default_similarity", "cosine"))
@@ -190,11 +195,11 @@ def get(name: str, directory: str | Path | None = None) -> ModelCard:
 def default_model(directory: str | Path | None = None) -> str:
     """The shipped model marked ``"default": true`` in its card, else ``ncc`` (the hand-crafted
     baseline). A card becomes the default only when its pipeline beats NCC on held-out pairs."""
-    cards = discover(directory)
-    for name, card in cards.items():
-        if card.card.get("default"):
-            return name
-    return "ncc"
+    return _default_of(discover(directory))
+
+
+def _default_of(cards: dict[str, ModelCard]) -> str:
+    return next((name for name, card in cards.items() if card.card.get("default")), "ncc")
 
 
 def report(directory: str | Path | None = None) -> dict:
@@ -203,7 +208,7 @@ def report(directory: str | Path | None = None) -> dict:
     "precisions", "ok", "files": [{"file", "sha256", "bytes", "ok", "problem"}]}]}``."""
     root = Path(directory) if directory else models_dir()
     cards = discover(directory)
-    default = next((n for n, c in cards.items() if c.card.get("default")), "ncc")
+    default = _default_of(cards)
     models = []
     for name, card in cards.items():
         files: list[dict[str, Any]] = []
@@ -229,7 +234,7 @@ def report(directory: str | Path | None = None) -> dict:
                 "default": name == default,
                 "architecture": card.architecture,
                 "similarities": card.similarities,
-                "precisions": ["fp32"] + (["int8"] if card.int8 else []),
+                "precisions": card.precisions,
                 "ok": all(f["ok"] for f in files),
                 "files": files,
             }

@@ -61,6 +61,18 @@ class Tag:
         return struct.pack(f"{order}{len(self.values)}{fmt}", *self.values)
 
 
+def extratags_of(page, codes: Sequence[int]) -> list[tuple]:
+    """The tags ``codes`` of a tifffile page that it has, as tifffile extratags (code, dtype,
+    count, value, writeonce): how an image's georeferencing travels to our outputs."""
+    out = []
+    for code in codes:
+        tag = page.tags.get(code)
+        if tag is not None:
+            count = 0 if isinstance(tag.value, str) else tag.count
+            out.append((code, int(tag.dtype), count, tag.value, True))
+    return out
+
+
 def tags_from_tifffile(extratags: Sequence[tuple]) -> list[Tag]:
     """Our images' ``geo_tags`` (tifffile extratags: code, dtype, count, value, writeonce) as Tags."""
     out = []

@@ -16,6 +16,7 @@ import numpy as np
 import tifffile
 
 from service.errors import InputError
+from service.io.cog import extratags_of
 
 HINT = "install the geo extra (pip install 'deepsim[geo]') to read any raster format GDAL opens"
 
@@ -58,15 +59,8 @@ def _geo_tags(ds, tag_codes: tuple[int, ...]) -> list[tuple]:
                 out.rpcs = ds.rpcs
             out.write(np.zeros((1, 1, 1), np.uint8))
         raw = mem.read()
-    tags = []
     with tifffile.TiffFile(io.BytesIO(raw)) as tif:
-        page = tif.pages.first
-        for code in tag_codes:
-            tag = page.tags.get(code)
-            if tag is not None:
-                count = 0 if isinstance(tag.value, str) else tag.count
-                tags.append((code, int(tag.dtype), count, tag.value, True))
-    return tags
+        return extratags_of(tif.pages.first, tag_codes)
 
 
 def read(path: Path, tag_codes: tuple[int, ...]) -> tuple[np.ndarray, list[tuple], float | None]:

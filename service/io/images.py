@@ -19,6 +19,7 @@ from PIL import Image as _PILImage
 
 from service.errors import InputError
 from service.io import gdal
+from service.io.cog import extratags_of
 
 _PILImage.MAX_IMAGE_PIXELS = None  # probe() applies our own limit; PIL's would refuse large aerial frames
 
@@ -34,6 +35,11 @@ NATIVE_SUFFIXES = TIFF_SUFFIXES | {".png", ".jpg", ".jpeg"}
 
 def _through_gdal(p: Path) -> bool:
     return p.suffix.lower() not in NATIVE_SUFFIXES and gdal.available()
+
+
+def _hint(p: Path) -> str:
+    """What to install for a file whose format only GDAL may read."""
+    return f"; {gdal.HINT}" if p.suffix.lower() not in NATIVE_SUFFIXES else ""
 
 
 @dataclass
@@ -56,12 +62,7 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, list[tuple], float | None]:
             raise InputError(f"{path}: TIFF without images")
         page = tif.pages.first
         data = page.asarray()
-        tags = []
-        for code in GEO_TAGS:
-            tag = page.tags.get(code)
-            if tag is not None:
-                count = 0 if isinstance(tag.value, str) else tag.count
-                tags.append((code, int(tag.dtype), count, tag.value, True))
+        tags = extratags_of(page, GEO_TAGS)
         nodata = None
         nd = page.tags.get(42113)
         if nd is not None:
@@ -124,8 +125,7 @@ def probe(path: str | Path, max_pixels: int | None = None) -> tuple[int, int]:
     except InputError:
         raise
     except Exception as exc:
-        hint = f"; {gdal.HINT}" if p.suffix.lower() not in NATIVE_SUFFIXES else ""
-        raise InputError(f"{p}: not a readable image ({type(exc).__name__}){hint}") from None
+        raise InputError(f"{p}: not a readable image ({type(exc).__name__}){_hint(p)}") from None
     if h <= 0 or w <= 0:
         raise InputError(f"{p}: image has no pixels")
     if max_pixels is not None and h * w > max_pixels:
@@ -160,9 +160,8 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> Image:
     except InputError:
         raise
     except Exception as exc:  # codecs raise many types for corrupt or foreign files
-        hint = f"; {gdal.HINT}" if p.suffix.lower() not in NATIVE_SUFFIXES else ""
         message = f"{p}: cannot be read as an image ({type(exc).__name__}: {exc})".splitlines()[0]
-        raise InputError(message + hint) from None
+        raise InputError(message + _hint(p)) from None
     data = np.asarray(data)
     if data.dtype == np.bool_ or data.dtype not in SUPPORTED_DTYPES:
         raise InputError(f"{p}: unsupported sample type {data.dtype}; use 8-bit or 16-bit integer images")

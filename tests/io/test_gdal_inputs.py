@@ -98,24 +98,15 @@ def test_without_the_geo_extra_other_formats_are_refused_with_a_hint(pair, monke
 
 def test_service_takes_jpeg2000_and_nitf_uploads(pair, server):
     d, _, _ = pair
-    form = {"disp_min": "-12", "disp_max": "16", "model": "ncc"}
+    form = {"disp_min": "-12", "disp_max": "16", "model": "ncc", "format": "npz"}
     with server.client() as c:
-        twin = c.post(
-            "/v1/match",
-            data={**form, "format": "npz"},
-            files={
-                "left": ("l.tif", (d / "left.tif").read_bytes()),
-                "right": ("r.tif", (d / "right.tif").read_bytes()),
-            },
-        )
-        other = c.post(
-            "/v1/match",
-            data={**form, "format": "npz"},
-            files={
-                "left": ("l.jp2", (d / "left.jp2").read_bytes()),
-                "right": ("r.ntf", (d / "right.ntf").read_bytes()),
-            },
-        )
+
+        def post(left: str, right: str):
+            files = {"left": (left, (d / left).read_bytes()), "right": (right, (d / right).read_bytes())}
+            return c.post("/v1/match", data=form, files=files)
+
+        twin = post("left.tif", "right.tif")
+        other = post("left.jp2", "right.ntf")
     assert twin.status_code == other.status_code == 200, other.text
     a = np.load(io.BytesIO(twin.content))["disparity"]
     b = np.load(io.BytesIO(other.content))["disparity"]

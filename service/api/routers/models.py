@@ -30,7 +30,7 @@ def list_models() -> ModelList:
                 default=name == default,
                 similarities=card.similarities,
                 default_similarity=card.default_similarity,
-                precisions=["fp32"] + (["int8"] if card.int8 else []),
+                precisions=card.precisions,
                 sha256=card.sha256,
                 metadata=card.metadata,
             )
