@@ -64,8 +64,10 @@ eval: venv
 	  --models ncc msaff/cosine msaff/cosine:0 msaff/fused msaff/fused:0
 
 bench: venv
+	$(PY) -m pip install --quiet -e '.[peers]'
 	$(PY) -m benchmarks.sgm_throughput
 	$(PY) -m benchmarks.end_to_end
+	$(PY) -m benchmarks.peers
 	$(PY) -m benchmarks.learned_speed
 	$(PY) -m benchmarks.memory_large
 	$(PY) -m benchmarks.http_load

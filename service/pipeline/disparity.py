@@ -5,9 +5,14 @@ All disparities follow left (x, y) <-> right (x - d, y).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from service.pipeline.volume import INVALID_THRESHOLD
+
+if TYPE_CHECKING:
+    from service.pipeline.sgm import BlockSums
 
 
 def winner_take_all(aggregated: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -15,14 +20,33 @@ def winner_take_all(aggregated: np.ndarray, offset: np.ndarray) -> tuple[np.ndar
 
     Pixels without any candidate get NaN.
     """
-    h, w, k = aggregated.shape
-    idx = np.argmin(aggregated, axis=2).astype(np.int32)
-    best = np.take_along_axis(aggregated, idx[:, :, None], axis=2)[:, :, 0]
+    return _winner(aggregated, offset, axis=2)
+
+
+def winner_take_all_blocks(blocks: list[BlockSums], shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(disparity, has-candidate) (H, W) of SGM sums in row blocks (``sgm.aggregate_blocks``),
+    the same as ``winner_take_all`` on the whole volume."""
+    disp = np.empty(shape, np.float32)
+    has = np.empty(shape, bool)
+    for b in blocks:
+        disp[b.r0 : b.r1], _, has[b.r0 : b.r1] = _winner(b.sums, np.int32(b.offset), axis=1)
+    return disp, has
+
+
+def _winner(aggregated: np.ndarray, offset, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Winner-take-all along the candidates' ``axis`` (2: (H, W, K); 1: (H, K, W))."""
+    k = aggregated.shape[axis]
+    idx = np.argmin(aggregated, axis=axis).astype(np.int32)
+
+    def at(i: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(aggregated, np.expand_dims(i, axis), axis=axis).squeeze(axis)
+
+    best = at(idx)
     has = best < INVALID_THRESHOLD
     disp = (offset + idx).astype(np.float32)
     if k >= 3:
-        left = np.take_along_axis(aggregated, np.maximum(idx - 1, 0)[:, :, None], axis=2)[:, :, 0]
-        right = np.take_along_axis(aggregated, np.minimum(idx + 1, k - 1)[:, :, None], axis=2)[:, :, 0]
+        left = at(np.maximum(idx - 1, 0))
+        right = at(np.minimum(idx + 1, k - 1))
         inner = (idx > 0) & (idx < k - 1) & (left < INVALID_THRESHOLD) & (right < INVALID_THRESHOLD)
         curv = np.where(inner, left - 2 * best + right, 1.0).astype(np.float32)
         delta = np.where(inner & (curv > 0), (left - right) / (2 * np.maximum(curv, 1e-12)), 0.0)

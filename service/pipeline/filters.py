@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from scipy.ndimage import maximum_filter, median_filter
 
@@ -28,7 +30,8 @@ def weighted_median(
     radius: int = 3,
     sigma_grey: float = 0.04,
     sigma_px: float = 3.0,
-    pixels_per_chunk: int = 8192,
+    pixels_per_chunk: int = 4096,
+    threads: int = 2,
 ) -> np.ndarray:
     """Joint weighted median of ``disp`` over (2 radius + 1)² windows, each neighbour weighted
     by exp(-|guide(p) - guide(q)| / sigma_grey - |p - q| / sigma_px) (guide in 0..1 grey).
@@ -37,9 +40,10 @@ def weighted_median(
     the jump stays on the image edge instead of spreading by half a window (Ma et al., CVPR
     2013, "Constant time weighted median filtering for stereo matching"). NaN neighbours have
     no weight; NaN pixels stay NaN. Vectorised over chunks of whole rows, about
-    ``pixels_per_chunk`` pixels each (about 45 bytes per pixel and neighbour: 18 MB at the default
-    7 x 7, whatever the image size); each pixel's window is one row of (value, neighbour) keys
-    sorted as int64."""
+    ``pixels_per_chunk`` pixels each (about 45 bytes per pixel and neighbour: 9 MB per chunk at
+    the default 7 x 7, whatever the image size), ``threads`` chunks at a time (NumPy's sorts and
+    gathers release the GIL); each pixel's window is one row of (value, neighbour) keys sorted
+    as int64."""
     if radius < 1:
         return disp
     h, w = disp.shape
@@ -52,7 +56,8 @@ def weighted_median(
     slot = np.arange(k, dtype=np.int64)
     out = disp.astype(np.float32, copy=True)
     rows_per_chunk = max(1, pixels_per_chunk // w)
-    for y0 in range(0, h, rows_per_chunk):
+
+    def chunk_median(y0: int) -> None:
         y1 = min(h, y0 + rows_per_chunk)
         n = y1 - y0
         vals = np.empty((n, w, k), np.float32)
@@ -81,4 +86,12 @@ def weighted_median(
         chunk = out[y0:y1]
         keep = np.isfinite(chunk) & np.isfinite(med)
         chunk[keep] = med[keep]
+
+    starts = range(0, h, rows_per_chunk)
+    if threads > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(chunk_median, starts))  # chunks write disjoint rows of ``out``
+    else:
+        for y0 in starts:
+            chunk_median(y0)
     return out

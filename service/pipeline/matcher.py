@@ -20,12 +20,12 @@ from service.core.choices import P2_MODES, PRECISIONS, SIMILARITIES
 from service.core.request import FieldError, RequestError, check_range
 from service.errors import InputError
 from service.pipeline import matching_cost, pyramid
-from service.pipeline.disparity import winner_take_all
+from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
 from service.pipeline.intervals import propagate
-from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate
+from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks
 from service.pipeline.validation import fill_invalid, left_right_check
-from service.pipeline.volume import INVALID_THRESHOLD
+from service.pipeline.volume import INVALID, INVALID_THRESHOLD, ROW_BLOCK, RowBlock, block_spans
 
 Progress = Callable[[float, str], None]
 
@@ -325,12 +325,15 @@ def plan_strips(
 ) -> list[tuple[int, int, int, int]]:
     """Row strips (r0, r1, e0, e1) of a level: the core rows [r0, r1) and the rows computed
     with their margins [e0, e1). Each strip is sized from the widest band of its own rows
-    (``row_band``, per image row), so a wide interval costs its own rows only; the whole level
-    is one strip, without margins, when it fits ``budget_mb``."""
+    (``row_band``, per image row: its row block's band), so a wide interval costs its own rows
+    only; the whole level is one strip, without margins, when it fits ``budget_mb``. Strips and
+    margins start on whole row blocks (``volume.ROW_BLOCK``), so that a strip's blocks are the
+    level's."""
     h = len(row_band)
     budget = budget_mb * 2**20
     if strip_bytes(h, width, int(row_band.max()), extra_per_pixel, extra_per_cell) <= budget:
         return [(0, h, 0, h)]
+    margin = ROW_BLOCK * -(-margin // ROW_BLOCK)
     strips = []
     r0 = 0
     while r0 < h:
@@ -344,7 +347,7 @@ def plan_strips(
         )
         fits = np.flatnonzero(cost <= budget)
         n = max(MIN_STRIP_ROWS, int(fits[-1]) + 1 if fits.size else 0)
-        r1 = min(h, r0 + n)
+        r1 = min(h, r0 + max(ROW_BLOCK, n // ROW_BLOCK * ROW_BLOCK))
         strips.append((r0, r1, e0, min(h, r1 + margin)))
         r0 = r1
     return strips
@@ -378,12 +381,16 @@ class _View:
 
     #: the widest interval of each image row (candidates, at least 1; set from lo and hi)
     row_band: np.ndarray = field(init=False)
+    #: the band of each image row's row block (candidates: SGM's cells per pixel of the row)
+    row_span: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         # nodata pixels get an empty interval, in place (the level's own interval arrays)
         self.lo[~self.valid] = 1
         self.hi[~self.valid] = 0
         self.row_band = np.maximum(1, (self.hi - self.lo + 1).max(axis=1))
+        spans = block_spans(self.lo, self.hi)
+        self.row_span = np.repeat([k for *_, k in spans], [r1 - r0 for r0, r1, *_ in spans])
 
     def prior(self, rows: slice) -> np.ndarray:
         """The middle of each pixel's interval over ``rows`` (pixels), float32."""
@@ -396,17 +403,17 @@ def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float
     directions = DIRECTIONS_8 if paths == 8 else DIRECTIONS_4
     t = time.perf_counter()
     f0 = view.cost.feature_seconds
-    vol = view.cost.volume(rows, view.lo[rows], view.hi[rows])
+    vol = view.cost.blocks(rows, view.lo[rows], view.hi[rows])
     features = view.cost.feature_seconds - f0  # learned costs: network inference, apart from similarity
     if features:
         timings["features"] += features
     timings["cost"] += time.perf_counter() - t - features
     t = time.perf_counter()
     other = view.other[rows] if view.penalties.edges else None
-    agg = aggregate(vol, view.penalties, view.guide[rows], directions, other)
+    blocks = aggregate_blocks(vol, view.penalties, view.guide[rows], directions, other)
     timings["sgm"] += time.perf_counter() - t
     t = time.perf_counter()
-    d, _, has = winner_take_all(agg, vol.offset)
+    d, has = winner_take_all_blocks(blocks, view.lo[rows].shape)
     timings["disparity"] += time.perf_counter() - t
     return vol, d, has
 
@@ -443,12 +450,16 @@ def _finish(
     return d
 
 
-def _similarity_at(vol, d: np.ndarray, cost) -> np.ndarray:
-    """Similarity at the (rounded) disparity ``d`` where it lies in the band, else 0."""
-    k = np.rint(np.nan_to_num(d, nan=-1e6)).astype(np.int64) - vol.offset
-    inband = (k >= 0) & (k < vol.band)
-    raw = np.take_along_axis(vol.cost, np.clip(k, 0, vol.band - 1)[:, :, None], axis=2)[:, :, 0]
-    usable = inband & (raw < INVALID_THRESHOLD)
+def _similarity_at(blocks: list[RowBlock], d: np.ndarray, cost) -> np.ndarray:
+    """Similarity at the (rounded) disparity ``d`` where it is a candidate of the row blocks'
+    costs, else 0."""
+    raw = np.empty(d.shape, np.float32)
+    for b in blocks:
+        kb = b.cost.shape[1]
+        k = np.rint(np.nan_to_num(d[b.r0 : b.r1], nan=-1e6)).astype(np.int64) - b.offset
+        got = np.take_along_axis(b.cost, np.clip(k, 0, kb - 1)[:, None, :], axis=1)[:, 0]
+        raw[b.r0 : b.r1] = np.where((k >= 0) & (k < kb), got, INVALID)
+    usable = raw < INVALID_THRESHOLD
     return np.where(usable, cost.similarity(np.where(usable, raw, 1.0)), 0.0)
 
 
@@ -461,7 +472,7 @@ def _match_level(
     filtered."""
     left, right = views
     h, w = left.guide.shape
-    row_band = np.maximum(left.row_band, right.row_band)
+    row_band = np.maximum(left.row_span, right.row_span)
     strips = plan_strips(
         row_band, w, config.memory_budget_mb, config.strip_margin, left.cost.bytes_per_pixel, left.cost.bytes_per_cell
     )

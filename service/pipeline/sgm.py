@@ -8,6 +8,12 @@ the sum of L_r over the directions, a volume with the same offsets as the input.
 The scan is vectorised over whole rows (or columns): one Python step per row, with the
 paths that share a scan order (the three downward ones, the three upward ones, then
 left-to-right and right-to-left) stacked and advanced together.
+
+The work is done on row blocks (``volume.RowBlock``), each on its own band: the downward and
+upward paths carry their state from block to block, the horizontal ones run on groups of whole
+blocks. The sums are those of the per-pixel recurrence: a cell outside every pixel's interval
+never takes part in a path's minimum. A row's cells are laid out (K, n1), disparity-major, so
+that every operation, the minimum over the band included, runs along long rows of pixels.
 """
 
 from __future__ import annotations
@@ -16,11 +22,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from service.pipeline.volume import INVALID, BandedVolume
+from service.pipeline.volume import INVALID, INVALID_THRESHOLD, ROW_BLOCK, BandedVolume, RowBlock, to_blocks
 
 #: (dy, dx) of the previous pixel relative to the current one is (-dy, -dx).
 DIRECTIONS_8 = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
 DIRECTIONS_4 = ((0, 1), (0, -1), (1, 0), (-1, 0))
+#: the horizontal paths' cost model for choosing their row groups: seconds per scan step (Python
+#: and NumPy call overhead) and per cell of a step (``python -m benchmarks.sgm_throughput``)
+_STEP_SECONDS = 100e-6
+_CELL_SECONDS = 2e-9
 
 
 @dataclass(frozen=True)
@@ -103,35 +113,152 @@ def aggregate(
     penalties are adaptive or ``edges``; ``other`` is the right image in the same frame
     (pixel (y, x) at disparity d sees other[y, x - d]), required with ``edges``.
     """
+    cost, offset = volume.cost, volume.offset
+    n0, n1, k = cost.shape
+    total = np.full((n0, n1, k), INVALID, np.float32)
+    for part in aggregate_blocks(to_blocks(volume), penalties, guide, directions, other):
+        rows = slice(part.r0, part.r1)
+        # cell (y, x, j) of the volume is cell (y, j + offset - part.offset, x) of the block
+        kb = part.sums.shape[1]
+        idx = np.arange(k)[None, None, :] + (offset[rows].astype(np.int64) - part.offset)[:, :, None]
+        inside = (idx >= 0) & (idx < kb)
+        vals = np.take_along_axis(part.sums.transpose(0, 2, 1), np.clip(idx, 0, kb - 1), axis=2)
+        total[rows] = np.where(inside, vals, INVALID)
+    return total
+
+
+@dataclass
+class BlockSums:
+    """SGM sums of image rows [r0, r1) on one band for the whole block: ``sums`` (rows, K_b, W),
+    disparity-major, cell (y, j, x) for disparity ``offset + j`` (pixels); INVALID where no
+    candidate is."""
+
+    r0: int
+    r1: int
+    offset: int
+    sums: np.ndarray
+
+
+def aggregate_blocks(
+    blocks: list[RowBlock],
+    penalties: Penalties = Penalties(),
+    guide: np.ndarray | None = None,
+    directions: tuple[tuple[int, int], ...] = DIRECTIONS_8,
+    other: np.ndarray | None = None,
+) -> list[BlockSums]:
+    """``aggregate`` on row blocks (consecutive, from row 0): the SGM sums of each block, on its
+    band; ``guide`` and ``other`` (H, W) as ``aggregate`` takes them."""
     if (penalties.adaptive or penalties.edges) and guide is None:
         raise ValueError("adaptive or edge penalties need the guide image")
     if penalties.edges and (other is None or other.shape != guide.shape):  # type: ignore[union-attr]
         raise ValueError("edge penalties need the other image, shaped as the guide")
-    cost, offset = volume.cost, volume.offset
-    total = np.zeros_like(cost)
-    dense = bool((offset == offset.flat[0]).all()) if offset.size else True
-    for transposed, step, shifts in _scan_groups(directions):
-        if transposed:
-            c = cost.transpose(1, 0, 2)
-            o = offset.T
-            g = guide.T if guide is not None else None
-            j = other.T if other is not None else None
-            out = total.transpose(1, 0, 2)
-        else:
-            c, o, g, j, out = cost, offset, guide, other, total
-        edges = (
-            _OtherEdges(j, o, c.shape[2], step, transposed, penalties.tau)
-            if j is not None and penalties.edges
-            else None
-        )
-        _scan(c, o, g, out, step, shifts, penalties, dense, edges)
-    return total
+    n0, n1 = blocks[-1].r1, blocks[0].cost.shape[2]
+    pairs = [(BlockSums(rb.r0, rb.r1, rb.offset, np.zeros_like(rb.cost)), rb.cost) for rb in blocks]
+    # every pixel's offset in its block's band: the edge penalties' lookups follow it
+    dense_offset = np.repeat(np.array([b.offset for b, _ in pairs], np.int32), [b.r1 - b.r0 for b, _ in pairs])
+    dense_offset = np.broadcast_to(dense_offset[:, None], (n0, n1))
+    edges_on = other is not None and penalties.edges
+    groups = [(t, step, shifts) for t, step, shifts in _scan_groups(directions) if t]
+    for _, step, shifts in [g for g in _scan_groups(directions) if not g[0]]:
+
+        def edges_v(kb: int, step=step) -> _OtherEdges | None:
+            return (
+                _OtherEdges(other, dense_offset, kb, step, False, penalties.tau)
+                if other is not None and edges_on
+                else None
+            )
+
+        slabs = [_RowSlabs(b.r0, b.r1, b.offset, c, b.sums) for b, c in pairs]
+        _scan(slabs, guide, step, shifts, penalties, edges_v)
+    if groups:
+        # horizontal paths: each row keeps its block's band along the whole path; groups of whole
+        # blocks, on the widest band of each group, copied for both directions one group at a time
+        widths = np.repeat([c.shape[1] for _, c in pairs], [b.r1 - b.r0 for b, _ in pairs])
+        for g0, g1, kg in _row_groups(widths, n1):
+            slab = _ColumnSlabs([(b, c) for b, c in pairs if g0 <= b.r0 < g1], g0, g1, kg, n1)
+            o = np.ascontiguousarray(dense_offset[g0:g1].T)
+            g = np.ascontiguousarray(guide[g0:g1].T) if guide is not None else None
+            j = np.ascontiguousarray(other[g0:g1].T) if other is not None else None
+            for _, step, shifts in groups:
+
+                def edges_t(kb: int, j=j, o=o, step=step) -> _OtherEdges | None:
+                    return _OtherEdges(j, o, kb, step, True, penalties.tau) if edges_on else None
+
+                _scan([slab], g, step, shifts, penalties, edges_t)
+            slab.add_to_blocks()
+    for b, c in pairs:
+        b.sums[c >= INVALID_THRESHOLD] = INVALID  # non-candidates stay INVALID whatever paths added
+    return [b for b, _ in pairs]
+
+
+class _RowSlabs:
+    """A block's rows as the downward and upward paths read them: (K_b, W) costs and sums."""
+
+    def __init__(self, r0: int, r1: int, offset: int, cost: np.ndarray, sums: np.ndarray) -> None:
+        self.r0, self.r1, self.offset, self._cost, self._sums = r0, r1, offset, cost, sums
+        self.k = cost.shape[1]
+
+    def cost(self, i: int) -> np.ndarray:
+        return self._cost[i - self.r0]
+
+    def add(self, i: int, part: np.ndarray) -> None:
+        self._sums[i - self.r0] += part
+
+
+class _ColumnSlabs:
+    """A group of blocks as the horizontal paths read them: one image column at a time, its
+    (K_g, rows) costs and sums contiguous in a (W, K_g, rows) copy of the group, made once for
+    both horizontal scans; the sums are then added to the blocks."""
+
+    #: columns per piece of the transposing copies (a piece's pages stay cached)
+    tile = 64
+
+    def __init__(self, group: list[tuple[BlockSums, np.ndarray]], g0: int, g1: int, kg: int, width: int) -> None:
+        self.r0, self.r1, self.offset, self.k = 0, width, 0, kg
+        self.group, self.g0 = group, g0
+        self._cost = np.full((width, kg, g1 - g0), INVALID, np.float32)
+        for b, c in group:
+            for x0 in range(0, width, self.tile):
+                x1 = min(width, x0 + self.tile)
+                self._cost[x0:x1, : c.shape[1], b.r0 - g0 : b.r1 - g0] = c[:, :, x0:x1].transpose(2, 1, 0)
+        self._sums = np.zeros_like(self._cost)
+
+    def cost(self, x: int) -> np.ndarray:
+        return self._cost[x]
+
+    def add(self, x: int, part: np.ndarray) -> None:
+        self._sums[x] += part
+
+    def add_to_blocks(self) -> None:
+        for b, c in self.group:
+            kb, width = c.shape[1], c.shape[2]
+            for x0 in range(0, width, self.tile):
+                x1 = min(width, x0 + self.tile)
+                b.sums[:, :, x0:x1] += self._sums[x0:x1, :kb, b.r0 - self.g0 : b.r1 - self.g0].transpose(2, 1, 0)
+
+
+def _row_groups(bands: np.ndarray, width: int) -> list[tuple[int, int, int]]:
+    """The horizontal paths' row groups (whole blocks) for rows of ``bands`` candidates: one scan
+    step per column and group costs call overhead, a wide band costs cells; the grouping with
+    the least of both."""
+    n0 = len(bands)
+    best: list[tuple[int, int, int]] = []
+    best_s = float("inf")
+    rows = ROW_BLOCK * -(-n0 // ROW_BLOCK)
+    while True:
+        groups = [(r, min(n0, r + rows), int(bands[r : r + rows].max())) for r in range(0, n0, rows)]
+        seconds = width * (len(groups) * _STEP_SECONDS + sum((b - a) * kb for a, b, kb in groups) * _CELL_SECONDS)
+        if seconds < best_s:
+            best, best_s = groups, seconds
+        if rows <= ROW_BLOCK:
+            return best
+        rows = ROW_BLOCK * max(1, rows // (2 * ROW_BLOCK))
 
 
 def _grey_steps(img: np.ndarray, i: int, ip: int, shift: int, tau: float, scratch: np.ndarray, out: np.ndarray) -> None:
     """``out`` (n1,) = |img[i, j] - img[ip, j - shift]| >= tau: a grey step along a path between
     a row's pixels and the previous ones; a previous pixel outside the image makes no step."""
-    _shift_rows(img[ip], shift, np.nan, scratch)
+    _shift(img[ip], shift, np.nan, scratch)
     np.subtract(img[i], scratch, out=scratch)
     with np.errstate(invalid="ignore"):  # NaN (before the image) compares False
         np.greater_equal(np.abs(scratch, out=scratch), tau, out=out, casting="unsafe")
@@ -139,10 +266,10 @@ def _grey_steps(img: np.ndarray, i: int, ip: int, shift: int, tau: float, scratc
 
 class _OtherEdges:
     """Where the other image has a grey step of at least ``tau`` along a scan, per cell of a row
-    of the scan: D2(i, j, d) = |J(p - d) - J(p - r - d)| >= tau (uint8 0 or 1); cells whose
-    right pixel (or the one before it) lies outside the image count as flat. The steps are kept
-    in zero-padded arrays, so that each row's cells are one ``np.take``, with the cells' indices
-    cached while a row's offsets repeat (dense volumes)."""
+    of the scan: D2(i, j, d) = |J(p - d) - J(p - r - d)| >= tau (uint8 0 or 1), laid out (K, n1);
+    cells whose right pixel (or the one before it) lies outside the image count as flat. The
+    steps are kept in zero-padded arrays, so that each row's cells are one ``np.take``, with the
+    cells' indices cached while a row's offsets repeat (dense volumes)."""
 
     def __init__(self, other: np.ndarray, offset: np.ndarray, k: int, step: int, transposed: bool, tau: float) -> None:
         self.other, self.offset, self.k, self.step, self.transposed, self.tau = other, offset, k, step, transposed, tau
@@ -150,7 +277,7 @@ class _OtherEdges:
         # a cell's right pixel lies within reach + k of the image (|offset| <= reach)
         self.pad = (int(np.abs(offset).max()) if offset.size else 0) + k + 1
         self._key: np.ndarray | None = None
-        self._index = np.empty((n1, k), np.intp)
+        self._index = np.empty((k, n1), np.intp)
         if transposed:
             # the scan runs along x (axis 0): the step of J between x - step and x, per position x
             edge = np.zeros((n0 + 2 * self.pad, n1), np.uint8)
@@ -159,25 +286,25 @@ class _OtherEdges:
             have = (prev >= 0) & (prev < n0)
             edge[a[have] + self.pad] = np.abs(other[a[have]] - other[prev[have]]) >= tau
             self._flat = edge.ravel()
-            self._rows = np.empty((n1, k), np.intp)
+            self._rows = np.empty((k, n1), np.intp)
         else:
             self._row = np.zeros(n1 + 2 * self.pad, np.uint8)
             self._scratch = np.empty(n1, np.float32)
 
     def _cell_index(self, i: int) -> np.ndarray:
-        """Per cell (n1, k): the padded place of its right pixel, relative to the scan position
+        """Per cell (k, n1): the padded place of its right pixel, relative to the scan position
         (transposed) or absolute (rows); recomputed only when the row's offsets change."""
         off = self.offset[i]
         if self._key is None or not np.array_equal(off, self._key):
             n1 = off.shape[0]
-            d = off[:, None].astype(np.intp) + np.arange(self.k, dtype=np.intp)[None, :]
-            cols = np.arange(n1, dtype=np.intp)[:, None]
+            d = off[None, :].astype(np.intp) + np.arange(self.k, dtype=np.intp)[:, None]
+            cols = np.arange(n1, dtype=np.intp)[None, :]
             self._index[...] = (self.pad - d) * n1 + cols if self.transposed else cols - d + self.pad
             self._key = off.copy()
         return self._index
 
     def at(self, i: int, shifts: list[int], out: np.ndarray) -> None:
-        """``out`` (npath, n1, k) uint8 = D2 >= tau for row ``i`` of the scan, one path per shift."""
+        """``out`` (npath, k, n1) uint8 = D2 >= tau for row ``i`` of the scan, one path per shift."""
         index = self._cell_index(i)
         if self.transposed:
             np.add(index, i * self.other.shape[1], out=self._rows)
@@ -190,128 +317,125 @@ class _OtherEdges:
             np.take(self._row, index, out=out[q])
 
 
-def _shift_rows(src: np.ndarray, shift: int, fill, dst: np.ndarray) -> None:
-    """dst[j] = src[j - shift] along axis 0, ``fill`` where j - shift is outside."""
+def _shift(src: np.ndarray, shift: int, fill, dst: np.ndarray) -> None:
+    """dst[..., j] = src[..., j - shift] along the last axis, ``fill`` where j - shift is outside."""
     if shift == 0:
         dst[...] = src
     elif shift > 0:
-        dst[shift:] = src[:-shift]
-        dst[:shift] = fill
+        dst[..., shift:] = src[..., :-shift]
+        dst[..., :shift] = fill
     else:
-        dst[:shift] = src[-shift:]
-        dst[shift:] = fill
+        dst[..., :shift] = src[..., -shift:]
+        dst[..., shift:] = fill
 
 
 def _scan(
-    cost: np.ndarray,
-    offset: np.ndarray,
+    blocks: list,
     guide: np.ndarray | None,
-    total: np.ndarray,
     step: int,
     shifts: list[int],
     pen: Penalties,
-    dense: bool,
-    edges: _OtherEdges | None = None,
+    edges_for,
 ) -> None:
-    """Advance the paths of one scan order over axis 0, adding each L_r into ``total``."""
-    n0, n1, k = cost.shape
-    npath = len(shifts)
+    """Advance the paths of one scan order over axis 0, adding each L_r into the blocks' sums.
+
+    ``blocks`` (``_RowSlabs`` or ``_ColumnSlabs``) split axis 0 into [r0, r1), each dense on its
+    own band (``k`` cells from disparity ``offset``), read and summed one (k, n1) slab per scan
+    position; the paths' state passes from one block to the next in scan order.
+    ``edges_for(k)`` gives the other image's edges for a block's band, or None."""
     f32 = np.float32
+    npath = len(shifts)
     p1 = f32(pen.p1)
-    prev = np.full((npath, n1, k), INVALID, f32)
-    cur = np.empty_like(prev)
-    # ext[..., j] holds the previous pixel's L at disparity offset + j - 1 (j = 0 .. K + 1)
-    ext = np.full((npath, n1, k + 2), INVALID, f32)
-    mid = ext[:, :, 1 : k + 1]
-    tmp = np.empty_like(prev)
-    mprev = np.empty((npath, n1, 1), f32)
+    n1 = blocks[0].cost(blocks[0].r0).shape[1]
+    mprev = np.empty((npath, 1, n1), f32)
     malign = np.empty_like(mprev)
-    p2 = np.empty((npath, n1, 1), f32)
+    p2 = np.empty((npath, 1, n1), f32)
     p2.fill(pen.p2)
-    if edges is not None:
-        # per-cell penalties from a table: index = left step + right step (0, 1, 2), plus 3 on
-        # vertical paths (P1 further divided there)
-        p1c = np.empty((npath, n1, k), f32)
-        p2c = np.empty((npath, n1, k), f32)
-        left_edge = np.empty((npath, n1, 1), bool)
-        right_edge = np.empty((npath, n1, k), np.uint8)
-        table = np.empty((npath, n1, k), np.uint8)
+    if pen.edges:
+        left_edge = np.empty((npath, 1, n1), bool)
         div = np.array([1.0, pen.q1, pen.q1 * pen.q2], np.float64)
         lut1 = np.concatenate([pen.p1 / div, pen.p1 / div / pen.vertical]).astype(f32)
         lut2 = np.concatenate([pen.p2 / div, pen.p2 / div]).astype(f32)
-        vertical = np.array([t == 0 and not edges.transposed for t in shifts])
-    if not dense:
-        # prev_pad[..., M + 1 + j] = shifted L at band index j; INVALID around it, so that
-        # the K + 2 cells for an offset change delta start at M + delta (|delta| <= M).
-        reach = k + 1
-        prev_pad = np.full((npath, n1, k + 2 + 2 * reach), INVALID, f32)
-        windows = np.lib.stride_tricks.sliding_window_view(prev_pad, k + 2, axis=2)
-        qq = np.arange(npath)[:, None]
-        jj = np.arange(n1)[None, :]
-        dshift = np.empty((npath, n1), np.int32)
-    order = range(n0) if step > 0 else range(n0 - 1, -1, -1)
+    prev: np.ndarray | None = None
+    prev_offset = 0
     first = True
-    for i in order:
-        if first:
-            # Paths start here: L = C, written as a step from an all-INVALID previous row.
-            mprev.fill(INVALID)
-        else:
-            np.min(prev, axis=2, keepdims=True, out=mprev)
-        for q, t in enumerate(shifts):
-            _shift_rows(mprev[q], t, INVALID, malign[q])
-        if first or dense:
+    for block in blocks if step > 0 else blocks[::-1]:
+        k = block.k
+        edges = edges_for(k)
+        carried, prev = prev, np.full((npath, k, n1), INVALID, f32)
+        cur = np.empty_like(prev)
+        # ext[:, j] holds the previous pixel's L at disparity offset + j - 1 (j = 0 .. K + 1)
+        ext = np.full((npath, k + 2, n1), INVALID, f32)
+        mid = ext[:, 1 : k + 1]
+        tmp = np.empty_like(prev)
+        if edges is not None:
+            # per-cell penalties from a table: index = left step + right step (0, 1, 2), plus 3
+            # on vertical paths (P1 further divided there)
+            p1c = np.empty((npath, k, n1), f32)
+            p2c = np.empty((npath, k, n1), f32)
+            right_edge = np.empty((npath, k, n1), np.uint8)
+            table = np.empty((npath, k, n1), np.uint8)
+            vertical = np.array([t == 0 and not edges.transposed for t in shifts])
+        for i in range(block.r0, block.r1) if step > 0 else range(block.r1 - 1, block.r0 - 1, -1):
+            if first:
+                # Paths start here: L = C, written as a step from an all-INVALID previous row.
+                mprev.fill(INVALID)
+            else:
+                np.min(prev if carried is None else carried, axis=1, keepdims=True, out=mprev)
             for q, t in enumerate(shifts):
-                _shift_rows(prev[q], t, INVALID, mid[q])
-        else:
-            ip = i - step
-            for q, t in enumerate(shifts):
-                _shift_rows(offset[ip], t, 0, dshift[q])
-                np.subtract(offset[i], dshift[q], out=dshift[q])
-                if t > 0:
-                    dshift[q, :t] = 0
-                elif t < 0:
-                    dshift[q, t:] = 0
-            np.clip(dshift, -reach, reach, out=dshift)
-            dshift += reach
-            for q, t in enumerate(shifts):
-                _shift_rows(prev[q], t, INVALID, prev_pad[q, :, reach + 1 : reach + 1 + k])
-            ext[...] = windows[qq, jj, dshift]
-        if pen.adaptive and not first:
-            assert guide is not None  # checked by aggregate()
-            ip = i - step
-            for q, t in enumerate(shifts):
-                gp = p2[q, :, 0]
-                _shift_rows(guide[ip], t, 0, gp)
-                np.subtract(guide[i], gp, out=gp)
-                np.abs(gp, out=gp)
-                gp += f32(pen.beta)
-                np.divide(f32(pen.alpha), gp, out=gp)
-                gp += f32(pen.gamma)
-                np.maximum(gp, p1, out=gp)
-        if edges is not None and not first:
-            assert guide is not None  # checked by aggregate()
-            ip = i - step
-            for q, t in enumerate(shifts):
-                _grey_steps(guide, i, ip, t, pen.tau, p2[q, :, 0], left_edge[q, :, 0])  # p2: scratch here
-            edges.at(i, shifts, right_edge)
-            np.add(right_edge, left_edge, out=table)
-            if vertical.any():
-                table[vertical] += 3
-            np.take(lut1, table, out=p1c)
-            np.take(lut2, table, out=p2c)
-        pen1 = p1c if edges is not None and not first else p1
-        pen2 = p2c if edges is not None and not first else p2
-        # cur = min(L[d], L[d - 1] + P1, L[d + 1] + P1, m + P2) - m + C
-        np.add(ext[:, :, :k], pen1, out=cur)
-        np.add(ext[:, :, 2:], pen1, out=tmp)
-        np.minimum(cur, tmp, out=cur)
-        np.minimum(cur, mid, out=cur)
-        # m + P2: per pixel (npath, n1, 1), or per cell with edge penalties
-        jump = mprev if pen2 is p2 else tmp
-        np.add(malign, pen2, out=jump)
-        np.minimum(cur, jump, out=cur)
-        cur -= malign
-        cur += cost[i]
-        total[i] += cur.sum(axis=0) if npath > 1 else cur[0]
-        prev, cur = cur, prev
-        first = False
+                _shift(mprev[q], t, INVALID, malign[q])
+            if carried is not None and not first:
+                # the previous block's band: ext[:, j] = its L at index j - 1 + (offset - its offset),
+                # the two border cells included (put back to INVALID on the next row)
+                ext.fill(INVALID)
+                delta = block.offset - prev_offset
+                j0, j1 = max(0, 1 - delta), min(k + 2, carried.shape[1] + 1 - delta)
+                for q, t in enumerate(shifts):
+                    if j0 < j1:
+                        _shift(carried[q, j0 - 1 + delta : j1 - 1 + delta], t, INVALID, ext[q, j0:j1])
+            else:
+                ext[:, 0] = INVALID
+                ext[:, k + 1] = INVALID
+                for q, t in enumerate(shifts):
+                    _shift(prev[q], t, INVALID, mid[q])
+            carried = None
+            if pen.adaptive and not first:
+                assert guide is not None  # checked by aggregate()
+                ip = i - step
+                for q, t in enumerate(shifts):
+                    gp = p2[q, 0]
+                    _shift(guide[ip], t, 0, gp)
+                    np.subtract(guide[i], gp, out=gp)
+                    np.abs(gp, out=gp)
+                    gp += f32(pen.beta)
+                    np.divide(f32(pen.alpha), gp, out=gp)
+                    gp += f32(pen.gamma)
+                    np.maximum(gp, p1, out=gp)
+            if edges is not None and not first:
+                assert guide is not None  # checked by aggregate()
+                ip = i - step
+                for q, t in enumerate(shifts):
+                    _grey_steps(guide, i, ip, t, pen.tau, p2[q, 0], left_edge[q, 0])  # p2: scratch here
+                edges.at(i, shifts, right_edge)
+                np.add(right_edge, left_edge, out=table)
+                if vertical.any():
+                    table[vertical] += 3
+                np.take(lut1, table, out=p1c)
+                np.take(lut2, table, out=p2c)
+            pen1 = p1c if edges is not None and not first else p1
+            pen2 = p2c if edges is not None and not first else p2
+            # cur = min(L[d], L[d - 1] + P1, L[d + 1] + P1, m + P2) - m + C
+            np.add(ext[:, :k], pen1, out=cur)
+            np.add(ext[:, 2:], pen1, out=tmp)
+            np.minimum(cur, tmp, out=cur)
+            np.minimum(cur, mid, out=cur)
+            # m + P2: per pixel (npath, 1, n1), or per cell with edge penalties
+            jump = mprev if pen2 is p2 else tmp
+            np.add(malign, pen2, out=jump)
+            np.minimum(cur, jump, out=cur)
+            cur -= malign
+            cur += block.cost(i)
+            block.add(i, cur.sum(axis=0) if npath > 1 else cur[0])
+            prev, cur = cur, prev
+            first = False
+        prev_offset = block.offset

@@ -9,6 +9,11 @@ right (x - d, y). A dense volume over a global range [dmin, dmax] is the special
 Cells that are not candidates (outside the pixel's interval, outside the right image,
 nodata) hold ``INVALID``, a large finite value: SGM treats it as +infinity without
 the inf - inf pitfalls, and winner-take-all never picks it while a valid cell exists.
+
+A row block (``RowBlock``) is the form SGM works on: ``ROW_BLOCK`` rows on one band for all
+their pixels (from the smallest of their intervals' starts to the largest end), laid out
+(rows, K_b, W), disparity-major. Block by block the band follows the intervals, so that a wide
+interval costs its own block only, and every path is dense inside a block.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import numpy as np
 INVALID = np.float32(1e30)
 #: Any cost at or above this is a non-candidate (aggregation adds up to 8 INVALIDs).
 INVALID_THRESHOLD = np.float32(1e29)
+#: rows per row block
+ROW_BLOCK = 16
 
 
 @dataclass
@@ -55,3 +62,59 @@ class BandedVolume:
         width = hi - lo + 1
         band = int(max(1, width.max(initial=1)))
         return cls(np.full((*lo.shape, band), INVALID, np.float32), lo)
+
+
+@dataclass
+class RowBlock:
+    """Costs of image rows [r0, r1) on one band: ``cost`` (rows, K_b, W) float32, cell (y, j, x)
+    for disparity ``offset + j`` (pixels); INVALID where no candidate is."""
+
+    r0: int
+    r1: int
+    offset: int
+    cost: np.ndarray
+
+
+def block_spans(lo: np.ndarray, hi: np.ndarray, rows: int = ROW_BLOCK) -> list[tuple[int, int, int, int]]:
+    """Row blocks (r0, r1, offset, band) covering the intervals [lo, hi] (inclusive, pixels) of
+    their rows; a block without any interval gets a band of one cell."""
+    n = lo.shape[0]
+    spans = []
+    for r0 in range(0, n, rows):
+        r1 = min(n, r0 + rows)
+        have = hi[r0:r1] >= lo[r0:r1]
+        if have.any():
+            off = int(lo[r0:r1][have].min())
+            spans.append((r0, r1, off, int(hi[r0:r1][have].max()) - off + 1))
+        else:
+            spans.append((r0, r1, 0, 1))
+    return spans
+
+
+def to_blocks(volume: BandedVolume, rows: int = ROW_BLOCK) -> list[RowBlock]:
+    """A banded volume as row blocks, each on the span of its pixels' candidate cells."""
+    n = volume.shape[0]
+    return [_to_block(volume.cost, volume.offset, r0, min(n, r0 + rows)) for r0 in range(0, n, rows)]
+
+
+def _to_block(cost: np.ndarray, offset: np.ndarray, r0: int, r1: int) -> RowBlock:
+    c = cost[r0:r1]
+    off = offset[r0:r1].astype(np.int64)
+    k = c.shape[2]
+    valid = c < INVALID_THRESHOLD
+    has = valid.any(axis=2)
+    if not has.any():
+        return RowBlock(r0, r1, 0, np.full((r1 - r0, 1, c.shape[1]), INVALID, np.float32))
+    first = np.argmax(valid, axis=2)
+    last = k - np.argmax(valid[:, :, ::-1], axis=2)
+    lo = int((off + first)[has].min())
+    kb = int((off + last)[has].max()) - lo
+    # cell m of the block is cell m - shift of the pixel's own band (a shift below 0 where a
+    # pixel's first cells are no candidates); one masked copy per distinct shift
+    shift = off - lo
+    dense = np.full((r1 - r0, kb, c.shape[1]), INVALID, np.float32)
+    bands = c.transpose(0, 2, 1)
+    for sv in np.unique(shift[has]).tolist():
+        m0, m1 = max(0, sv), min(kb, sv + k)
+        np.copyto(dense[:, m0:m1], bands[:, m0 - sv : m1 - sv], where=(has & (shift == sv))[:, None, :])
+    return RowBlock(r0, r1, lo, dense)

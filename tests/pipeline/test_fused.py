@@ -281,13 +281,13 @@ def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
     from service.pipeline.matcher import MatchConfig, match
 
     used = []
-    real = matcher.aggregate
+    real = matcher.aggregate_blocks
 
-    def spy(volume, penalties, guide, directions, other=None):
+    def spy(blocks, penalties, guide, directions, other=None):
         used.append(len(directions))
-        return real(volume, penalties, guide, directions, other)
+        return real(blocks, penalties, guide, directions, other)
 
-    monkeypatch.setattr(matcher, "aggregate", spy)
+    monkeypatch.setattr(matcher, "aggregate_blocks", spy)
     left = _texture(48, 80)
     match(
         left,

@@ -52,7 +52,8 @@ def reference_path(cost, offset, direction, pen: Penalties, guide=None, other=No
                 prev.get(d + 1, np.inf) + p1,
                 m + p2,
             )
-            out[y, x, j] = cost[y, x, j] + best - m
+            # (best - m) first: after a pixel without candidates both are 1e30
+            out[y, x, j] = cost[y, x, j] + (best - m)
     return out
 
 
@@ -155,3 +156,39 @@ def test_dense_volume_equals_banded_volume_with_same_cells():
             d = offset[y, x] + j
             if dmin <= d <= dmax:
                 assert ours_banded[y, x, j] == pytest.approx(ours_dense[y, x, d - dmin], rel=1e-5)
+
+
+def ragged_volume(rng, h=37, w=9, k=6):
+    """Rows of several SGM blocks whose intervals drift and narrow from block to block (some
+    pixels without any candidate), as coarse-to-fine intervals do."""
+    cost = rng.random((h, w, k)).astype(np.float32)
+    width = rng.integers(0, k + 1, (h, w))
+    width[h // 2 :] = np.minimum(width[h // 2 :], 2)  # narrow bands in the lower blocks
+    cost[np.arange(k)[None, None, :] >= width[:, :, None]] = INVALID
+    drift = (np.arange(h) // 5)[:, None] * 2 - 6
+    offset = (drift + rng.integers(-2, 3, (h, w))).astype(np.int32)
+    return BandedVolume(cost, offset)
+
+
+@pytest.mark.parametrize("form", ["plain", "adaptive", "edges"])
+def test_paths_cross_blocks_of_other_bands_as_the_reference(form):
+    """More rows than one SGM block (``ROW_BLOCK``), each block on its own band: the paths carry
+    their state from band to band exactly as the per-pixel recurrence does."""
+    from service.pipeline.volume import ROW_BLOCK
+
+    rng = np.random.default_rng({"plain": 21, "adaptive": 22, "edges": 23}[form])
+    vol = ragged_volume(rng)
+    assert vol.shape[0] > 2 * ROW_BLOCK
+    guide = rng.random(vol.shape[:2]).astype(np.float32)
+    other = rng.random(vol.shape[:2]).astype(np.float32)
+    pen = {
+        "plain": Penalties(p1=0.15, p2=0.6),
+        "adaptive": Penalties(p1=0.1, p2=0.5, adaptive=True, alpha=0.05, beta=0.1, gamma=0.2),
+        "edges": Penalties.two_image_edges(p1=0.2, p2=0.9, tau=0.4, q1=3.0, q2=2.0, vertical=1.5),
+    }[form]
+    valid = vol.cost < 1e29
+    for direction in DIRECTIONS_8:
+        ours = aggregate(vol, pen, guide=guide, directions=(direction,), other=other if form == "edges" else None)
+        ref = reference_path(vol.cost.astype(np.float64), vol.offset, direction, pen, guide, other)
+        np.testing.assert_allclose(ours[valid], ref[valid], rtol=1e-5, atol=1e-5, err_msg=str(direction))
+        assert (ours[~valid] >= 1e29).all()

@@ -226,3 +226,65 @@ def test_ncc_near_nodata_uses_the_valid_pairs_only():
                     assert got == pytest.approx(ref, abs=2e-3), (y, x, d)
                     checked += 1
     assert checked > 1500
+
+
+def _same_cells(blocks, vol):
+    """Row blocks hold exactly the banded volume's cells (by disparity), INVALID elsewhere."""
+    from service.pipeline.volume import INVALID_THRESHOLD
+
+    for b in blocks:
+        rows, kb, w = b.cost.shape
+        for yy in range(rows):
+            y = b.r0 + yy
+            for x in range(w):
+                want = {int(vol.offset[y, x]) + k: vol.cost[y, x, k] for k in range(vol.band)}
+                for j in range(kb):
+                    got = b.cost[yy, j, x]
+                    ref = want.get(b.offset + j, INVALID)
+                    if ref >= INVALID_THRESHOLD:
+                        assert got >= INVALID_THRESHOLD, (y, x, b.offset + j)
+                    else:
+                        assert got == ref, (y, x, b.offset + j)
+                assert all(d - b.offset in range(kb) for d, c in want.items() if c < INVALID_THRESHOLD)
+
+
+def test_ncc_row_blocks_hold_the_volume_cells():
+    """NCC fills SGM's row blocks directly; they hold the cells of its banded volume, with the
+    nodata, border and interval rules of the volume (and the generic conversion agrees)."""
+    from service.pipeline.volume import ROW_BLOCK, to_blocks
+
+    rng = np.random.default_rng(9)
+    h, w = 2 * ROW_BLOCK + 5, 40
+    left = rng.random((h, w), dtype=np.float32)
+    right = np.roll(left, -3, axis=1) + 0.05 * rng.random((h, w), dtype=np.float32)
+    lv = rng.random((h, w)) > 0.05
+    rv = rng.random((h, w)) > 0.05
+    lo = (rng.integers(-4, 5, (h, w)) + (np.arange(h) // 8)[:, None]).astype(np.int32)
+    hi = lo + rng.integers(-1, 6, (h, w)).astype(np.int32)  # some empty intervals
+    cost = ZeroMeanNCC(5)
+    cost.prepare(left, right, lv, rv)
+    rows = slice(2, h)
+    vol = cost.volume(rows, lo[rows], hi[rows])
+    direct = cost.blocks(rows, lo[rows], hi[rows])
+    assert [b.r0 for b in direct] == list(range(0, h - 2, ROW_BLOCK))
+    _same_cells(direct, vol)
+    _same_cells(to_blocks(vol), vol)
+
+
+def test_winner_take_all_of_row_blocks_is_that_of_the_volume():
+    from service.pipeline.disparity import winner_take_all_blocks
+    from service.pipeline.sgm import Penalties, aggregate, aggregate_blocks
+    from service.pipeline.volume import BandedVolume, to_blocks
+
+    rng = np.random.default_rng(4)
+    h, w, k = 37, 23, 7
+    cost = rng.random((h, w, k)).astype(np.float32)
+    cost[rng.random((h, w, k)) < 0.2] = INVALID
+    cost[5, 3] = INVALID  # a pixel without any candidate
+    vol = BandedVolume(cost, rng.integers(-3, 4, (h, w)).astype(np.int32))
+    pen = Penalties(p1=0.1, p2=0.4)
+    d_ref, _, has_ref = winner_take_all(aggregate(vol, pen), vol.offset)
+    d, has = winner_take_all_blocks(aggregate_blocks(to_blocks(vol), pen), (h, w))
+    assert np.array_equal(has, has_ref) and not has[5, 3]
+    np.testing.assert_allclose(d[has], d_ref[has], atol=1e-5)
+    assert np.isnan(d[~has]).all()

@@ -6,7 +6,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from service.pipeline.volume import BandedVolume
+from service.pipeline.volume import BandedVolume, RowBlock, to_blocks
 
 
 class MatchingCost(ABC):
@@ -34,6 +34,11 @@ class MatchingCost(ABC):
     @abstractmethod
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """Costs for image rows ``rows``; ``lo``/``hi`` (n_rows, W) int32, inclusive."""
+
+    def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
+        """The costs of ``volume`` as row blocks, each on one band (what SGM works on); costs
+        that can fill blocks directly override this."""
+        return to_blocks(self.volume(rows, lo, hi))
 
     @abstractmethod
     def mirror(self) -> MatchingCost:

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter, uniform_filter
 
 from service.pipeline.matching_cost.base import MatchingCost
-from service.pipeline.volume import INVALID, BandedVolume
+from service.pipeline.volume import INVALID, BandedVolume, RowBlock, block_spans
 
 
 def symmetric_index(idx: np.ndarray, n: int) -> np.ndarray:
@@ -105,20 +105,53 @@ class ZeroMeanNCC(MatchingCost):
         self._strip(rows.start, rows.stop)
         vol = BandedVolume.from_intervals(lo, hi)
         n, w, k = vol.shape
-        # A trash cell at index k takes the writes of non-candidates.
+        # A trash cell at index k takes the writes of non-candidates; cells are written through
+        # flat indices (row * W + column) * (K + 1) + band index
         buf = np.full((n, w, k + 1), INVALID, np.float32)
+        base = (np.arange(n, dtype=np.intp)[:, None] * w + np.arange(w, dtype=np.intp)[None, :]) * (k + 1)
+        flat = buf.reshape(-1)
+
+        def put(d: int, ra: int, rb: int, x0: int, x1: int, cost: np.ndarray, ok: np.ndarray) -> None:
+            idx = d - vol.offset[ra:rb, x0:x1]
+            idx[~ok] = k
+            np.put(flat, idx + base[ra:rb, x0:x1], cost)
+
         for c0 in range(0, w, self.block):
             c1 = min(w, c0 + self.block)
-            self._fill_block(buf, rows.start, c0, lo[:, c0:c1], hi[:, c0:c1], vol.offset[:, c0:c1])
+            self._fill_block(put, rows.start, c0, lo[:, c0:c1], hi[:, c0:c1])
         vol.cost = np.ascontiguousarray(buf[:, :, :k])
         return vol
 
-    def _fill_block(self, buf, r0: int, c0: int, lo: np.ndarray, hi: np.ndarray, offset: np.ndarray) -> None:
-        """Costs of columns [c0, c0 + lo.shape[1]) of the strip starting at image row r0."""
+    def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
+        """Row blocks filled directly: each disparity's costs are a slice of each block's band."""
+        self._strip(rows.start, rows.stop)
+        n, w = lo.shape
+        out = [
+            RowBlock(r0, r1, off, np.full((r1 - r0, k, w), INVALID, np.float32))
+            for r0, r1, off, k in block_spans(lo, hi)
+        ]
+
+        def put(d: int, ra: int, rb: int, x0: int, x1: int, cost: np.ndarray, ok: np.ndarray) -> None:
+            for b in out[ra // out[0].cost.shape[0] :]:
+                if b.r0 >= rb:
+                    break
+                j = d - b.offset
+                a, z = max(ra, b.r0), min(rb, b.r1)
+                if a < z and 0 <= j < b.cost.shape[1]:
+                    np.copyto(b.cost[a - b.r0 : z - b.r0, j, x0:x1], cost[a - ra : z - ra], where=ok[a - ra : z - ra])
+
+        for c0 in range(0, w, self.block):
+            c1 = min(w, c0 + self.block)
+            self._fill_block(put, rows.start, c0, lo[:, c0:c1], hi[:, c0:c1])
+        return out
+
+    def _fill_block(self, put, r0: int, c0: int, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Costs of columns [c0, c0 + lo.shape[1]) of the strip starting at image row r0, one
+        disparity at a time: ``put(d, ra, rb, x0, x1, cost, candidate)`` stores the costs of strip
+        rows [ra, rb) and image columns [x0, x1)."""
         assert self.shape is not None, "prepare() first"
         h_img, w_img = self.shape
         half = self.window // 2
-        k = buf.shape[2] - 1
         have = hi >= lo
         if not have.any():
             return
@@ -152,6 +185,4 @@ class ZeroMeanNCC(MatchingCost):
                     masked, enough = self._masked(ra, rb, x0, x1, d)
                     cost = np.where(partial, masked, cost)
                     ok &= ~partial | enough
-            idx = d - offset[ra:rb, la:lb]
-            idx[~ok] = k
-            np.put_along_axis(buf[ra:rb, x0:x1], idx[:, :, None], cost[:, :, None], axis=2)
+            put(d, ra, rb, x0, x1, cost, ok)
