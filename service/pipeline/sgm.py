@@ -113,17 +113,27 @@ def aggregate(
     penalties are adaptive or ``edges``; ``other`` is the right image in the same frame
     (pixel (y, x) at disparity d sees other[y, x - d]), required with ``edges``.
     """
-    cost, offset = volume.cost, volume.offset
-    n0, n1, k = cost.shape
+    blocks = to_blocks(volume)
+    return sums_volume(aggregate_blocks(blocks, penalties, guide, directions, other), volume)
+
+
+def sums_volume(sums: list[BlockSums], like: BandedVolume) -> np.ndarray:
+    """Row blocks' sums back on the cells of the banded volume ``like``: (H, W, K) float32,
+    INVALID where a cell lies outside its block's band."""
+    offset = like.offset
+    n0, n1, k = like.cost.shape
     total = np.full((n0, n1, k), INVALID, np.float32)
-    for part in aggregate_blocks(to_blocks(volume), penalties, guide, directions, other):
-        rows = slice(part.r0, part.r1)
-        # cell (y, x, j) of the volume is cell (y, j + offset - part.offset, x) of the block
+    for part in sums:
+        # cell (y, x, j) of the volume is cell (y, j + shift, x) of the block; a masked copy
+        # per distinct shift = offset - the block's offset
         kb = part.sums.shape[1]
-        idx = np.arange(k)[None, None, :] + (offset[rows].astype(np.int64) - part.offset)[:, :, None]
-        inside = (idx >= 0) & (idx < kb)
-        vals = np.take_along_axis(part.sums.transpose(0, 2, 1), np.clip(idx, 0, kb - 1), axis=2)
-        total[rows] = np.where(inside, vals, INVALID)
+        rows = slice(part.r0, part.r1)
+        shift = offset[rows].astype(np.int64) - part.offset
+        out = total[rows].transpose(0, 2, 1)  # (rows, K, W) view
+        for sv in np.unique(shift).tolist():
+            j0, j1 = max(0, -sv), min(k, kb - sv)
+            if j0 < j1:
+                np.copyto(out[:, j0:j1], part.sums[:, j0 + sv : j1 + sv], where=(shift == sv)[:, None, :])
     return total
 
 
