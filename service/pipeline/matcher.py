@@ -305,8 +305,9 @@ def card_penalties(tuned: dict | None) -> Penalties:
     return Penalties(**tuned) if tuned else UNTUNED_LEARNED_PENALTIES
 
 
-#: bytes per candidate cell of a strip, both views together: each view's cost volume (built with
-#: a spare cell, then copied), SGM's aggregate and its path buffers; fitted to peak RSS
+#: bytes per candidate cell of a strip (at its widest row-block band), both views together: each
+#: view's row blocks of costs, SGM's sums, the horizontal paths' (W, K, rows) copies of costs and
+#: sums (at most half the cells at a time), and their temporaries; fitted to peak RSS
 #: (``python -m benchmarks.memory_large --calibrate``)
 STRIP_BYTES_PER_CELL = 32
 #: bytes per pixel of a strip besides its cells: disparities, masks, SGM's per-row work arrays

@@ -182,9 +182,11 @@ def aggregate_blocks(
         _scan(slabs, guide, step, shifts, penalties, edges_v)
     if groups:
         # horizontal paths: each row keeps its block's band along the whole path; groups of whole
-        # blocks, on the widest band of each group, copied for both directions one group at a time
+        # blocks, on the widest band of each group, copied for both directions one group at a time,
+        # each group at most half the cells (its two copies at most the blocks' own memory)
         widths = np.repeat([c.shape[1] for _, c in pairs], [b.r1 - b.r0 for b, _ in pairs])
-        for g0, g1, kg in _row_groups(widths, n1):
+        cap = max(int(widths.max()) * ROW_BLOCK, int(widths.sum()) // 2)
+        for g0, g1, kg in _row_groups(widths, n1, cap):
             slab = _ColumnSlabs([(b, c) for b, c in pairs if g0 <= b.r0 < g1], g0, g1, kg, n1)
             o = np.ascontiguousarray(dense_offset[g0:g1].T)
             g = np.ascontiguousarray(guide[g0:g1].T) if guide is not None else None
@@ -247,18 +249,19 @@ class _ColumnSlabs:
                 b.sums[:, :, x0:x1] += self._sums[x0:x1, :kb, b.r0 - self.g0 : b.r1 - self.g0].transpose(2, 1, 0)
 
 
-def _row_groups(bands: np.ndarray, width: int) -> list[tuple[int, int, int]]:
+def _row_groups(bands: np.ndarray, width: int, cap: int) -> list[tuple[int, int, int]]:
     """The horizontal paths' row groups (whole blocks) for rows of ``bands`` candidates: one scan
     step per column and group costs call overhead, a wide band costs cells; the grouping with
-    the least of both."""
+    the least of both among those whose groups hold at most ``cap`` cells per column."""
     n0 = len(bands)
     best: list[tuple[int, int, int]] = []
     best_s = float("inf")
     rows = ROW_BLOCK * -(-n0 // ROW_BLOCK)
     while True:
         groups = [(r, min(n0, r + rows), int(bands[r : r + rows].max())) for r in range(0, n0, rows)]
-        seconds = width * (len(groups) * _STEP_SECONDS + sum((b - a) * kb for a, b, kb in groups) * _CELL_SECONDS)
-        if seconds < best_s:
+        cells = [(b - a) * kb for a, b, kb in groups]
+        seconds = width * (len(groups) * _STEP_SECONDS + sum(cells) * _CELL_SECONDS)
+        if (max(cells) <= cap or rows <= ROW_BLOCK) and seconds < best_s:
             best, best_s = groups, seconds
         if rows <= ROW_BLOCK:
             return best
