@@ -22,7 +22,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from service.pipeline.volume import INVALID, INVALID_THRESHOLD, ROW_BLOCK, BandedVolume, RowBlock, to_blocks
+from service.pipeline.volume import (
+    INVALID,
+    INVALID_THRESHOLD,
+    ROW_BLOCK,
+    BandedVolume,
+    RowBlock,
+    copy_shifted,
+    to_blocks,
+)
 
 #: (dy, dx) of the previous pixel relative to the current one is (-dy, -dx).
 DIRECTIONS_8 = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
@@ -121,19 +129,11 @@ def sums_volume(sums: list[BlockSums], like: BandedVolume) -> np.ndarray:
     """Row blocks' sums back on the cells of the banded volume ``like``: (H, W, K) float32,
     INVALID where a cell lies outside its block's band."""
     offset = like.offset
-    n0, n1, k = like.cost.shape
-    total = np.full((n0, n1, k), INVALID, np.float32)
+    total = np.full(like.cost.shape, INVALID, np.float32)
     for part in sums:
-        # cell (y, x, j) of the volume is cell (y, j + shift, x) of the block; a masked copy
-        # per distinct shift = offset - the block's offset
-        kb = part.sums.shape[1]
+        # cell j of a pixel's band is cell j + (offset - the block's offset) of the block
         rows = slice(part.r0, part.r1)
-        shift = offset[rows].astype(np.int64) - part.offset
-        out = total[rows].transpose(0, 2, 1)  # (rows, K, W) view
-        for sv in np.unique(shift).tolist():
-            j0, j1 = max(0, -sv), min(k, kb - sv)
-            if j0 < j1:
-                np.copyto(out[:, j0:j1], part.sums[:, j0 + sv : j1 + sv], where=(shift == sv)[:, None, :])
+        copy_shifted(total[rows].transpose(0, 2, 1), part.sums, part.offset - offset[rows].astype(np.int64))
     return total
 
 

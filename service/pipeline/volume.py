@@ -110,11 +110,18 @@ def _to_block(cost: np.ndarray, offset: np.ndarray, r0: int, r1: int) -> RowBloc
     lo = int((off + first)[has].min())
     kb = int((off + last)[has].max()) - lo
     # cell m of the block is cell m - shift of the pixel's own band (a shift below 0 where a
-    # pixel's first cells are no candidates); one masked copy per distinct shift
-    shift = off - lo
+    # pixel's first cells are no candidates)
     dense = np.full((r1 - r0, kb, c.shape[1]), INVALID, np.float32)
-    bands = c.transpose(0, 2, 1)
-    for sv in np.unique(shift[has]).tolist():
-        m0, m1 = max(0, sv), min(kb, sv + k)
-        np.copyto(dense[:, m0:m1], bands[:, m0 - sv : m1 - sv], where=(has & (shift == sv))[:, None, :])
+    copy_shifted(dense, c.transpose(0, 2, 1), off - lo, has)
     return RowBlock(r0, r1, lo, dense)
+
+
+def copy_shifted(dst: np.ndarray, src: np.ndarray, shift: np.ndarray, where: np.ndarray | None = None) -> None:
+    """dst[y, m, x] = src[y, m - shift[y, x], x] where that index lies in ``src`` (and ``where``),
+    for (rows, K, W) arrays of other bands: one masked copy per distinct shift (few per block)."""
+    kd, ks = dst.shape[1], src.shape[1]
+    for sv in np.unique(shift if where is None else shift[where]).tolist():
+        m0, m1 = max(0, sv), min(kd, sv + ks)
+        if m0 < m1:
+            mask = shift == sv if where is None else where & (shift == sv)
+            np.copyto(dst[:, m0:m1], src[:, m0 - sv : m1 - sv], where=mask[:, None, :])

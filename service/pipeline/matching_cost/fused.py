@@ -309,19 +309,17 @@ class FusedCost(MatchingCost):
     def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
         ones, the cosine) and their common offset."""
-        from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, sums_volume
-        from service.pipeline.volume import to_blocks
+        from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate
 
         vols = [c.volume(rows, lo, hi) for c in self.nccs]
         cos = self.learned.volume(rows, lo, hi)
         directions = DIRECTIONS_8 if self.spec.directions == 8 else DIRECTIONS_4
-        # the aggregated NCC from row blocks NCC fills directly (the cosine's are converted)
-        todo = [(self.nccs[i].blocks(rows, lo, hi), vols[i], self.spec.penalties) for i in self.spec.aggregated]
+        todo = [(vols[i], self.spec.penalties) for i in self.spec.aggregated]
         if self.spec.aggregate_cosine:
-            todo.append((to_blocks(cos), cos, self.spec.cosine_penalties))
+            todo.append((cos, self.spec.cosine_penalties))
         agg = []
-        for blocks, vol, pen in todo:
-            a = sums_volume(aggregate_blocks(blocks, Penalties(**pen), self.guide[rows], directions), vol)
+        for vol, pen in todo:
+            a = aggregate(vol, Penalties(**pen), self.guide[rows], directions)
             a *= np.float32(1.0 / len(directions))
             agg.append(a)
         return [v.cost for v in vols] + agg + [cos.cost], vols[0].offset
