@@ -102,7 +102,7 @@ def _to_block(cost: np.ndarray, offset: np.ndarray, r0: int, r1: int) -> RowBloc
     off = offset[r0:r1].astype(np.int64)
     k = c.shape[2]
     valid = c < INVALID_THRESHOLD
-    has = valid.any(axis=2)
+    has = np.asarray(valid.any(axis=2))
     if not has.any():
         return RowBlock(r0, r1, 0, np.full((r1 - r0, 1, c.shape[1]), INVALID, np.float32))
     first = np.argmax(valid, axis=2)
