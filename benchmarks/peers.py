@@ -172,22 +172,15 @@ def d1(disparity: np.ndarray, pair: BenchPair) -> float:
 
 
 def ours_match(spec: str, pair: BenchPair, out_dir: str) -> np.ndarray:
-    """Our whole match from the files (``run_match``), preview off; returns the disparity."""
+    """Our whole match from the files (``run_match``), preview off; ``spec`` as
+    ``benchmarks.eval_middlebury.parse_spec`` reads it. Returns the disparity."""
     import tifffile
 
+    from benchmarks.eval_middlebury import parse_spec
     from service.core.request import MatchRequest
     from service.run import run_match
 
-    model, _, rest = spec.partition("/")
-    similarity, _, levels = rest.partition(":")
-    similarity, _, precision = similarity.partition("@")
-    fields: dict = {"model": model}
-    if similarity:
-        fields["similarity"] = similarity
-    if precision:
-        fields["precision"] = precision
-    if levels:
-        fields["learned_levels"] = levels
+    cfg = parse_spec(spec)
     req = MatchRequest(
         left=pair.left,
         right=pair.right,
@@ -195,9 +188,12 @@ def ours_match(spec: str, pair: BenchPair, out_dir: str) -> np.ndarray:
         disp_min=pair.disp_min,
         disp_max=pair.disp_max,
         preview=False,
-        **fields,
+        model=cfg.model,
+        similarity=None if cfg.model == "ncc" else cfg.similarity,
+        precision=cfg.precision,
+        learned_levels=cfg.learned_levels,
     )
-    run_match(req)
+    run_match(req, config=cfg)
     return tifffile.imread(str(Path(out_dir) / "disparity.tif"))
 
 
@@ -206,7 +202,9 @@ def main() -> None:
     ap.add_argument("--data", default="../shared/data/middlebury-v2", help="folder of the Middlebury scenes")
     ap.add_argument("--scene", default="teddy")
     ap.add_argument("--aerial-size", type=int, default=1024, help="0: no aerial pair")
-    ap.add_argument("--methods", nargs="+", default=["ncc", "msaff/fused:0"], help="ours, as MODEL/SIMILARITY:LEVELS")
+    ap.add_argument(
+        "--methods", nargs="+", default=["ncc", "msaff/fused:0"], help="ours, as MODEL/SIMILARITY@PRECISION:LEVELS"
+    )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", help="also write the rows here")
     args = ap.parse_args()
