@@ -168,8 +168,9 @@ def aggregate_blocks(
     dense_offset = np.repeat(np.array([b.offset for b, _ in pairs], np.int32), [b.r1 - b.r0 for b, _ in pairs])
     dense_offset = np.broadcast_to(dense_offset[:, None], (n0, n1))
     edges_on = other is not None and penalties.edges
-    groups = [(t, step, shifts) for t, step, shifts in _scan_groups(directions) if t]
-    for _, step, shifts in [g for g in _scan_groups(directions) if not g[0]]:
+    scans = _scan_groups(directions)
+    horizontal = [(step, shifts) for t, step, shifts in scans if t]
+    for step, shifts in [(step, shifts) for t, step, shifts in scans if not t]:
 
         def edges_v(kb: int, step=step) -> _OtherEdges | None:
             return (
@@ -180,7 +181,7 @@ def aggregate_blocks(
 
         slabs = [_RowSlabs(b.r0, b.r1, b.offset, c, b.sums) for b, c in pairs]
         _scan(slabs, guide, step, shifts, penalties, edges_v)
-    if groups:
+    if horizontal:
         # horizontal paths: each row keeps its block's band along the whole path; groups of whole
         # blocks, on the widest band of each group, copied for both directions one group at a time,
         # each group at most half the cells (its two copies at most the blocks' own memory)
@@ -191,7 +192,7 @@ def aggregate_blocks(
             o = np.ascontiguousarray(dense_offset[g0:g1].T)
             g = np.ascontiguousarray(guide[g0:g1].T) if guide is not None else None
             j = np.ascontiguousarray(other[g0:g1].T) if other is not None else None
-            for _, step, shifts in groups:
+            for step, shifts in horizontal:
 
                 def edges_t(kb: int, j=j, o=o, step=step) -> _OtherEdges | None:
                     return _OtherEdges(j, o, kb, step, True, penalties.tau) if edges_on else None
