@@ -2,16 +2,20 @@
 
 Each level is processed in row strips with margins, so the cost volumes and SGM's work arrays
 are bounded by ``memory_budget_mb``; the level's images, intervals, learned features and output
-maps are held whole and grow with the image. Disparity sign: left (x, y) <-> right (x - d, y).
+maps are held whole and grow with the image. Strips do not change results: SGM's vertical paths
+cross them with their state (``_upward_states``, ``aggregate_blocks``' ``enter``), and what
+follows SGM reads rows within the margins only. Disparity sign: left (x, y) <-> right (x - d, y).
 """
 
 from __future__ import annotations
 
+import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
@@ -23,7 +27,7 @@ from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
 from service.pipeline.intervals import propagate
-from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks
+from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, PathState, Penalties, aggregate_blocks, vertical_states
 from service.pipeline.validation import fill_invalid, left_right_check
 from service.pipeline.volume import INVALID, INVALID_THRESHOLD, ROW_BLOCK, RowBlock, block_spans
 
@@ -100,7 +104,9 @@ class MatchConfig:
     fill_occlusions: bool = True
     fill_mismatches: bool = True
     memory_budget_mb: float = 2048.0
-    strip_margin: int = 32
+    #: rows computed above and below each strip's own (its filter's window; SGM's paths cross
+    #: strips exactly): at least the filter's radius
+    strip_margin: int = 16
     #: the widest search interval of a pixel, candidates at its level: wider ones (isolated
     #: pixels beside a large depth jump) are narrowed around their middle, and each level's
     #: metadata counts them (``capped_pixels``)
@@ -250,8 +256,8 @@ def match(
             _View(cost_r, img_r[:, ::-1], img_l[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau),
         )
         widest = int(max(views[0].row_band.max(), views[1].row_band.max()))
-        plan[i] = lvl = replace(lvl, penalties=asdict(pen), widest_band=widest, capped_pixels=capped)
         out = _match_level(views, config, timings, level_progress, last=i == len(plan) - 1)
+        plan[i] = lvl = replace(lvl, penalties=asdict(pen), widest_band=widest, capped_pixels=capped, strips=out[5])
         done += weights[i]
         disp, disp_r = out[0], out[4]
         if trace is not None:
@@ -319,6 +325,21 @@ MIN_STRIP_ROWS = 16
 def strip_bytes(rows: int, width: int, band: int, extra_per_pixel: int = 0, extra_per_cell: int = 0) -> int:
     """Memory of one strip of ``rows`` x ``width`` pixels and ``band`` candidates (bytes)."""
     return rows * width * (band * (STRIP_BYTES_PER_CELL + extra_per_cell) + STRIP_BYTES_PER_PIXEL + extra_per_pixel)
+
+
+def strip_margin(config: MatchConfig) -> int:
+    """Rows computed above and below a strip's own: at least the final filter's radius."""
+    return max(config.strip_margin, config.wm_radius if config.weighted_median else config.median_size // 2)
+
+
+#: upward SGM paths whose state a strip's lower edge keeps (8 paths: three upward; 4: one), each
+#: (K, W) float32 per view: ``_upward_states`` holds them for the whole level
+UPWARD_PATHS = {8: 3, 4: 1}
+
+
+def seam_bytes(strips: int, width: int, band: int, directions: int = 8) -> int:
+    """Memory of the upward paths' states a level of ``strips`` row strips holds (both views)."""
+    return 2 * max(0, strips - 1) * UPWARD_PATHS[directions] * band * width * 4
 
 
 def plan_strips(
@@ -398,10 +419,12 @@ class _View:
         return (0.5 * (self.lo[rows] + self.hi[rows])).astype(np.float32)
 
 
-def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float]):
-    """Cost volume, SGM and winner-take-all of one view over ``rows``."""
+def _directions(view: _View, config: MatchConfig) -> tuple[tuple[int, int], ...]:
     paths = getattr(view.cost, "sgm_directions", None) or config.directions
-    directions = DIRECTIONS_8 if paths == 8 else DIRECTIONS_4
+    return DIRECTIONS_8 if paths == 8 else DIRECTIONS_4
+
+
+def _cost_blocks(view: _View, rows: slice, timings: dict[str, float]) -> list[RowBlock]:
     t = time.perf_counter()
     f0 = view.cost.feature_seconds
     vol = view.cost.blocks(rows, view.lo[rows], view.hi[rows])
@@ -409,14 +432,104 @@ def _wta(view: _View, rows: slice, config: MatchConfig, timings: dict[str, float
     if features:
         timings["features"] += features
     timings["cost"] += time.perf_counter() - t - features
+    return vol
+
+
+def _wta(
+    view: _View,
+    rows: slice,
+    config: MatchConfig,
+    timings: dict[str, float],
+    enter: dict[int, PathState] | None = None,
+    keep: dict[int, set[int]] | None = None,
+):
+    """Cost volume, SGM and winner-take-all of one view over ``rows``; the vertical paths enter
+    with ``enter`` and the states at ``keep`` are returned (``aggregate_blocks``)."""
+    vol = _cost_blocks(view, rows, timings)
     t = time.perf_counter()
-    other = view.other[rows] if view.penalties.edges else None
-    blocks = aggregate_blocks(vol, view.penalties, view.guide[rows], directions, other)
+    other = view.other if view.penalties.edges else None
+    kept: dict[tuple[int, int], PathState] = {}
+    blocks = aggregate_blocks(
+        vol, view.penalties, view.guide, _directions(view, config), other, rows.start, enter, keep, kept
+    )
     timings["sgm"] += time.perf_counter() - t
     t = time.perf_counter()
     d, has = winner_take_all_blocks(blocks, view.lo[rows].shape)
     timings["disparity"] += time.perf_counter() - t
-    return vol, d, has
+    return vol, d, has, kept
+
+
+class SeamStore:
+    """The upward paths' states at the strips' lower edges (``_upward_states``), kept in memory
+    while they take at most ``SEAM_SHARE`` of the strip budget, else written to a temporary
+    folder (removed with the store) and read back once each."""
+
+    def __init__(self, budget_bytes: float) -> None:
+        self.budget = SEAM_SHARE * budget_bytes
+        self.held = 0
+        self.memory: dict[int, PathState] = {}
+        self.folder: tempfile.TemporaryDirectory | None = None
+        self.on_disk: dict[int, int] = {}
+
+    def put(self, row: int, state: PathState) -> None:
+        size = state.values.nbytes
+        if self.held + size <= self.budget:
+            self.memory[row] = state
+            self.held += size
+            return
+        if self.folder is None:
+            self.folder = tempfile.TemporaryDirectory(prefix="deepsim-seams-")
+        np.save(Path(self.folder.name) / f"{row}.npy", state.values)
+        self.on_disk[row] = state.offset
+
+    def pop(self, row: int) -> PathState | None:
+        if row in self.memory:
+            state = self.memory.pop(row)
+            self.held -= state.values.nbytes
+            return state
+        if row in self.on_disk:
+            assert self.folder is not None
+            path = Path(self.folder.name) / f"{row}.npy"
+            state = PathState(np.load(path), self.on_disk.pop(row))
+            path.unlink()
+            return state
+        return None
+
+    def close(self) -> None:
+        if self.folder is not None:
+            self.folder.cleanup()
+            self.folder = None
+
+
+#: the share of the strip budget the upward states may hold in memory before they go to disk
+SEAM_SHARE = 0.125
+
+
+def _upward_states(
+    view: _View, strips: list[tuple[int, int, int, int]], config: MatchConfig, timings: dict[str, float]
+) -> SeamStore:
+    """The upward paths' state at the row below each strip (``e1``), from one upward scan over
+    the level's strip cores, bottom first: what each strip's upward paths enter with, so that
+    strips give the sums of one pass over the level. Costs each cell's cost once more and the
+    upward paths twice; the states take at most ``SEAM_SHARE`` of the budget in memory (half
+    for each view), the rest waits on disk."""
+    want = {e1 for *_, e1 in strips if e1 < view.guide.shape[0]}
+    other = view.other if view.penalties.edges else None
+    states = SeamStore(config.memory_budget_mb * 2**20 / 2)
+    state = None
+    for r0, r1, _, _ in strips[::-1]:
+        rows = slice(r0, r1)
+        blocks = _cost_blocks(view, rows, timings)
+        t = time.perf_counter()
+        mine = {r for r in want if r0 <= r < r1}
+        got = vertical_states(
+            blocks, view.penalties, view.guide, _directions(view, config), other, r0, -1, state, mine | {r0}
+        )
+        timings["sgm"] += time.perf_counter() - t
+        state = got.get(r0)
+        for r in mine:
+            states.put(r, got[r])
+    return states
 
 
 def _finish(
@@ -424,31 +537,45 @@ def _finish(
     occluded: np.ndarray,
     mismatched: np.ndarray,
     ok: np.ndarray,
-    prior: np.ndarray,
     guide: np.ndarray,
     config: MatchConfig,
 ) -> np.ndarray:
-    """Filled and filtered (guided weighted median, or plain median) disparity: a value at every
-    valid pixel, NaN exactly at nodata.
-
-    Valid pixels that nothing fills along their row (a row whose right image is all nodata)
-    take the nearest filled pixel's value, else ``prior`` (their interval's middle)."""
+    """Filled and filtered (guided weighted median, or plain median) disparity: NaN at nodata
+    and at the valid pixels that nothing fills along their row (a row whose right image is all
+    nodata), which ``fill_missing`` fills once the level is whole."""
     if config.fill_occlusions:
         d = fill_invalid(d, occluded, mismatched if config.fill_mismatches else np.zeros_like(mismatched), ok)
-    missing = ok & ~np.isfinite(d)
-    if missing.any():
-        have = ok & np.isfinite(d)
-        if have.any():
-            iy, ix = distance_transform_edt(~have, return_distances=False, return_indices=True)
-            d = np.where(missing, d[iy, ix], d)
-        else:
-            d = np.where(missing, prior, d)
     if config.weighted_median:
         d = weighted_median(d, guide, config.wm_radius, config.wm_sigma_grey, config.wm_sigma_px)
     else:
         d = median(d, config.median_size)
     d[~ok] = np.nan
     return d
+
+
+#: rows above and below a run of rows with missing pixels in which ``fill_missing`` looks for values
+FILL_REACH = 64
+
+
+def fill_missing(d: np.ndarray, ok: np.ndarray, prior: Callable[[slice], np.ndarray]) -> None:
+    """Give the valid pixels still NaN (``_finish``) the value of the nearest pixel that has one,
+    looked for within ``FILL_REACH`` rows of their run of rows, else ``prior(rows)`` (their
+    interval's middle); in place, on the whole level, so that strips do not change it."""
+    missing_rows = np.flatnonzero((ok & np.isnan(d)).any(axis=1))
+    if missing_rows.size == 0:
+        return
+    # runs of rows with missing pixels, each with its reach
+    breaks = np.flatnonzero(np.diff(missing_rows) > 1)
+    for a, b in zip(missing_rows[np.r_[0, breaks + 1]], missing_rows[np.r_[breaks, -1]] + 1, strict=True):
+        rows = slice(max(0, int(a) - FILL_REACH), min(d.shape[0], int(b) + FILL_REACH))
+        part, good = d[rows], ok[rows]
+        missing = good & np.isnan(part)
+        have = good & ~missing
+        if have.any():
+            iy, ix = distance_transform_edt(~have, return_distances=False, return_indices=True)
+            part[missing] = part[iy[missing], ix[missing]]
+        else:
+            part[missing] = prior(rows)[missing]
 
 
 def _similarity_at(blocks: list[RowBlock], d: np.ndarray, cost) -> np.ndarray:
@@ -467,34 +594,72 @@ def _similarity_at(blocks: list[RowBlock], d: np.ndarray, cost) -> np.ndarray:
 def _match_level(
     views: tuple[_View, _View], config: MatchConfig, timings: dict[str, float], progress: Progress, last: bool = False
 ):
-    """Disparity, similarity, occlusion, mismatch of the left view and the (mirrored) right
-    disparity of one level, computed in row strips. At the ``last`` (full-resolution) level
-    nothing reads the right disparity after the left-right check, so it is not filled or
-    filtered."""
+    """Disparity, similarity, occlusion, mismatch of the left view, the right view's disparity
+    and the number of row strips of one level, computed in row strips. At the ``last``
+    (full-resolution) level nothing reads the right disparity after the left-right check, so it
+    is not filled or filtered."""
     left, right = views
-    h, w = left.guide.shape
+    w = left.guide.shape[1]
     row_band = np.maximum(left.row_span, right.row_span)
     strips = plan_strips(
-        row_band, w, config.memory_budget_mb, config.strip_margin, left.cost.bytes_per_pixel, left.cost.bytes_per_cell
+        row_band, w, config.memory_budget_mb, strip_margin(config), left.cost.bytes_per_pixel, left.cost.bytes_per_cell
     )
+    # the two views in two threads: NumPy and onnxruntime release the GIL
+    t_left: dict[str, float] = defaultdict(float)
+    t_right: dict[str, float] = defaultdict(float)
+    up = (SeamStore(0), SeamStore(0))
+    if len(strips) > 1:  # SGM's paths cross the strips as one pass over the level would
+        with ThreadPoolExecutor(2) as pool:
+            job = pool.submit(_upward_states, right, strips, config, t_right)
+            up = (_upward_states(left, strips, config, t_left), job.result())
+        progress(0.0, "upward paths")
+    try:
+        return _match_strips(views, strips, up, config, timings, t_left, t_right, progress, last)
+    finally:
+        for store in up:
+            store.close()
+
+
+def _match_strips(
+    views: tuple[_View, _View],
+    strips: list[tuple[int, int, int, int]],
+    up: tuple[SeamStore, SeamStore],
+    config: MatchConfig,
+    timings: dict[str, float],
+    t_left: dict[str, float],
+    t_right: dict[str, float],
+    progress: Progress,
+    last: bool,
+):
+    """``_match_level``'s strips, top to bottom, each view's upward paths entering from ``up``."""
+    left, right = views
+    h, w = left.guide.shape
     disp = np.empty((h, w), np.float32)
     disp_r = np.empty((h, w), np.float32)
     sim = np.zeros((h, w), np.float32)
     occ = np.zeros((h, w), bool)
     mism = np.zeros((h, w), bool)
-    for r0, r1, e0, e1 in strips:
+    down: list[dict[int, PathState]] = [{}, {}]
+    for i, (r0, r1, e0, e1) in enumerate(strips):
         ext = slice(e0, e1)
         core = slice(r0 - e0, r0 - e0 + (r1 - r0))
-        # the two views in two threads: NumPy and onnxruntime release the GIL
-        t_left: dict[str, float] = defaultdict(float)
-        t_right: dict[str, float] = defaultdict(float)
+        # the downward paths enter the next strip with their state at the row before its first
+        seam = strips[i + 1][2] - 1 if i + 1 < len(strips) else -1
+        keep = {1: {seam}} if seam >= 0 else {}
+        enter = [dict(down[side]) for side in (0, 1)]
+        for side in (0, 1):
+            state = up[side].pop(e1)
+            if state is not None:
+                enter[side][-1] = state
         with ThreadPoolExecutor(2) as pool:
-            job = pool.submit(_wta, right, ext, config, t_right)
-            vol, d, has = _wta(left, ext, config, t_left)
-            vol_r, dm, has_m = job.result()
+            job = pool.submit(_wta, right, ext, config, t_right, enter[1], keep)
+            vol, d, has, kept_l = _wta(left, ext, config, t_left, enter[0], keep)
+            vol_r, dm, has_m, kept_r = job.result()
+        down = [{1: kept[(1, seam)]} if (1, seam) in kept else {} for kept in (kept_l, kept_r)]
         for part in (t_left, t_right):
             for key, v in part.items():
                 timings[key] += v
+            part.clear()
         progress((r0 + 0.9 * (r1 - r0)) / h, "both views")
         t = time.perf_counter()
         dr, has_r = dm[:, ::-1], has_m[:, ::-1]
@@ -507,9 +672,9 @@ def _match_level(
             tau = left.occlusion_similarity
             o |= ok & has & ~m & (_similarity_at(vol, d, left.cost) < tau)
             o_r |= ok_r & has_r & ~m_r[:, ::-1] & (_similarity_at(vol_r, dm, right.cost) < tau)[:, ::-1]
-        d = _finish(d, o, m, ok, left.prior(ext), left.guide[ext], config)
+        d = _finish(d, o, m, ok, left.guide[ext], config)
         if not last:
-            dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, right.prior(ext)[:, ::-1], right.guide[ext][:, ::-1], config)
+            dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, right.guide[ext][:, ::-1], config)
         s = _similarity_at(vol, d, left.cost)
         disp[r0:r1] = d[core]
         disp_r[r0:r1] = dr[core]
@@ -518,4 +683,9 @@ def _match_level(
         mism[r0:r1] = m[core] & ok[core]
         timings["validation"] += time.perf_counter() - t
         progress(r1 / h, "level")
-    return disp, sim, occ, mism, disp_r
+    t = time.perf_counter()
+    fill_missing(disp, left.valid, left.prior)
+    if not last:
+        fill_missing(disp_r, right.valid[:, ::-1], lambda rows: right.prior(rows)[:, ::-1])
+    timings["validation"] += time.perf_counter() - t
+    return disp, sim, occ, mism, disp_r, len(strips)

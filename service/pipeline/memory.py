@@ -35,6 +35,8 @@ TYPICAL_ROW_BAND = 96
 #: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
 #: project's 2-CPU machines (``python -m benchmarks.learned_speed``)
 SECONDS_PER_MP = {"ncc": 15.0, "cosine": 25.0, "mlp": 90.0, "fused": 50.0}
+#: the share of a level's time its upward pass adds when it runs in several strips
+UPWARD_PASS_SHARE = 0.35
 
 
 @dataclass
@@ -76,7 +78,14 @@ class Estimate:
 def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Estimate:
     """The estimate for a pair of ``shape`` (H, W) and range [disp_min, disp_max] under
     ``config`` (a ``MatchConfig``; its model, similarity and learned levels resolved)."""
-    from service.pipeline.matcher import learned_level_set, plan_strips, strip_bytes
+    from service.pipeline.matcher import (
+        SEAM_SHARE,
+        learned_level_set,
+        plan_strips,
+        seam_bytes,
+        strip_bytes,
+        strip_margin,
+    )
 
     learned = learned_level_set(config)
     matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
@@ -88,14 +97,19 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
     per_cell, per_pixel = _cost_bytes(config) if config.model != "ncc" else (0, 0)
     levels, peak = [], 0.0
+    multi_strip_pixels = 0
     for i, lvl in enumerate(plan):
         h, w = lvl.shape
         band = min(lvl.disp_max - lvl.disp_min + 1 if i == 0 else TYPICAL_ROW_BAND, config.max_band)
         is_learned = lvl.matcher != "ncc"
         cell, pixel = (per_cell, per_pixel) if is_learned else (0, ZeroMeanNCC.bytes_per_pixel)
-        strips = plan_strips(np.full(h, band), w, config.memory_budget_mb, config.strip_margin, pixel, cell)
+        strips = plan_strips(np.full(h, band), w, config.memory_budget_mb, strip_margin(config), pixel, cell)
         strip_mb = max(strip_bytes(e1 - e0, w, band, pixel, cell) for _, _, e0, e1 in strips)
-        level_mb = strip_mb / 2**20
+        # the upward paths' states at the strips' edges, in memory up to SEAM_SHARE of the budget
+        seams = min(seam_bytes(len(strips), w, band, config.directions), SEAM_SHARE * config.memory_budget_mb * 2**20)
+        level_mb = (strip_mb + seams) / 2**20
+        if len(strips) > 1:
+            multi_strip_pixels += h * w
         if is_learned and max(h, w) <= WHOLE_FEATURE_SIDE:
             level_mb += LEARNED_BYTES_PER_LEVEL_PIXEL * h * w / 2**20
         levels.append(LevelEstimate(lvl.index, (h, w), lvl.matcher, band, len(strips), fixed + whole + level_mb))
@@ -103,6 +117,8 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     finest = plan[-1].matcher
     kind = "ncc" if finest == "ncc" else config.similarity
     seconds = SECONDS_PER_MP.get(kind, SECONDS_PER_MP["ncc"]) * h0 * w0 / 1e6
+    # levels cut into strips compute their costs and upward paths once more (``_upward_states``)
+    seconds *= 1 + UPWARD_PASS_SHARE * multi_strip_pixels / sum(lv.shape[0] * lv.shape[1] for lv in plan)
     return Estimate(peak, seconds, levels)
 
 

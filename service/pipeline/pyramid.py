@@ -29,6 +29,9 @@ class Level:
     widest_band: int | None = None
     #: valid pixels (both views) whose interval was narrowed to ``MatchConfig.max_band``
     capped_pixels: int | None = None
+    #: row strips the level was matched in (``MatchConfig.memory_budget_mb``; results do not
+    #: depend on them)
+    strips: int | None = None
 
     def as_dict(self) -> dict:
         d = asdict(self)

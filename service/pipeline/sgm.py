@@ -137,6 +137,17 @@ def sums_volume(sums: list[BlockSums], like: BandedVolume) -> np.ndarray:
     return total
 
 
+@dataclass(frozen=True)
+class PathState:
+    """The state of one vertical scan's paths at an image row: their L at that row, (npath, K, W)
+    float32 on the band of the row's block (disparity ``offset + j`` at cell j). A scan that
+    enters a row strip with the state of the row before it continues exactly as one scan over
+    the whole level would (``aggregate_blocks``' ``enter``)."""
+
+    values: np.ndarray
+    offset: int
+
+
 @dataclass
 class BlockSums:
     """SGM sums of image rows [r0, r1) on one band for the whole block: ``sums`` (rows, K_b, W),
@@ -155,32 +166,37 @@ def aggregate_blocks(
     guide: np.ndarray | None = None,
     directions: tuple[tuple[int, int], ...] = DIRECTIONS_8,
     other: np.ndarray | None = None,
+    row0: int = 0,
+    enter: dict[int, PathState] | None = None,
+    keep: dict[int, set[int]] | None = None,
+    kept: dict[tuple[int, int], PathState] | None = None,
 ) -> list[BlockSums]:
     """``aggregate`` on row blocks (consecutive, from row 0): the SGM sums of each block, on its
-    band; ``guide`` and ``other`` (H, W) as ``aggregate`` takes them."""
+    band; ``guide`` and ``other`` (H, W) as ``aggregate`` takes them.
+
+    Row strips of a level: the blocks are image rows ``row0 + r``; ``guide`` and ``other`` then
+    hold the whole level (the penalties of a strip's first row read the row before it).
+    ``enter[step]`` is the state of the vertical scan ``step`` (+1 downward, -1 upward) at the
+    image row before the first one it reaches here; ``keep[step]`` names image rows whose state
+    goes into ``kept[(step, row)]``. With both, a level cut into strips gets the sums of one
+    pass over it."""
     if (penalties.adaptive or penalties.edges) and guide is None:
         raise ValueError("adaptive or edge penalties need the guide image")
     if penalties.edges and (other is None or other.shape != guide.shape):  # type: ignore[union-attr]
         raise ValueError("edge penalties need the other image, shaped as the guide")
-    n0, n1 = blocks[-1].r1, blocks[0].cost.shape[2]
+    n1 = blocks[0].cost.shape[2]
     pairs = [(BlockSums(rb.r0, rb.r1, rb.offset, np.zeros_like(rb.cost)), rb.cost) for rb in blocks]
-    # every pixel's offset in its block's band: the edge penalties' lookups follow it
-    dense_offset = np.repeat(np.array([b.offset for b, _ in pairs], np.int32), [b.r1 - b.r0 for b, _ in pairs])
-    dense_offset = np.broadcast_to(dense_offset[:, None], (n0, n1))
     edges_on = other is not None and penalties.edges
     scans = _scan_groups(directions)
     horizontal = [(step, shifts) for t, step, shifts in scans if t]
     for step, shifts in [(step, shifts) for t, step, shifts in scans if not t]:
-
-        def edges_v(kb: int, step=step) -> _OtherEdges | None:
-            return (
-                _OtherEdges(other, dense_offset, kb, step, False, penalties.tau)
-                if other is not None and edges_on
-                else None
-            )
-
-        slabs = [_RowSlabs(b.r0, b.r1, b.offset, c, b.sums) for b, c in pairs]
-        _scan(slabs, guide, step, shifts, penalties, edges_v)
+        slabs = [_RowSlabs(row0 + b.r0, row0 + b.r1, b.offset, c, b.sums) for b, c in pairs]
+        state = (enter or {}).get(step)
+        rows = (keep or {}).get(step, set())
+        edges = _vertical_edges(pairs, other, row0, step, penalties)
+        got = _scan(slabs, guide, step, shifts, penalties, edges, state, rows)
+        if kept is not None:
+            kept.update({(step, r): v for r, v in got.items()})
     if horizontal:
         # horizontal paths: each row keeps its block's band along the whole path; groups of whole
         # blocks, on the widest band of each group, copied for both directions one group at a time,
@@ -189,9 +205,9 @@ def aggregate_blocks(
         cap = max(int(widths.max()) * ROW_BLOCK, int(widths.sum()) // 2)
         for g0, g1, kg in _row_groups(widths, n1, cap):
             slab = _ColumnSlabs([(b, c) for b, c in pairs if g0 <= b.r0 < g1], g0, g1, kg, n1)
-            o = np.ascontiguousarray(dense_offset[g0:g1].T)
-            g = np.ascontiguousarray(guide[g0:g1].T) if guide is not None else None
-            j = np.ascontiguousarray(other[g0:g1].T) if other is not None else None
+            o = np.ascontiguousarray(_dense_offset(pairs, 0, n1)[g0:g1].T)
+            g = np.ascontiguousarray(guide[row0 + g0 : row0 + g1].T) if guide is not None else None
+            j = np.ascontiguousarray(other[row0 + g0 : row0 + g1].T) if other is not None else None
             for step, shifts in horizontal:
 
                 def edges_t(kb: int, j=j, o=o, step=step) -> _OtherEdges | None:
@@ -204,10 +220,50 @@ def aggregate_blocks(
     return [b for b, _ in pairs]
 
 
+def vertical_states(
+    blocks: list[RowBlock],
+    penalties: Penalties,
+    guide: np.ndarray | None,
+    directions: tuple[tuple[int, int], ...],
+    other: np.ndarray | None,
+    row0: int,
+    step: int,
+    enter: PathState | None,
+    keep: set[int],
+) -> dict[int, PathState]:
+    """Only the vertical scan ``step`` of ``aggregate_blocks`` over ``blocks`` (image rows
+    ``row0 + r``), entering with ``enter``: its state at the image rows ``keep``, no sums. A
+    matcher that cuts a level into strips runs the upward scan first, strip by strip from the
+    bottom, to know the state each strip's upward paths enter with."""
+    shifts = next((sh for t, st, sh in _scan_groups(directions) if not t and st == step), None)
+    if shifts is None:
+        return {}
+    pairs = [(BlockSums(rb.r0, rb.r1, rb.offset, np.empty((0, 0, 0), np.float32)), rb.cost) for rb in blocks]
+    slabs = [_RowSlabs(row0 + b.r0, row0 + b.r1, b.offset, c, None) for b, c in pairs]
+    edges = _vertical_edges(pairs, other, row0, step, penalties)
+    return _scan(slabs, guide, step, shifts, penalties, edges, enter, keep)
+
+
+def _dense_offset(pairs: list[tuple[BlockSums, np.ndarray]], row0: int, n1: int) -> np.ndarray:
+    """Every pixel's offset in its block's band (rows 0 .. row0 + the blocks' rows; 0 above row0):
+    the edge penalties' lookups follow it."""
+    per_row = np.repeat(np.array([b.offset for b, _ in pairs], np.int32), [b.r1 - b.r0 for b, _ in pairs])
+    per_row = np.concatenate([np.zeros(row0, np.int32), per_row])
+    return np.broadcast_to(per_row[:, None], (len(per_row), n1))
+
+
+def _vertical_edges(pairs, other: np.ndarray | None, row0: int, step: int, penalties: Penalties):
+    """``_scan``'s ``edges_for`` on a vertical scan: the other image's edges for a band of kb."""
+    if other is None or not penalties.edges:
+        return lambda kb: None
+    dense = _dense_offset(pairs, row0, pairs[0][1].shape[2])
+    return lambda kb: _OtherEdges(other, dense, kb, step, False, penalties.tau)
+
+
 class _RowSlabs:
     """A block's rows as the downward and upward paths read them: (K_b, W) costs and sums."""
 
-    def __init__(self, r0: int, r1: int, offset: int, cost: np.ndarray, sums: np.ndarray) -> None:
+    def __init__(self, r0: int, r1: int, offset: int, cost: np.ndarray, sums: np.ndarray | None) -> None:
         self.r0, self.r1, self.offset, self._cost, self._sums = r0, r1, offset, cost, sums
         self.k = cost.shape[1]
 
@@ -215,7 +271,8 @@ class _RowSlabs:
         return self._cost[i - self.r0]
 
     def add(self, i: int, part: np.ndarray) -> None:
-        self._sums[i - self.r0] += part
+        if self._sums is not None:  # None: a scan run only for its states (vertical_states)
+            self._sums[i - self.r0] += part
 
 
 class _ColumnSlabs:
@@ -350,13 +407,17 @@ def _scan(
     shifts: list[int],
     pen: Penalties,
     edges_for,
-) -> None:
+    enter: PathState | None = None,
+    keep: set[int] | frozenset[int] = frozenset(),
+) -> dict[int, PathState]:
     """Advance the paths of one scan order over axis 0, adding each L_r into the blocks' sums.
 
     ``blocks`` (``_RowSlabs`` or ``_ColumnSlabs``) split axis 0 into [r0, r1), each dense on its
     own band (``k`` cells from disparity ``offset``), read and summed one (k, n1) slab per scan
     position; the paths' state passes from one block to the next in scan order.
-    ``edges_for(k)`` gives the other image's edges for a block's band, or None."""
+    ``edges_for(k)`` gives the other image's edges for a block's band, or None. ``enter``: the
+    paths' state at the position before the first one (else the paths start there); returns
+    the state at the positions of ``keep``."""
     f32 = np.float32
     npath = len(shifts)
     p1 = f32(pen.p1)
@@ -370,9 +431,10 @@ def _scan(
         div = np.array([1.0, pen.q1, pen.q1 * pen.q2], np.float64)
         lut1 = np.concatenate([pen.p1 / div, pen.p1 / div / pen.vertical]).astype(f32)
         lut2 = np.concatenate([pen.p2 / div, pen.p2 / div]).astype(f32)
-    prev: np.ndarray | None = None
-    prev_offset = 0
-    first = True
+    prev: np.ndarray | None = None if enter is None else enter.values
+    prev_offset = 0 if enter is None else enter.offset
+    first = enter is None
+    kept: dict[int, PathState] = {}
     for block in blocks if step > 0 else blocks[::-1]:
         k = block.k
         edges = edges_for(k)
@@ -452,4 +514,7 @@ def _scan(
             block.add(i, cur.sum(axis=0) if npath > 1 else cur[0])
             prev, cur = cur, prev
             first = False
+            if i in keep:
+                kept[i] = PathState(prev.copy(), block.offset)
         prev_offset = block.offset
+    return kept

@@ -283,9 +283,9 @@ def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
     used = []
     real = matcher.aggregate_blocks
 
-    def spy(blocks, penalties, guide, directions, other=None):
+    def spy(blocks, penalties, guide, directions, *args):
         used.append(len(directions))
-        return real(blocks, penalties, guide, directions, other)
+        return real(blocks, penalties, guide, directions, *args)
 
     monkeypatch.setattr(matcher, "aggregate_blocks", spy)
     left = _texture(48, 80)

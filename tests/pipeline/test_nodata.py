@@ -98,18 +98,42 @@ def test_nan_only_at_nodata_for_random_masks(seed, holes, band_rows):
     assert np.array_equal(np.isnan(r.disparity), ~lv)
     assert all(np.where(t["valid"], t["hi"] - t["lo"] + 1, 0).max() <= 24 for t in trace)
     assert ((r.similarity >= 0) & (r.similarity <= 1)).all()
+    # strips do not change results: a budget of a few 16-row strips per level, bit for bit
+    small = match(s.left, s.right, -12, 16, lv, rv, MatchConfig(max_band=24, memory_budget_mb=0.4))
+    assert _strips(small) > 1
+    _same(r, small)
 
 
-def test_strips_change_results_only_at_their_seams():
-    """SGM paths restart at strip edges (32-row margins), so a budget that cuts the level into
-    strips changes a few pixels; it never changes nodata or the occlusion contract."""
-    s, left, right, lv, rv = satellite_like(isolated=False)
+def _same(a, b) -> None:
+    for name in ("disparity", "similarity", "occlusion", "mismatch"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def _strips(result) -> int:
+    return max(lvl.strips for lvl in result.levels)
+
+
+@pytest.mark.parametrize("budget, share, on_disk", [(2, 0.0, True), (5, 1.0, False)])
+def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypatch):
+    """A budget that cuts the levels into row strips gives the outputs of one strip per level,
+    bit for bit: SGM's vertical paths enter each strip with the state of the row before it, the
+    upward ones from a first upward pass (its states in memory or on disk, removed after)."""
+    import tempfile
+
+    from service.pipeline import matcher
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(matcher, "SEAM_SHARE", share)  # every state on disk, or all in memory
+    written = []
+    real_save = np.save
+    monkeypatch.setattr(np, "save", lambda path, a: (written.append(path), real_save(path, a)))
+    s, left, right, lv, rv = satellite_like(isolated=True)
     gl, gr = _grey(left, lv, right, rv)
     whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024))
-    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=2))
-    assert np.array_equal(np.isnan(whole.disparity), np.isnan(parts.disparity))
-    diff = np.abs(np.nan_to_num(whole.disparity) - np.nan_to_num(parts.disparity))
-    assert (diff > 1).mean() < 0.01, (diff > 1).mean()
+    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget))
+    assert _strips(whole) == 1 and _strips(parts) > 2
+    _same(whole, parts)
+    assert bool(written) == on_disk and not list(tmp_path.iterdir())
 
 
 def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):

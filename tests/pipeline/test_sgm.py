@@ -192,3 +192,50 @@ def test_paths_cross_blocks_of_other_bands_as_the_reference(form):
         ref = reference_path(vol.cost.astype(np.float64), vol.offset, direction, pen, guide, other)
         np.testing.assert_allclose(ours[valid], ref[valid], rtol=1e-5, atol=1e-5, err_msg=str(direction))
         assert (ours[~valid] >= 1e29).all()
+
+
+@pytest.mark.parametrize("form", ["plain", "adaptive", "edges"])
+def test_strips_with_carried_states_sum_exactly_as_one_pass(form):
+    """A level cut into row strips: the upward scan run first from the bottom (``vertical_states``)
+    gives each strip the state its upward paths enter with, the downward state is kept from the
+    strip above; the sums are bit for bit those of one pass over the whole level."""
+    from service.pipeline.sgm import aggregate_blocks, vertical_states
+    from service.pipeline.volume import ROW_BLOCK, to_blocks
+
+    rng = np.random.default_rng({"plain": 31, "adaptive": 32, "edges": 33}[form])
+    vol = ragged_volume(rng, h=5 * ROW_BLOCK + 7, w=11)
+    h = vol.shape[0]
+    guide = rng.random(vol.shape[:2]).astype(np.float32)
+    other = rng.random(vol.shape[:2]).astype(np.float32) if form == "edges" else None
+    pen = {
+        "plain": Penalties(p1=0.15, p2=0.6),
+        "adaptive": Penalties(p1=0.1, p2=0.5, adaptive=True, alpha=0.05, beta=0.1, gamma=0.2),
+        "edges": Penalties.two_image_edges(p1=0.2, p2=0.9, tau=0.4, q1=3.0, q2=2.0, vertical=1.5),
+    }[form]
+    whole = aggregate_blocks(to_blocks(vol), pen, guide, DIRECTIONS_8, other)
+    # strips with overlapping margins, as the matcher cuts them: (e0, e1) on whole blocks
+    strips = [(0, 3 * ROW_BLOCK), (ROW_BLOCK, 4 * ROW_BLOCK), (3 * ROW_BLOCK, h)]
+    cores = [(0, 2 * ROW_BLOCK), (2 * ROW_BLOCK, 3 * ROW_BLOCK), (3 * ROW_BLOCK, h)]
+
+    def piece(a, b):
+        return to_blocks(BandedVolume(vol.cost[a:b], vol.offset[a:b]))
+
+    up: dict = {}
+    state = None
+    for a, b in cores[::-1]:
+        want = {e1 for _, e1 in strips if a <= e1 < b} | {a}
+        got = vertical_states(piece(a, b), pen, guide, DIRECTIONS_8, other, a, -1, state, want)
+        state = got[a]
+        up.update(got)
+    down = None
+    for s, (e0, e1) in enumerate(strips):
+        enter = {k: v for k, v in ((1, down), (-1, up.get(e1))) if v is not None}
+        keep = {1: {strips[s + 1][0] - 1}} if s + 1 < len(strips) else {}
+        kept: dict = {}
+        sums = aggregate_blocks(piece(e0, e1), pen, guide, DIRECTIONS_8, other, e0, enter, keep, kept)
+        if s + 1 < len(strips):
+            down = kept[(1, strips[s + 1][0] - 1)]
+        for part in sums:
+            ref = whole[(e0 + part.r0) // ROW_BLOCK]
+            assert ref.r0 == e0 + part.r0 and ref.offset == part.offset
+            np.testing.assert_array_equal(part.sums, ref.sums)
