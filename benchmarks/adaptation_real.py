@@ -83,13 +83,30 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--similarity", default="fused", help="the similarity the previews show (learned level 0)")
     ap.add_argument("--out", default="runs/adapt-real")
+    ap.add_argument(
+        "--data",
+        default="../shared/data/middlebury-v2",
+        help="Middlebury root: its training scenes join the fine-tune and the fusion refit ('' for none)",
+    )
+    ap.add_argument(
+        "--refit-fusion", action="store_true", help="fit the fusion classifier again (adapt --refit-fusion)"
+    )
     args = ap.parse_args()
     out = Path(args.out) / args.group
     manifest = manifest_for(Path(args.root), args.group, out, args.limit)
     rows = manifest_io.load(manifest)
     name = f"{args.base}-{args.group}"
     t0 = time.perf_counter()
-    adapt(manifest, args.base, out / "adapted", name, steps=args.steps, int8=False)
+    adapt(
+        manifest,
+        args.base,
+        out / "adapted",
+        name,
+        steps=args.steps,
+        int8=False,
+        middlebury=args.data or None,
+        refit_fusion=args.refit_fusion,
+    )
     seconds = time.perf_counter() - t0
     before = {r.id: _disparity(args.base, args.similarity, r.left, r.right, *_range(r)) for r in rows}
     os.environ["DEEPSIM_MODELS_DIR"] = str(models_view(out / "models", registry.models_dir(), out / "adapted"))
@@ -113,6 +130,8 @@ def main() -> None:
         "group": args.group,
         "pairs": len(rows),
         "steps": args.steps,
+        "middlebury": bool(args.data),
+        "fusion": "refitted" if args.refit_fusion else "inherited",
         "adapt_seconds": round(seconds, 1),
         "pseudo_labels": [{k: s[k] for k in ("id", "pixels", "kept", "share", "seconds")} for s in stats],
         "moved_more_than_1px": {k: round(v, 4) for k, v in moved.items()},

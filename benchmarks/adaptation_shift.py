@@ -8,6 +8,13 @@ truth (the manifest gives the range a user would know for such a flight, -14..66
 and of the adapted model on the 6, each with its cosine and its default similarity, NCC beside
 them, and the adapted model on cones (held out from everything, checked only).
 
+The Middlebury training scenes (``--data``; never cones) take, unless ``--no-anchor``, a share
+of the fine-tuning batches; ``--refit-fusion`` fits the fusion classifier again on the adapted
+features (with ``--fusion-pseudo-pixels`` of each labelled pair) instead of carrying the base's
+over. A rerun on the same ``--out`` reuses the labels and the finished fine-tune. Rows: NCC, the
+default pipeline of each model (cosine, the paper's split), its cosine and its fusion at level 0
+only.
+
 Run: ``python -m benchmarks.adaptation_shift [--steps 300] [--out runs/adapt-shift]``.
 """
 
@@ -78,32 +85,53 @@ def d1_table(samples: list[StereoSample], specs: list[str]) -> dict[str, float]:
 
 
 def main() -> None:
-    from training.adaptation import adapt
+    from training.adaptation import FusionRecipe, adapt
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="runs/adapt-shift")
     ap.add_argument("--base", default="msaff")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--data", default="../shared/data/middlebury-v2")
+    ap.add_argument("--no-anchor", action="store_true", help="Middlebury scenes in the fusion refit only")
+    ap.add_argument(
+        "--refit-fusion", action="store_true", help="fit the fusion classifier again (adapt --refit-fusion)"
+    )
+    ap.add_argument(
+        "--fusion-pseudo-pixels",
+        type=int,
+        default=FusionRecipe.pseudo_pixels,
+        help="pixels of each pseudo-labelled pair in the fusion refit (0: none)",
+    )
     args = ap.parse_args()
     out = Path(args.out)
     t0 = time.perf_counter()
     manifest = write_manifest(shifted_scenes(20, 901), out / "pairs")
     test = shifted_scenes(6, 902)
     base = registry.get(args.base)
-    specs = lambda name: ["ncc", f"{name}/cosine:0", f"{name}/fused:0"]  # noqa: E731
+    specs = lambda name: ["ncc", name, f"{name}/cosine:0", f"{name}/fused:0"]  # noqa: E731
     before = d1_table(test, specs(args.base))
     print(f"shifted test set, D1 before: {before}", flush=True)
     name = f"{args.base}-shift"
     t = time.perf_counter()
-    adapt(manifest, args.base, out / "adapted", name, steps=args.steps, int8=False)
+    card = adapt(
+        manifest,
+        args.base,
+        out / "adapted",
+        name,
+        steps=args.steps,
+        int8=False,
+        middlebury=args.data,
+        anchor=not args.no_anchor,
+        refit_fusion=args.refit_fusion,
+        fusion=FusionRecipe(pseudo_pixels=args.fusion_pseudo_pixels),
+    )
     adapt_seconds = time.perf_counter() - t
     view = models_view(out / "models", registry.models_dir(), out / "adapted")
     os.environ["DEEPSIM_MODELS_DIR"] = str(view)
     after = d1_table(test, specs(name)[1:])
     print(f"shifted test set, D1 after: {after}", flush=True)
     cones = {}
-    for spec in (f"{args.base}/fused:0", f"{name}/fused:0", f"{args.base}/cosine:0", f"{name}/cosine:0"):
+    for spec in [s for b in (args.base, name) for s in specs(b)[1:]]:
         cones[spec] = evaluate(args.data, ["cones"], parse_spec(spec), models=(spec,))[0][f"deepsim_{spec}"]["D1"]
     print(f"cones D1: {cones}")
     report = {
@@ -113,6 +141,9 @@ def main() -> None:
         "after": after,
         "cones": cones,
         "steps": args.steps,
+        "middlebury_in_batches": not args.no_anchor,
+        "fusion": f"refitted, {args.fusion_pseudo_pixels} px a pseudo pair" if args.refit_fusion else "inherited",
+        "fusion_wta_D1_check_scenes": json.loads(card.read_text()).get("fusion", {}).get("wta_D1_check_scenes"),
         "adapt_seconds": round(adapt_seconds, 1),
         "total_seconds": round(time.perf_counter() - t0, 1),
     }

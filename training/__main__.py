@@ -67,6 +67,17 @@ def main(argv: list[str] | None = None) -> int:
         "--generated-share", type=float, default=0.4, help="share of generated scenes in the batches (default 0.4)"
     )
     ad.add_argument("--no-int8", action="store_true", help="skip the int8 graph even when the base has one")
+    ad.add_argument(
+        "--middlebury",
+        help="Middlebury root: tsukuba, venus, teddy join the fine-tune's batches and the fusion refit (never cones)",
+    )
+    ad.add_argument("--no-anchor", action="store_true", help="with --middlebury: its scenes join the fusion refit only")
+    ad.add_argument(
+        "--refit-fusion",
+        action="store_true",
+        help="fit the fusion classifier again on the adapted features and the labels instead of carrying "
+        "the base's over (better on the new imagery, worse on other imagery: see the README)",
+    )
     ad.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training config value")
     q = sub.add_parser("quantize", help="static int8 (QDQ, per-channel) feature graph, calibrated on our data")
     q.add_argument("model", help="an exported feature graph, e.g. models/msaff.onnx (its card is updated)")
@@ -150,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
             args.generated_share,
             int8=not args.no_int8,
             overrides=_overrides(args.set),
+            middlebury=args.middlebury,
+            anchor=not args.no_anchor,
+            refit_fusion=args.refit_fusion,
         )
     elif args.command == "select":
         from pathlib import Path

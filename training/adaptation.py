@@ -14,11 +14,19 @@ filtered classic stereo as labels:
    generated scenes (``generated_share``), which keep what pseudo-labels lack (occlusions,
    depth jumps, textureless areas, where the filters leave no label). Checkpoints under
    ``OUT/run``; a rerun resumes.
-3. Export: ``OUT/NEW.onnx`` and its MLP graphs through ``training.export``; the base's fusion
-   classifier, SGM penalties and occlusion thresholds are carried over (they were fitted to the
-   base's features, which adaptation moves a little), the int8 graph is quantised again when the
-   base ships one; the card records the base and its SHA-256, every pair with its files'
-   SHA-256, the label statistics, the steps and the wall time.
+3. Export: ``OUT/NEW.onnx`` and its MLP graphs through ``training.export``; the base's SGM
+   penalties, occlusion thresholds and fusion classifier (``similarity fused``) are carried
+   over, or with ``refit_fusion`` the classifier is fitted again on the adapted features
+   (``training.fusion.fit``: the base's input spec and recipe, the pseudo-labelled pairs added
+   to its scenes; it gains on the new sensor and loses on the held-out real pair:
+   ``python -m benchmarks.adaptation_shift --refit-fusion``, README); the int8 graph is
+   quantised again when the base ships one; the card records the base and its SHA-256, every
+   pair with its files' SHA-256, the label statistics, the steps and the wall time.
+
+With a Middlebury root, its training scenes (tsukuba, venus, teddy; never cones) join the
+fusion refit, as they joined the base's, and (``anchor``) take a third of the generated share of
+the fine-tune's batches: real imagery with true labels, so that the model keeps what it knew of
+real scenes while it learns the new sensor.
 """
 
 from __future__ import annotations
@@ -68,6 +76,22 @@ BASE_CONFIG: dict = {
 
 
 LABEL_FIELDS = ("id", "pixels", "consistent", "agreeing", "kept", "share")
+MIDDLEBURY_TRAINING = ("tsukuba", "venus", "teddy")  # cones is held out from everything
+
+
+@dataclass(frozen=True)
+class FusionRecipe:
+    """How ``adapt`` fits the fusion classifier again: the shipped classifier's recipe
+    (``python -m training fuse --scenes 12 --minutes 2.5 --pixels 10000 --middlebury-pixels
+    80000 --check-scenes 2``, in its card), with the pseudo-labelled pairs at ``pseudo_pixels``
+    each (0: the classifier learns the adapted features on the base's scenes only)."""
+
+    scenes: int = 12
+    minutes: float = 2.5
+    pixels: int = 10000
+    middlebury_pixels: int = 80000
+    check_scenes: int = 2
+    pseudo_pixels: int = 10000
 
 
 @dataclass(frozen=True)
@@ -180,6 +204,10 @@ def adapt(
     generated_share: float = 0.4,
     int8: bool = True,
     overrides: dict | None = None,
+    middlebury: str | None = None,
+    anchor: bool = True,
+    refit_fusion: bool = False,
+    fusion: FusionRecipe = FusionRecipe(),
     log=print,
 ) -> Path:
     """Label, fine-tune and export; returns the new card's path. Resumable at every stage."""
@@ -202,7 +230,17 @@ def adapt(
         raise ValueError("no pixel of any pair passed the filters: nothing to adapt on (lower --min-similarity?)")
     data: dict = {"labels": [str(p) for p in labelled], "labels_weight": 1.0 - generated_share}
     if generated_share > 0:
-        data.update({"aerial": generated_share / 2, "warped": generated_share / 2, "pool": 8, "refresh": 0.2})
+        anchored = bool(middlebury) and anchor
+        parts = 3 if anchored else 2
+        data.update({"aerial": generated_share / parts, "warped": generated_share / parts, "pool": 8, "refresh": 0.2})
+        if anchored:
+            data.update(
+                {
+                    "middlebury": generated_share / parts,
+                    "middlebury_root": str(middlebury),
+                    "middlebury_scenes": list(MIDDLEBURY_TRAINING),
+                }
+            )
     config = {
         **BASE_CONFIG,
         "model": card.architecture,
@@ -226,6 +264,7 @@ def adapt(
     path = card_schema.card_path(out, name)
     new = card_schema.load(path)
     _inherit(new, card, out)
+    refit = refit_fusion and new.fusion is not None
     new.training["adaptation"] = {
         "base": {"name": base, "sha256": card.sha256.get(card.features.name)},
         "manifest": str(manifest),
@@ -235,12 +274,17 @@ def adapt(
         "pseudo_labels": [{k: s[k] for k in LABEL_FIELDS} for s in stats],
         "filters": {"similarity": similarity, "agree_px": agree_px, "min_similarity": min_similarity},
         "generated_share": generated_share,
+        "middlebury_in_batches": list(MIDDLEBURY_TRAINING) if data.get("middlebury") else [],
+        "middlebury_in_fusion": list(MIDDLEBURY_TRAINING) if middlebury and refit else [],
+        "fusion": "refitted on the adapted features" if refit else ("inherited" if new.fusion else None),
         "steps": done_steps,
         "train_seconds": round(train_seconds, 1),
         "wall_seconds": round(time.perf_counter() - t0, 1),
         "date": dt.date.today().isoformat(),
     }
     card_schema.save(new, path)
+    if refit:
+        _refit_fusion(name, out, card, labelled, middlebury, fusion, log)
     if card.int8 is not None and int8:
         from training.quantize import quantize
 
@@ -266,3 +310,46 @@ def _inherit(new: card_schema.CardDocument, base: registry.ModelCard, out: Path)
     new.training["inherited_from_base"] = [
         k for k, v in (("sgm", doc.sgm), ("occlusion", doc.occlusion), ("fusion", doc.fusion)) if v
     ]
+
+
+def _refit_fusion(
+    name: str,
+    out: Path,
+    base: registry.ModelCard,
+    labelled: list[Path],
+    middlebury: str | None,
+    recipe: FusionRecipe,
+    log=print,
+) -> None:
+    """Fit the adapted model's fusion classifier on its own features: the base's input spec,
+    its recipe's generated (and Middlebury) scenes, and the pseudo-labelled pairs."""
+    from service.pipeline.matching_cost.fused import FusionSpec
+    from training.fusion import fit
+
+    spec = FusionSpec.from_card(base)
+    hidden = int((base.card.get("fusion") or {}).get("hidden", [16])[0])
+    t0 = time.perf_counter()
+    entry = fit(
+        name,
+        out,
+        spec,
+        middlebury,
+        recipe.scenes,
+        recipe.minutes,
+        hidden,
+        recipe.pixels,
+        check_scenes=recipe.check_scenes,
+        middlebury_pixels=recipe.middlebury_pixels,
+        extra=[pseudo.load(p) for p in labelled] if recipe.pseudo_pixels > 0 else [],
+        extra_pixels=recipe.pseudo_pixels,
+        command="python -m training adapt (training.adaptation.FusionRecipe)",
+        log=log,
+    )
+    stale = out / base.fusion.name if base.fusion else None  # the copy _inherit made, now replaced
+    if stale is not None and base.fusion is not None and stale.resolve() != base.fusion.resolve() and stale.is_file():
+        stale.unlink()
+    doc = card_schema.load(card_schema.card_path(out, name))
+    doc.training["inherited_from_base"] = [k for k in doc.training.get("inherited_from_base", []) if k != "fusion"]
+    doc.training["adaptation"]["fusion_recipe"] = asdict(recipe)
+    card_schema.save(doc, card_schema.card_path(out, name))
+    log(f"fusion classifier refitted ({entry['cells']} cells, {time.perf_counter() - t0:.0f} s)")

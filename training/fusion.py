@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -161,8 +162,13 @@ def collect(
     spec: FusionSpec,
     pixels: int = 20000,
     middlebury_pixels: int | None = None,
+    extra: Sequence[StereoSample] = (),
+    extra_pixels: int | None = None,
     log=print,
 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Classifier samples of the Middlebury training scenes, ``scenes`` generated ones and
+    ``extra`` (pseudo-labelled pairs, NaN where unlabelled; ``extra_pixels`` each, default
+    ``pixels``), with their names."""
     samples: list[StereoSample] = []
     names: list[str] = []
     if middlebury_root:
@@ -176,10 +182,19 @@ def collect(
         f"generated aerial seed {SEED_AERIAL} x {scenes // 2}",
         f"generated warped seed {SEED_WARPED} x {scenes - scenes // 2}",
     ]
+    samples += list(extra)
+    names += [s.source for s in extra]
     xs, ys = [], []
     real = middlebury_pixels if middlebury_pixels is not None else pixels
+    labelled = extra_pixels if extra_pixels is not None else pixels
     for i, s in enumerate(samples):
-        x, y = scene_samples(s, card, rng, spec, real if s.source.startswith("middlebury/") else pixels)
+        if s.source.startswith("middlebury/"):
+            n = real
+        elif s.source.startswith("pseudo/"):
+            n = labelled
+        else:
+            n = pixels
+        x, y = scene_samples(s, card, rng, spec, n)
         xs.append(x)
         ys.append(y)
         log(f"scene {i + 1}/{len(samples)} {s.source or 'generated'}: {x.shape[0]} cells")
@@ -321,21 +336,78 @@ def fuse(
     sgm_directions: int = 4,
     log=print,
 ) -> dict:
-    """Train the fusion classifier of ``model_name``, write ``<name>-fusion.onnx`` beside its
-    card and record it there (file, SHA-256, inputs, training data, WTA check)."""
+    """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
+    ``<name>-fusion.onnx`` beside its card and record it there (file, SHA-256, inputs, training
+    data, WTA check)."""
+    spec = FusionSpec(
+        aggregated=aggregated,
+        directions=directions,
+        prune=prune,
+        aggregate_cosine=aggregate_cosine,
+        sgm_directions=sgm_directions,
+    )
+    command = (
+        f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
+        f"--hidden {hidden} --pixels {pixels} "
+        + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
+        + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
+        + f"--aggregated {' '.join(map(str, aggregated))} "
+        f"--directions {directions} --prune {prune}" + (" --aggregate-cosine" if aggregate_cosine else "")
+    )
+    return fit(
+        model_name,
+        registry.models_dir(),
+        spec,
+        middlebury_root,
+        scenes,
+        minutes,
+        hidden,
+        pixels,
+        seed=seed,
+        cache=cache,
+        check_scenes=check_scenes,
+        middlebury_pixels=middlebury_pixels,
+        command=command,
+        log=log,
+    )
+
+
+def fit(
+    model_name: str,
+    root: Path,
+    spec: FusionSpec,
+    middlebury_root: str | None,
+    scenes: int,
+    minutes: float,
+    hidden: int,
+    pixels: int,
+    seed: int = 0,
+    cache: str | None = None,
+    check_scenes: int = 4,
+    middlebury_pixels: int | None = None,
+    extra: Sequence[StereoSample] = (),
+    extra_pixels: int | None = None,
+    command: str = "",
+    log=print,
+) -> dict:
+    """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
+    features (the base's recipe, ``spec``), adding ``extra`` pseudo-labelled pairs to the scenes;
+    writes ``root/<name>-fusion.onnx``, records it in the card (replacing an earlier fusion
+    graph) and returns the card's ``fusion`` entry."""
     import torch
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    card = registry.get(model_name)
+    card = registry.get(model_name, root)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
-    spec = FusionSpec(aggregated=aggregated, directions=directions, prune=prune, aggregate_cosine=aggregate_cosine)
     if cache and Path(cache).is_file():
         with np.load(cache, allow_pickle=False) as z:
             x, y, names = z["x"], z["y"], [str(v) for v in z["names"]]
         log(f"samples from {cache}")
     else:
-        x, y, names = collect(card, middlebury_root, scenes, rng, spec, pixels, middlebury_pixels, log=log)
+        x, y, names = collect(
+            card, middlebury_root, scenes, rng, spec, pixels, middlebury_pixels, extra, extra_pixels, log=log
+        )
         if cache:
             np.savez(cache, x=x, y=y, names=np.array(names))
     t_collect = time.perf_counter() - t0
@@ -343,8 +415,7 @@ def fuse(
     model = train_classifier(x, y, hidden, minutes, seed, log=log)
     check = evaluate_wta(card, model, spec, generated_scenes(check_scenes, SEED_CHECK, SEED_CHECK + 1, (256, 320)), rng)
     log(f"winner-take-all D1 on {check_scenes} generated check scenes: {check}")
-    root = registry.models_dir()
-    path = root / f"{model_name}-fusion.onnx"
+    path = Path(root) / f"{model_name}-fusion.onnx"
     export_classifier(model, path, x.shape[1])
     # parity of the exported graph against the module
     from service.inference import sessions
@@ -354,8 +425,10 @@ def fuse(
         ref = model(torch.from_numpy(probe)).numpy()
     got = sessions.run(sessions.get_session(path, 1), {"inputs": probe})[0]
     parity = float(np.abs(got - ref).max())
-    card_path = root / f"{model_name}.card.json"
+    card_path = card_schema.card_path(root, model_name)
     doc = card_schema.load(card_path)
+    if doc.fusion is not None and doc.fusion.file != path.name:  # an inherited graph, replaced
+        doc.files.pop(doc.fusion.file, None)
     doc.record_file(path)
     doc.fusion = card_schema.FusionEntry.model_validate(
         {
@@ -363,7 +436,7 @@ def fuse(
             **spec.as_card(),
             # paths of the matcher's SGM over the fused cost: 4 measured better than 8 (the aggregated
             # inputs carry 8 paths already; README, "Learned cost fusion")
-            "sgm_directions": sgm_directions,
+            "sgm_directions": spec.sgm_directions or 4,
             "hidden": [hidden, hidden],
             "trained_on": names,
             "cells": int(x.shape[0]),
@@ -373,14 +446,7 @@ def fuse(
             "check_scenes": f"{check_scenes} generated (aerial seed {SEED_CHECK}, "
             f"warped seed {SEED_CHECK + 1}), level 0",
             "parity_max_abs": parity,
-            "command": (
-                f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
-                f"--hidden {hidden} --pixels {pixels} "
-                + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
-                + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
-                + f"--aggregated {' '.join(map(str, aggregated))} "
-                f"--directions {directions} --prune {prune}" + (" --aggregate-cosine" if aggregate_cosine else "")
-            ),
+            "command": command,
             "date": _dt.date.today().isoformat(),
         }
     )

@@ -12,7 +12,7 @@ import tifffile  # noqa: E402
 
 from service.inference import registry  # noqa: E402
 from service.inference.card import sha256_file  # noqa: E402
-from training.adaptation import adapt  # noqa: E402
+from training.adaptation import FusionRecipe, adapt  # noqa: E402
 from training.data.procedural import AerialSceneConfig, aerial_scene  # noqa: E402
 
 
@@ -36,7 +36,9 @@ def test_adapting_writes_a_model_the_cli_uses_and_a_rerun_resumes(manifest, tmp_
     out = tmp_path / "adapted"
     lines: list[str] = []
     quick = {"batch": 2}
-    adapt(manifest, "msaff", out, "mine", steps=2, generated_share=0.2, int8=False, overrides=quick, log=lines.append)
+    recipe = FusionRecipe(scenes=2, minutes=0.05, pixels=1500, middlebury_pixels=0, check_scenes=1, pseudo_pixels=1500)
+    kw = {"generated_share": 0.2, "int8": False, "overrides": quick, "fusion": recipe, "log": lines.append}
+    adapt(manifest, "msaff", out, "mine", steps=2, refit_fusion=True, **kw)
     card = registry.get("mine", out)  # every file's SHA-256 checks
     doc = json.loads((out / "mine.card.json").read_text())
     ad = doc["training"]["adaptation"]
@@ -47,7 +49,11 @@ def test_adapting_writes_a_model_the_cli_uses_and_a_rerun_resumes(manifest, tmp_
     for st in ad["pseudo_labels"]:
         assert 0 < st["kept"] <= st["agreeing"] <= st["consistent"] <= st["pixels"] == 160 * 224
     assert ad["steps"] == 2 and doc["training"]["initialised_from"]["sha256"] == shipped.sha256["msaff.onnx"]
-    assert "fused" in card.similarities  # the base's fusion classifier came along
+    # the fusion classifier was fitted again on the adapted features, the pseudo-labels among its data
+    assert "fused" in card.similarities and card.fusion is not None and card.fusion.name == "mine-fusion.onnx"
+    assert "msaff-fusion.onnx" not in doc["files"] and "fusion" not in doc["training"]["inherited_from_base"]
+    assert {"pseudo/p0", "pseudo/p1"} <= set(doc["fusion"]["trained_on"]) and doc["fusion"]["steps"] > 0
+    assert doc["fusion"]["windows"] == shipped.card["fusion"]["windows"]
     # the command line matches with it
     from service.cli import main
 
@@ -61,10 +67,14 @@ def test_adapting_writes_a_model_the_cli_uses_and_a_rerun_resumes(manifest, tmp_
     # a rerun with more steps keeps the labels and resumes the run
     monkeypatch.delenv("DEEPSIM_MODELS_DIR")
     lines.clear()
-    adapt(manifest, "msaff", out, "mine", steps=3, generated_share=0.2, int8=False, overrides=quick, log=lines.append)
+    adapt(manifest, "msaff", out, "mine", steps=3, **kw)
     assert sum("labels kept from an earlier run" in line for line in lines) == 2
     assert any("resumed" in line and "step 2" in line for line in lines)
-    assert json.loads((out / "mine.card.json").read_text())["training"]["adaptation"]["steps"] == 3
+    again = json.loads((out / "mine.card.json").read_text())
+    assert again["training"]["adaptation"]["steps"] == 3
+    # by default the base's fusion classifier comes along unchanged
+    assert again["fusion"]["file"] == "msaff-fusion.onnx" and "fusion" in again["training"]["inherited_from_base"]
+    assert registry.get("mine", out).fusion.read_bytes() == shipped.fusion.read_bytes()
 
 
 def test_adapting_refuses_a_name_it_would_overwrite_and_an_unknown_base(manifest, tmp_path):
