@@ -99,7 +99,7 @@ def run(size: int, disp_min: int, disp_max: int, model: str, budget: float | Non
         "s_per_mp": round(wall / (size**2 / 1e6), 2),
         "estimated_seconds": estimate["seconds"],
         "d1": round(d1, 2),
-        "levels": [(lv["index"], lv["widest_band"], lv["capped_pixels"]) for lv in meta["levels"]],
+        "levels": [(lv["index"], lv["widest_band"], lv["capped_pixels"], lv.get("strips")) for lv in meta["levels"]],
     }
 
 
