@@ -35,8 +35,9 @@ TYPICAL_ROW_BAND = 96
 #: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
 #: project's 2-CPU machines (``python -m benchmarks.learned_speed``)
 SECONDS_PER_MP = {"ncc": 15.0, "cosine": 25.0, "mlp": 90.0, "fused": 50.0}
-#: the share of a level's time its upward pass adds when it runs in several strips
-UPWARD_PASS_SHARE = 0.35
+#: the share of a level's time its upward pass adds, net of the narrower margins, when it runs in
+#: several strips (``python -m benchmarks.memory_large --sizes 2048`` before and after the pass)
+UPWARD_PASS_SHARE = 0.05
 
 
 @dataclass
