@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from service import __version__
+from service.core import allocator
 from service.core.request import Label, MatchParams, MatchRequest, RequestError, check_range, default_range
 from service.inference import registry
 from service.io import images, outputs, preview
@@ -115,7 +116,8 @@ def estimate_match(
 class Pair:
     """A pair as the matcher takes it: grey images normalised together (0..1), valid masks."""
 
-    left: images.Image
+    #: the left image's header (its native samples are not kept)
+    left: images.Header
     left_grey: np.ndarray
     right_grey: np.ndarray
     left_valid: np.ndarray
@@ -148,7 +150,7 @@ def read_pair(
             "right", f"left is {left.data.dtype} but right is {right.data.dtype}; the pair must have one sample type"
         )
     l_img, r_img = images.normalise_pair(left.data, right.data, lv, rv)
-    return Pair(left, l_img, r_img, lv, rv)
+    return Pair(left.header, l_img, r_img, lv, rv)
 
 
 def run_match(
@@ -165,18 +167,24 @@ def run_match(
     field names in errors (``service.core.request.cli_flag`` for the command line).
     """
     config, card = _config_and_card(req, config)
+    allocator.return_large_blocks()  # the peak follows what the match holds (service.pipeline.memory)
     t0 = time.perf_counter()
     pair = read_pair(req.left, req.right, req.left_mask, req.right_mask, max_pixels)
-    left, l_img, r_img, lv, rv = pair.left, pair.left_grey, pair.right_grey, pair.left_valid, pair.right_valid
+    left, lv, rv = pair.left, pair.left_valid, pair.right_valid
+    l_img = pair.left_grey if req.preview else None
     disp_min, disp_max = resolve_range(left.shape[1], req.disp_min, req.disp_max, label)
     t_read = time.perf_counter() - t0
-    result = match(l_img, r_img, disp_min, disp_max, lv, rv, config, progress)
+    # match() holds the only references to the grey images (the preview's excepted), so it
+    # frees them once its pyramid is built
+    grey = [pair.left_grey, pair.right_grey]
+    del pair
+    result = match(grey.pop(0), grey.pop(0), disp_min, disp_max, lv, rv, config, progress)
     meta = metadata(req, config, result, left, disp_min, disp_max, card)
     meta["timings_s"]["read"] = round(t_read, 4)
     t = time.perf_counter()
     outputs.write_outputs(req.out_dir, result.disparity, result.similarity, result.occlusion, meta, left.geo_tags)
     meta["timings_s"]["write"] = round(time.perf_counter() - t, 4)
-    if req.preview:
+    if l_img is not None:
         t = time.perf_counter()
         title = f"{config.model}" + (f" {config.similarity}" if card else "") + f", range {disp_min}..{disp_max}"
         preview.render(
@@ -193,7 +201,7 @@ def metadata(
     req: MatchRequest,
     config: MatchConfig,
     result: MatchResult,
-    left: images.Image,
+    left: images.Header,
     disp_min: int,
     disp_max: int,
     card: registry.ModelCard | None = None,
@@ -209,7 +217,7 @@ def metadata(
             "left_mask": req.left_mask,
             "right_mask": req.right_mask,
             "size": {"width": left.shape[1], "height": left.shape[0]},
-            "dtype": str(left.data.dtype),
+            "dtype": str(left.dtype),
         },
         "model": {
             "name": config.model,

@@ -55,6 +55,21 @@ class Image:
     def shape(self) -> tuple[int, int]:
         return self.data.shape
 
+    @property
+    def header(self) -> Header:
+        return Header(self.path, self.data.shape, self.data.dtype, self.geo_tags, self.nodata)
+
+
+@dataclass(frozen=True)
+class Header:
+    """What an image says of itself, without its samples (kept once they are normalised)."""
+
+    path: str
+    shape: tuple[int, int]
+    dtype: np.dtype
+    geo_tags: list[tuple]
+    nodata: float | None
+
 
 def _read_tiff(path: Path) -> tuple[np.ndarray, list[tuple], float | None]:
     with tifffile.TiffFile(path) as tif:
@@ -231,10 +246,18 @@ def _normalise(
 ) -> list[np.ndarray]:
     """``images`` of one sample type mapped to float32 grey with one mapping (see ``normalise``)."""
     if images[0].dtype == np.uint8:
-        return [im.astype(np.float32) / np.float32(255.0) for im in images]
-    vals = np.concatenate([im[m] if m is not None else im.ravel() for im, m in zip(images, masks)])
-    if vals.size == 0:
-        return [np.zeros(im.shape, np.float32) for im in images]
-    lo, hi = np.percentile(vals, [low_pct, high_pct])
-    scale = np.float32(float(hi - lo) if hi > lo else 1.0)
-    return [((im.astype(np.float32) - np.float32(lo)) / scale).astype(np.float32) for im in images]
+        lo, scale = 0.0, np.float32(255.0)
+    else:
+        vals = np.concatenate([im[m] if m is not None else im.ravel() for im, m in zip(images, masks)])
+        if vals.size == 0:
+            return [np.zeros(im.shape, np.float32) for im in images]
+        lo, hi = np.percentile(vals, [low_pct, high_pct])
+        scale = np.float32(float(hi - lo) if hi > lo else 1.0)
+        del vals
+    out = []
+    for im in images:  # in place: one float32 image at a time beside the native ones
+        grey = im.astype(np.float32)
+        grey -= np.float32(lo)
+        grey /= scale
+        out.append(grey)
+    return out

@@ -2,16 +2,35 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
 
+#: the largest |disparity| (level pixels) whose intervals are held as int16: sums and widths of
+#: two bounds stay inside int16
+INT16_REACH = 2**14 - 1
+
+
+def interval_dtype(disp_min: int, disp_max: int) -> type[np.signedinteger]:
+    """int16 for a level whose range fits ``INT16_REACH`` (half the bytes of the level's two
+    interval arrays, the largest it holds after its images), else int32."""
+    return np.int16 if max(abs(disp_min), abs(disp_max)) <= INT16_REACH else np.int32
+
 
 def upsample_disparity(disp: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Disparity of a level 1/2^(k+1) brought to level 1/2^k: nearest x2 in the plane, values x2."""
-    up = np.repeat(np.repeat(disp, 2, axis=0), 2, axis=1)[: shape[0], : shape[1]]
-    if up.shape != shape:
-        up = np.pad(up, ((0, shape[0] - up.shape[0]), (0, shape[1] - up.shape[1])), mode="edge")
-    return (2.0 * up).astype(np.float32)
+    """Disparity of a level 1/2^(k+1) brought to level 1/2^k: nearest x2 in the plane, values x2
+    (float32; rows and columns beyond twice the coarse size repeat the last ones)."""
+    need = (math.ceil(shape[0] / 2), math.ceil(shape[1] / 2))
+    src = 2.0 * disp[: need[0], : need[1]].astype(np.float32)
+    if src.shape != need:
+        src = np.pad(src, ((0, need[0] - src.shape[0]), (0, need[1] - src.shape[1])), mode="edge")
+    up = np.empty(shape, np.float32)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            part = up[dy::2, dx::2]
+            part[...] = src[: part.shape[0], : part.shape[1]]
+    return up
 
 
 def propagate(
@@ -22,7 +41,7 @@ def propagate(
     dilate_disp: int = 7,
     dilate_plane: int = 3,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel search interval [lo, hi] (int32, inclusive) at the finer level.
+    """Per-pixel search interval [lo, hi] (inclusive, ``interval_dtype``) at the finer level.
 
     The coarse disparity (NaN where it has none) is upsampled x2, then the interval is
     [min - dilate_disp, max + dilate_disp] over a (2 * dilate_plane + 1)^2 neighbourhood,
@@ -33,18 +52,27 @@ def propagate(
     up = upsample_disparity(coarse_disp, shape)
     size = 2 * dilate_plane + 1
     missing = np.isnan(up)
-    low = minimum_filter(np.where(missing, np.inf, up), size=size, mode="nearest")
-    high = maximum_filter(np.where(missing, -np.inf, up), size=size, mode="nearest")
-    none = ~np.isfinite(low)
+    up[missing] = np.inf
+    low = minimum_filter(up, size=size, mode="nearest")
+    up[missing] = -np.inf
+    del missing
+    high = maximum_filter(up, size=size, mode="nearest")
+    del up
+    none = np.isinf(low)
     if none.all():
         low[:] = disp_min
         high[:] = disp_max
     elif none.any():
         iy, ix = distance_transform_edt(none, return_distances=False, return_indices=True)
-        low = low[iy, ix]
-        high = high[iy, ix]
-    lo = np.floor(low).astype(np.int32) - dilate_disp
-    hi = np.ceil(high).astype(np.int32) + dilate_disp
-    np.clip(lo, disp_min, disp_max, out=lo)
-    np.clip(hi, disp_min, disp_max, out=hi)
-    return lo, hi
+        low[none] = low[iy[none], ix[none]]
+        high[none] = high[iy[none], ix[none]]
+        del iy, ix
+    del none
+    dtype = interval_dtype(disp_min, disp_max)
+    bounds = []
+    for value, rounding, shift in ((low, np.floor, -dilate_disp), (high, np.ceil, dilate_disp)):
+        rounding(value, out=value)
+        value += shift
+        np.clip(value, disp_min, disp_max, out=value)
+        bounds.append(value.astype(dtype))
+    return bounds[0], bounds[1]

@@ -26,7 +26,7 @@ from service.errors import InputError
 from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
-from service.pipeline.intervals import propagate
+from service.pipeline.intervals import interval_dtype, propagate
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, PathState, Penalties, aggregate_blocks, vertical_states
 from service.pipeline.validation import fill_invalid, left_right_check
 from service.pipeline.volume import INVALID, INVALID_THRESHOLD, ROW_BLOCK, RowBlock, block_spans
@@ -197,8 +197,8 @@ def match(
         )
     shape = left.shape
     check_range(shape[1], disp_min, disp_max)
-    lv = np.ones(shape, bool) if left_valid is None else left_valid.astype(bool)
-    rv = np.ones(shape, bool) if right_valid is None else right_valid.astype(bool)
+    lv = np.ones(shape, bool) if left_valid is None else np.asarray(left_valid, bool)
+    rv = np.ones(shape, bool) if right_valid is None else np.asarray(right_valid, bool)
     if not lv.any():
         raise InputError("the left image has no valid pixel (all nodata)")
     if not rv.any():
@@ -211,8 +211,9 @@ def match(
     timings: dict[str, float] = defaultdict(float)
     t0 = time.perf_counter()
     top = plan[0].index
-    pyr_l = pyramid.build(left, lv, top)
-    pyr_r = pyramid.build(right, rv, top)
+    pyr: list[list | None] = [pyramid.build(left, lv, top), pyramid.build(right, rv, top)]
+    # the pyramid holds what the levels need: the caller's images go when the caller lets them
+    del left, right
     timings["pyramid"] += time.perf_counter() - t0
     # Work is roughly proportional to pixels x band: coarse levels weigh little.
     weights = np.array([lvl.shape[0] * lvl.shape[1] for lvl in plan], float)
@@ -221,11 +222,13 @@ def match(
     disp = disp_r = None
     out = None
     for i, lvl in enumerate(plan):
-        img_l, ok_l = pyr_l[lvl.index]
-        img_r, ok_r = pyr_r[lvl.index]
+        (img_l, ok_l), (img_r, ok_r) = (p[lvl.index] for p in pyr)  # type: ignore[index]
+        for p in pyr:  # each level is read once: the level's own locals hold it from here
+            p[lvl.index] = None  # type: ignore[index]
         if disp is None:
-            lo = np.full(lvl.shape, lvl.disp_min, np.int32)
-            hi = np.full(lvl.shape, lvl.disp_max, np.int32)
+            dtype = interval_dtype(lvl.disp_min, lvl.disp_max)
+            lo = np.full(lvl.shape, lvl.disp_min, dtype)
+            hi = np.full(lvl.shape, lvl.disp_max, dtype)
             lo_r, hi_r = lo.copy(), hi.copy()
         else:
             t = time.perf_counter()
@@ -233,6 +236,7 @@ def match(
             assert disp_r is not None  # set with disp by the level above
             lo, hi = propagate(disp, *args)
             lo_r, hi_r = propagate(disp_r, *args)
+            disp = disp_r = out = None  # the coarser level's maps, read for the last time
             timings["intervals"] += time.perf_counter() - t
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
@@ -262,11 +266,13 @@ def match(
         disp, disp_r = out[0], out[4]
         if trace is not None:
             trace.append({"index": lvl.index, "lo": lo, "hi": hi, "valid": ok_l, "disparity": disp})
+        # nothing of this level but its maps is needed by the next one
+        del views, cost, cost_r, img_l, img_r, ok_l, ok_r, lo, hi, lo_r, hi_r
     assert out is not None
     disp, sim, occ, mism = out[:4]
     if progress:
         progress(1.0, "done")
-    return MatchResult(disp, sim, occ.astype(np.uint8), mism, plan, dict(timings))
+    return MatchResult(disp, sim, occ.view(np.uint8), mism, plan, dict(timings))
 
 
 def learned_level_set(config: MatchConfig) -> set[int]:
@@ -597,7 +603,7 @@ def _match_level(
     """Disparity, similarity, occlusion, mismatch of the left view, the right view's disparity
     and the number of row strips of one level, computed in row strips. At the ``last``
     (full-resolution) level nothing reads the right disparity after the left-right check, so it
-    is not filled or filtered."""
+    is neither filled, filtered nor kept (None)."""
     left, right = views
     w = left.guide.shape[1]
     row_band = np.maximum(left.row_span, right.row_span)
@@ -635,7 +641,8 @@ def _match_strips(
     left, right = views
     h, w = left.guide.shape
     disp = np.empty((h, w), np.float32)
-    disp_r = np.empty((h, w), np.float32)
+    # the right view's map feeds the next level only
+    disp_r = None if last else np.empty((h, w), np.float32)
     sim = np.zeros((h, w), np.float32)
     occ = np.zeros((h, w), bool)
     mism = np.zeros((h, w), bool)
@@ -677,7 +684,8 @@ def _match_strips(
             dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, right.guide[ext][:, ::-1], config)
         s = _similarity_at(vol, d, left.cost)
         disp[r0:r1] = d[core]
-        disp_r[r0:r1] = dr[core]
+        if disp_r is not None:
+            disp_r[r0:r1] = dr[core]
         sim[r0:r1] = np.clip(s[core], 0.0, 1.0)
         occ[r0:r1] = o[core] & ok[core]
         mism[r0:r1] = m[core] & ok[core]
@@ -685,7 +693,7 @@ def _match_strips(
         progress(r1 / h, "level")
     t = time.perf_counter()
     fill_missing(disp, left.valid, left.prior)
-    if not last:
+    if disp_r is not None:
         fill_missing(disp_r, right.valid[:, ::-1], lambda rows: right.prior(rows)[:, ::-1])
     timings["validation"] += time.perf_counter() - t
     return disp, sim, occ, mism, disp_r, len(strips)

@@ -22,9 +22,10 @@ from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 BASE_MB = 60.0
 #: a learned model's sessions and their arenas (MiB)
 LEARNED_FIXED_MB = 250.0
-#: whole-image bytes per full-resolution pixel of an NCC match: the pair (native, float32, masks),
-#: the pyramid, a level's intervals, the NCC statistics of both views and the output maps
-WHOLE_BYTES_PER_PIXEL = 90.0
+#: whole-image bytes per full-resolution pixel of an NCC match at its finest level: both views'
+#: masks and nodata-filled images, their int16 intervals and the output maps (about 28), and what
+#: the allocator keeps of the levels and the reading before them (``service.core.allocator``)
+WHOLE_BYTES_PER_PIXEL = 50.0
 #: bytes per level pixel of the whole-level features of both views (float32, 64 channels), held
 #: for learned levels up to ``WHOLE_FEATURE_SIDE`` px per side
 LEARNED_BYTES_PER_LEVEL_PIXEL = 2 * 64 * 4 + 200.0
@@ -35,8 +36,9 @@ TYPICAL_ROW_BAND = 96
 #: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
 #: project's 2-CPU machines (``python -m benchmarks.learned_speed``)
 SECONDS_PER_MP = {"ncc": 15.0, "cosine": 25.0, "mlp": 90.0, "fused": 50.0}
-#: the share of a level's time its upward pass adds, net of the narrower margins, when it runs in
-#: several strips (``python -m benchmarks.memory_large --sizes 2048`` before and after the pass)
+#: the share of a level's time its upward pass adds when it runs in several strips, beside the
+#: rows of the strips' margins (``python -m benchmarks.memory_large --sizes 2048``, before and
+#: after the pass)
 UPWARD_PASS_SHARE = 0.05
 
 
@@ -98,7 +100,8 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
     per_cell, per_pixel = _cost_bytes(config) if config.model != "ncc" else (0, 0)
     levels, peak = [], 0.0
-    multi_strip_pixels = 0
+    # each level's pixels, weighted by the rows its strips compute (margins) and the upward pass
+    work = 0.0
     for i, lvl in enumerate(plan):
         h, w = lvl.shape
         band = min(lvl.disp_max - lvl.disp_min + 1 if i == 0 else TYPICAL_ROW_BAND, config.max_band)
@@ -109,17 +112,18 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
         # the upward paths' states at the strips' edges, in memory up to SEAM_SHARE of the budget
         seams = min(seam_bytes(len(strips), w, band, config.directions), SEAM_SHARE * config.memory_budget_mb * 2**20)
         level_mb = (strip_mb + seams) / 2**20
-        if len(strips) > 1:
-            multi_strip_pixels += h * w
+        computed = sum(e1 - e0 for _, _, e0, e1 in strips) / h
+        work += h * w * computed * (1 + UPWARD_PASS_SHARE if len(strips) > 1 else 1)
         if is_learned and max(h, w) <= WHOLE_FEATURE_SIDE:
             level_mb += LEARNED_BYTES_PER_LEVEL_PIXEL * h * w / 2**20
         levels.append(LevelEstimate(lvl.index, (h, w), lvl.matcher, band, len(strips), fixed + whole + level_mb))
         peak = max(peak, fixed + whole + level_mb)
     finest = plan[-1].matcher
     kind = "ncc" if finest == "ncc" else config.similarity
+    # a level cut into strips computes its margins' rows too, and its costs and upward paths
+    # once more (``_upward_states``)
     seconds = SECONDS_PER_MP.get(kind, SECONDS_PER_MP["ncc"]) * h0 * w0 / 1e6
-    # levels cut into strips compute their costs and upward paths once more (``_upward_states``)
-    seconds *= 1 + UPWARD_PASS_SHARE * multi_strip_pixels / sum(lv.shape[0] * lv.shape[1] for lv in plan)
+    seconds *= work / sum(lv.shape[0] * lv.shape[1] for lv in plan)
     return Estimate(peak, seconds, levels)
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from service.pipeline.intervals import propagate
+from service.pipeline.intervals import interval_dtype, propagate, upsample_disparity
 from service.pipeline.matcher import MatchConfig, match
 from service.pipeline.pyramid import coarsest_level, plan_levels
 from service.synthetic import Plane, random_dot_scene, render
@@ -96,6 +96,25 @@ def test_propagate_window_and_clipping():
     nan = np.full((4, 4), np.nan, np.float32)
     lo, hi = propagate(nan, (8, 8), -5, 5)
     assert (lo == -5).all() and (hi == 5).all()
+
+
+def test_upsample_is_nearest_times_two_with_edge_rows():
+    rng = np.random.default_rng(3)
+    coarse = rng.normal(0, 5, (5, 7)).astype(np.float32)
+    coarse[1, 2] = np.nan
+    for shape in ((10, 14), (9, 13), (12, 16), (3, 4)):  # even, odd, beyond twice the coarse, smaller
+        ref = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)[: shape[0], : shape[1]]
+        ref = np.pad(ref, ((0, shape[0] - ref.shape[0]), (0, shape[1] - ref.shape[1])), mode="edge")
+        np.testing.assert_array_equal(upsample_disparity(coarse, shape), 2 * ref)
+
+
+def test_intervals_are_int16_where_the_range_allows():
+    coarse = np.full((4, 4), 3.0, np.float32)
+    lo, hi = propagate(coarse, (8, 8), -300, 300)
+    assert lo.dtype == hi.dtype == np.int16
+    assert interval_dtype(-(2**14), 10) == np.int32
+    lo, hi = propagate(coarse * 4000, (8, 8), -(2**15), 2**15)
+    assert lo.dtype == np.int32 and (lo == 24000 - 7).all() and (hi == 24000 + 7).all()
 
 
 def test_plan_levels():
