@@ -19,13 +19,13 @@ from service.pipeline import pyramid
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 
 #: interpreter, NumPy, SciPy, onnxruntime and the image libraries, loaded (MiB)
-BASE_MB = 60.0
+BASE_MB = 105.0
 #: a learned model's sessions and their arenas (MiB)
 LEARNED_FIXED_MB = 250.0
 #: whole-image bytes per full-resolution pixel of an NCC match at its finest level: both views'
 #: masks and nodata-filled images, their int16 intervals and the output maps (about 28), and what
 #: the allocator keeps of the levels and the reading before them (``service.core.allocator``)
-WHOLE_BYTES_PER_PIXEL = 50.0
+WHOLE_BYTES_PER_PIXEL = 33.0
 #: bytes per level pixel of the whole-level features of both views (float32, 64 channels), held
 #: for learned levels up to ``WHOLE_FEATURE_SIDE`` px per side
 LEARNED_BYTES_PER_LEVEL_PIXEL = 2 * 64 * 4 + 200.0
