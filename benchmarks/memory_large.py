@@ -6,6 +6,7 @@ along them and a nodata band in the right image, as satellite epipolar pairs hav
 own peak RSS (getrusage). Run:
 
     python -m benchmarks.memory_large [--sizes 4096 10000] [--nodata] [--model ncc] [--memory-mb MB]
+    python -m benchmarks.memory_large --sizes 1024 --model msaff --similarity fused --learned-levels 0
     python -m benchmarks.memory_large --calibrate   # the sizes behind service.pipeline.memory's constants
 """
 
@@ -47,7 +48,16 @@ def make_pair(folder: Path, size: int, nodata: bool) -> None:
     subprocess.run([sys.executable, "-c", code, str(folder)], check=True)
 
 
-def run(size: int, disp_min: int, disp_max: int, model: str, budget: float | None, nodata: bool) -> dict:
+def run(
+    size: int,
+    disp_min: int,
+    disp_max: int,
+    model: str,
+    budget: float | None,
+    nodata: bool,
+    similarity: str | None = None,
+    learned_levels: str | None = None,
+) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         make_pair(folder, size, nodata)
@@ -64,6 +74,10 @@ def run(size: int, disp_min: int, disp_max: int, model: str, budget: float | Non
         ]
         if budget is not None:
             args += ["--memory-mb", str(budget)]
+        if similarity is not None:
+            args += ["--similarity", similarity]
+        if learned_levels is not None:
+            args += ["--learned-levels", learned_levels]
         est = subprocess.run(
             [sys.executable, "-m", "service.cli", *args, "--estimate"], check=True, capture_output=True, text=True
         )
@@ -89,7 +103,8 @@ def run(size: int, disp_min: int, disp_max: int, model: str, budget: float | Non
         meta = json.loads((folder / "out" / "metadata.json").read_text())
     return {
         "size": size,
-        "model": model,
+        "model": model if similarity is None else f"{model}/{similarity}",
+        "learned_levels": learned_levels,
         "nodata": nodata,
         "budget_mb": budget,
         "peak_mb": round(peak),
@@ -109,6 +124,8 @@ def main() -> None:
     ap.add_argument("--disp-min", type=int, default=-64)
     ap.add_argument("--disp-max", type=int, default=64)
     ap.add_argument("--model", default="ncc", help="ncc or a shipped model (learned levels)")
+    ap.add_argument("--similarity", help="the learned similarity (default: the model card's)")
+    ap.add_argument("--learned-levels", help="the learned levels, as deepsim match takes them (e.g. 0)")
     ap.add_argument("--memory-mb", type=float, help="strip budget (default: the matcher's)")
     ap.add_argument("--nodata", action="store_true", help="ragged nodata borders and a right-only nodata band")
     ap.add_argument("--calibrate", action="store_true", help="the calibration runs (NCC, several sizes and budgets)")
@@ -119,7 +136,8 @@ def main() -> None:
         else [(s, args.disp_min, args.disp_max, args.memory_mb) for s in args.sizes]
     )
     for size, lo, hi, budget in cases:
-        print(json.dumps(run(size, lo, hi, args.model, budget, args.nodata)), flush=True)
+        row = run(size, lo, hi, args.model, budget, args.nodata, args.similarity, args.learned_levels)
+        print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":

@@ -3,19 +3,18 @@
 Each level is processed in row strips with margins, so the cost volumes and SGM's work arrays
 are bounded by ``memory_budget_mb``; the level's images, intervals, learned features and output
 maps are held whole and grow with the image. Strips do not change results: SGM's vertical paths
-cross them with their state (``_upward_states``, ``aggregate_blocks``' ``enter``), and what
+cross them with their state (``_upward_states``, ``aggregate_blocks``' ``enter``), a cost that
+reads rows beyond a strip is told the strips ahead (``MatchingCost.plan_rows``), and what
 follows SGM reads rows within the margins only. Disparity sign: left (x, y) <-> right (x - d, y).
 """
 
 from __future__ import annotations
 
-import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
@@ -27,6 +26,7 @@ from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
 from service.pipeline.intervals import interval_dtype, propagate
+from service.pipeline.seams import SeamStore
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, PathState, Penalties, aggregate_blocks, vertical_states
 from service.pipeline.validation import fill_invalid, left_right_check
 from service.pipeline.volume import INVALID, INVALID_THRESHOLD, ROW_BLOCK, RowBlock, block_spans
@@ -465,63 +465,23 @@ def _wta(
     return vol, d, has, kept
 
 
-class SeamStore:
-    """The upward paths' states at the strips' lower edges (``_upward_states``), kept in memory
-    while they take at most ``SEAM_SHARE`` of the strip budget, else written to a temporary
-    folder (removed with the store) and read back once each."""
-
-    def __init__(self, budget_bytes: float) -> None:
-        self.budget = SEAM_SHARE * budget_bytes
-        self.held = 0
-        self.memory: dict[int, PathState] = {}
-        self.folder: tempfile.TemporaryDirectory | None = None
-        self.on_disk: dict[int, int] = {}
-
-    def put(self, row: int, state: PathState) -> None:
-        size = state.values.nbytes
-        if self.held + size <= self.budget:
-            self.memory[row] = state
-            self.held += size
-            return
-        if self.folder is None:
-            self.folder = tempfile.TemporaryDirectory(prefix="deepsim-seams-")
-        np.save(Path(self.folder.name) / f"{row}.npy", state.values)
-        self.on_disk[row] = state.offset
-
-    def pop(self, row: int) -> PathState | None:
-        if row in self.memory:
-            state = self.memory.pop(row)
-            self.held -= state.values.nbytes
-            return state
-        if row in self.on_disk:
-            assert self.folder is not None
-            path = Path(self.folder.name) / f"{row}.npy"
-            state = PathState(np.load(path), self.on_disk.pop(row))
-            path.unlink()
-            return state
-        return None
-
-    def close(self) -> None:
-        if self.folder is not None:
-            self.folder.cleanup()
-            self.folder = None
-
-
-#: the share of the strip budget the upward states may hold in memory before they go to disk
-SEAM_SHARE = 0.125
-
-
 def _upward_states(
     view: _View, strips: list[tuple[int, int, int, int]], config: MatchConfig, timings: dict[str, float]
 ) -> SeamStore:
     """The upward paths' state at the row below each strip (``e1``), from one upward scan over
     the level's strip cores, bottom first: what each strip's upward paths enter with, so that
     strips give the sums of one pass over the level. Costs each cell's cost once more and the
-    upward paths twice; the states take at most ``SEAM_SHARE`` of the budget in memory (half
-    for each view), the rest waits on disk."""
+    upward paths twice; the states take at most ``seams.SEAM_SHARE`` of the budget in memory (half
+    for each view), the rest waits on disk. The view's cost is told the rows it will be asked for
+    first (``plan_rows``: the cores here, then the strips with their margins)."""
     want = {e1 for *_, e1 in strips if e1 < view.guide.shape[0]}
     other = view.other if view.penalties.edges else None
-    states = SeamStore(config.memory_budget_mb * 2**20 / 2)
+    budget = config.memory_budget_mb * 2**20 / 2
+    t = time.perf_counter()
+    cores = [slice(r0, r1) for r0, r1, _, _ in strips]
+    view.cost.plan_rows(view.lo, view.hi, cores + [slice(e0, e1) for *_, e0, e1 in strips], cores, budget)
+    timings["cost"] += time.perf_counter() - t
+    states = SeamStore(budget)
     state = None
     for r0, r1, _, _ in strips[::-1]:
         rows = slice(r0, r1)
@@ -624,6 +584,8 @@ def _match_level(
     finally:
         for store in up:
             store.close()
+        for view in views:
+            view.cost.end_rows()
 
 
 def _match_strips(

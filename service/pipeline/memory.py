@@ -82,13 +82,13 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     """The estimate for a pair of ``shape`` (H, W) and range [disp_min, disp_max] under
     ``config`` (a ``MatchConfig``; its model, similarity and learned levels resolved)."""
     from service.pipeline.matcher import (
-        SEAM_SHARE,
         learned_level_set,
         plan_strips,
         seam_bytes,
         strip_bytes,
         strip_margin,
     )
+    from service.pipeline.seams import SEAM_SHARE
 
     learned = learned_level_set(config)
     matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
@@ -111,6 +111,8 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
         strip_mb = max(strip_bytes(e1 - e0, w, band, pixel, cell) for _, _, e0, e1 in strips)
         # the upward paths' states at the strips' edges, in memory up to SEAM_SHARE of the budget
         seams = min(seam_bytes(len(strips), w, band, config.directions), SEAM_SHARE * config.memory_budget_mb * 2**20)
+        if is_learned and len(strips) > 1:  # the fused cost's aggregated inputs keep theirs too
+            seams += min(_cost_seam_bytes(config, len(strips), w, band), SEAM_SHARE * config.memory_budget_mb * 2**20)
         level_mb = (strip_mb + seams) / 2**20
         computed = sum(e1 - e0 for _, _, e0, e1 in strips) / h
         work += h * w * computed * (1 + UPWARD_PASS_SHARE if len(strips) > 1 else 1)
@@ -147,3 +149,14 @@ def _cost_bytes(config) -> tuple[int, int]:
 
         return strip_bytes_of(FusionSpec.from_card(registry.get(config.model)))
     return 0, LearnedCost.bytes_per_pixel
+
+
+def _cost_seam_bytes(config, strips: int, width: int, band: int) -> int:
+    """Path states the cost of a learned level keeps across a level's row strips (bytes): the
+    fused cost's SGM-aggregated inputs (``FusedCost.plan_rows``); none for the others."""
+    if config.similarity != "fused":
+        return 0
+    from service.inference import registry
+    from service.pipeline.matching_cost.fused import FusionSpec, seam_bytes_of
+
+    return seam_bytes_of(FusionSpec.from_card(registry.get(config.model)), strips, width, band)

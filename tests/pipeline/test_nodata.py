@@ -120,10 +120,10 @@ def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypa
     upward ones from a first upward pass (its states in memory or on disk, removed after)."""
     import tempfile
 
-    from service.pipeline import matcher
+    from service.pipeline import seams
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-    monkeypatch.setattr(matcher, "SEAM_SHARE", share)  # every state on disk, or all in memory
+    monkeypatch.setattr(seams, "SEAM_SHARE", share)  # every state on disk, or all in memory
     written = []
     real_save = np.save
     monkeypatch.setattr(np, "save", lambda path, a: (written.append(path), real_save(path, a)))
@@ -134,6 +134,56 @@ def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypa
     assert _strips(whole) == 1 and _strips(parts) > 2
     _same(whole, parts)
     assert bool(written) == on_disk and not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("budget, share, on_disk", [(0.6, 0.0, True), (3.0, 1.0, False)])
+def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_path, monkeypatch):
+    """The fused cost's SGM-aggregated NCC input crosses the strips as the matcher's SGM does
+    (its paths' states from a downward and an upward scan ahead, in memory or on disk), and its
+    winner-range inputs read the rows beyond each strip: the outputs are those of one strip."""
+    import tempfile
+
+    from service.pipeline import seams
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(seams, "SEAM_SHARE", share)
+    written = []
+    real_save = np.save
+    monkeypatch.setattr(np, "save", lambda path, a: (written.append(path), real_save(path, a)))
+    s, left, right, lv, rv = satellite_like(size=128, isolated=True)
+    gl, gr = _grey(left, lv, right, rv)
+    cfg = {"model": "msaff", "similarity": "fused", "learned_levels": (0,)}
+    whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024, **cfg))
+    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget, **cfg))
+    assert _strips(whole) == 1 and parts.levels[-1].strips > 2
+    _same(whole, parts)
+    assert bool(written) == on_disk and not list(tmp_path.iterdir())
+
+
+def test_seam_store_reads_each_state_as_often_as_it_was_put(tmp_path, monkeypatch):
+    """States go to disk beyond the store's share of the budget, come back unchanged as often
+    as they were put for, and nothing is left once read or closed."""
+    import tempfile
+
+    from service.pipeline.seams import SEAM_SHARE, SeamStore
+    from service.pipeline.sgm import PathState
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    a = PathState(np.arange(24, dtype=np.float32).reshape(2, 3, 4), 5)
+    b = PathState(-np.ones((2, 3, 4), np.float32), -7)
+    store = SeamStore(a.values.nbytes / SEAM_SHARE)  # room for one state in memory
+    store.put((0, 1, 9), a, reads=2)
+    store.put((0, -1, 9), b)
+    assert list(tmp_path.iterdir())  # b went to disk
+    for _ in range(2):
+        got = store.pop((0, 1, 9))
+        assert got is not None and got.offset == 5 and np.array_equal(got.values, a.values)
+    assert store.pop((0, 1, 9)) is None and store.held == 0
+    got = store.pop((0, -1, 9))
+    assert got is not None and got.offset == -7 and np.array_equal(got.values, b.values)
+    assert (0, -1, 9) not in store
+    store.close()
+    assert not list(tmp_path.iterdir())
 
 
 def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):

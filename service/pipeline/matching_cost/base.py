@@ -35,6 +35,20 @@ class MatchingCost(ABC):
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """Costs for image rows ``rows``; ``lo``/``hi`` (n_rows, W) int32, inclusive."""
 
+    def plan_rows(
+        self, lo: np.ndarray, hi: np.ndarray, requests: list[slice], chunks: list[slice], budget_bytes: float
+    ) -> None:
+        """Told before a level cut into row strips: its intervals ``lo``/``hi`` (H, W), the row
+        ranges ``volume`` will be asked for and ``chunks``, consecutive row ranges covering the
+        level, each within the strip budget. A cost whose value at a row reads other rows (the
+        fused cost's aggregated inputs) prepares here, so that each request gives the costs one
+        request of the whole level would; the others need nothing."""
+        return None
+
+    def end_rows(self) -> None:
+        """Release what ``plan_rows`` kept."""
+        return None
+
     def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
         """The costs of ``volume`` as row blocks, each on one band (what SGM works on); costs
         that can fill blocks directly override this."""

@@ -20,10 +20,17 @@ log-likelihood, -log sigmoid(logit), clipped and scaled (``NLL_SCALE``, ``NLL_CL
 
 ``fusion_inputs`` is the one definition of these inputs: the training of the classifier
 (``training.fusion``) calls it on the same banded volumes the matcher computes.
+
+A strip's inputs read rows beyond it: the aggregated volumes' vertical paths and the winner-range
+window. Told the strips of a level (``FusedCost.plan_rows``), the cost gives each strip the
+inputs of one pass over the level: the aggregated inputs' vertical paths enter with their state
+from a downward and an upward scan ahead, and each strip's inputs are computed on the rows the
+window reads too.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +41,9 @@ from service.inference.registry import ModelCard, ModelError
 from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
-from service.pipeline.volume import INVALID_THRESHOLD, BandedVolume
+from service.pipeline.seams import SeamStore
+from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, sums_volume, vertical_states
+from service.pipeline.volume import INVALID_THRESHOLD, BandedVolume, to_blocks
 
 #: NCC windows fused with the learned cosine (odd, pixels)
 FUSION_WINDOWS = (3,)
@@ -72,6 +81,15 @@ def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
     per_cell = 4 * (spec.costs + (2 if spec.aggregated else 0)) + 4 * input_count(spec.costs)
     per_pixel = LearnedCost.bytes_per_pixel + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel
     return per_cell, per_pixel
+
+
+def seam_bytes_of(spec: FusionSpec, strips: int, width: int, band: int) -> int:
+    """Memory of the aggregated inputs' path states a level of ``strips`` row strips keeps
+    (``FusedCost.plan_rows``, both views): each strip's core and margin requests enter with the
+    downward and the upward paths' state, (paths, K, W) float32 each."""
+    aggregated = len(spec.aggregated) + int(spec.aggregate_cosine)
+    paths = 3 if spec.directions == 8 else 1
+    return 2 * 4 * max(0, strips - 1) * aggregated * paths * band * width * 4
 
 
 def context_features(image: np.ndarray) -> np.ndarray:
@@ -138,9 +156,9 @@ def fusion_inputs(
 
     Besides each cost's cell value, cell minus best and margin and the left context, a cell has:
     its disparity's place between the lowest and highest winner of the last cost (the cosine)
-    over ``RANGE_WINDOW`` x ``RANGE_WINDOW`` pixels, in units of ``RANGE_SCALE`` px and clipped
-    to [-2, 2] (near a depth jump both surfaces' disparities are there, and a wide receptive
-    field prefers the nearer one), and the right image's edge distance at x - d.
+    among the pixels with candidates over ``RANGE_WINDOW`` x ``RANGE_WINDOW`` pixels, in units
+    of ``RANGE_SCALE`` px and clipped to [-2, 2] (near a depth jump both surfaces' disparities
+    are there, and a wide receptive field prefers the nearer one), and the right image's edge distance at x - d.
     """
     n, w, k = costs[0].shape
     valid = np.ones((n, w, k), bool)
@@ -167,11 +185,12 @@ def fusion_inputs(
         np.take(context[:, :, ch], pix, out=out[j + ch])
     j += CONTEXT_CHANNELS
     d = np.take(offset, pix) + band
-    winner = (offset + kbest).astype(np.float32)  # the last cost's (the cosine's) winners
+    # the last cost's (the cosine's) winners; a pixel without candidates has none and takes no
+    # part (its own inputs do not exist, and every candidate's window holds its own pixel)
+    winner = (offset + kbest).astype(np.float32)
     has = valid.any(axis=2)
-    winner[~has] = float(np.median(winner[has])) if has.any() else 0.0
-    wmin = minimum_filter(winner, RANGE_WINDOW, mode="nearest")
-    wmax = maximum_filter(winner, RANGE_WINDOW, mode="nearest")
+    wmin = minimum_filter(np.where(has, winner, np.float32(np.inf)), RANGE_WINDOW, mode="nearest")
+    wmax = maximum_filter(np.where(has, winner, np.float32(-np.inf)), RANGE_WINDOW, mode="nearest")
     np.clip((d - np.take(wmin, pix)) / RANGE_SCALE, -2.0, 2.0, out=out[j])
     np.clip((np.take(wmax, pix) - d) / RANGE_SCALE, -2.0, 2.0, out=out[j + 1])
     y = pix // w
@@ -272,6 +291,9 @@ class FusedCost(MatchingCost):
         self.sgm_directions = self.spec.sgm_directions
         self.source = mirrored_of  # the left view's cost, whose context images this one mirrors
         self.bytes_per_cell, self.bytes_per_pixel = strip_bytes_of(self.spec)
+        self.states: SeamStore | None = None
+        self.level_lo: np.ndarray | None = None
+        self.level_hi: np.ndarray | None = None
 
     @property
     def feature_seconds(self) -> float:
@@ -306,34 +328,95 @@ class FusedCost(MatchingCost):
             self.right_context = self.source.context[:, ::-1]
         self.right_edge = self.right_context[:, :, 2]
 
+    def _aggregated(self) -> list[tuple[int | None, Penalties]]:
+        """The aggregated inputs in order: (index into ``windows``, or None for the cosine;
+        their penalties)."""
+        todo: list[tuple[int | None, Penalties]] = [(i, Penalties(**self.spec.penalties)) for i in self.spec.aggregated]
+        if self.spec.aggregate_cosine:
+            todo.append((None, Penalties(**self.spec.cosine_penalties)))
+        return todo
+
+    def _directions(self) -> tuple[tuple[int, int], ...]:
+        return DIRECTIONS_8 if self.spec.directions == 8 else DIRECTIONS_4
+
+    def plan_rows(
+        self, lo: np.ndarray, hi: np.ndarray, requests: list[slice], chunks: list[slice], budget_bytes: float
+    ) -> None:
+        """Each request is computed on its rows and ``RANGE_WINDOW // 2`` more on either side
+        (the winner-range inputs read that far), and the SGM-aggregated inputs' vertical paths
+        enter it with their state at the rows beyond: from one downward and one upward scan of
+        those inputs over ``chunks``, here (their states in a ``SeamStore``)."""
+        self.end_rows()
+        self.level_lo, self.level_hi = lo, hi
+        n = lo.shape[0]
+        spans = [self._extended(r, n) for r in requests]
+        down = Counter(a - 1 for a, _ in spans if a > 0)
+        up = Counter(b for _, b in spans if b < n)
+        self.states = SeamStore(budget_bytes)
+        for j, (source, pen) in enumerate(self._aggregated()):
+            for step, want, order in ((1, down, chunks), (-1, up, chunks[::-1])):
+                state = None
+                for c in order:
+                    vol = self._source_volume(source, c, lo[c], hi[c])
+                    edge = c.stop - 1 if step > 0 else c.start
+                    mine = {r for r in want if c.start <= r < c.stop}
+                    got = vertical_states(
+                        to_blocks(vol), pen, self.guide, self._directions(), None, c.start, step, state, mine | {edge}
+                    )
+                    state = got.get(edge)
+                    for r in mine:
+                        self.states.put((j, step, r), got[r], want[r])
+
+    def end_rows(self) -> None:
+        if self.states is not None:
+            self.states.close()
+        self.states = None
+        self.level_lo = self.level_hi = None
+
+    @staticmethod
+    def _extended(rows: slice, n: int) -> tuple[int, int]:
+        h = RANGE_WINDOW // 2
+        return max(0, rows.start - h), min(n, rows.stop + h)
+
+    def _source_volume(self, source: int | None, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
+        return self.learned.volume(rows, lo, hi) if source is None else self.nccs[source].volume(rows, lo, hi)
+
     def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
-        ones, the cosine) and their common offset."""
-        from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate
-
+        ones, the cosine) and their common offset. The aggregated ones' vertical paths enter
+        with the states ``plan_rows`` kept for these rows, else they start at the rows' edges."""
         vols = [c.volume(rows, lo, hi) for c in self.nccs]
         cos = self.learned.volume(rows, lo, hi)
-        directions = DIRECTIONS_8 if self.spec.directions == 8 else DIRECTIONS_4
-        todo = [(vols[i], self.spec.penalties) for i in self.spec.aggregated]
-        if self.spec.aggregate_cosine:
-            todo.append((cos, self.spec.cosine_penalties))
+        n = self.guide.shape[0]
         agg = []
-        for vol, pen in todo:
-            a = aggregate(vol, Penalties(**pen), self.guide[rows], directions)
-            a *= np.float32(1.0 / len(directions))
+        for j, (source, pen) in enumerate(self._aggregated()):
+            vol = cos if source is None else vols[source]
+            enter = {}
+            if self.states is not None:
+                for step, row in ((1, rows.start - 1), (-1, rows.stop)):
+                    if 0 <= row < n:
+                        state = self.states.pop((j, step, row))
+                        if state is None:
+                            raise RuntimeError(f"rows {rows.start}..{rows.stop} were not planned (plan_rows)")
+                        enter[step] = state
+            sums = aggregate_blocks(to_blocks(vol), pen, self.guide, self._directions(), None, rows.start, enter)
+            a = sums_volume(sums, vol)
+            a *= np.float32(1.0 / len(self._directions()))
             agg.append(a)
         return [v.cost for v in vols] + agg + [cos.cost], vols[0].offset
 
-    def inputs(self, rows: slice, lo: np.ndarray, hi: np.ndarray):
+    def inputs(self, rows: slice, lo: np.ndarray, hi: np.ndarray, core: slice | None = None):
         """Yield (first row, last row + 1, inputs (F, N), candidate mask, kept mask) for blocks of
-        the strip ``rows`` (strip-relative rows), at most about ``CELLS_PER_RUN`` cells each."""
+        the strip ``rows`` (strip-relative rows; only those of ``core`` when given), at most about
+        ``CELLS_PER_RUN`` cells each."""
         vols, offset = self.base_volumes(rows, lo, hi)
         n, w, k = vols[0].shape
+        first, stop = (0, n) if core is None else (core.start, core.stop)
         step = max(1, CELLS_PER_RUN // max(1, w * k))
         ctx, redge = self.context[rows], self.right_edge[rows]
         h = RANGE_WINDOW // 2  # the winner-range window reaches this far beyond a block
-        for a in range(0, n, step):
-            b = min(n, a + step)
+        for a in range(first, stop, step):
+            b = min(stop, a + step)
             ea, eb = max(0, a - h), min(n, b + h)
             x, valid, kept = fusion_inputs(
                 [v[ea:eb] for v in vols],
@@ -345,11 +428,22 @@ class FusedCost(MatchingCost):
             )
             inner = np.zeros(valid.shape, bool)
             inner[a - ea : b - ea] = True
-            yield a, b, x[:, inner[kept]], valid[a - ea : b - ea], kept[a - ea : b - ea]
+            yield a - first, b - first, x[:, inner[kept]], valid[a - ea : b - ea], kept[a - ea : b - ea]
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
+        """The fused costs of ``rows``; after ``plan_rows``, those one request of the whole level
+        gives (the inputs are computed on the rows the winner-range window reads too)."""
         out = BandedVolume.from_intervals(lo, hi)
-        for a, b, x, valid, kept in self.inputs(rows, lo, hi):
+        k = out.band
+        if self.level_lo is not None and self.level_hi is not None:
+            e0, e1 = self._extended(rows, self.guide.shape[0])
+            core = slice(rows.start - e0, rows.stop - e0)
+            ext = slice(e0, e1)
+            blocks = self.inputs(ext, self.level_lo[ext], self.level_hi[ext], core)
+        else:
+            blocks = self.inputs(rows, lo, hi)
+        for a, b, x, valid, kept in blocks:
+            valid, kept = valid[:, :, :k], kept[:, :, :k]  # cells beyond these rows' band are no candidates
             block = out.cost[a:b]
             block[valid] = NLL_SCALE * NLL_CLIP  # pruned cells: the largest cost
             if not x.shape[1]:
