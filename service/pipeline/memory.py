@@ -30,6 +30,12 @@ WHOLE_BYTES_PER_PIXEL = 33.0
 #: for learned levels up to ``WHOLE_FEATURE_SIDE`` px per side
 LEARNED_BYTES_PER_LEVEL_PIXEL = 2 * 64 * 4 + 200.0
 WHOLE_FEATURE_SIDE = 1024
+#: bytes per level pixel while those whole-level features are inferred, before any strip: one
+#: view's activations in onnxruntime (1600-1800 alone, MS-AFF at 256^2 to 1024^2) beside the other
+#: view's features (256) and what the arena keeps; fitted to the peaks of ``python -m
+#: benchmarks.memory_large --sizes 1024 --model msaff --similarity fused --learned-levels 0
+#: --memory-mb 64 --nodata`` and of the 768^2 cosine match in tests/pipeline/test_nodata.py
+LEARNED_INFERENCE_BYTES_PER_LEVEL_PIXEL = 2100.0
 #: the widest interval of a row assumed at levels below the top (candidates; the top level uses
 #: its whole range): typical of scenes with depth jumps, capped by ``MatchConfig.max_band``
 TYPICAL_ROW_BAND = 96
@@ -117,7 +123,9 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
         computed = sum(e1 - e0 for _, _, e0, e1 in strips) / h
         work += h * w * computed * (1 + UPWARD_PASS_SHARE if len(strips) > 1 else 1)
         if is_learned and max(h, w) <= WHOLE_FEATURE_SIDE:
+            # the features are inferred whole first, then held while the strips run
             level_mb += LEARNED_BYTES_PER_LEVEL_PIXEL * h * w / 2**20
+            level_mb = max(level_mb, LEARNED_INFERENCE_BYTES_PER_LEVEL_PIXEL * h * w / 2**20)
         levels.append(LevelEstimate(lvl.index, (h, w), lvl.matcher, band, len(strips), fixed + whole + level_mb))
         peak = max(peak, fixed + whole + level_mb)
     finest = plan[-1].matcher

@@ -186,24 +186,16 @@ def test_seam_store_reads_each_state_as_often_as_it_was_put(tmp_path, monkeypatc
     assert not list(tmp_path.iterdir())
 
 
-def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
-    s, left, right, lv, rv = satellite_like(size=768)
+def _estimate_and_peak(tmp_path, size: int, options: list[str]) -> tuple[dict, float, np.ndarray]:
+    """``deepsim match --estimate`` and the peak RSS (MiB) of the match itself, in child
+    processes, on a satellite-like pair of ``size``; with the pair's left validity."""
+    s, left, right, lv, rv = satellite_like(size=size)
     for name, img in (("left", left), ("right", right)):
         tifffile.imwrite(tmp_path / f"{name}.tif", img, extratags=[(GDAL_NODATA, "s", 0, "0", True)])
-    args = [
-        "match",
-        str(tmp_path / "left.tif"),
-        str(tmp_path / "right.tif"),
-        "--disp-min",
-        "-48",
-        "--disp-max",
-        "48",
-        "--memory-mb",
-        "128",
-    ]
+    args = ["match", str(tmp_path / "left.tif"), str(tmp_path / "right.tif"), "--disp-min", "-48", "--disp-max", "48"]
+    args += options
     est = subprocess.run([sys.executable, "-m", "service.cli", *args, "--estimate"], capture_output=True, text=True)
     assert est.returncode == 0, est.stderr
-    estimate = json.loads(est.stdout)
     wrapper = (  # VmHWM: this process's own peak (ru_maxrss would keep the forking parent's)
         "from service.cli import main; import sys; rc = main(sys.argv[1:]);"
         "print(next(l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')));"
@@ -216,7 +208,11 @@ def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
         timeout=600,
     )
     assert run.returncode == 0, run.stderr
-    peak_mb = int(run.stdout.split()[-1]) / 1024
+    return json.loads(est.stdout), int(run.stdout.split()[-1]) / 1024, lv
+
+
+def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
+    estimate, peak_mb, lv = _estimate_and_peak(tmp_path, 768, ["--memory-mb", "128"])
     assert abs(estimate["peak_memory_mb"] - peak_mb) <= 0.25 * peak_mb, (estimate, peak_mb)
     # the budget bounds the strip work: the peak stays under the fixed and whole-image parts plus it
     from service.pipeline import memory
@@ -225,6 +221,14 @@ def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
     assert peak_mb < bound, (peak_mb, bound)
     d = tifffile.imread(tmp_path / "o" / "disparity.tif")
     assert np.array_equal(np.isnan(d), ~lv)
+
+
+def test_the_estimate_counts_the_inference_of_whole_level_features(tmp_path):
+    """A learned level of at most 1024 px a side infers its features whole before any strip:
+    with a small budget that inference is the peak, and the estimate counts it."""
+    options = ["--model", "msaff", "--similarity", "cosine", "--learned-levels", "0", "--memory-mb", "32"]
+    estimate, peak_mb, _ = _estimate_and_peak(tmp_path, 768, options)
+    assert abs(estimate["peak_memory_mb"] - peak_mb) <= 0.25 * peak_mb, (estimate, peak_mb)
 
 
 @pytest.mark.parametrize("budget", [0, -1])
