@@ -10,8 +10,10 @@ follows SGM reads rows within the margins only. Disparity sign: left (x, y) <-> 
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -104,6 +106,10 @@ class MatchConfig:
     fill_occlusions: bool = True
     fill_mismatches: bool = True
     memory_budget_mb: float = 2048.0
+    #: disk (MiB, both views) the costs of a level cut into strips may take between its upward
+    #: pass and its strips, beyond the memory share; what does not fit is computed twice (0:
+    #: every cost block beyond that share). Half the temporary folder's free space at most
+    cost_cache_mb: float = 8192.0
     #: rows computed above and below each strip's own (its filter's window; SGM's paths cross
     #: strips exactly): at least the filter's radius
     strip_margin: int = 16
@@ -144,7 +150,14 @@ class MatchConfig:
             )
         if self.max_band < 1:
             problems.append(("max_band", f"max_band must be at least 1, not {self.max_band}"))
-        for name in ("dilate_disp", "dilate_plane", "strip_margin", "max_coarse_range", "min_coarse_size"):
+        for name in (
+            "dilate_disp",
+            "dilate_plane",
+            "strip_margin",
+            "max_coarse_range",
+            "min_coarse_size",
+            "cost_cache_mb",
+        ):
             if getattr(self, name) < 0:
                 problems.append((name, f"{name} must be 0 or more"))
         if self.lr_threshold < 0:
@@ -448,10 +461,16 @@ def _wta(
     timings: dict[str, float],
     enter: dict[int, PathState] | None = None,
     keep: dict[int, set[int]] | None = None,
+    cached: SeamStore | None = None,
 ):
     """Cost volume, SGM and winner-take-all of one view over ``rows``; the vertical paths enter
-    with ``enter`` and the states at ``keep`` are returned (``aggregate_blocks``)."""
-    vol = _cost_blocks(view, rows, timings)
+    with ``enter`` and the states at ``keep`` are returned (``aggregate_blocks``). The cost
+    blocks come from ``cached`` when it holds them all."""
+    t = time.perf_counter()
+    vol = _cached_blocks(cached, rows) if cached is not None else None
+    timings["cost"] += time.perf_counter() - t
+    if vol is None:
+        vol = _cost_blocks(view, rows, timings)
     t = time.perf_counter()
     other = view.other if view.penalties.edges else None
     kept: dict[tuple[int, int], PathState] = {}
@@ -467,13 +486,15 @@ def _wta(
 
 def _upward_states(
     view: _View, strips: list[tuple[int, int, int, int]], config: MatchConfig, timings: dict[str, float]
-) -> SeamStore:
+) -> tuple[SeamStore, SeamStore]:
     """The upward paths' state at the row below each strip (``e1``), from one upward scan over
     the level's strip cores, bottom first: what each strip's upward paths enter with, so that
-    strips give the sums of one pass over the level. Costs each cell's cost once more and the
-    upward paths twice; the states take at most ``seams.SEAM_SHARE`` of the budget in memory (half
-    for each view), the rest waits on disk. The view's cost is told the rows it will be asked for
-    first (``plan_rows``: the cores here, then the strips with their margins)."""
+    strips give the sums of one pass over the level. Costs the upward paths twice; the states
+    take at most ``seams.SEAM_SHARE`` of the budget in memory (half for each view), the rest
+    waits on disk. The cost blocks computed here are kept for the strips that read them
+    (``_cost_cache``); those that do not fit are computed again there. The view's cost is told
+    the rows it will be asked for first (``plan_rows``: the cores here, then the strips with
+    their margins). Returns (the states, the cost blocks)."""
     want = {e1 for *_, e1 in strips if e1 < view.guide.shape[0]}
     other = view.other if view.penalties.edges else None
     budget = config.memory_budget_mb * 2**20 / 2
@@ -482,6 +503,8 @@ def _upward_states(
     view.cost.plan_rows(view.lo, view.hi, cores + [slice(e0, e1) for *_, e0, e1 in strips], cores, budget)
     timings["cost"] += time.perf_counter() - t
     states = SeamStore(budget)
+    costs = _cost_cache(config)
+    reads = Counter(r for *_, e0, e1 in strips for r in range(e0, e1, ROW_BLOCK))
     state = None
     for r0, r1, _, _ in strips[::-1]:
         rows = slice(r0, r1)
@@ -495,7 +518,36 @@ def _upward_states(
         state = got.get(r0)
         for r in mine:
             states.put(r, got[r])
-    return states
+        t = time.perf_counter()
+        for b in blocks:
+            costs.put(r0 + b.r0, PathState(b.cost, b.offset), reads[r0 + b.r0])
+        timings["cost"] += time.perf_counter() - t
+    return states, costs
+
+
+def _cost_cache(config: MatchConfig) -> SeamStore:
+    """One view's store of a level's cost blocks between the upward pass and the strips: in
+    memory up to ``seams.SEAM_SHARE`` of half the budget, then on disk up to half of
+    ``cost_cache_mb`` (and of the temporary folder's free space)."""
+    try:
+        free = shutil.disk_usage(tempfile.gettempdir()).free
+    except OSError:
+        free = 0
+    disk = min(config.cost_cache_mb * 2**20, free / 2) / 2
+    return SeamStore(config.memory_budget_mb * 2**20 / 2, disk)
+
+
+def _cached_blocks(store: SeamStore, rows: slice) -> list[RowBlock] | None:
+    """The cost blocks of ``rows`` (strip-relative rows) from ``store``, or None when one is
+    not there (the others are read all the same, so that they are freed)."""
+    got = [(r, store.pop(r)) for r in range(rows.start, rows.stop, ROW_BLOCK)]
+    if any(state is None for _, state in got):
+        return None
+    return [
+        RowBlock(r - rows.start, r - rows.start + st.values.shape[0], st.offset, st.values)
+        for r, st in got
+        if st is not None
+    ]
 
 
 def _finish(
@@ -573,7 +625,7 @@ def _match_level(
     # the two views in two threads: NumPy and onnxruntime release the GIL
     t_left: dict[str, float] = defaultdict(float)
     t_right: dict[str, float] = defaultdict(float)
-    up = (SeamStore(0), SeamStore(0))
+    up = ((SeamStore(0), SeamStore(0)), (SeamStore(0), SeamStore(0)))
     if len(strips) > 1:  # SGM's paths cross the strips as one pass over the level would
         with ThreadPoolExecutor(2) as pool:
             job = pool.submit(_upward_states, right, strips, config, t_right)
@@ -582,8 +634,9 @@ def _match_level(
     try:
         return _match_strips(views, strips, up, config, timings, t_left, t_right, progress, last)
     finally:
-        for store in up:
-            store.close()
+        for stores in up:
+            for store in stores:
+                store.close()
         for view in views:
             view.cost.end_rows()
 
@@ -591,7 +644,7 @@ def _match_level(
 def _match_strips(
     views: tuple[_View, _View],
     strips: list[tuple[int, int, int, int]],
-    up: tuple[SeamStore, SeamStore],
+    up: tuple[tuple[SeamStore, SeamStore], tuple[SeamStore, SeamStore]],
     config: MatchConfig,
     timings: dict[str, float],
     t_left: dict[str, float],
@@ -599,7 +652,8 @@ def _match_strips(
     progress: Progress,
     last: bool,
 ):
-    """``_match_level``'s strips, top to bottom, each view's upward paths entering from ``up``."""
+    """``_match_level``'s strips, top to bottom, each view's upward paths entering from ``up``
+    (per view: the upward states and the cost blocks of ``_upward_states``)."""
     left, right = views
     h, w = left.guide.shape
     disp = np.empty((h, w), np.float32)
@@ -617,12 +671,12 @@ def _match_strips(
         keep = {1: {seam}} if seam >= 0 else {}
         enter = [dict(down[side]) for side in (0, 1)]
         for side in (0, 1):
-            state = up[side].pop(e1)
+            state = up[side][0].pop(e1)
             if state is not None:
                 enter[side][-1] = state
         with ThreadPoolExecutor(2) as pool:
-            job = pool.submit(_wta, right, ext, config, t_right, enter[1], keep)
-            vol, d, has, kept_l = _wta(left, ext, config, t_left, enter[0], keep)
+            job = pool.submit(_wta, right, ext, config, t_right, enter[1], keep, up[1][1])
+            vol, d, has, kept_l = _wta(left, ext, config, t_left, enter[0], keep, up[0][1])
             vol_r, dm, has_m, kept_r = job.result()
         down = [{1: kept[(1, seam)]} if (1, seam) in kept else {} for kept in (kept_l, kept_r)]
         for part in (t_left, t_right):

@@ -24,10 +24,14 @@ SEAM_SHARE = 0.125
 class SeamStore:
     """Path states by key (an image row, or a tuple naming the scan and the row), kept in
     memory while they take at most ``SEAM_SHARE`` of ``budget_bytes``, else written to a
-    temporary folder (removed with the store); each is dropped after its last read."""
+    temporary folder (removed with the store) while it holds at most ``disk_bytes``; each is
+    dropped after its last read. The matcher keeps a level's cost blocks in one too, as
+    (costs, band offset) pairs by their first image row."""
 
-    def __init__(self, budget_bytes: float) -> None:
+    def __init__(self, budget_bytes: float, disk_bytes: float = float("inf")) -> None:
         self.budget = SEAM_SHARE * budget_bytes
+        self.disk_budget = disk_bytes
+        self.on_disk_bytes = 0
         self.held = 0
         self.memory: dict[Hashable, PathState] = {}
         self.folder: tempfile.TemporaryDirectory | None = None
@@ -38,20 +42,26 @@ class SeamStore:
     def __contains__(self, key: Hashable) -> bool:
         return key in self.reads
 
-    def put(self, key: Hashable, state: PathState, reads: int = 1) -> None:
-        """Keep ``state`` under ``key`` for ``reads`` reads (``pop``)."""
-        self.reads[key] = reads
+    def put(self, key: Hashable, state: PathState, reads: int = 1) -> bool:
+        """Keep ``state`` under ``key`` for ``reads`` reads (``pop``); False, keeping nothing,
+        when neither the memory share nor the disk allowance has room for it."""
         size = state.values.nbytes
         if self.held + size <= self.budget:
+            self.reads[key] = reads
             self.memory[key] = state
             self.held += size
-            return
+            return True
+        if self.on_disk_bytes + size > self.disk_budget:
+            return False
+        self.reads[key] = reads
+        self.on_disk_bytes += size
         if self.folder is None:
             self.folder = tempfile.TemporaryDirectory(prefix="deepsim-seams-")
         path = Path(self.folder.name) / f"{self.written}.npy"
         self.written += 1
         np.save(path, state.values)
         self.on_disk[key] = (path, state.offset)
+        return True
 
     def pop(self, key: Hashable) -> PathState | None:
         """The state under ``key`` (None when there is none); freed at its last read."""
@@ -71,6 +81,7 @@ class SeamStore:
         state = PathState(np.load(path), offset)
         if last:
             del self.on_disk[key]
+            self.on_disk_bytes -= state.values.nbytes
             path.unlink()
         return state
 
@@ -79,7 +90,7 @@ class SeamStore:
         self.memory.clear()
         self.on_disk.clear()
         self.reads.clear()
-        self.held = 0
+        self.held = self.on_disk_bytes = 0
         if self.folder is not None:
             self.folder.cleanup()
             self.folder = None

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.ndimage import maximum_filter, minimum_filter
 
 from service.pipeline.matching_cost.fused import (
     CONTEXT_CHANNELS,
@@ -44,9 +43,20 @@ def _reference(costs, context, offset, right_edge, prune_costs=(), prune=np.inf)
     kb_last = bests[-1][1]
     has = valid.any(axis=2)
     winners = (offset + kb_last).astype(np.float32)
-    winners[~has] = np.median(winners[has])
-    wmin = minimum_filter(winners, RANGE_WINDOW, mode="nearest")
-    wmax = maximum_filter(winners, RANGE_WINDOW, mode="nearest")
+    # the lowest and highest winner among the pixels with candidates in the window around each
+    r = RANGE_WINDOW // 2
+    wmin = np.full((n, w), np.inf, np.float32)
+    wmax = np.full((n, w), -np.inf, np.float32)
+    for y in range(n):
+        for x in range(w):
+            near = [
+                winners[yy, xx]
+                for yy in range(max(0, y - r), min(n, y + r + 1))
+                for xx in range(max(0, x - r), min(w, x + r + 1))
+                if has[yy, xx]
+            ]
+            if near:
+                wmin[y, x], wmax[y, x] = min(near), max(near)
     kept = valid.copy()
     for y in range(n):
         for x in range(w):
@@ -78,6 +88,7 @@ def test_fusion_inputs_match_a_per_cell_reference(prune):
     img = rng.random((n, w)).astype(np.float32)
     ctx = context_features(img)
     offset = rng.integers(-5, 5, (n, w)).astype(np.int32)
+    offset[:, 10:] += 20  # most winners far above those around the pixel without candidates
     args = ((1, 2), prune) if prune is not None else ()
     x, valid, kept = fusion_inputs(costs, ctx, offset, ctx[:, :, 2], *args)
     ref, ref_valid, ref_kept = _reference(costs, ctx, offset, ctx[:, :, 2], *args)

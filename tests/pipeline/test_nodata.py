@@ -117,10 +117,11 @@ def _strips(result) -> int:
 def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypatch):
     """A budget that cuts the levels into row strips gives the outputs of one strip per level,
     bit for bit: SGM's vertical paths enter each strip with the state of the row before it, the
-    upward ones from a first upward pass (its states in memory or on disk, removed after)."""
+    upward ones from a first upward pass (its states in memory or on disk, removed after), and
+    the strips read the cost blocks that pass computed, or compute those it could not keep."""
     import tempfile
 
-    from service.pipeline import seams
+    from service.pipeline import matcher, seams
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     monkeypatch.setattr(seams, "SEAM_SHARE", share)  # every state on disk, or all in memory
@@ -130,9 +131,22 @@ def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypa
     s, left, right, lv, rv = satellite_like(isolated=True)
     gl, gr = _grey(left, lv, right, rv)
     whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024))
-    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget))
+    # on disk: the upward states and the cost blocks; in memory: as many of them as the share
+    # holds, the cost blocks beyond it computed again (no disk for them)
+    cache = 8192 if on_disk else 0
+    computed = []
+    real_cost_blocks = matcher._cost_blocks
+    monkeypatch.setattr(
+        matcher,
+        "_cost_blocks",
+        lambda view, rows, t: (computed.append(rows.stop - rows.start), real_cost_blocks(view, rows, t))[1],
+    )
+    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget, cost_cache_mb=cache))
     assert _strips(whole) == 1 and _strips(parts) > 2
     _same(whole, parts)
+    # each view's rows computed once per level where every block was kept, more where not
+    once = 2 * sum(lvl.shape[0] for lvl in parts.levels)
+    assert (sum(computed) == once) if on_disk else (sum(computed) > once)
     assert bool(written) == on_disk and not list(tmp_path.iterdir())
 
 
@@ -154,7 +168,8 @@ def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_p
     gl, gr = _grey(left, lv, right, rv)
     cfg = {"model": "msaff", "similarity": "fused", "learned_levels": (0,)}
     whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024, **cfg))
-    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget, **cfg))
+    cache = 8192 if on_disk else 0  # the cost blocks on disk, or those beyond the share computed again
+    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget, cost_cache_mb=cache, **cfg))
     assert _strips(whole) == 1 and parts.levels[-1].strips > 2
     _same(whole, parts)
     assert bool(written) == on_disk and not list(tmp_path.iterdir())

@@ -115,24 +115,94 @@ def context_features(image: np.ndarray) -> np.ndarray:
 def _best_and_margin(masked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per pixel of a volume (n, W, K) with +inf at non-candidates: the best cost (0 where none),
     its band index and the margin to the best cell at least two disparities from it (1 where
-    there is none)."""
-    n, w, k = masked.shape
-    kbest = np.argmin(masked, axis=2)
-    best = np.take_along_axis(masked, kbest[:, :, None], axis=2)[:, :, 0]
-    # the best beyond the winner's +-1: blank the three cells around it and take the minimum
-    blank = masked.copy()
-    rows = np.arange(n * w)
-    flat = blank.reshape(n * w, k)
-    kb = kbest.reshape(-1)
+    there is none). Overwrites ``masked`` (the caller's temporary)."""
+    k = masked.shape[2]
+    kbest = np.argmin(masked, axis=2)[:, :, None]
+    best = np.take_along_axis(masked, kbest, axis=2)[:, :, 0]
+    # the best beyond the winner's +-1: blank the three cells around it (clipped at the band's
+    # ends, where that blanks the winner again) and take the minimum
     for dk in (-1, 0, 1):
-        kk = kb + dk
-        ok = (kk >= 0) & (kk < k)
-        flat[rows[ok], kk[ok]] = np.inf
-    second = flat.min(axis=1).reshape(n, w)
+        np.put_along_axis(masked, np.clip(kbest + dk, 0, k - 1), np.float32(np.inf), axis=2)
+    second = masked.min(axis=2)
     with np.errstate(invalid="ignore"):
         margin = np.where(np.isfinite(second) & np.isfinite(best), second - best, 1.0).astype(np.float32)
     best = np.where(np.isfinite(best), best, 0.0).astype(np.float32)
-    return best, kbest, margin
+    return best, kbest[:, :, 0], margin
+
+
+@dataclass
+class PixelStats:
+    """What ``fusion_inputs`` reads per pixel of volumes (n, W, K): the candidate cells (every
+    cost has them), each cost's best and margin, and the lowest and highest cosine winner around
+    (``RANGE_WINDOW``), +inf and -inf where no pixel nearby has candidates."""
+
+    valid: np.ndarray
+    best: list[np.ndarray]
+    margin: list[np.ndarray]
+    wmin: np.ndarray
+    wmax: np.ndarray
+
+
+def pixel_stats(costs: list[np.ndarray], offset: np.ndarray) -> PixelStats:
+    """``PixelStats`` of base cost volumes (n, W, K) sharing ``offset`` (n, W), the cosine last."""
+    n, w, k = costs[0].shape
+    valid = np.ones((n, w, k), bool)
+    for c in costs:
+        valid &= c < INVALID_THRESHOLD
+    best, margin = [], []
+    for c in costs:
+        b, kbest, m = _best_and_margin(np.where(valid, c, np.float32(np.inf)))
+        best.append(b)
+        margin.append(m)
+    # the last cost's (the cosine's) winners; a pixel without candidates has none and takes no
+    # part (its own inputs do not exist, and every candidate's window holds its own pixel)
+    winner = (offset + kbest).astype(np.float32)
+    has = valid.any(axis=2)
+    wmin = minimum_filter(np.where(has, winner, np.float32(np.inf)), RANGE_WINDOW, mode="nearest")
+    wmax = maximum_filter(np.where(has, winner, np.float32(-np.inf)), RANGE_WINDOW, mode="nearest")
+    return PixelStats(valid, best, margin, wmin, wmax)
+
+
+def cell_inputs(
+    costs: list[np.ndarray],
+    stats: PixelStats,
+    context: np.ndarray,
+    offset: np.ndarray,
+    right_edge: np.ndarray,
+    rows: slice,
+    prune_costs: tuple[int, ...] = (),
+    prune: float = np.inf,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``fusion_inputs`` of the volumes' rows ``rows`` only, from their ``pixel_stats``."""
+    costs = [c[rows] for c in costs]
+    n, w, k = costs[0].shape
+    valid = stats.valid[rows]
+    best = [b[rows] for b in stats.best]
+    kept = valid
+    if prune_costs:
+        hopeless = np.ones((n, w, k), bool)
+        for j in prune_costs:
+            hopeless &= (costs[j] - best[j][:, :, None]) > prune
+        kept = valid & ~hopeless
+    cell = np.flatnonzero(kept)  # C-order cell indices
+    pix = cell // k
+    band = (cell - pix * k).astype(np.int32)
+    out = np.empty((input_count(len(costs)), cell.size), np.float32)
+    for j, (c, b, m) in enumerate(zip(costs, best, stats.margin, strict=True)):
+        np.take(c, cell, out=out[3 * j])
+        np.subtract(out[3 * j], np.take(b, pix), out=out[3 * j + 1])
+        np.take(m[rows], pix, out=out[3 * j + 2])
+    j = 3 * len(costs)
+    for ch in range(CONTEXT_CHANNELS):
+        np.take(context[rows, :, ch], pix, out=out[j + ch])
+    j += CONTEXT_CHANNELS
+    d = np.take(offset[rows], pix) + band
+    np.clip((d - np.take(stats.wmin[rows], pix)) / RANGE_SCALE, -2.0, 2.0, out=out[j])
+    np.clip((np.take(stats.wmax[rows], pix) - d) / RANGE_SCALE, -2.0, 2.0, out=out[j + 1])
+    y = pix // w
+    cols = np.clip(pix - y * w - d, 0, w - 1)
+    np.take(right_edge[rows], y * w + cols, out=out[j + 2])
+    return out, valid, kept
 
 
 def fusion_inputs(
@@ -158,45 +228,12 @@ def fusion_inputs(
     its disparity's place between the lowest and highest winner of the last cost (the cosine)
     among the pixels with candidates over ``RANGE_WINDOW`` x ``RANGE_WINDOW`` pixels, in units
     of ``RANGE_SCALE`` px and clipped to [-2, 2] (near a depth jump both surfaces' disparities
-    are there, and a wide receptive field prefers the nearer one), and the right image's edge distance at x - d.
+    are there, and a wide receptive field prefers the nearer one), and the right image's edge
+    distance at x - d. (``pixel_stats`` then ``cell_inputs``: a strip computes the first once and
+    the second block by block.)
     """
-    n, w, k = costs[0].shape
-    valid = np.ones((n, w, k), bool)
-    for c in costs:
-        valid &= c < INVALID_THRESHOLD
-    stats = []
-    hopeless = np.ones((n, w, k), bool) if prune_costs else np.zeros((n, w, k), bool)
-    for j, c in enumerate(costs):
-        best, kbest, margin = _best_and_margin(np.where(valid, c, np.float32(np.inf)))
-        stats.append((best, margin))
-        if j in prune_costs:
-            hopeless &= (c - best[:, :, None]) > prune
-    kept = valid & ~hopeless
-    cell = np.flatnonzero(kept)  # C-order cell indices
-    pix = cell // k
-    band = (cell - pix * k).astype(np.int32)
-    out = np.empty((input_count(len(costs)), cell.size), np.float32)
-    for j, (c, (best, margin)) in enumerate(zip(costs, stats)):
-        np.take(c, cell, out=out[3 * j])
-        np.subtract(out[3 * j], np.take(best, pix), out=out[3 * j + 1])
-        np.take(margin, pix, out=out[3 * j + 2])
-    j = 3 * len(costs)
-    for ch in range(CONTEXT_CHANNELS):
-        np.take(context[:, :, ch], pix, out=out[j + ch])
-    j += CONTEXT_CHANNELS
-    d = np.take(offset, pix) + band
-    # the last cost's (the cosine's) winners; a pixel without candidates has none and takes no
-    # part (its own inputs do not exist, and every candidate's window holds its own pixel)
-    winner = (offset + kbest).astype(np.float32)
-    has = valid.any(axis=2)
-    wmin = minimum_filter(np.where(has, winner, np.float32(np.inf)), RANGE_WINDOW, mode="nearest")
-    wmax = maximum_filter(np.where(has, winner, np.float32(-np.inf)), RANGE_WINDOW, mode="nearest")
-    np.clip((d - np.take(wmin, pix)) / RANGE_SCALE, -2.0, 2.0, out=out[j])
-    np.clip((np.take(wmax, pix) - d) / RANGE_SCALE, -2.0, 2.0, out=out[j + 1])
-    y = pix // w
-    cols = np.clip(pix - y * w - d, 0, w - 1)
-    np.take(right_edge, y * w + cols, out=out[j + 2])
-    return out, valid, kept
+    stats = pixel_stats(costs, offset)
+    return cell_inputs(costs, stats, context, offset, right_edge, slice(0, costs[0].shape[0]), prune_costs, prune)
 
 
 @dataclass(frozen=True)
@@ -412,23 +449,14 @@ class FusedCost(MatchingCost):
         vols, offset = self.base_volumes(rows, lo, hi)
         n, w, k = vols[0].shape
         first, stop = (0, n) if core is None else (core.start, core.stop)
+        stats = pixel_stats(vols, offset)
         step = max(1, CELLS_PER_RUN // max(1, w * k))
         ctx, redge = self.context[rows], self.right_edge[rows]
-        h = RANGE_WINDOW // 2  # the winner-range window reaches this far beyond a block
         for a in range(first, stop, step):
             b = min(stop, a + step)
-            ea, eb = max(0, a - h), min(n, b + h)
-            x, valid, kept = fusion_inputs(
-                [v[ea:eb] for v in vols],
-                ctx[ea:eb],
-                offset[ea:eb],
-                redge[ea:eb],
-                self.spec.prune_costs,
-                self.spec.prune,
-            )
-            inner = np.zeros(valid.shape, bool)
-            inner[a - ea : b - ea] = True
-            yield a - first, b - first, x[:, inner[kept]], valid[a - ea : b - ea], kept[a - ea : b - ea]
+            spec = self.spec
+            x, valid, kept = cell_inputs(vols, stats, ctx, offset, redge, slice(a, b), spec.prune_costs, spec.prune)
+            yield a - first, b - first, x, valid, kept
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """The fused costs of ``rows``; after ``plan_rows``, those one request of the whole level
