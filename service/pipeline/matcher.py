@@ -526,15 +526,15 @@ def _upward_states(
 
 
 def _cost_cache(config: MatchConfig) -> SeamStore:
-    """One view's store of a level's cost blocks between the upward pass and the strips: in
-    memory up to ``seams.SEAM_SHARE`` of half the budget, then on disk up to half of
-    ``cost_cache_mb`` (and of the temporary folder's free space)."""
+    """One view's store of a level's cost blocks between the upward pass and the strips: on
+    disk (none held in memory: the budget is the strips'), up to half of ``cost_cache_mb`` and
+    of the temporary folder's free space."""
     try:
         free = shutil.disk_usage(tempfile.gettempdir()).free
     except OSError:
         free = 0
     disk = min(config.cost_cache_mb * 2**20, free / 2) / 2
-    return SeamStore(config.memory_budget_mb * 2**20 / 2, disk)
+    return SeamStore(0, disk)
 
 
 def _cached_blocks(store: SeamStore, rows: slice) -> list[RowBlock] | None:

@@ -119,8 +119,6 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
         seams = min(seam_bytes(len(strips), w, band, config.directions), SEAM_SHARE * config.memory_budget_mb * 2**20)
         if is_learned and len(strips) > 1:  # the fused cost's aggregated inputs keep theirs too
             seams += min(_cost_seam_bytes(config, len(strips), w, band), SEAM_SHARE * config.memory_budget_mb * 2**20)
-        if len(strips) > 1:  # the cost blocks kept from the upward pass for the strips, up to the share
-            seams += min(2 * h * w * band * 4, SEAM_SHARE * config.memory_budget_mb * 2**20)
         level_mb = (strip_mb + seams) / 2**20
         computed = sum(e1 - e0 for _, _, e0, e1 in strips) / h
         work += h * w * computed * (1 + UPWARD_PASS_SHARE if len(strips) > 1 else 1)

@@ -131,8 +131,8 @@ def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypa
     s, left, right, lv, rv = satellite_like(isolated=True)
     gl, gr = _grey(left, lv, right, rv)
     whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024))
-    # on disk: the upward states and the cost blocks; in memory: as many of them as the share
-    # holds, the cost blocks beyond it computed again (no disk for them)
+    # on disk: the upward states and the cost blocks; in memory: the states, and the cost
+    # blocks computed again (no disk for them)
     cache = 8192 if on_disk else 0
     computed = []
     real_cost_blocks = matcher._cost_blocks
