@@ -40,6 +40,12 @@ def _parser() -> argparse.ArgumentParser:
         "stdout and exit without matching (reads the image headers only)",
     )
     m.add_argument("--memory-mb", type=float, help="memory budget per row strip, MiB")
+    m.add_argument(
+        "--cache-disk-mb",
+        type=float,
+        help="temporary disk a level cut into strips may fill with its costs, so that they are "
+        "computed once (MiB, default 8192; 0: compute them twice)",
+    )
     m.add_argument("--no-preview", action="store_true", help="do not draw preview.png")
     m.add_argument("--quiet", action="store_true", help="no progress on stderr")
     m.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -278,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
             ),
             label=cli_flag,
         )
-        base = MatchConfig() if args.memory_mb is None else MatchConfig(memory_budget_mb=args.memory_mb)
+        budgets = {"memory_budget_mb": args.memory_mb, "cost_cache_mb": args.cache_disk_mb}
+        base = MatchConfig(**{k: v for k, v in budgets.items() if v is not None})
         if args.estimate:
             import json
 

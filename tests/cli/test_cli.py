@@ -199,3 +199,23 @@ def test_int32_image_refused(pair, tmp_path, capsys):
 
 def test_unknown_model(pair, tmp_path, capsys):
     expect_error(capsys, match_args(pair, tmp_path / "o", "--model", "msaff-nope"), "unknown model")
+
+
+def test_cache_disk_mb(pair, tmp_path, capsys, monkeypatch):
+    """--cache-disk-mb 0 computes a stripped level's costs twice and gives the same maps as the
+    default, which keeps them on disk in between; a negative allowance is refused in one line."""
+    import json
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    maps = []
+    for name, extra in (("kept", []), ("twice", ["--cache-disk-mb", "0"])):
+        args = match_args(pair, tmp_path / name, "--disp-min", "-12", "--disp-max", "16", "--memory-mb", "0.3", *extra)
+        rc, err = run(args + ["--no-preview"], capsys)
+        assert rc == 0, err
+        maps.append(tifffile.imread(tmp_path / name / "disparity.tif"))
+        meta = json.loads((tmp_path / name / "metadata.json").read_text())
+        assert max(lvl["strips"] for lvl in meta["levels"]) > 2
+    np.testing.assert_array_equal(maps[0], maps[1])
+    assert not list(tmp_path.glob("deepsim-seams-*"))  # the kept costs went with the match
+    expect_error(capsys, match_args(pair, tmp_path / "o", "--cache-disk-mb", "-1"), "cost_cache_mb")
