@@ -19,7 +19,7 @@ from service.core import allocator
 from service.core.request import Label, MatchParams, MatchRequest, RequestError, check_range, default_range
 from service.inference import registry
 from service.io import images, outputs, preview
-from service.pipeline import memory
+from service.pipeline import memory, seams
 from service.pipeline.matcher import MatchConfig, MatchResult, Progress, match
 
 __all__ = [
@@ -168,6 +168,7 @@ def run_match(
     """
     config, card = _config_and_card(req, config)
     allocator.return_large_blocks()  # the peak follows what the match holds (service.pipeline.memory)
+    seams.remove_stale_folders()  # what a killed match left on disk (its kept costs: gigabytes)
     t0 = time.perf_counter()
     pair = read_pair(req.left, req.right, req.left_mask, req.right_mask, max_pixels)
     left, lv, rv = pair.left, pair.left_valid, pair.right_valid

@@ -9,6 +9,9 @@ budget and wait in a temporary folder beyond it.
 
 from __future__ import annotations
 
+import os
+import shutil
+import socket
 import tempfile
 from collections.abc import Hashable
 from pathlib import Path
@@ -19,6 +22,38 @@ from service.pipeline.sgm import PathState
 
 #: the share of the strip budget a store's states may hold in memory before they go to disk
 SEAM_SHARE = 0.125
+#: a store's temporary folder: this prefix, the host and the process, then tempfile's suffix
+FOLDER_PREFIX = "deepsim-seams-"
+
+
+def _folder_prefix() -> str:
+    return f"{FOLDER_PREFIX}{socket.gethostname()}-{os.getpid()}-"
+
+
+def remove_stale_folders(root: str | None = None) -> int:
+    """Remove the stores' folders that processes of this host left in ``root`` (the temporary
+    folder) when they died before closing them (killed, out of memory); returns how many. A
+    folder of a process still running, or of another host sharing the folder, is left alone."""
+    base = Path(root or tempfile.gettempdir())
+    host = socket.gethostname()
+    removed = 0
+    for path in base.glob(f"{FOLDER_PREFIX}{host}-*-*"):
+        parts = path.name[len(FOLDER_PREFIX) + len(host) + 1 :].split("-")
+        if len(parts) != 2 or not parts[0].isdigit() or _alive(int(parts[0])):
+            continue  # another host's name with a dash, or a live process
+        shutil.rmtree(path, ignore_errors=True)
+        removed += 1
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 class SeamStore:
@@ -56,7 +91,7 @@ class SeamStore:
         self.reads[key] = reads
         self.on_disk_bytes += size
         if self.folder is None:
-            self.folder = tempfile.TemporaryDirectory(prefix="deepsim-seams-")
+            self.folder = tempfile.TemporaryDirectory(prefix=_folder_prefix())
         path = Path(self.folder.name) / f"{self.written}.npy"
         self.written += 1
         np.save(path, state.values)

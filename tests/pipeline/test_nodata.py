@@ -201,6 +201,27 @@ def test_seam_store_reads_each_state_as_often_as_it_was_put(tmp_path, monkeypatc
     assert not list(tmp_path.iterdir())
 
 
+def test_folders_of_dead_matches_are_removed(tmp_path):
+    """A match killed before closing its stores leaves their folder; the next match on the host
+    removes it, and leaves those of live processes and of other hosts."""
+    import os
+    import socket
+
+    from service.pipeline import seams
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    host = socket.gethostname()
+    dead = tmp_path / f"{seams.FOLDER_PREFIX}{host}-{gone.pid}-abc123"
+    live = tmp_path / f"{seams.FOLDER_PREFIX}{host}-{os.getpid()}-def456"
+    other = tmp_path / f"{seams.FOLDER_PREFIX}{host}-x-{gone.pid}-ghi789"
+    for folder in (dead, live, other):
+        folder.mkdir()
+        np.save(folder / "0.npy", np.zeros(4, np.float32))
+    assert seams.remove_stale_folders(str(tmp_path)) == 1
+    assert not dead.exists() and live.exists() and other.exists()
+
+
 def _estimate_and_peak(tmp_path, size: int, options: list[str]) -> tuple[dict, float, np.ndarray]:
     """``deepsim match --estimate`` and the peak RSS (MiB) of the match itself, in child
     processes, on a satellite-like pair of ``size``; with the pair's left validity."""
