@@ -17,6 +17,7 @@ import numpy as np
 from service import __version__
 from service.core import allocator
 from service.core.request import Label, MatchParams, MatchRequest, RequestError, check_range, default_range
+from service.core.settings import get_settings
 from service.inference import registry
 from service.io import images, outputs, preview
 from service.pipeline import memory, seams
@@ -68,9 +69,10 @@ def resolve_model(params: MatchParams) -> tuple[str, str, registry.ModelCard | N
 
 
 def config_for(params: MatchParams, base: MatchConfig | None = None) -> MatchConfig:
-    """The matcher's configuration for ``params``: ``base`` (default MatchConfig()) with the
-    resolved model, similarity and precision, the levels and the penalty overrides asked for, and
-    the card's default learned levels where neither names them. ``base`` is not modified."""
+    """The matcher's configuration for ``params``: ``base`` (default: MatchConfig() with the
+    service's ``DEEPSIM_COST_CACHE_MB``) with the resolved model, similarity and precision, the
+    levels and the penalty overrides asked for, and the card's default learned levels where
+    neither names them. ``base`` is not modified."""
     return _config_and_card(params, base)[0]
 
 
@@ -78,7 +80,7 @@ def _config_and_card(
     params: MatchParams, base: MatchConfig | None = None
 ) -> tuple[MatchConfig, registry.ModelCard | None]:
     model, similarity, card = resolve_model(params)
-    base = base or MatchConfig()
+    base = base or MatchConfig(cost_cache_mb=get_settings().cost_cache_mb)
     learned = params.learned_levels if params.learned_levels is not None else base.learned_levels
     if learned is None and card is not None:
         learned = card.default_learned_levels

@@ -45,6 +45,9 @@ class Settings(BaseSettings):
     #: memory one worker may use for a match (MiB): a job whose pre-flight estimate is larger is
     #: refused with 413 before it is queued, instead of being killed
     worker_memory_mb: int = Field(6144, ge=256)
+    #: temporary disk (MiB) a match may fill with the costs of a level cut into strips, so that
+    #: they are computed once (``MatchConfig.cost_cache_mb``); 0 computes them twice
+    cost_cache_mb: float = Field(8192.0, ge=0)
     #: largest job pair, pixels per image (checked from the header, before decoding); default:
     #: what ``worker_memory_mb`` can hold (``service.pipeline.memory.max_pixels_for``)
     max_pixels: int | None = Field(None, ge=1)

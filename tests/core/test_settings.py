@@ -37,3 +37,21 @@ def test_port_values(monkeypatch, value):
     monkeypatch.setenv("DEEPSIM_PORT", value)
     with pytest.raises(ValueError):
         Settings()
+
+
+def test_cost_cache_setting_reaches_the_matcher(monkeypatch):
+    """DEEPSIM_COST_CACHE_MB sets the disk the service's matches may fill with kept costs; a
+    negative value is refused."""
+    from service.core.request import MatchParams
+    from service.core.settings import get_settings
+    from service.run import config_for
+
+    monkeypatch.setenv("DEEPSIM_COST_CACHE_MB", "0")
+    get_settings.cache_clear()
+    try:
+        assert config_for(MatchParams(model="ncc")).cost_cache_mb == 0
+    finally:
+        get_settings.cache_clear()
+    monkeypatch.setenv("DEEPSIM_COST_CACHE_MB", "-1")
+    with pytest.raises(ValueError):
+        Settings()
