@@ -107,8 +107,8 @@ class MatchConfig:
     fill_mismatches: bool = True
     memory_budget_mb: float = 2048.0
     #: disk (MiB, both views) the costs of a level cut into strips may take between its upward
-    #: pass and its strips, beyond the memory share; what does not fit is computed twice (0:
-    #: every cost block beyond that share). Half the temporary folder's free space at most
+    #: pass and its strips (none are held in memory); what does not fit is computed twice (0:
+    #: all of them). Half the temporary folder's free space at most
     cost_cache_mb: float = 8192.0
     #: rows computed above and below each strip's own (its filter's window; SGM's paths cross
     #: strips exactly): at least the filter's radius

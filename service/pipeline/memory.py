@@ -104,7 +104,8 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     h0, w0 = shape
     fixed = BASE_MB + (LEARNED_FIXED_MB if any(lv.matcher != "ncc" for lv in plan) else 0.0)
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
-    per_cell, per_pixel = _cost_bytes(config) if config.model != "ncc" else (0, 0)
+    fusion = _fusion_spec(config)
+    per_cell, per_pixel = _cost_bytes(fusion) if config.model != "ncc" else (0, 0)
     levels, peak = [], 0.0
     # each level's pixels, weighted by the rows its strips compute (margins) and the upward pass
     work = 0.0
@@ -117,8 +118,10 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
         strip_mb = max(strip_bytes(e1 - e0, w, band, pixel, cell) for _, _, e0, e1 in strips)
         # the upward paths' states at the strips' edges, in memory up to SEAM_SHARE of the budget
         seams = min(seam_bytes(len(strips), w, band, config.directions), SEAM_SHARE * config.memory_budget_mb * 2**20)
-        if is_learned and len(strips) > 1:  # the fused cost's aggregated inputs keep theirs too
-            seams += min(_cost_seam_bytes(config, len(strips), w, band), SEAM_SHARE * config.memory_budget_mb * 2**20)
+        if is_learned and fusion is not None and len(strips) > 1:  # its aggregated inputs keep theirs too
+            from service.pipeline.matching_cost.fused import seam_bytes_of
+
+            seams += min(seam_bytes_of(fusion, len(strips), w, band), SEAM_SHARE * config.memory_budget_mb * 2**20)
         level_mb = (strip_mb + seams) / 2**20
         computed = sum(e1 - e0 for _, _, e0, e1 in strips) / h
         work += h * w * computed * (1 + UPWARD_PASS_SHARE if len(strips) > 1 else 1)
@@ -146,25 +149,24 @@ def max_pixels_for(memory_mb: float) -> int:
     return max(1_000_000, int(free * 2**20 / WHOLE_BYTES_PER_PIXEL))
 
 
-def _cost_bytes(config) -> tuple[int, int]:
+def _fusion_spec(config):
+    """The ``FusionSpec`` of a learned model's fused similarity (from its card), else None."""
+    if config.model == "ncc" or config.similarity != "fused":
+        return None
+    from service.inference import registry
+    from service.pipeline.matching_cost.fused import FusionSpec
+
+    return FusionSpec.from_card(registry.get(config.model))
+
+
+def _cost_bytes(spec) -> tuple[int, int]:
     """(bytes per cell, bytes per pixel) the cost of a learned level adds to a strip, as the
-    cost classes declare them (``MatchingCost.bytes_per_cell``, ``bytes_per_pixel``)."""
+    cost classes declare them (``MatchingCost.bytes_per_cell``, ``bytes_per_pixel``): the fused
+    cost's for ``spec``, else the cosine's or the MLP's."""
     from service.pipeline.matching_cost.learned import LearnedCost
 
-    if config.similarity == "fused":
-        from service.inference import registry
-        from service.pipeline.matching_cost.fused import FusionSpec, strip_bytes_of
+    if spec is not None:
+        from service.pipeline.matching_cost.fused import strip_bytes_of
 
-        return strip_bytes_of(FusionSpec.from_card(registry.get(config.model)))
+        return strip_bytes_of(spec)
     return 0, LearnedCost.bytes_per_pixel
-
-
-def _cost_seam_bytes(config, strips: int, width: int, band: int) -> int:
-    """Path states the cost of a learned level keeps across a level's row strips (bytes): the
-    fused cost's SGM-aggregated inputs (``FusedCost.plan_rows``); none for the others."""
-    if config.similarity != "fused":
-        return 0
-    from service.inference import registry
-    from service.pipeline.matching_cost.fused import FusionSpec, seam_bytes_of
-
-    return seam_bytes_of(FusionSpec.from_card(registry.get(config.model)), strips, width, band)

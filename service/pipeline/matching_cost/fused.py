@@ -452,9 +452,9 @@ class FusedCost(MatchingCost):
         stats = pixel_stats(vols, offset)
         step = max(1, CELLS_PER_RUN // max(1, w * k))
         ctx, redge = self.context[rows], self.right_edge[rows]
+        spec = self.spec
         for a in range(first, stop, step):
             b = min(stop, a + step)
-            spec = self.spec
             x, valid, kept = cell_inputs(vols, stats, ctx, offset, redge, slice(a, b), spec.prune_costs, spec.prune)
             yield a - first, b - first, x, valid, kept
 
