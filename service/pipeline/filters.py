@@ -5,6 +5,7 @@ from __future__ import annotations
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from scipy.ndimage import maximum_filter, median_filter
 
 
@@ -18,10 +19,26 @@ def median(disp: np.ndarray, size: int = 3) -> np.ndarray:
     return np.where(near_nan, disp, filtered).astype(np.float32)
 
 
-def _sortable(values: np.ndarray) -> np.ndarray:
-    """float32 -> uint32 keys in the same order (IEEE sign flip), NaN excluded by the caller."""
-    bits = values.view(np.uint32)
-    return np.where(bits >> 31, ~bits, bits | np.uint32(0x80000000))
+def _sortable(values: np.ndarray, shift: int, slot: np.ndarray) -> np.ndarray:
+    """int64 keys of float32 ``values`` (NaN excluded by the caller) in the values' order, ties
+    in ``slot`` order: the IEEE bits as a signed int32 with the negatives' magnitude bits flipped,
+    shifted left by ``shift`` bits that hold ``slot``."""
+    bits = values.view(np.int32)
+    flip = np.right_shift(bits, 31)  # -1 for negative values, 0 else
+    np.bitwise_and(flip, np.int32(0x7FFFFFFF), out=flip)
+    np.bitwise_xor(bits, flip, out=flip)
+    keys = flip.astype(np.int64)
+    np.left_shift(keys, shift, out=keys)
+    np.bitwise_or(keys, slot, out=keys)
+    return keys
+
+
+def _value_of(keys: np.ndarray, shift: int) -> np.ndarray:
+    """The float32 values of ``_sortable`` keys."""
+    v = np.right_shift(keys, shift).astype(np.int32)
+    flip = np.right_shift(v, 31)
+    np.bitwise_and(flip, np.int32(0x7FFFFFFF), out=flip)
+    return np.bitwise_xor(v, flip, out=flip).view(np.float32)
 
 
 def weighted_median(
@@ -48,6 +65,7 @@ def weighted_median(
         return disp
     h, w = disp.shape
     offsets = [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)]
+    side = 2 * radius + 1
     k = len(offsets)
     shift = int(k - 1).bit_length()
     dpad = np.pad(disp.astype(np.float32, copy=False), radius, mode="constant", constant_values=np.nan)
@@ -60,29 +78,31 @@ def weighted_median(
     def chunk_median(y0: int) -> None:
         y1 = min(h, y0 + rows_per_chunk)
         n = y1 - y0
-        vals = np.empty((n, w, k), np.float32)
-        wts = np.empty((n, w, k), np.float32)
-        centre = gpad[y0 + radius : y1 + radius, radius : radius + w]
-        for i, (dy, dx) in enumerate(offsets):
-            ys, xs = y0 + radius + dy, radius + dx
-            vals[:, :, i] = dpad[ys : ys + n, xs : xs + w]
-            wts[:, :, i] = gpad[ys : ys + n, xs : xs + w] - centre
+        # each pixel's window, neighbours in ``offsets`` order (row-major)
+        vals = np.empty((n, w, side, side), np.float32)
+        wts = np.empty((n, w, side, side), np.float32)
+        np.copyto(vals, sliding_window_view(dpad[y0 : y1 + 2 * radius], (side, side)))
+        centre = gpad[y0 + radius : y1 + radius, radius : radius + w, None, None]
+        np.subtract(sliding_window_view(gpad[y0 : y1 + 2 * radius], (side, side)), centre, out=wts)
+        vals, wts = vals.reshape(n, w, k), wts.reshape(n, w, k)
         np.abs(wts, out=wts)
         wts /= np.float32(sigma_grey)
         wts += spatial
         np.negative(wts, out=wts)
         np.exp(wts, out=wts)
         nan = np.isnan(vals)
-        wts[nan] = 0.0
-        vals[nan] = np.inf  # sorted last, with no weight
-        keys = (_sortable(vals).astype(np.int64) << shift) | slot
+        np.copyto(wts, 0.0, where=nan)
+        np.copyto(vals, np.inf, where=nan)  # sorted last, with no weight
+        keys = _sortable(vals, shift, slot).reshape(-1, k)
         keys.sort(axis=-1)
-        order = keys & ((1 << shift) - 1)
-        cw = np.take_along_axis(wts, order, axis=-1)
+        # each window's weights in its values' order, gathered flat: row r's slot s is r * k + s
+        flat = np.bitwise_and(keys, (1 << shift) - 1)
+        flat += np.arange(0, flat.size, k, dtype=np.int64)[:, None]
+        cw = np.take(wts.reshape(-1), flat)
         np.cumsum(cw, axis=-1, out=cw)
-        idx = (cw < 0.5 * cw[..., -1:]).sum(axis=-1, keepdims=True)
+        idx = (cw < 0.5 * cw[:, -1:]).sum(axis=-1)
         np.minimum(idx, k - 1, out=idx)
-        med = np.take_along_axis(vals, np.take_along_axis(order, idx, axis=-1), axis=-1)[..., 0]
+        med = _value_of(keys[np.arange(keys.shape[0]), idx], shift).reshape(n, w)
         chunk = out[y0:y1]
         keep = np.isfinite(chunk) & np.isfinite(med)
         chunk[keep] = med[keep]
