@@ -67,6 +67,7 @@ bench: venv
 	$(PY) -m pip install --quiet -e '.[peers]'
 	$(PY) -m benchmarks.sgm_throughput
 	$(PY) -m benchmarks.end_to_end
+	$(PY) -m benchmarks.view_threads
 	$(PY) -m benchmarks.peers
 	$(PY) -m benchmarks.learned_speed
 	$(PY) -m benchmarks.memory_large

@@ -17,6 +17,8 @@ from collections import Counter, defaultdict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
+from typing import Any
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
@@ -41,6 +43,10 @@ NCC_PENALTIES = Penalties.edge_adaptive(p1=0.4, p2=1.0, beta=0.1, floor=0.3)
 UNTUNED_LEARNED_PENALTIES = NCC_PENALTIES
 #: occlusion threshold of a learned similarity whose card records none
 UNCALIBRATED_OCCLUSION_SIMILARITY = 0.65
+#: the narrowest NCC level whose two views run in two threads: narrower, NumPy's many short
+#: calls hand the GIL back and forth and two threads are slower than one
+#: (``python -m benchmarks.view_threads``)
+THREADED_VIEWS_MIN_WIDTH = 640
 
 
 class ConfigError(RequestError):
@@ -65,6 +71,10 @@ class MatchConfig:
     learned_levels: tuple[int, ...] | None = None
     #: onnxruntime threads (None: DEEPSIM_THREADS or the CPUs this process may use)
     threads: int | None = None
+    #: match a level's two views in two threads (True) or one after the other (False); None:
+    #: threads where they pay, on levels whose cost runs a network or at least
+    #: ``THREADED_VIEWS_MIN_WIDTH`` wide (``python -m benchmarks.view_threads``)
+    view_threads: bool | None = None
     #: NCC window at the coarse levels (index > ``fine_from``: 1/8 and coarser, the paper's NCC
     #: levels) and at the fine ones (where the learned cost goes; with SGM on top a 3 x 3 NCC
     #: measured best there: ``make eval``)
@@ -148,6 +158,8 @@ class MatchConfig:
             problems.append(
                 ("precision", f"unknown precision {self.precision!r}; choose one of {', '.join(PRECISIONS)}")
             )
+        if self.view_threads not in (None, True, False):
+            problems.append(("view_threads", f"view_threads must be true, false or unset, not {self.view_threads!r}"))
         if self.max_band < 1:
             problems.append(("max_band", f"max_band must be at least 1, not {self.max_band}"))
         for name in (
@@ -622,23 +634,42 @@ def _match_level(
     strips = plan_strips(
         row_band, w, config.memory_budget_mb, strip_margin(config), left.cost.bytes_per_pixel, left.cost.bytes_per_cell
     )
-    # the two views in two threads: NumPy and onnxruntime release the GIL
+    threads = _views_in_threads(left, config)
     t_left: dict[str, float] = defaultdict(float)
     t_right: dict[str, float] = defaultdict(float)
     up = ((SeamStore(0), SeamStore(0)), (SeamStore(0), SeamStore(0)))
     if len(strips) > 1:  # SGM's paths cross the strips as one pass over the level would
-        with ThreadPoolExecutor(2) as pool:
-            job = pool.submit(_upward_states, right, strips, config, t_right)
-            up = (_upward_states(left, strips, config, t_left), job.result())
+        up = _both(
+            threads,
+            partial(_upward_states, left, strips, config, t_left),
+            partial(_upward_states, right, strips, config, t_right),
+        )
         progress(0.0, "upward paths")
     try:
-        return _match_strips(views, strips, up, config, timings, t_left, t_right, progress, last)
+        return _match_strips(views, strips, up, config, timings, t_left, t_right, progress, last, threads)
     finally:
         for stores in up:
             for store in stores:
                 store.close()
         for view in views:
             view.cost.end_rows()
+
+
+def _views_in_threads(view: _View, config: MatchConfig) -> bool:
+    """Whether a level's two views run in two threads (``MatchConfig.view_threads``): by default
+    where a network's work (onnxruntime holds no GIL) or long NumPy calls leave room for both."""
+    if config.view_threads is not None:
+        return config.view_threads
+    return view.cost.name != "ncc" or view.guide.shape[1] >= THREADED_VIEWS_MIN_WIDTH
+
+
+def _both(threads: bool, first: Callable[[], Any], second: Callable[[], Any]) -> tuple[Any, Any]:
+    """(first(), second()), in two threads (NumPy and onnxruntime release the GIL) or in turn."""
+    if not threads:
+        return first(), second()
+    with ThreadPoolExecutor(2) as pool:
+        job = pool.submit(second)
+        return first(), job.result()
 
 
 def _match_strips(
@@ -651,6 +682,7 @@ def _match_strips(
     t_right: dict[str, float],
     progress: Progress,
     last: bool,
+    threads: bool = True,
 ):
     """``_match_level``'s strips, top to bottom, each view's upward paths entering from ``up``
     (per view: the upward states and the cost blocks of ``_upward_states``)."""
@@ -674,10 +706,11 @@ def _match_strips(
             state = up[side][0].pop(e1)
             if state is not None:
                 enter[side][-1] = state
-        with ThreadPoolExecutor(2) as pool:
-            job = pool.submit(_wta, right, ext, config, t_right, enter[1], keep, up[1][1])
-            vol, d, has, kept_l = _wta(left, ext, config, t_left, enter[0], keep, up[0][1])
-            vol_r, dm, has_m, kept_r = job.result()
+        (vol, d, has, kept_l), (vol_r, dm, has_m, kept_r) = _both(
+            threads,
+            partial(_wta, left, ext, config, t_left, enter[0], keep, up[0][1]),
+            partial(_wta, right, ext, config, t_right, enter[1], keep, up[1][1]),
+        )
         down = [{1: kept[(1, seam)]} if (1, seam) in kept else {} for kept in (kept_l, kept_r)]
         for part in (t_left, t_right):
             for key, v in part.items():

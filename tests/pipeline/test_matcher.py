@@ -70,6 +70,20 @@ def test_row_strips_agree_with_one_strip(scene):
     assert same.mean() > 0.995
 
 
+def test_views_in_threads_or_in_turn_give_the_same_maps(scene, result):
+    for on in (False, True):
+        r = match(scene.left, scene.right, -16, 20, config=MatchConfig(view_threads=on))
+        for name in ("disparity", "similarity", "occlusion", "mismatch"):
+            assert np.array_equal(getattr(r, name), getattr(result, name), equal_nan=True), name
+
+
+def test_view_threads_is_checked():
+    from service.pipeline.matcher import ConfigError
+
+    with pytest.raises(ConfigError, match="view_threads"):
+        MatchConfig(view_threads="yes")  # type: ignore[arg-type]
+
+
 def test_interval_propagation_keeps_the_truth():
     """On smooth scenes the true disparity stays inside every level's interval."""
     for seed in range(3):
