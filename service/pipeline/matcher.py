@@ -30,7 +30,7 @@ from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
 from service.pipeline.intervals import interval_dtype, propagate
-from service.pipeline.seams import SeamStore
+from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, PathState, Penalties, aggregate_blocks, vertical_states
 from service.pipeline.validation import fill_invalid, left_right_check
 from service.pipeline.volume import INVALID, INVALID_THRESHOLD, ROW_BLOCK, RowBlock, block_spans
@@ -479,7 +479,7 @@ def _wta(
     with ``enter`` and the states at ``keep`` are returned (``aggregate_blocks``). The cost
     blocks come from ``cached`` when it holds them all."""
     t = time.perf_counter()
-    vol = _cached_blocks(cached, rows) if cached is not None else None
+    vol = kept_blocks(cached, rows, block_rows=ROW_BLOCK) if cached is not None else None
     timings["cost"] += time.perf_counter() - t
     if vol is None:
         vol = _cost_blocks(view, rows, timings)
@@ -512,7 +512,8 @@ def _upward_states(
     budget = config.memory_budget_mb * 2**20 / 2
     t = time.perf_counter()
     cores = [slice(r0, r1) for r0, r1, _, _ in strips]
-    view.cost.plan_rows(view.lo, view.hi, cores + [slice(e0, e1) for *_, e0, e1 in strips], cores, budget)
+    requests = cores + [slice(e0, e1) for *_, e0, e1 in strips]
+    view.cost.plan_rows(view.lo, view.hi, requests, cores, budget, _cache_disk_bytes(config))
     timings["cost"] += time.perf_counter() - t
     states = SeamStore(budget)
     costs = _cost_cache(config)
@@ -531,35 +532,25 @@ def _upward_states(
         for r in mine:
             states.put(r, got[r])
         t = time.perf_counter()
-        for b in blocks:
-            costs.put(r0 + b.r0, PathState(b.cost, b.offset), reads[r0 + b.r0])
+        keep_blocks(costs, blocks, r0, reads=reads.__getitem__)
         timings["cost"] += time.perf_counter() - t
     return states, costs
 
 
-def _cost_cache(config: MatchConfig) -> SeamStore:
-    """One view's store of a level's cost blocks between the upward pass and the strips: on
-    disk (none held in memory: the budget is the strips'), up to half of ``cost_cache_mb`` and
-    of the temporary folder's free space."""
+def _cache_disk_bytes(config: MatchConfig) -> float:
+    """One view's disk allowance for a level's kept costs: half of ``cost_cache_mb`` and of the
+    temporary folder's free space."""
     try:
         free = shutil.disk_usage(tempfile.gettempdir()).free
     except OSError:
         free = 0
-    disk = min(config.cost_cache_mb * 2**20, free / 2) / 2
-    return SeamStore(0, disk)
+    return min(config.cost_cache_mb * 2**20, free / 2) / 2
 
 
-def _cached_blocks(store: SeamStore, rows: slice) -> list[RowBlock] | None:
-    """The cost blocks of ``rows`` (strip-relative rows) from ``store``, or None when one is
-    not there (the others are read all the same, so that they are freed)."""
-    got = [(r, store.pop(r)) for r in range(rows.start, rows.stop, ROW_BLOCK)]
-    if any(state is None for _, state in got):
-        return None
-    return [
-        RowBlock(r - rows.start, r - rows.start + st.values.shape[0], st.offset, st.values)
-        for r, st in got
-        if st is not None
-    ]
+def _cost_cache(config: MatchConfig) -> SeamStore:
+    """One view's store of a level's cost blocks between the upward pass and the strips: on
+    disk (none held in memory: the budget is the strips'), within ``_cache_disk_bytes``."""
+    return SeamStore(0, _cache_disk_bytes(config))
 
 
 def _finish(

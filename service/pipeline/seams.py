@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from service.pipeline.sgm import PathState
+from service.pipeline.volume import RowBlock
 
 #: the share of the strip budget a store's states may hold in memory before they go to disk
 SEAM_SHARE = 0.125
@@ -129,3 +130,25 @@ class SeamStore:
         if self.folder is not None:
             self.folder.cleanup()
             self.folder = None
+
+
+def keep_blocks(store: SeamStore, blocks: list[RowBlock], row0: int, key: Hashable = (), reads=lambda row: 1) -> None:
+    """Put cost blocks (rows ``row0 + r0`` ..) in ``store``, each as (costs, band offset) under
+    ``(key, its first row)`` for ``reads(first row)`` reads; those that find no room are left out
+    (``kept_blocks`` then finds their rows missing)."""
+    for b in blocks:
+        store.put((key, row0 + b.r0), PathState(b.cost, b.offset), reads(row0 + b.r0))
+
+
+def kept_blocks(store: SeamStore, rows: slice, key: Hashable = (), block_rows: int = 16) -> list[RowBlock] | None:
+    """The cost blocks of image ``rows`` that ``keep_blocks`` put under ``key``, as blocks of
+    rows relative to ``rows.start``; None when one is missing (the others are read all the
+    same, so that they are freed)."""
+    got = [(r, store.pop((key, r))) for r in range(rows.start, rows.stop, block_rows)]
+    if any(state is None for _, state in got):
+        return None
+    return [
+        RowBlock(r - rows.start, r - rows.start + st.values.shape[0], st.offset, st.values)
+        for r, st in got
+        if st is not None
+    ]

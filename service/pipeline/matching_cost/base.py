@@ -36,13 +36,20 @@ class MatchingCost(ABC):
         """Costs for image rows ``rows``; ``lo``/``hi`` (n_rows, W) int32, inclusive."""
 
     def plan_rows(
-        self, lo: np.ndarray, hi: np.ndarray, requests: list[slice], chunks: list[slice], budget_bytes: float
+        self,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        requests: list[slice],
+        chunks: list[slice],
+        budget_bytes: float,
+        disk_bytes: float = 0.0,
     ) -> None:
         """Told before a level cut into row strips: its intervals ``lo``/``hi`` (H, W), the row
         ranges ``volume`` will be asked for and ``chunks``, consecutive row ranges covering the
         level, each within the strip budget. A cost whose value at a row reads other rows (the
         fused cost's aggregated inputs) prepares here, so that each request gives the costs one
-        request of the whole level would; the others need nothing."""
+        request of the whole level would; the others need nothing. ``disk_bytes``: what it may
+        keep in the temporary folder while it prepares."""
         return None
 
     def end_rows(self) -> None:

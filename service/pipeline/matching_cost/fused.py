@@ -41,9 +41,9 @@ from service.inference.registry import ModelCard, ModelError
 from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
-from service.pipeline.seams import SeamStore
+from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, sums_volume, vertical_states
-from service.pipeline.volume import INVALID_THRESHOLD, BandedVolume, to_blocks
+from service.pipeline.volume import INVALID_THRESHOLD, BandedVolume, RowBlock, to_blocks
 
 #: NCC windows fused with the learned cosine (odd, pixels)
 FUSION_WINDOWS = (3,)
@@ -377,12 +377,20 @@ class FusedCost(MatchingCost):
         return DIRECTIONS_8 if self.spec.directions == 8 else DIRECTIONS_4
 
     def plan_rows(
-        self, lo: np.ndarray, hi: np.ndarray, requests: list[slice], chunks: list[slice], budget_bytes: float
+        self,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        requests: list[slice],
+        chunks: list[slice],
+        budget_bytes: float,
+        disk_bytes: float = 0.0,
     ) -> None:
         """Each request is computed on its rows and ``RANGE_WINDOW // 2`` more on either side
         (the winner-range inputs read that far), and the SGM-aggregated inputs' vertical paths
         enter it with their state at the rows beyond: from one downward and one upward scan of
-        those inputs over ``chunks``, here (their states in a ``SeamStore``)."""
+        those inputs over ``chunks``, here (their states in a ``SeamStore``). The downward scan
+        keeps the inputs' blocks it computes for the upward one, within ``disk_bytes`` on disk;
+        those that do not fit are computed again."""
         self.end_rows()
         self.level_lo, self.level_hi = lo, hi
         n = lo.shape[0]
@@ -390,19 +398,27 @@ class FusedCost(MatchingCost):
         down = Counter(a - 1 for a, _ in spans if a > 0)
         up = Counter(b for _, b in spans if b < n)
         self.states = SeamStore(budget_bytes)
-        for j, (source, pen) in enumerate(self._aggregated()):
-            for step, want, order in ((1, down, chunks), (-1, up, chunks[::-1])):
-                state = None
-                for c in order:
-                    vol = self._source_volume(source, c, lo[c], hi[c])
-                    edge = c.stop - 1 if step > 0 else c.start
-                    mine = {r for r in want if c.start <= r < c.stop}
-                    got = vertical_states(
-                        to_blocks(vol), pen, self.guide, self._directions(), None, c.start, step, state, mine | {edge}
-                    )
-                    state = got.get(edge)
-                    for r in mine:
-                        self.states.put((j, step, r), got[r], want[r])
+        blocks_kept = SeamStore(0, disk_bytes)
+        try:
+            for j, (source, pen) in enumerate(self._aggregated()):
+                for step, want, order in ((1, down, chunks), (-1, up, chunks[::-1])):
+                    state = None
+                    for c in order:
+                        blocks = kept_blocks(blocks_kept, c, j) if step < 0 else None
+                        if blocks is None:
+                            blocks = self._source_blocks(source, c, lo[c], hi[c])
+                            if step > 0:
+                                keep_blocks(blocks_kept, blocks, c.start, j)
+                        edge = c.stop - 1 if step > 0 else c.start
+                        mine = {r for r in want if c.start <= r < c.stop}
+                        got = vertical_states(
+                            blocks, pen, self.guide, self._directions(), None, c.start, step, state, mine | {edge}
+                        )
+                        state = got.get(edge)
+                        for r in mine:
+                            self.states.put((j, step, r), got[r], want[r])
+        finally:
+            blocks_kept.close()
 
     def end_rows(self) -> None:
         if self.states is not None:
@@ -415,8 +431,9 @@ class FusedCost(MatchingCost):
         h = RANGE_WINDOW // 2
         return max(0, rows.start - h), min(n, rows.stop + h)
 
-    def _source_volume(self, source: int | None, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
-        return self.learned.volume(rows, lo, hi) if source is None else self.nccs[source].volume(rows, lo, hi)
+    def _source_blocks(self, source: int | None, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
+        """An aggregated input's source costs as row blocks (NCC fills its blocks directly)."""
+        return self.learned.blocks(rows, lo, hi) if source is None else self.nccs[source].blocks(rows, lo, hi)
 
     def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
