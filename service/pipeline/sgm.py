@@ -28,7 +28,7 @@ from service.pipeline.volume import (
     ROW_BLOCK,
     BandedVolume,
     RowBlock,
-    copy_shifted,
+    blocks_cells,
     to_blocks,
 )
 
@@ -128,13 +128,7 @@ def aggregate(
 def sums_volume(sums: list[BlockSums], like: BandedVolume) -> np.ndarray:
     """Row blocks' sums back on the cells of the banded volume ``like``: (H, W, K) float32,
     INVALID where a cell lies outside its block's band."""
-    offset = like.offset
-    total = np.full(like.cost.shape, INVALID, np.float32)
-    for part in sums:
-        # cell j of a pixel's band is cell j + (offset - the block's offset) of the block
-        rows = slice(part.r0, part.r1)
-        copy_shifted(total[rows].transpose(0, 2, 1), part.sums, part.offset - offset[rows].astype(np.int64))
-    return total
+    return blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], like.offset, like.band)
 
 
 @dataclass(frozen=True)

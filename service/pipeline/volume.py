@@ -57,11 +57,21 @@ class BandedVolume:
 
         Pixels with lo > hi get an empty interval (all cells stay INVALID).
         """
-        lo = lo.astype(np.int32)
-        hi = hi.astype(np.int32)
-        width = hi - lo + 1
-        band = int(max(1, width.max(initial=1)))
+        lo, band = cls._layout(lo, hi)
         return cls(np.full((*lo.shape, band), INVALID, np.float32), lo)
+
+    @classmethod
+    def from_blocks(cls, blocks: list[RowBlock], lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
+        """Row blocks' costs on the banded layout of the intervals [lo, hi] (``from_intervals``'s)."""
+        lo, band = cls._layout(lo, hi)
+        return cls(blocks_cells([(b.r0, b.r1, b.offset, b.cost) for b in blocks], lo, band), lo)
+
+    @staticmethod
+    def _layout(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, int]:
+        """The offsets (int32) and band of the intervals' volume."""
+        lo = lo.astype(np.int32)
+        width = hi.astype(np.int32) - lo + 1
+        return lo, int(max(1, width.max(initial=1)))
 
 
 @dataclass
@@ -114,6 +124,17 @@ def _to_block(cost: np.ndarray, offset: np.ndarray, r0: int, r1: int) -> RowBloc
     dense = np.full((r1 - r0, kb, c.shape[1]), INVALID, np.float32)
     copy_shifted(dense, c.transpose(0, 2, 1), off - lo, has)
     return RowBlock(r0, r1, lo, dense)
+
+
+def blocks_cells(parts: list[tuple[int, int, int, np.ndarray]], offset: np.ndarray, band: int) -> np.ndarray:
+    """Row blocks' cells back on a banded volume's layout: (H, W, ``band``) float32 for the
+    disparities ``offset[y, x] + k``, from parts (r0, r1, block offset, (rows, K_b, W) cells);
+    INVALID where a cell lies outside its block's band."""
+    total = np.full((*offset.shape, band), INVALID, np.float32)
+    for r0, r1, off, cells in parts:
+        # cell k of a pixel's band is cell k + (offset - the block's offset) of the block
+        copy_shifted(total[r0:r1].transpose(0, 2, 1), cells, off - offset[r0:r1].astype(np.int64))
+    return total
 
 
 def copy_shifted(dst: np.ndarray, src: np.ndarray, shift: np.ndarray, where: np.ndarray | None = None) -> None:

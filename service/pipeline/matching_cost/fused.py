@@ -439,12 +439,13 @@ class FusedCost(MatchingCost):
         """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
         ones, the cosine) and their common offset. The aggregated ones' vertical paths enter
         with the states ``plan_rows`` kept for these rows, else they start at the rows' edges."""
-        vols = [c.volume(rows, lo, hi) for c in self.nccs]
+        ncc_blocks = [c.blocks(rows, lo, hi) for c in self.nccs]
+        vols = [BandedVolume.from_blocks(b, lo, hi) for b in ncc_blocks]
         cos = self.learned.volume(rows, lo, hi)
         n = self.guide.shape[0]
         agg = []
         for j, (source, pen) in enumerate(self._aggregated()):
-            vol = cos if source is None else vols[source]
+            vol = cos if source is None else vols[source]  # the layout the sums go back to
             enter = {}
             if self.states is not None:
                 for step, row in ((1, rows.start - 1), (-1, rows.stop)):
@@ -453,7 +454,8 @@ class FusedCost(MatchingCost):
                         if state is None:
                             raise RuntimeError(f"rows {rows.start}..{rows.stop} were not planned (plan_rows)")
                         enter[step] = state
-            sums = aggregate_blocks(to_blocks(vol), pen, self.guide, self._directions(), None, rows.start, enter)
+            blocks = to_blocks(cos) if source is None else ncc_blocks[source]
+            sums = aggregate_blocks(blocks, pen, self.guide, self._directions(), None, rows.start, enter)
             a = sums_volume(sums, vol)
             a *= np.float32(1.0 / len(self._directions()))
             agg.append(a)

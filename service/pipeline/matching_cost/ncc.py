@@ -102,25 +102,9 @@ class ZeroMeanNCC(MatchingCost):
     block = 128
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
-        self._strip(rows.start, rows.stop)
-        vol = BandedVolume.from_intervals(lo, hi)
-        n, w, k = vol.shape
-        # A trash cell at index k takes the writes of non-candidates; cells are written through
-        # flat indices (row * W + column) * (K + 1) + band index
-        buf = np.full((n, w, k + 1), INVALID, np.float32)
-        base = (np.arange(n, dtype=np.intp)[:, None] * w + np.arange(w, dtype=np.intp)[None, :]) * (k + 1)
-        flat = buf.reshape(-1)
-
-        def put(d: int, ra: int, rb: int, x0: int, x1: int, cost: np.ndarray, ok: np.ndarray) -> None:
-            idx = d - vol.offset[ra:rb, x0:x1]
-            idx[~ok] = k
-            np.put(flat, idx + base[ra:rb, x0:x1], cost)
-
-        for c0 in range(0, w, self.block):
-            c1 = min(w, c0 + self.block)
-            self._fill_block(put, rows.start, c0, lo[:, c0:c1], hi[:, c0:c1])
-        vol.cost = np.ascontiguousarray(buf[:, :, :k])
-        return vol
+        """The row blocks' costs (``blocks``) on the banded layout: filling blocks, whose
+        disparities are slices, and moving them costs less than writing cells one by one."""
+        return BandedVolume.from_blocks(self.blocks(rows, lo, hi), lo, hi)
 
     def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
         """Row blocks filled directly: each disparity's costs are a slice of each block's band."""
