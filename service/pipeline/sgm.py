@@ -495,9 +495,9 @@ def _scan(
             pen1 = p1c if edges is not None and not first else p1
             pen2 = p2c if edges is not None and not first else p2
             # cur = min(L[d], L[d - 1] + P1, L[d + 1] + P1, m + P2) - m + C
-            np.add(ext[:, :k], pen1, out=cur)
-            np.add(ext[:, 2:], pen1, out=tmp)
-            np.minimum(cur, tmp, out=cur)
+            # min(a + P1, b + P1) is min(a, b) + P1 exactly (rounding is monotonic)
+            np.minimum(ext[:, :k], ext[:, 2:], out=cur)
+            np.add(cur, pen1, out=cur)
             np.minimum(cur, mid, out=cur)
             # m + P2: per pixel (npath, 1, n1), or per cell with edge penalties
             jump = mprev if pen2 is p2 else tmp
