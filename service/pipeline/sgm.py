@@ -446,6 +446,9 @@ def _scan(
             right_edge = np.empty((npath, k, n1), np.uint8)
             table = np.empty((npath, k, n1), np.uint8)
             vertical = np.array([t == 0 and not edges.transposed for t in shifts])
+            # the left step plus 3 on vertical paths, per pixel, before the cells' sum
+            vertical_index = (3 * vertical).astype(np.uint8)[:, None, None]
+            left_index = np.empty((npath, 1, n1), np.uint8)
         for i in range(block.r0, block.r1) if step > 0 else range(block.r1 - 1, block.r0 - 1, -1):
             if first:
                 # Paths start here: L = C, written as a step from an all-INVALID previous row.
@@ -487,9 +490,8 @@ def _scan(
                 for q, t in enumerate(shifts):
                     _grey_steps(guide, i, ip, t, pen.tau, p2[q, 0], left_edge[q, 0])  # p2: scratch here
                 edges.at(i, shifts, right_edge)
-                np.add(right_edge, left_edge, out=table)
-                if vertical.any():
-                    table[vertical] += 3
+                np.add(left_edge, vertical_index, out=left_index)
+                np.add(right_edge, left_index, out=table)
                 np.take(lut1, table, out=p1c)
                 np.take(lut2, table, out=p2c)
             pen1 = p1c if edges is not None and not first else p1
