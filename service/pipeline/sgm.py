@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from service.pipeline.volume import (
     INVALID,
@@ -355,6 +356,10 @@ class _OtherEdges:
         else:
             self._row = np.zeros(n1 + 2 * self.pad, np.uint8)
             self._scratch = np.empty(n1, np.float32)
+            # rows whose pixels share one offset (the row blocks' broadcast offsets): a row's
+            # cells are then K slices of the padded steps, read through one window view
+            self._row_offset = offset[:, 0] if offset.ndim == 2 and offset.strides[1] == 0 else None
+            self._windows = sliding_window_view(self._row, n1)
 
     def _cell_index(self, i: int) -> np.ndarray:
         """Per cell (k, n1): the padded place of its right pixel, relative to the scan position
@@ -370,16 +375,24 @@ class _OtherEdges:
 
     def at(self, i: int, shifts: list[int], out: np.ndarray) -> None:
         """``out`` (npath, k, n1) uint8 = D2 >= tau for row ``i`` of the scan, one path per shift."""
-        index = self._cell_index(i)
         if self.transposed:
-            np.add(index, i * self.other.shape[1], out=self._rows)
+            np.add(self._cell_index(i), i * self.other.shape[1], out=self._rows)
             np.take(self._flat, self._rows, out=out[0])
             return
         n1 = self.other.shape[1]
         core = self._row[self.pad : self.pad + n1]
+        if self._row_offset is not None:
+            # cell (j, x) sees the right pixel x - (offset + j): window pad - offset - j
+            top = self.pad - int(self._row_offset[i])
+            cells = self._windows[top - self.k + 1 : top + 1][::-1]
+        else:
+            index = self._cell_index(i)
         for q, t in enumerate(shifts):
             _grey_steps(self.other, i, i - self.step, t, self.tau, self._scratch, core)
-            np.take(self._row, index, out=out[q])
+            if self._row_offset is not None:
+                out[q] = cells
+            else:
+                np.take(self._row, index, out=out[q])
 
 
 def _shift(src: np.ndarray, shift: int, fill, dst: np.ndarray) -> None:
