@@ -479,7 +479,7 @@ def _wta(
     with ``enter`` and the states at ``keep`` are returned (``aggregate_blocks``). The cost
     blocks come from ``cached`` when it holds them all."""
     t = time.perf_counter()
-    vol = kept_blocks(cached, rows, block_rows=ROW_BLOCK) if cached is not None else None
+    vol = kept_blocks(cached, rows) if cached is not None else None
     timings["cost"] += time.perf_counter() - t
     if vol is None:
         vol = _cost_blocks(view, rows, timings)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from service.pipeline.sgm import PathState
-from service.pipeline.volume import RowBlock
+from service.pipeline.volume import ROW_BLOCK, RowBlock
 
 #: the share of the strip budget a store's states may hold in memory before they go to disk
 SEAM_SHARE = 0.125
@@ -140,7 +140,9 @@ def keep_blocks(store: SeamStore, blocks: list[RowBlock], row0: int, key: Hashab
         store.put((key, row0 + b.r0), PathState(b.cost, b.offset), reads(row0 + b.r0))
 
 
-def kept_blocks(store: SeamStore, rows: slice, key: Hashable = (), block_rows: int = 16) -> list[RowBlock] | None:
+def kept_blocks(
+    store: SeamStore, rows: slice, key: Hashable = (), block_rows: int = ROW_BLOCK
+) -> list[RowBlock] | None:
     """The cost blocks of image ``rows`` that ``keep_blocks`` put under ``key``, as blocks of
     rows relative to ``rows.start``; None when one is missing (the others are read all the
     same, so that they are freed)."""

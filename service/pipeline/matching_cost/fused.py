@@ -445,7 +445,8 @@ class FusedCost(MatchingCost):
         n = self.guide.shape[0]
         agg = []
         for j, (source, pen) in enumerate(self._aggregated()):
-            vol = cos if source is None else vols[source]  # the layout the sums go back to
+            # the source's blocks, and the layout their sums go back to
+            blocks, vol = (to_blocks(cos), cos) if source is None else (ncc_blocks[source], vols[source])
             enter = {}
             if self.states is not None:
                 for step, row in ((1, rows.start - 1), (-1, rows.stop)):
@@ -454,7 +455,6 @@ class FusedCost(MatchingCost):
                         if state is None:
                             raise RuntimeError(f"rows {rows.start}..{rows.stop} were not planned (plan_rows)")
                         enter[step] = state
-            blocks = to_blocks(cos) if source is None else ncc_blocks[source]
             sums = aggregate_blocks(blocks, pen, self.guide, self._directions(), None, rows.start, enter)
             a = sums_volume(sums, vol)
             a *= np.float32(1.0 / len(self._directions()))
