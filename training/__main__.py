@@ -113,6 +113,12 @@ def main(argv: list[str] | None = None) -> int:
         "the classifier (largest cost)",
     )
     fu.add_argument("--aggregate-cosine", action="store_true", help="the SGM-aggregated cosine is an input too")
+    fu.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the classifier's training")
+    fu.add_argument(
+        "--cross-check",
+        action="store_true",
+        help="one more input per cell: d minus the right view's cosine winner at x - d (left-right check)",
+    )
     fu.add_argument(
         "--middlebury-pixels", type=int, help="pixels sampled per Middlebury scene and level (default --pixels)"
     )
@@ -201,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
             check_scenes=args.check_scenes,
             middlebury_pixels=args.middlebury_pixels,
             sgm_directions=args.sgm_directions,
+            cross_check=args.cross_check,
+            seed=args.seed,
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

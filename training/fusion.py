@@ -334,6 +334,7 @@ def fuse(
     check_scenes: int = 4,
     middlebury_pixels: int | None = None,
     sgm_directions: int = 4,
+    cross_check: bool = False,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -345,6 +346,7 @@ def fuse(
         prune=prune,
         aggregate_cosine=aggregate_cosine,
         sgm_directions=sgm_directions,
+        cross_check=cross_check,
     )
     command = (
         f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
@@ -352,7 +354,10 @@ def fuse(
         + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
         + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
         + f"--aggregated {' '.join(map(str, aggregated))} "
-        f"--directions {directions} --prune {prune}" + (" --aggregate-cosine" if aggregate_cosine else "")
+        f"--directions {directions} --prune {prune}"
+        + (" --aggregate-cosine" if aggregate_cosine else "")
+        + (" --cross-check" if cross_check else "")
+        + (f" --seed {seed}" if seed else "")
     )
     return fit(
         model_name,

@@ -8,6 +8,7 @@ import pytest
 
 from service.pipeline.matching_cost.fused import (
     CONTEXT_CHANNELS,
+    CROSS_SCALE,
     RANGE_SCALE,
     RANGE_WINDOW,
     context_features,
@@ -17,7 +18,7 @@ from service.pipeline.matching_cost.fused import (
 from service.pipeline.volume import INVALID
 
 
-def _reference(costs, context, offset, right_edge, prune_costs=(), prune=np.inf):
+def _reference(costs, context, offset, right_edge, prune_costs=(), prune=np.inf, right_winner=None):
     """The documented inputs, cell by cell in Python loops."""
     n, w, k = costs[0].shape
     valid = np.ones((n, w, k), bool)
@@ -73,12 +74,15 @@ def _reference(costs, context, offset, right_edge, prune_costs=(), prune=np.inf)
                 d = offset[y, x] + kk
                 row += [np.clip((d - wmin[y, x]) / RANGE_SCALE, -2, 2), np.clip((wmax[y, x] - d) / RANGE_SCALE, -2, 2)]
                 row.append(right_edge[y, min(max(x - d, 0), w - 1)])
+                if right_winner is not None:
+                    seen = right_winner[y, x - d] if 0 <= x - d < w else np.nan
+                    row.append(np.clip((d - seen) / CROSS_SCALE, -2, 2) if np.isfinite(seen) else 2.0)
                 rows.append(row)
     return np.array(rows, np.float32), valid, kept
 
 
-@pytest.mark.parametrize("prune", [None, 0.3])
-def test_fusion_inputs_match_a_per_cell_reference(prune):
+@pytest.mark.parametrize("prune, cross", [(None, False), (0.3, False), (0.3, True)])
+def test_fusion_inputs_match_a_per_cell_reference(prune, cross):
     rng = np.random.default_rng(0)
     n, w, k = 12, 30, 7
     costs = [rng.random((n, w, k)).astype(np.float32) for _ in range(3)]
@@ -90,9 +94,16 @@ def test_fusion_inputs_match_a_per_cell_reference(prune):
     offset = rng.integers(-5, 5, (n, w)).astype(np.int32)
     offset[:, 10:] += 20  # most winners far above those around the pixel without candidates
     args = ((1, 2), prune) if prune is not None else ()
-    x, valid, kept = fusion_inputs(costs, ctx, offset, ctx[:, :, 2], *args)
-    ref, ref_valid, ref_kept = _reference(costs, ctx, offset, ctx[:, :, 2], *args)
-    assert x.shape == (input_count(3), int(kept.sum())) == ref.T.shape
+    seen = None
+    if cross:  # the right view's winners: some far off, some missing
+        seen = (np.arange(w)[None, :] % 9 - 4 + rng.integers(-3, 25, (n, w))).astype(np.float32)
+        seen[rng.random((n, w)) < 0.1] = np.nan
+    x, valid, kept = fusion_inputs(costs, ctx, offset, ctx[:, :, 2], *args, right_winner=seen)
+    ref, ref_valid, ref_kept = _reference(costs, ctx, offset, ctx[:, :, 2], *args, right_winner=seen)
+    assert x.shape == (input_count(3, cross), int(kept.sum())) == ref.T.shape
+    if cross:  # every case of the input occurs: outside the image, no winner, clipped, in between
+        last = ref[:, -1]
+        assert (last == 2.0).any() and (last == -2.0).any() and ((np.abs(last) < 2) & (last != 0)).any()
     assert (valid == ref_valid).all() and (kept == ref_kept).all()
     if prune is None:
         assert (kept == valid).all()
@@ -132,7 +143,38 @@ def test_card_offers_the_fused_similarity(card):
 
     assert "fused" in card.similarities and card.fusion is not None
     spec = FusionSpec.from_card(card)
-    assert card.card["fusion"]["inputs"] == input_count(spec.costs)
+    assert card.card["fusion"]["inputs"] == spec.inputs == input_count(spec.costs, spec.cross_check)
+
+
+def test_right_winners_are_the_right_views_cosine_winner_take_all(card):
+    """Per right pixel, the disparity whose left pixel x' + d has the highest cosine, over the
+    whole range, against a loop over the range; missing where no valid left pixel is in reach."""
+    from service.pipeline.matching_cost.learned import LearnedCost
+
+    h, w = 20, 150
+    left = _texture(h, w, 1)
+    right = np.roll(left, -3, axis=1)
+    ok_l, ok_r = np.ones((h, w), bool), np.ones((h, w), bool)
+    ok_l[:, 60:64] = False  # nodata on the left: never a winner
+    cost = LearnedCost(card, "cosine", threads=1)
+    cost.prepare(left, right, ok_l, ok_r)
+    rows = slice(2, 19)
+    got = cost.right_winners(rows, -2, 70)
+    fl, fr = cost._strip_features(rows)
+    want = np.full(got.shape, np.nan, np.float32)
+    for y in range(got.shape[0]):
+        for x in range(w):
+            best, arg = -np.inf, np.nan
+            for d in range(-2, 71):
+                if 0 <= x + d < w and ok_l[rows][y, x + d]:
+                    sim = float(fl[y, x + d] @ fr[y, x])
+                    if sim > best:
+                        best, arg = sim, d
+            want[y, x] = arg
+    assert np.isnan(got[:, -1]).sum() == 0 and np.isnan(want).sum() == np.isnan(got).sum()
+    agree = (got == want) | (np.isnan(got) & np.isnan(want))
+    assert agree.mean() > 0.999  # ties between float32 products may fall either way
+    assert (np.abs(got[:, 10:140] - 3) <= 1).mean() > 0.9  # the shift, mostly
 
 
 def test_fused_cost_recovers_a_known_shift(card):
@@ -155,6 +197,30 @@ def test_fused_cost_recovers_a_known_shift(card):
     assert (d[inner] == 5).mean() > 0.99
     sim = cost.similarity(np.take_along_axis(vol.cost, (d - vol.offset)[:, :, None], axis=2)[:, :, 0])
     assert sim[inner].mean() > 0.5
+
+
+def test_cross_check_input_reads_the_right_views_winners(card):
+    """With ``cross_check`` the inputs have one more row: 0 at the true shift's cells, where
+    the right view agrees, and the signed gap to the right winner elsewhere."""
+    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+
+    left = _texture(48, 96, seed=2)
+    right = np.roll(left, -5, axis=1)
+    ok = np.ones(left.shape, bool)
+    lo, hi = np.full(left.shape, -4, np.int32), np.full(left.shape, 12, np.int32)
+    spec = FusionSpec(aggregated=(0,), cross_check=True)
+    cost = FusedCost(card, spec=spec, classifier=False)
+    cost.prepare(left, right, ok, ok)
+    blocks = list(cost.inputs(slice(0, 48), lo, hi))
+    x = np.concatenate([b[2] for b in blocks], axis=1)
+    assert x.shape[0] == spec.inputs == input_count(spec.costs) + 1
+    # the kept cells in the inputs' (C) order: (row, column, band index)
+    cells = np.concatenate([np.argwhere(b[4]) + [b[0], 0, 0] for b in blocks])
+    d = lo[cells[:, 0], cells[:, 1]] + cells[:, 2]
+    inner = (cells[:, 1] >= 20) & (cells[:, 1] < 90) & (cells[:, 0] >= 4) & (cells[:, 0] < 44)
+    gap = x[-1]
+    assert (gap[inner & (d == 5)] == 0).mean() > 0.95
+    assert (gap[inner & (d == 9)] == (9 - 5) / CROSS_SCALE).mean() > 0.95
 
 
 def test_fused_blocks_do_not_change_the_result(card, monkeypatch):

@@ -60,6 +60,9 @@ COSINE_AGGREGATION_PENALTIES = {"p1": 0.4, "p2": 2.0, "adaptive": True, "alpha":
 #: window (px) and scale (px) of the winner-range inputs
 RANGE_WINDOW = 9
 RANGE_SCALE = 8.0
+#: scale (px) of the cross-check input, d minus the right view's cosine winner at x - d, clipped
+#: to [-2, 2] in these units (2 where the right pixel is outside the image or has no candidate)
+CROSS_SCALE = 4.0
 #: cost of a cell: NLL_SCALE * min(-log p, NLL_CLIP), the negative log-likelihood of the match
 #: (under SGM it measured far better than 1 - p, which is flat away from the peak), in units
 #: comparable to the NCC cost
@@ -69,17 +72,17 @@ NLL_CLIP = np.float32(6.0)
 CELLS_PER_RUN = 1 << 18
 
 
-def input_count(costs: int) -> int:
-    """Classifier inputs per cell for ``costs`` base costs."""
-    return 3 * costs + CONTEXT_CHANNELS + 3
+def input_count(costs: int, cross_check: bool = False) -> int:
+    """Classifier inputs per cell for ``costs`` base costs (and the cross-check input)."""
+    return 3 * costs + CONTEXT_CHANNELS + 3 + int(cross_check)
 
 
 def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
     """(bytes per cell, bytes per pixel) a fused cost of ``spec`` adds to a strip: the base
     volumes, SGM's work volume for the aggregated ones and the classifier inputs per cell; the
     learned features and each NCC window's strip arrays per pixel."""
-    per_cell = 4 * (spec.costs + (2 if spec.aggregated else 0)) + 4 * input_count(spec.costs)
-    per_pixel = LearnedCost.bytes_per_pixel + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel
+    per_cell = 4 * (spec.costs + (2 if spec.aggregated else 0)) + 4 * spec.inputs
+    per_pixel = LearnedCost.bytes_per_pixel + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + 4 * spec.cross_check
     return per_cell, per_pixel
 
 
@@ -172,6 +175,7 @@ def cell_inputs(
     rows: slice,
     prune_costs: tuple[int, ...] = (),
     prune: float = np.inf,
+    right_winner: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``fusion_inputs`` of the volumes' rows ``rows`` only, from their ``pixel_stats``."""
     costs = [c[rows] for c in costs]
@@ -187,7 +191,7 @@ def cell_inputs(
     cell = np.flatnonzero(kept)  # C-order cell indices
     pix = cell // k
     band = (cell - pix * k).astype(np.int32)
-    out = np.empty((input_count(len(costs)), cell.size), np.float32)
+    out = np.empty((input_count(len(costs), right_winner is not None), cell.size), np.float32)
     for j, (c, b, m) in enumerate(zip(costs, best, stats.margin, strict=True)):
         np.take(c, cell, out=out[3 * j])
         np.subtract(out[3 * j], np.take(b, pix), out=out[3 * j + 1])
@@ -202,6 +206,12 @@ def cell_inputs(
     y = pix // w
     cols = np.clip(pix - y * w - d, 0, w - 1)
     np.take(right_edge[rows], y * w + cols, out=out[j + 2])
+    if right_winner is not None:
+        x = pix - y * w - d
+        seen = np.take(right_winner[rows], y * w + cols)
+        with np.errstate(invalid="ignore"):
+            gap = np.clip((d - seen) / np.float32(CROSS_SCALE), -2.0, 2.0)
+        out[j + 3] = np.where((x >= 0) & (x < w) & np.isfinite(seen), gap, 2.0)
     return out, valid, kept
 
 
@@ -212,6 +222,7 @@ def fusion_inputs(
     right_edge: np.ndarray,
     prune_costs: tuple[int, ...] = (),
     prune: float = np.inf,
+    right_winner: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Classifier inputs of the candidate cells of banded volumes sharing one offset.
 
@@ -229,11 +240,17 @@ def fusion_inputs(
     among the pixels with candidates over ``RANGE_WINDOW`` x ``RANGE_WINDOW`` pixels, in units
     of ``RANGE_SCALE`` px and clipped to [-2, 2] (near a depth jump both surfaces' disparities
     are there, and a wide receptive field prefers the nearer one), and the right image's edge
-    distance at x - d. (``pixel_stats`` then ``cell_inputs``: a strip computes the first once and
-    the second block by block.)
+    distance at x - d. With ``right_winner`` ((n, W), the right view's own cosine winner at each
+    right pixel, NaN where none: ``LearnedCost.right_winners``), one more input, the left-right
+    cross-check of the cell: d minus the right winner at x - d, in units of ``CROSS_SCALE`` px,
+    clipped to [-2, 2] (2 where x - d is outside the image or has no winner). A background pixel
+    that takes the foreground's disparity lands on a right pixel whose own winner is the
+    background's (the left-right difference of CBMV's confidence inputs). (``pixel_stats`` then
+    ``cell_inputs``: a strip computes the first once and the second block by block.)
     """
     stats = pixel_stats(costs, offset)
-    return cell_inputs(costs, stats, context, offset, right_edge, slice(0, costs[0].shape[0]), prune_costs, prune)
+    rows = slice(0, costs[0].shape[0])
+    return cell_inputs(costs, stats, context, offset, right_edge, rows, prune_costs, prune, right_winner)
 
 
 @dataclass(frozen=True)
@@ -256,6 +273,9 @@ class FusionSpec:
     #: SGM paths of the matcher over the fused cost (None: the matcher's own): the aggregated
     #: inputs already carry 8 paths of smoothing
     sgm_directions: int | None = None
+    #: one more input per cell: its left-right cross-check against the right view's cosine
+    #: winners (``fusion_inputs``)
+    cross_check: bool = False
 
     @classmethod
     def from_card(cls, card: ModelCard) -> FusionSpec:
@@ -270,11 +290,17 @@ class FusionSpec:
             aggregate_cosine=bool(entry.get("aggregate_cosine", False)),
             cosine_penalties=dict(entry.get("cosine_aggregation_penalties", COSINE_AGGREGATION_PENALTIES)),
             sgm_directions=entry.get("sgm_directions"),
+            cross_check=bool(entry.get("cross_check", False)),
         )
 
     @property
     def costs(self) -> int:
         return len(self.windows) + len(self.aggregated) + int(self.aggregate_cosine) + 1
+
+    @property
+    def inputs(self) -> int:
+        """Classifier inputs per cell."""
+        return input_count(self.costs, self.cross_check)
 
     @property
     def prune_costs(self) -> tuple[int, ...]:
@@ -290,7 +316,8 @@ class FusionSpec:
             "aggregate_cosine": self.aggregate_cosine,
             "cosine_aggregation_penalties": dict(self.cosine_penalties),
             "prune": self.prune if np.isfinite(self.prune) else None,
-            "inputs": input_count(self.costs),
+            "cross_check": self.cross_check,
+            "inputs": self.inputs,
         }
 
 
@@ -472,10 +499,19 @@ class FusedCost(MatchingCost):
         step = max(1, CELLS_PER_RUN // max(1, w * k))
         ctx, redge = self.context[rows], self.right_edge[rows]
         spec = self.spec
+        seen = self._right_winners(rows, lo, hi) if spec.cross_check else None
         for a in range(first, stop, step):
             b = min(stop, a + step)
-            x, valid, kept = cell_inputs(vols, stats, ctx, offset, redge, slice(a, b), spec.prune_costs, spec.prune)
+            part = slice(a, b)
+            x, valid, kept = cell_inputs(vols, stats, ctx, offset, redge, part, spec.prune_costs, spec.prune, seen)
             yield a - first, b - first, x, valid, kept
+
+    def _right_winners(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """The right view's cosine winners on ``rows`` over the range of their intervals."""
+        have = hi >= lo
+        if not have.any():
+            return np.full(lo.shape, np.nan, np.float32)
+        return self.learned.right_winners(rows, int(lo[have].min()), int(hi[have].max()))
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """The fused costs of ``rows``; after ``plan_rows``, those one request of the whole level

@@ -170,6 +170,37 @@ class LearnedCost(MatchingCost):
             vol.cost[:, c0:c1] = np.where(ok, cost, INVALID).astype(np.float32)
         return vol
 
+    def right_winners(self, rows: slice, dmin: int, dmax: int) -> np.ndarray:
+        """(n, W) float32: for each right-image pixel (x', y) of ``rows``, the disparity d in
+        [``dmin``, ``dmax``] whose left pixel (x' + d, y) has the highest cosine with it (left
+        (x, y) <-> right (x - d, y)); NaN where no valid left pixel is in reach. The right view's
+        own winner-take-all over the whole range, on this strip's features (cosine only)."""
+        fl, fr = self._strip_features(rows)
+        n, w = fl.shape[:2]
+        out = np.full((n, w), np.nan, np.float32)
+        if dmax < dmin:
+            return out
+        left_ok, right_ok = self.left_valid[rows], self.right_valid[rows]
+        span = np.arange(dmin, dmax + 1, dtype=np.int32)
+        for c0 in range(0, w, CHUNK):
+            c1 = min(w, c0 + CHUNK)
+            a, b = max(0, c0 + dmin), min(w, c1 + dmax)  # the left columns x' + d in reach
+            if a >= b:
+                continue
+            x = np.arange(c0, c1, dtype=np.int32)[:, None] + span  # (B, K) left columns
+            inside = (x >= a) & (x < b)
+            xc = np.clip(x, a, b - 1) - a
+            cols = np.arange(c1 - c0)[:, None]
+            for r0 in range(0, n, 16):  # bounded temporaries whatever the range
+                r1 = min(n, r0 + 16)
+                sims = np.matmul(fr[r0:r1, c0:c1], fl[r0:r1, a:b].transpose(0, 2, 1))  # (m, B, R)
+                vals = sims[:, cols, xc]  # (m, B, K)
+                ok = inside & left_ok[r0:r1, a:b][:, xc] & right_ok[r0:r1, c0:c1, None]
+                vals[~ok] = -np.inf
+                best = np.argmax(vals, axis=2)
+                out[r0:r1, c0:c1] = np.where(ok.any(axis=2), span[best], np.nan)
+        return out
+
     @staticmethod
     def _by_batches(rcc: np.ndarray, ok: np.ndarray, logits_of) -> np.ndarray:
         """sigmoid(logits_of(r, c, kk)) for the candidate cells where ``ok``, 65536 at a time."""
