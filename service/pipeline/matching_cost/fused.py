@@ -204,14 +204,14 @@ def cell_inputs(
     np.clip((d - np.take(stats.wmin[rows], pix)) / RANGE_SCALE, -2.0, 2.0, out=out[j])
     np.clip((np.take(stats.wmax[rows], pix) - d) / RANGE_SCALE, -2.0, 2.0, out=out[j + 1])
     y = pix // w
-    cols = np.clip(pix - y * w - d, 0, w - 1)
+    right_col = pix - y * w - d
+    cols = np.clip(right_col, 0, w - 1)
     np.take(right_edge[rows], y * w + cols, out=out[j + 2])
     if right_winner is not None:
-        x = pix - y * w - d
         seen = np.take(right_winner[rows], y * w + cols)
         with np.errstate(invalid="ignore"):
             gap = np.clip((d - seen) / np.float32(CROSS_SCALE), -2.0, 2.0)
-        out[j + 3] = np.where((x >= 0) & (x < w) & np.isfinite(seen), gap, 2.0)
+        out[j + 3] = np.where((right_col >= 0) & (right_col < w) & np.isfinite(seen), gap, 2.0)
     return out, valid, kept
 
 
