@@ -18,7 +18,9 @@ from service.pipeline.matching_cost.fused import (
 from service.pipeline.volume import INVALID
 
 
-def _reference(costs, context, offset, right_edge, prune_costs=(), prune=np.inf, right_winner=None):
+def _reference(
+    costs, context, offset, right_edge, prune_costs=(), prune=np.inf, right_winner=None, window=RANGE_WINDOW
+):
     """The documented inputs, cell by cell in Python loops."""
     n, w, k = costs[0].shape
     valid = np.ones((n, w, k), bool)
@@ -45,7 +47,7 @@ def _reference(costs, context, offset, right_edge, prune_costs=(), prune=np.inf,
     has = valid.any(axis=2)
     winners = (offset + kb_last).astype(np.float32)
     # the lowest and highest winner among the pixels with candidates in the window around each
-    r = RANGE_WINDOW // 2
+    r = window // 2
     wmin = np.full((n, w), np.inf, np.float32)
     wmax = np.full((n, w), -np.inf, np.float32)
     for y in range(n):
@@ -81,8 +83,11 @@ def _reference(costs, context, offset, right_edge, prune_costs=(), prune=np.inf,
     return np.array(rows, np.float32), valid, kept
 
 
-@pytest.mark.parametrize("prune, cross", [(None, False), (0.3, False), (0.3, True)])
-def test_fusion_inputs_match_a_per_cell_reference(prune, cross):
+@pytest.mark.parametrize(
+    "prune, cross, window",
+    [(None, False, RANGE_WINDOW), (0.3, False, RANGE_WINDOW), (0.3, True, RANGE_WINDOW), (0.3, False, 5)],
+)
+def test_fusion_inputs_match_a_per_cell_reference(prune, cross, window):
     rng = np.random.default_rng(0)
     n, w, k = 12, 30, 7
     costs = [rng.random((n, w, k)).astype(np.float32) for _ in range(3)]
@@ -98,8 +103,8 @@ def test_fusion_inputs_match_a_per_cell_reference(prune, cross):
     if cross:  # the right view's winners: some far off, some missing
         seen = (np.arange(w)[None, :] % 9 - 4 + rng.integers(-3, 25, (n, w))).astype(np.float32)
         seen[rng.random((n, w)) < 0.1] = np.nan
-    x, valid, kept = fusion_inputs(costs, ctx, offset, ctx[:, :, 2], *args, right_winner=seen)
-    ref, ref_valid, ref_kept = _reference(costs, ctx, offset, ctx[:, :, 2], *args, right_winner=seen)
+    x, valid, kept = fusion_inputs(costs, ctx, offset, ctx[:, :, 2], *args, right_winner=seen, range_window=window)
+    ref, ref_valid, ref_kept = _reference(costs, ctx, offset, ctx[:, :, 2], *args, right_winner=seen, window=window)
     assert x.shape == (input_count(3, cross), int(kept.sum())) == ref.T.shape
     if cross:  # every case of the input occurs: outside the image, no winner, clipped, in between
         last = ref[:, -1]
@@ -376,3 +381,16 @@ def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
     assert card.card["fusion"]["sgm_directions"] == 4
     # level 1 (NCC): 8 paths, both views; level 0 (fused): the card's 4, both views
     assert used == [8, 8, 4, 4]
+
+
+def test_range_window_is_odd_and_read_from_the_card():
+    from service.inference import registry
+    from service.pipeline.matching_cost.fused import FusionSpec
+
+    with pytest.raises(ValueError, match="odd"):
+        FusionSpec(range_window=8)
+    spec = FusionSpec(aggregated=(0,), range_window=25)
+    assert spec.as_card()["range_window"] == 25 and spec.inputs == FusionSpec(aggregated=(0,)).inputs
+    shipped = registry.get("msaff")
+    # a card written before the window was recorded reads as the 9 px it was trained with
+    assert FusionSpec.from_card(shipped).range_window == shipped.card["fusion"].get("range_window", RANGE_WINDOW) == 9

@@ -175,6 +175,30 @@ def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_p
     assert bool(written) == on_disk and not list(tmp_path.iterdir())
 
 
+def test_strips_do_not_change_a_wide_winner_range(monkeypatch):
+    """With a 25 px winner-range window (``FusionSpec.range_window``) each strip's inputs read
+    12 rows beyond it: still the outputs of one strip."""
+    import dataclasses
+
+    from service.pipeline.matching_cost.fused import FusionSpec
+
+    real = FusionSpec.from_card.__func__
+    monkeypatch.setattr(
+        FusionSpec, "from_card", classmethod(lambda cls, card: dataclasses.replace(real(cls, card), range_window=25))
+    )
+    s, left, right, lv, rv = satellite_like(size=128, isolated=True)
+    gl, gr = _grey(left, lv, right, rv)
+    cfg = {"model": "msaff", "similarity": "fused", "learned_levels": (0,)}
+    whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024, **cfg))
+    parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=3.0, cost_cache_mb=0, **cfg))
+    assert _strips(whole) == 1 and parts.levels[-1].strips > 2
+    _same(whole, parts)
+    # the window changes the inputs, so the result differs from the shipped 9 px one
+    monkeypatch.undo()
+    shipped = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024, **cfg))
+    assert not np.array_equal(np.nan_to_num(shipped.disparity), np.nan_to_num(whole.disparity))
+
+
 def test_seam_store_reads_each_state_as_often_as_it_was_put(tmp_path, monkeypatch):
     """States go to disk beyond the store's share of the budget, come back unchanged as often
     as they were put for, and nothing is left once read or closed."""

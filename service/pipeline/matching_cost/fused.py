@@ -57,7 +57,7 @@ AGGREGATION_PENALTIES = {"p1": 0.4, "p2": 1.0, "adaptive": True, "alpha": 0.1, "
 #: SGM penalties of the aggregated cosine input (those tuned for the shipped msaff cosine:
 #: Penalties.edge_adaptive(0.4, 2.0, 0.02, 0.1))
 COSINE_AGGREGATION_PENALTIES = {"p1": 0.4, "p2": 2.0, "adaptive": True, "alpha": 0.04, "beta": 0.02, "gamma": 0.2}
-#: window (px) and scale (px) of the winner-range inputs
+#: default window (px, odd; ``FusionSpec.range_window``) and scale (px) of the winner-range inputs
 RANGE_WINDOW = 9
 RANGE_SCALE = 8.0
 #: scale (px) of the cross-check input, d minus the right view's cosine winner at x - d, clipped
@@ -137,7 +137,7 @@ def _best_and_margin(masked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
 class PixelStats:
     """What ``fusion_inputs`` reads per pixel of volumes (n, W, K): the candidate cells (every
     cost has them), each cost's best and margin, and the lowest and highest cosine winner around
-    (``RANGE_WINDOW``), +inf and -inf where no pixel nearby has candidates."""
+    (over the spec's ``range_window``), +inf and -inf where no pixel nearby has candidates."""
 
     valid: np.ndarray
     best: list[np.ndarray]
@@ -146,8 +146,9 @@ class PixelStats:
     wmax: np.ndarray
 
 
-def pixel_stats(costs: list[np.ndarray], offset: np.ndarray) -> PixelStats:
-    """``PixelStats`` of base cost volumes (n, W, K) sharing ``offset`` (n, W), the cosine last."""
+def pixel_stats(costs: list[np.ndarray], offset: np.ndarray, window: int = RANGE_WINDOW) -> PixelStats:
+    """``PixelStats`` of base cost volumes (n, W, K) sharing ``offset`` (n, W), the cosine last;
+    the winner range over ``window`` x ``window`` pixels."""
     n, w, k = costs[0].shape
     valid = np.ones((n, w, k), bool)
     for c in costs:
@@ -161,8 +162,8 @@ def pixel_stats(costs: list[np.ndarray], offset: np.ndarray) -> PixelStats:
     # part (its own inputs do not exist, and every candidate's window holds its own pixel)
     winner = (offset + kbest).astype(np.float32)
     has = valid.any(axis=2)
-    wmin = minimum_filter(np.where(has, winner, np.float32(np.inf)), RANGE_WINDOW, mode="nearest")
-    wmax = maximum_filter(np.where(has, winner, np.float32(-np.inf)), RANGE_WINDOW, mode="nearest")
+    wmin = minimum_filter(np.where(has, winner, np.float32(np.inf)), window, mode="nearest")
+    wmax = maximum_filter(np.where(has, winner, np.float32(-np.inf)), window, mode="nearest")
     return PixelStats(valid, best, margin, wmin, wmax)
 
 
@@ -223,6 +224,7 @@ def fusion_inputs(
     prune_costs: tuple[int, ...] = (),
     prune: float = np.inf,
     right_winner: np.ndarray | None = None,
+    range_window: int = RANGE_WINDOW,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Classifier inputs of the candidate cells of banded volumes sharing one offset.
 
@@ -237,7 +239,7 @@ def fusion_inputs(
 
     Besides each cost's cell value, cell minus best and margin and the left context, a cell has:
     its disparity's place between the lowest and highest winner of the last cost (the cosine)
-    among the pixels with candidates over ``RANGE_WINDOW`` x ``RANGE_WINDOW`` pixels, in units
+    among the pixels with candidates over ``range_window`` x ``range_window`` pixels, in units
     of ``RANGE_SCALE`` px and clipped to [-2, 2] (near a depth jump both surfaces' disparities
     are there, and a wide receptive field prefers the nearer one), and the right image's edge
     distance at x - d. With ``right_winner`` ((n, W), the right view's own cosine winner at each
@@ -248,7 +250,7 @@ def fusion_inputs(
     background's (the left-right difference of CBMV's confidence inputs). (``pixel_stats`` then
     ``cell_inputs``: a strip computes the first once and the second block by block.)
     """
-    stats = pixel_stats(costs, offset)
+    stats = pixel_stats(costs, offset, range_window)
     rows = slice(0, costs[0].shape[0])
     return cell_inputs(costs, stats, context, offset, right_edge, rows, prune_costs, prune, right_winner)
 
@@ -276,6 +278,13 @@ class FusionSpec:
     #: one more input per cell: its left-right cross-check against the right view's cosine
     #: winners (``fusion_inputs``)
     cross_check: bool = False
+    #: window (px, odd) of the winner-range inputs: how far from a depth jump a cell still sees
+    #: both surfaces' cosine winners
+    range_window: int = RANGE_WINDOW
+
+    def __post_init__(self) -> None:
+        if self.range_window < 1 or self.range_window % 2 == 0:
+            raise ValueError(f"range_window must be odd and positive, not {self.range_window}")
 
     @classmethod
     def from_card(cls, card: ModelCard) -> FusionSpec:
@@ -291,6 +300,7 @@ class FusionSpec:
             cosine_penalties=dict(entry.get("cosine_aggregation_penalties", COSINE_AGGREGATION_PENALTIES)),
             sgm_directions=entry.get("sgm_directions"),
             cross_check=bool(entry.get("cross_check", False)),
+            range_window=int(entry.get("range_window", RANGE_WINDOW)),
         )
 
     @property
@@ -317,6 +327,7 @@ class FusionSpec:
             "cosine_aggregation_penalties": dict(self.cosine_penalties),
             "prune": self.prune if np.isfinite(self.prune) else None,
             "cross_check": self.cross_check,
+            "range_window": self.range_window,
             "inputs": self.inputs,
         }
 
@@ -412,7 +423,7 @@ class FusedCost(MatchingCost):
         budget_bytes: float,
         disk_bytes: float = 0.0,
     ) -> None:
-        """Each request is computed on its rows and ``RANGE_WINDOW // 2`` more on either side
+        """Each request is computed on its rows and ``range_window // 2`` more on either side
         (the winner-range inputs read that far), and the SGM-aggregated inputs' vertical paths
         enter it with their state at the rows beyond: from one downward and one upward scan of
         those inputs over ``chunks``, here (their states in a ``SeamStore``). The downward scan
@@ -453,9 +464,8 @@ class FusedCost(MatchingCost):
         self.states = None
         self.level_lo = self.level_hi = None
 
-    @staticmethod
-    def _extended(rows: slice, n: int) -> tuple[int, int]:
-        h = RANGE_WINDOW // 2
+    def _extended(self, rows: slice, n: int) -> tuple[int, int]:
+        h = self.spec.range_window // 2
         return max(0, rows.start - h), min(n, rows.stop + h)
 
     def _source_blocks(self, source: int | None, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
@@ -495,7 +505,7 @@ class FusedCost(MatchingCost):
         vols, offset = self.base_volumes(rows, lo, hi)
         n, w, k = vols[0].shape
         first, stop = (0, n) if core is None else (core.start, core.stop)
-        stats = pixel_stats(vols, offset)
+        stats = pixel_stats(vols, offset, self.spec.range_window)
         step = max(1, CELLS_PER_RUN // max(1, w * k))
         ctx, redge = self.context[rows], self.right_edge[rows]
         spec = self.spec
