@@ -115,6 +115,31 @@ def main(argv: list[str] | None = None) -> int:
     fu.add_argument("--aggregate-cosine", action="store_true", help="the SGM-aggregated cosine is an input too")
     fu.add_argument("--seed", type=int, default=0, help="seed of the sampling and of the classifier's training")
     fu.add_argument(
+        "--middlebury-scenes",
+        nargs="+",
+        default=["tsukuba", "venus", "teddy"],
+        help="the Middlebury training scenes it learns from (leave one out to measure it on a real pair "
+        "it never saw; cones is refused)",
+    )
+    fu.add_argument(
+        "--range-window",
+        type=int,
+        default=9,
+        help="window (px, odd) of the winner-range inputs (how far from a depth jump both surfaces show)",
+    )
+    fu.add_argument(
+        "--saturated",
+        type=int,
+        default=0,
+        help="more generated scenes with clipped shadows and highlights (flat regions)",
+    )
+    fu.add_argument(
+        "--schedule",
+        choices=["step", "cosine"],
+        default="step",
+        help="learning rate: step (3e-3, then 1e-3 after an epoch) or cosine (3e-3 to 0 over --minutes)",
+    )
+    fu.add_argument(
         "--cross-check",
         action="store_true",
         help="one more input per cell: d minus the right view's cosine winner at x - d (left-right check)",
@@ -190,7 +215,12 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else (first_dir / "selection.json" if first_dir else None)
         select(checkpoints, args.middlebury or None, args.reference, models_dir(), out)
     elif args.command == "fuse":
-        from training.fusion import fuse
+        from training.fusion import check_middlebury_scenes, fuse
+
+        try:
+            check_middlebury_scenes(args.middlebury_scenes)
+        except ValueError as exc:
+            ap.error(f"--middlebury-scenes: {exc}")
 
         fuse(
             args.model,
@@ -209,6 +239,10 @@ def main(argv: list[str] | None = None) -> int:
             sgm_directions=args.sgm_directions,
             cross_check=args.cross_check,
             seed=args.seed,
+            schedule=args.schedule,
+            saturated=args.saturated,
+            middlebury_scenes=tuple(args.middlebury_scenes),
+            range_window=args.range_window,
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

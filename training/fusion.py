@@ -32,9 +32,26 @@ from training.data.sample import StereoSample
 #: seeds of the generated fusion scenes (the validation sets use 777/778, the held-out aerial
 #: evaluation 12345, the synthetic aerial test 2024)
 SEED_AERIAL, SEED_WARPED, SEED_CHECK = 4101, 4102, 4103
+#: seeds of the saturated scenes (``saturated_scenes``: aerial, warped, tone curves); 4104 is the
+#: warped check scenes'
+SEED_SATURATED = 4105
 MIDDLEBURY_TRAINING = ("tsukuba", "venus", "teddy")
 #: pixels this close (px) to a depth jump make half of each scene's samples
 JUMP_BAND = 12.0
+
+
+def check_middlebury_scenes(names: Sequence[str]) -> tuple[str, ...]:
+    """The Middlebury scenes a classifier may train on: a subset of ``MIDDLEBURY_TRAINING``
+    (cones is held out of all training); ValueError otherwise."""
+    names = tuple(names)
+    if "cones" in names:
+        raise ValueError("cones is held out of all training, tuning and calibration")
+    unknown = [n for n in names if n not in MIDDLEBURY_TRAINING]
+    if unknown or len(set(names)) != len(names):
+        raise ValueError(
+            f"Middlebury scenes must be distinct names among {', '.join(MIDDLEBURY_TRAINING)}, not {', '.join(names)}"
+        )
+    return names
 
 
 def generated_scenes(
@@ -49,6 +66,16 @@ def generated_scenes(
     return [aerial_scene(ra, AerialSceneConfig(size=size)) for _ in range(half)] + [
         warped_scene(rw, size) for _ in range(count - half)
     ]
+
+
+def saturated_scenes(count: int, size: tuple[int, int] = (256, 384)) -> list[StereoSample]:
+    """``count`` generated scenes (other seeds than ``generated_scenes``) with clipped shadows
+    and highlights (``training.data.augment.saturate``): flat regions, where neither NCC nor the
+    features can tell candidates apart, which the classifier must learn to leave to SGM."""
+    from training.data.augment import saturate
+
+    rng = np.random.default_rng(SEED_SATURATED + 2)
+    return [saturate(s, rng) for s in generated_scenes(count, SEED_SATURATED, SEED_SATURATED + 1, size)]
 
 
 def _level_truth(disp: np.ndarray, occluded: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
@@ -164,17 +191,21 @@ def collect(
     middlebury_pixels: int | None = None,
     extra: Sequence[StereoSample] = (),
     extra_pixels: int | None = None,
+    saturated: int = 0,
+    middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
     log=print,
 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Classifier samples of the Middlebury training scenes, ``scenes`` generated ones and
     ``extra`` (pseudo-labelled pairs, NaN where unlabelled; ``extra_pixels`` each, default
-    ``pixels``), with their names."""
+    ``pixels``), with their names; ``saturated`` more generated scenes with clipped tones
+    (``saturated_scenes``, ``pixels`` each); ``middlebury_scenes`` (default all three) leaves
+    a training scene out, so that it measures the classifier on a real pair it never saw."""
     samples: list[StereoSample] = []
     names: list[str] = []
     if middlebury_root:
         from training.data.middlebury import load
 
-        for name in MIDDLEBURY_TRAINING:
+        for name in check_middlebury_scenes(middlebury_scenes):
             samples.append(load(middlebury_root, name))
             names.append(f"middlebury/{name}")
     samples += generated_scenes(scenes)
@@ -182,6 +213,12 @@ def collect(
         f"generated aerial seed {SEED_AERIAL} x {scenes // 2}",
         f"generated warped seed {SEED_WARPED} x {scenes - scenes // 2}",
     ]
+    if saturated:
+        samples += saturated_scenes(saturated)
+        names += [
+            f"generated saturated aerial seed {SEED_SATURATED} x {saturated // 2}",
+            f"generated saturated warped seed {SEED_SATURATED + 1} x {saturated - saturated // 2}",
+        ]
     samples += list(extra)
     names += [s.source for s in extra]
     xs, ys = [], []
@@ -201,9 +238,21 @@ def collect(
     return np.concatenate(xs), np.concatenate(ys), names
 
 
-def train_classifier(x: np.ndarray, y: np.ndarray, hidden: int = 32, minutes: float = 4.0, seed: int = 0, log=print):
+def train_classifier(
+    x: np.ndarray,
+    y: np.ndarray,
+    hidden: int = 32,
+    minutes: float = 4.0,
+    seed: int = 0,
+    schedule: str = "step",
+    log=print,
+):
     """A two-hidden-layer MLP (ReLU) trained with BCE on soft targets, inputs standardised
-    inside the model. Returns the torch module (eval mode)."""
+    inside the model. Returns the torch module (eval mode).
+
+    ``schedule``: ``step`` (Adam at 3e-3 for one epoch, then 1e-3 until the time is up: the
+    final iterate keeps Adam's noise) or ``cosine`` (3e-3 decayed to 0 over the time budget by
+    elapsed wall time, so the run ends on a settled iterate whatever its speed)."""
     import torch
 
     torch.manual_seed(seed)
@@ -240,9 +289,15 @@ def train_classifier(x: np.ndarray, y: np.ndarray, hidden: int = 32, minutes: fl
     step = 0
     deadline = t0 + 60 * minutes
     total_steps = None
+    if schedule not in ("step", "cosine"):
+        raise ValueError(f"schedule must be step or cosine, not {schedule!r}")
     while time.perf_counter() < deadline:
         perm = torch.randperm(xt.shape[0])
         for s in range(0, xt.shape[0] - batch + 1, batch):
+            if schedule == "cosine":
+                done = min(1.0, (time.perf_counter() - t0) / (deadline - t0))
+                for g in opt.param_groups:
+                    g["lr"] = 3e-3 * 0.5 * (1.0 + np.cos(np.pi * done))
             idx = perm[s : s + batch]
             loss = loss_fn(model(xt[idx].T), yt[idx])
             opt.zero_grad()
@@ -253,7 +308,7 @@ def train_classifier(x: np.ndarray, y: np.ndarray, hidden: int = 32, minutes: fl
                 log(f"step {step} loss {loss.item():.4f} ({time.perf_counter() - t0:.0f} s)")
             if time.perf_counter() >= deadline:
                 break
-        if total_steps is None:  # after the first epoch, decay the rate for the rest of the time
+        if total_steps is None and schedule == "step":  # after the first epoch, a lower rate
             total_steps = step
             for g in opt.param_groups:
                 g["lr"] = 1e-3
@@ -335,6 +390,10 @@ def fuse(
     middlebury_pixels: int | None = None,
     sgm_directions: int = 4,
     cross_check: bool = False,
+    schedule: str = "step",
+    saturated: int = 0,
+    middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
+    range_window: int = 9,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -347,6 +406,7 @@ def fuse(
         aggregate_cosine=aggregate_cosine,
         sgm_directions=sgm_directions,
         cross_check=cross_check,
+        range_window=range_window,
     )
     command = (
         f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
@@ -358,7 +418,16 @@ def fuse(
         + (" --aggregate-cosine" if aggregate_cosine else "")
         + (" --cross-check" if cross_check else "")
         + (f" --seed {seed}" if seed else "")
+        + (f" --schedule {schedule}" if schedule != "step" else "")
+        + (f" --saturated {saturated}" if saturated else "")
+        + (f" --range-window {range_window}" if range_window != 9 else "")
+        + (
+            f" --middlebury-scenes {' '.join(middlebury_scenes)}"
+            if tuple(middlebury_scenes) != MIDDLEBURY_TRAINING
+            else ""
+        )
     )
+    check_middlebury_scenes(middlebury_scenes)
     return fit(
         model_name,
         registry.models_dir(),
@@ -373,6 +442,9 @@ def fuse(
         check_scenes=check_scenes,
         middlebury_pixels=middlebury_pixels,
         command=command,
+        schedule=schedule,
+        saturated=saturated,
+        middlebury_scenes=middlebury_scenes,
         log=log,
     )
 
@@ -393,6 +465,9 @@ def fit(
     extra: Sequence[StereoSample] = (),
     extra_pixels: int | None = None,
     command: str = "",
+    schedule: str = "step",
+    saturated: int = 0,
+    middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
     log=print,
 ) -> dict:
     """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
@@ -411,13 +486,24 @@ def fit(
         log(f"samples from {cache}")
     else:
         x, y, names = collect(
-            card, middlebury_root, scenes, rng, spec, pixels, middlebury_pixels, extra, extra_pixels, log=log
+            card,
+            middlebury_root,
+            scenes,
+            rng,
+            spec,
+            pixels,
+            middlebury_pixels,
+            extra,
+            extra_pixels,
+            saturated,
+            middlebury_scenes,
+            log=log,
         )
         if cache:
             np.savez(cache, x=x, y=y, names=np.array(names))
     t_collect = time.perf_counter() - t0
     log(f"{x.shape[0]} cells, {x.shape[1]} inputs, positive mass {y.mean():.3f}; collected in {t_collect:.0f} s")
-    model = train_classifier(x, y, hidden, minutes, seed, log=log)
+    model = train_classifier(x, y, hidden, minutes, seed, schedule, log=log)
     check = evaluate_wta(card, model, spec, generated_scenes(check_scenes, SEED_CHECK, SEED_CHECK + 1, (256, 320)), rng)
     log(f"winner-take-all D1 on {check_scenes} generated check scenes: {check}")
     path = Path(root) / f"{model_name}-fusion.onnx"

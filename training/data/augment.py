@@ -1,5 +1,5 @@
 """Augmentations that keep the disparity exact: vertical flip, horizontal shear (integer row
-shifts of both views), blur, and per-view gain, gamma and noise."""
+shifts of both views), blur, per-view gain, gamma and noise, and saturation (``saturate``)."""
 
 from __future__ import annotations
 
@@ -38,3 +38,15 @@ def augment(s: StereoSample, rng: np.random.Generator, strength: float = 1.0) ->
         img = img + rng.normal(0, rng.uniform(0, 0.02 * strength), img.shape)
         views.append(np.ascontiguousarray(img, dtype=np.float32))
     return StereoSample(views[0], views[1], np.ascontiguousarray(disp), np.ascontiguousarray(occ), s.source)
+
+
+def saturate(s: StereoSample, rng: np.random.Generator, shadows: tuple[float, float] = (0.15, 0.5)) -> StereoSample:
+    """The pair through one tone curve that clips its shadows (and half the time its highlights)
+    to a constant, as an under- or over-exposed sensor does: a share of the left view drawn from
+    ``shadows`` (and up to 15% more at the top) becomes exactly flat, 0 or 1. Both views share
+    the curve, so the pair stays photometrically consistent; disparity and occlusion are kept."""
+    lo = float(np.quantile(s.left, rng.uniform(*shadows)))
+    hi = float(np.quantile(s.left, 1.0 - rng.uniform(0.0, 0.15))) if rng.random() < 0.5 else float(s.left.max())
+    scale = np.float32(1.0 / max(hi - lo, 1e-3))
+    views = [np.clip((img - np.float32(lo)) * scale, 0.0, 1.0).astype(np.float32) for img in (s.left, s.right)]
+    return StereoSample(views[0], views[1], s.disparity, s.occluded, s.source)

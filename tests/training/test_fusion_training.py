@@ -1,0 +1,95 @@
+"""The fusion classifier's training (``training.fusion.train_classifier``): both learning-rate
+schedules learn, an unknown one is refused before anything trains."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="the training extra (torch) is not installed")
+
+from training.fusion import train_classifier  # noqa: E402
+
+torch.set_num_threads(2)
+
+
+def _cells(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cells whose match probability is a soft step of their first two inputs, plus noise inputs."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, 5)).astype(np.float32)
+    y = (1.0 / (1.0 + np.exp(-4.0 * (x[:, 0] - 0.5 * x[:, 1])))).astype(np.float32)
+    return x, y
+
+
+@pytest.mark.parametrize("schedule", ["step", "cosine"])
+def test_classifier_learns_with_either_schedule(schedule):
+    x, y = _cells(40000, 0)
+    model = train_classifier(x, y, hidden=8, minutes=0.1, schedule=schedule, log=lambda *_: None)
+    xt, yt = _cells(20000, 1)
+    with torch.no_grad():
+        p = torch.sigmoid(model(torch.from_numpy(np.ascontiguousarray(xt.T)))).numpy()
+    assert model.steps > 0
+    # the soft targets are matched closely on unseen cells; a constant guess is off by about 0.4
+    assert np.abs(p - yt).mean() < 0.05
+
+
+def test_unknown_schedule_is_refused():
+    x, y = _cells(1000, 0)
+    with pytest.raises(ValueError, match="schedule"):
+        train_classifier(x, y, hidden=4, minutes=0.01, schedule="linear", log=lambda *_: None)
+
+
+def test_saturation_clips_both_views_through_one_curve():
+    from training.data.augment import saturate
+    from training.data.sample import StereoSample
+
+    rng = np.random.default_rng(3)
+    h, w, shift = 48, 96, 5
+    base = rng.uniform(0.0, 1.0, (h, w + shift)).astype(np.float32)
+    left, right = base[:, :w], base[:, shift:]  # right(x - 5) = left(x): disparity 5 everywhere
+    disp = np.full((h, w), 5.0, np.float32)
+    occ = np.zeros((h, w), bool)
+    out = saturate(StereoSample(left.copy(), right.copy(), disp, occ), rng, shadows=(0.3, 0.3))
+    # the darkest 30% of the left view is exactly 0, and the curve is one function of the grey
+    assert abs(float((out.left == 0).mean()) - 0.3) < 0.02
+    assert np.array_equal(out.left[:, shift:], out.right[:, : w - shift])
+    order = np.argsort(left.ravel())
+    assert np.all(np.diff(out.left.ravel()[order]) >= 0)
+    assert out.left.min() == 0.0 and out.left.max() <= 1.0 and out.left.dtype == np.float32
+    assert out.disparity is disp and out.occluded is occ
+
+
+def test_saturated_scenes_hold_flat_regions():
+    from service.pipeline.matching_cost.fused import context_features
+    from training.fusion import saturated_scenes
+
+    scenes = saturated_scenes(2, size=(96, 128))
+    assert [s.source for s in scenes] == ["aerial", "warped"]
+    for s in scenes:
+        flat = context_features(s.left)[..., 1] < 1e-3
+        assert flat.mean() > 0.02
+        assert np.isfinite(s.disparity).any()
+
+
+def test_middlebury_scenes_leave_one_out_but_never_cones():
+    from training.fusion import check_middlebury_scenes
+
+    assert check_middlebury_scenes(["tsukuba", "venus"]) == ("tsukuba", "venus")
+    assert check_middlebury_scenes([]) == ()
+    with pytest.raises(ValueError, match="cones is held out"):
+        check_middlebury_scenes(["teddy", "cones"])
+    with pytest.raises(ValueError, match="distinct"):
+        check_middlebury_scenes(["teddy", "teddy"])
+    with pytest.raises(ValueError, match="distinct"):
+        check_middlebury_scenes(["art"])
+
+
+def test_fuse_command_refuses_cones_before_any_work():
+    import subprocess
+    import sys
+
+    run = subprocess.run(
+        [sys.executable, "-m", "training", "fuse", "--middlebury-scenes", "tsukuba", "cones"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 2 and "cones is held out" in run.stderr
