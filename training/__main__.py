@@ -117,15 +117,13 @@ def main(argv: list[str] | None = None) -> int:
     fu.add_argument(
         "--middlebury-scenes",
         nargs="+",
-        default=["tsukuba", "venus", "teddy"],
-        help="the Middlebury training scenes it learns from (leave one out to measure it on a real pair "
-        "it never saw; cones is refused)",
+        help="the Middlebury training scenes it learns from (default tsukuba, venus and teddy; leave one "
+        "out to measure it on a real pair it never saw; cones is refused)",
     )
     fu.add_argument(
         "--range-window",
         type=int,
-        default=9,
-        help="window (px, odd) of the winner-range inputs (how far from a depth jump both surfaces show)",
+        help="window (px, odd) of the winner-range inputs (how far from a depth jump both surfaces show; default 9)",
     )
     fu.add_argument(
         "--saturated",
@@ -215,10 +213,12 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else (first_dir / "selection.json" if first_dir else None)
         select(checkpoints, args.middlebury or None, args.reference, models_dir(), out)
     elif args.command == "fuse":
-        from training.fusion import check_middlebury_scenes, fuse
+        from service.pipeline.matching_cost.fused import RANGE_WINDOW
+        from training.fusion import MIDDLEBURY_TRAINING, check_middlebury_scenes, fuse
 
+        scenes = tuple(args.middlebury_scenes) if args.middlebury_scenes is not None else MIDDLEBURY_TRAINING
         try:
-            check_middlebury_scenes(args.middlebury_scenes)
+            check_middlebury_scenes(scenes)
         except ValueError as exc:
             ap.error(f"--middlebury-scenes: {exc}")
 
@@ -241,8 +241,8 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             schedule=args.schedule,
             saturated=args.saturated,
-            middlebury_scenes=tuple(args.middlebury_scenes),
-            range_window=args.range_window,
+            middlebury_scenes=scenes,
+            range_window=args.range_window if args.range_window is not None else RANGE_WINDOW,
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

@@ -26,7 +26,7 @@ from scipy.ndimage import maximum_filter, minimum_filter
 from service.inference import card as card_schema
 from service.inference import registry
 from service.pipeline import pyramid
-from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+from service.pipeline.matching_cost.fused import RANGE_WINDOW, FusedCost, FusionSpec
 from training.data.sample import StereoSample
 
 #: seeds of the generated fusion scenes (the validation sets use 777/778, the held-out aerial
@@ -36,6 +36,8 @@ SEED_AERIAL, SEED_WARPED, SEED_CHECK = 4101, 4102, 4103
 #: warped check scenes'
 SEED_SATURATED = 4105
 MIDDLEBURY_TRAINING = ("tsukuba", "venus", "teddy")
+#: learning-rate schedules of ``train_classifier``
+SCHEDULES = ("step", "cosine")
 #: pixels this close (px) to a depth jump make half of each scene's samples
 JUMP_BAND = 12.0
 
@@ -52,6 +54,13 @@ def check_middlebury_scenes(names: Sequence[str]) -> tuple[str, ...]:
             f"Middlebury scenes must be distinct names among {', '.join(MIDDLEBURY_TRAINING)}, not {', '.join(names)}"
         )
     return names
+
+
+def check_schedule(schedule: str) -> str:
+    """``schedule`` if it is one of ``SCHEDULES``; ValueError otherwise."""
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be {' or '.join(SCHEDULES)}, not {schedule!r}")
+    return schedule
 
 
 def generated_scenes(
@@ -253,6 +262,7 @@ def train_classifier(
     ``schedule``: ``step`` (Adam at 3e-3 for one epoch, then 1e-3 until the time is up: the
     final iterate keeps Adam's noise) or ``cosine`` (3e-3 decayed to 0 over the time budget by
     elapsed wall time, so the run ends on a settled iterate whatever its speed)."""
+    check_schedule(schedule)
     import torch
 
     torch.manual_seed(seed)
@@ -289,8 +299,6 @@ def train_classifier(
     step = 0
     deadline = t0 + 60 * minutes
     total_steps = None
-    if schedule not in ("step", "cosine"):
-        raise ValueError(f"schedule must be step or cosine, not {schedule!r}")
     while time.perf_counter() < deadline:
         perm = torch.randperm(xt.shape[0])
         for s in range(0, xt.shape[0] - batch + 1, batch):
@@ -393,7 +401,7 @@ def fuse(
     schedule: str = "step",
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
-    range_window: int = 9,
+    range_window: int = RANGE_WINDOW,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -420,14 +428,13 @@ def fuse(
         + (f" --seed {seed}" if seed else "")
         + (f" --schedule {schedule}" if schedule != "step" else "")
         + (f" --saturated {saturated}" if saturated else "")
-        + (f" --range-window {range_window}" if range_window != 9 else "")
+        + (f" --range-window {range_window}" if range_window != RANGE_WINDOW else "")
         + (
             f" --middlebury-scenes {' '.join(middlebury_scenes)}"
             if tuple(middlebury_scenes) != MIDDLEBURY_TRAINING
             else ""
         )
     )
-    check_middlebury_scenes(middlebury_scenes)
     return fit(
         model_name,
         registry.models_dir(),
@@ -473,7 +480,10 @@ def fit(
     """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
     features (the base's recipe, ``spec``), adding ``extra`` pseudo-labelled pairs to the scenes;
     writes ``root/<name>-fusion.onnx``, records it in the card (replacing an earlier fusion
-    graph) and returns the card's ``fusion`` entry."""
+    graph) and returns the card's ``fusion`` entry. The schedule and the Middlebury scenes are
+    checked before any work."""
+    check_schedule(schedule)
+    check_middlebury_scenes(middlebury_scenes)
     import torch
 
     torch.set_num_threads(max(1, torch.get_num_threads()))

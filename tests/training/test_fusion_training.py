@@ -93,3 +93,16 @@ def test_fuse_command_refuses_cones_before_any_work():
         timeout=120,
     )
     assert run.returncode == 2 and "cones is held out" in run.stderr
+
+
+def test_fit_checks_its_recipe_before_any_work(tmp_path):
+    """An unknown schedule or a held-out scene is refused before the card is even read (the
+    folder here holds none), not after minutes of sample collection."""
+    from service.pipeline.matching_cost.fused import FusionSpec
+    from training.fusion import fit
+
+    args = ("msaff", tmp_path, FusionSpec(aggregated=(0,)), None, 2, 0.01, 4, 100)
+    with pytest.raises(ValueError, match="schedule"):
+        fit(*args, schedule="linear")
+    with pytest.raises(ValueError, match="cones is held out"):
+        fit(*args, middlebury_scenes=("cones",))
