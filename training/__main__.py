@@ -156,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     fu.add_argument(
         "--cache",
         help="an .npz of collected samples: read when it exists, else written (a rerun that "
-        "changes only the classifier skips the collection)",
+        "changes only the classifier or its seed skips the collection); a cache collected with other "
+        "features, inputs, scenes or pixel counts is refused",
     )
     args = ap.parse_args(argv)
     if args.command == "train":

@@ -16,6 +16,7 @@ from seeds that no validation or evaluation set uses. Run:
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -245,6 +246,54 @@ def collect(
         ys.append(y)
         log(f"scene {i + 1}/{len(samples)} {s.source or 'generated'}: {x.shape[0]} cells")
     return np.concatenate(xs), np.concatenate(ys), names
+
+
+def sample_recipe(
+    card: registry.ModelCard,
+    spec: FusionSpec,
+    middlebury_root: str | None,
+    scenes: int,
+    pixels: int,
+    middlebury_pixels: int | None = None,
+    extra: Sequence[StereoSample] = (),
+    extra_pixels: int | None = None,
+    saturated: int = 0,
+    middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
+) -> dict:
+    """What a collection of samples depends on (``collect``'s arguments and the feature graph's
+    SHA-256), as recorded in a ``--cache`` file. The sampling seed is not part of it: a cache
+    drawn with another seed is another draw of the same recipe."""
+    return {
+        "features_sha256": card.sha256.get(card.features.name),
+        "inputs": spec.as_card(),
+        "middlebury_scenes": list(middlebury_scenes) if middlebury_root else [],
+        "scenes": scenes,
+        "saturated": saturated,
+        "pixels": pixels,
+        "middlebury_pixels": middlebury_pixels if middlebury_pixels is not None else pixels,
+        "extra": [s.source for s in extra],
+        "extra_pixels": (extra_pixels if extra_pixels is not None else pixels) if extra else None,
+    }
+
+
+def write_cache(path: str | Path, x: np.ndarray, y: np.ndarray, names: Sequence[str], recipe: dict, seed: int) -> None:
+    """Collected samples and the recipe (``sample_recipe``) and seed they were drawn with."""
+    np.savez(path, x=x, y=y, names=np.array(names), recipe=np.array(json.dumps(recipe, sort_keys=True)), seed=seed)
+
+
+def read_cache(path: str | Path, recipe: dict) -> tuple[np.ndarray, np.ndarray, list[str], int]:
+    """(inputs, targets, names, sampling seed) of a cache written by ``write_cache``; ValueError,
+    naming what differs, when it was collected with another recipe or records none."""
+    with np.load(path, allow_pickle=False) as z:
+        if "recipe" not in z:
+            raise ValueError(f"{path} records no sampling recipe (an older cache); delete it or name another")
+        cached = json.loads(str(z["recipe"]))
+        asked = json.loads(json.dumps(recipe, sort_keys=True))
+        differ = sorted(k for k in set(cached) | set(asked) if cached.get(k) != asked.get(k))
+        if differ:
+            detail = "; ".join(f"{k}: cached {cached.get(k)!r}, asked {asked.get(k)!r}" for k in differ)
+            raise ValueError(f"{path} was collected with another recipe ({detail}); delete it or name another")
+        return z["x"], z["y"], [str(v) for v in z["names"]], int(z["seed"])
 
 
 def train_classifier(
@@ -490,10 +539,21 @@ def fit(
     card = registry.get(model_name, root)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
+    recipe = sample_recipe(
+        card,
+        spec,
+        middlebury_root,
+        scenes,
+        pixels,
+        middlebury_pixels,
+        extra,
+        extra_pixels,
+        saturated,
+        middlebury_scenes,
+    )
     if cache and Path(cache).is_file():
-        with np.load(cache, allow_pickle=False) as z:
-            x, y, names = z["x"], z["y"], [str(v) for v in z["names"]]
-        log(f"samples from {cache}")
+        x, y, names, drawn = read_cache(cache, recipe)
+        log(f"samples from {cache} (drawn with seed {drawn})")
     else:
         x, y, names = collect(
             card,
@@ -510,7 +570,7 @@ def fit(
             log=log,
         )
         if cache:
-            np.savez(cache, x=x, y=y, names=np.array(names))
+            write_cache(cache, x, y, names, recipe, seed)
     t_collect = time.perf_counter() - t0
     log(f"{x.shape[0]} cells, {x.shape[1]} inputs, positive mass {y.mean():.3f}; collected in {t_collect:.0f} s")
     model = train_classifier(x, y, hidden, minutes, seed, schedule, log=log)

@@ -106,3 +106,24 @@ def test_fit_checks_its_recipe_before_any_work(tmp_path):
         fit(*args, schedule="linear")
     with pytest.raises(ValueError, match="cones is held out"):
         fit(*args, middlebury_scenes=("cones",))
+
+
+def test_sample_cache_refuses_another_recipe(tmp_path):
+    """A cache is read back only for the recipe it was collected with: other features, scenes or
+    pixel counts are refused by name, and a file without a recipe is refused too."""
+    from training.fusion import read_cache, write_cache
+
+    recipe = {"features_sha256": "ab", "middlebury_scenes": ["tsukuba", "venus"], "saturated": 6, "pixels": 10}
+    x, y = _cells(50, 0)
+    path = tmp_path / "samples.npz"
+    write_cache(path, x, y, ["middlebury/tsukuba"], recipe, seed=3)
+    gx, gy, names, seed = read_cache(path, dict(recipe))
+    assert np.array_equal(gx, x) and np.array_equal(gy, y) and names == ["middlebury/tsukuba"] and seed == 3
+    with pytest.raises(ValueError, match="saturated: cached 6, asked 0"):
+        read_cache(path, {**recipe, "saturated": 0})
+    with pytest.raises(ValueError, match="features_sha256"):
+        read_cache(path, {**recipe, "features_sha256": "cd"})
+    old = tmp_path / "old.npz"
+    np.savez(old, x=x, y=y, names=np.array(["a"]))
+    with pytest.raises(ValueError, match="records no sampling recipe"):
+        read_cache(old, recipe)
