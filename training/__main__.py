@@ -138,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
         help="learning rate: step (3e-3, then 1e-3 after an epoch) or cosine (3e-3 to 0 over --minutes)",
     )
     fu.add_argument(
+        "--without-cosine",
+        action="store_true",
+        help="fuse the NCC inputs alone (winner ranges from the aggregated NCC): the feature network never runs",
+    )
+    fu.add_argument(
         "--cross-check",
         action="store_true",
         help="one more input per cell: d minus the right view's cosine winner at x - d (left-right check)",
@@ -244,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
             saturated=args.saturated,
             middlebury_scenes=scenes,
             range_window=args.range_window if args.range_window is not None else RANGE_WINDOW,
+            cosine=not args.without_cosine,
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

@@ -425,7 +425,8 @@ def evaluate_wta(
         [f"ncc{w}" for w in spec.windows]
         + [f"sgm-ncc{spec.windows[i]}" for i in spec.aggregated]
         + (["sgm-cosine"] if spec.aggregate_cosine else [])
-        + ["cosine", "fused"]
+        + (["cosine"] if spec.cosine else [])
+        + ["fused"]
     )
     return {n: round(100 * float(b) / max(1, total), 2) for n, b in zip(names, bad)}
 
@@ -451,6 +452,7 @@ def fuse(
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
     range_window: int = RANGE_WINDOW,
+    cosine: bool = True,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -464,6 +466,7 @@ def fuse(
         sgm_directions=sgm_directions,
         cross_check=cross_check,
         range_window=range_window,
+        cosine=cosine,
     )
     command = (
         f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
@@ -478,6 +481,7 @@ def fuse(
         + (f" --schedule {schedule}" if schedule != "step" else "")
         + (f" --saturated {saturated}" if saturated else "")
         + (f" --range-window {range_window}" if range_window != RANGE_WINDOW else "")
+        + ("" if cosine else " --without-cosine")
         + (
             f" --middlebury-scenes {' '.join(middlebury_scenes)}"
             if tuple(middlebury_scenes) != MIDDLEBURY_TRAINING

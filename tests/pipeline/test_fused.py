@@ -394,3 +394,66 @@ def test_range_window_is_odd_and_read_from_the_card():
     shipped = registry.get("msaff")
     # a card written before the window was recorded reads as the 9 px it was trained with
     assert FusionSpec.from_card(shipped).range_window == shipped.card["fusion"].get("range_window", RANGE_WINDOW) == 9
+
+
+def test_a_spec_without_the_cosine_fuses_ncc_alone(card):
+    """``cosine=False``: the inputs are those of the NCC costs (the same values as with the
+    cosine, its rows gone), the winner ranges come from the aggregated NCC, and the feature
+    network is never built; options that read the cosine are refused."""
+    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+
+    left = _texture(40, 80, seed=3)
+    right = np.roll(left, -4, axis=1)
+    ok = np.ones(left.shape, bool)
+    lo, hi = np.full(left.shape, -3, np.int32), np.full(left.shape, 10, np.int32)
+    xs = {}
+    for cosine in (True, False):
+        spec = FusionSpec(aggregated=(0,), cosine=cosine)
+        cost = FusedCost(card, spec=spec, classifier=False)
+        assert (cost.learned is None) == (not cosine)
+        cost.prepare(left, right, ok, ok)
+        blocks = list(cost.inputs(slice(0, 40), lo, hi))
+        xs[cosine] = np.concatenate([b[2] for b in blocks], axis=1)
+        assert xs[cosine].shape[0] == spec.inputs == input_count(2 + cosine)
+    assert cost.feature_seconds == 0.0
+    with_cos, without = xs[True], xs[False]
+    assert np.array_equal(without[:9], np.concatenate([with_cos[:6], with_cos[9:12]]))
+    # away from the borders the aggregated NCC's winners are all the true shift: a cell at it
+    # lies at both ends of its winner range, one 3 px off lies 3 px beyond
+    cells = np.concatenate([np.argwhere(b[4]) + [b[0], 0, 0] for b in blocks])
+    d = lo[cells[:, 0], cells[:, 1]] + cells[:, 2]
+    inner = (cells[:, 1] >= 16) & (cells[:, 1] < 72) & (cells[:, 0] >= 6) & (cells[:, 0] < 34)
+    assert (without[9:11, inner & (d == 4)] == 0).mean() > 0.95
+    assert (without[9, inner & (d == 7)] == 3 / 8).mean() > 0.95
+    with pytest.raises(ValueError, match="read the cosine"):
+        FusionSpec(aggregated=(0,), cosine=False, cross_check=True)
+    with pytest.raises(ValueError, match="needs an aggregated NCC"):
+        FusionSpec(cosine=False)
+
+
+def test_a_classifier_trained_without_the_cosine_runs_without_features(tmp_path, monkeypatch):
+    """``training fuse --without-cosine`` records the spec in the card, and the matcher's fused
+    levels then never run the feature network."""
+    import json
+
+    from service.inference import registry
+    from service.pipeline.matcher import MatchConfig, match
+    from service.pipeline.matching_cost.learned import LearnedCost
+    from training.__main__ import main as training_main
+
+    models = _models_with(tmp_path)
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
+    args = ["fuse", "--middlebury", "", "--scenes", "2", "--minutes", "0.05", "--pixels", "500", "--check-scenes", "2"]
+    assert training_main([*args, "--aggregated", "0", "--without-cosine"]) == 0
+    entry = json.loads((models / "msaff.card.json").read_text())["fusion"]
+    assert entry["cosine"] is False and entry["inputs"] == input_count(2) and "--without-cosine" in entry["command"]
+
+    def refuse(*_args, **_kw):
+        raise AssertionError("the feature network ran")
+
+    monkeypatch.setattr(LearnedCost, "prepare", refuse)
+    left = _texture(48, 80)
+    config = MatchConfig(model="msaff", similarity="fused", learned_levels=(0,))
+    r = match(left, np.roll(left, -2, axis=1), -4, 6, config=config)
+    assert np.isfinite(r.disparity).all()
+    assert registry.get("msaff", models).fusion is not None

@@ -3,7 +3,8 @@ matching costs and their confidences gives the matching probability of each cand
 
 Per cell (pixel, candidate disparity inside its interval) the inputs are, for every base cost
 (zero-mean NCC at the card's windows, those NCC volumes aggregated by SGM where the card says so,
-and the model's cosine cost; ``FusionSpec``):
+and the model's cosine cost unless the spec leaves it out, when the feature network never runs;
+``FusionSpec``):
 
 - the cell's cost, in [0, 1];
 - the cell's cost minus the pixel's best cost in its band (0 at the pixel's winner);
@@ -82,7 +83,8 @@ def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
     volumes, SGM's work volume for the aggregated ones and the classifier inputs per cell; the
     learned features and each NCC window's strip arrays per pixel."""
     per_cell = 4 * (spec.costs + (2 if spec.aggregated else 0)) + 4 * spec.inputs
-    per_pixel = LearnedCost.bytes_per_pixel + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + 4 * spec.cross_check
+    learned = LearnedCost.bytes_per_pixel if spec.cosine else 0
+    per_pixel = learned + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + 4 * spec.cross_check
     return per_cell, per_pixel
 
 
@@ -147,8 +149,9 @@ class PixelStats:
 
 
 def pixel_stats(costs: list[np.ndarray], offset: np.ndarray, window: int = RANGE_WINDOW) -> PixelStats:
-    """``PixelStats`` of base cost volumes (n, W, K) sharing ``offset`` (n, W), the cosine last;
-    the winner range over ``window`` x ``window`` pixels."""
+    """``PixelStats`` of base cost volumes (n, W, K) sharing ``offset`` (n, W), the cosine last
+    (without it, the last aggregated NCC); the winner range of the last cost over ``window`` x
+    ``window`` pixels."""
     n, w, k = costs[0].shape
     valid = np.ones((n, w, k), bool)
     for c in costs:
@@ -281,10 +284,17 @@ class FusionSpec:
     #: window (px, odd) of the winner-range inputs: how far from a depth jump a cell still sees
     #: both surfaces' cosine winners
     range_window: int = RANGE_WINDOW
+    #: the model's cosine among the costs; without it the classifier fuses NCC alone (its winner
+    #: ranges from the last aggregated NCC) and the feature network never runs
+    cosine: bool = True
 
     def __post_init__(self) -> None:
         if self.range_window < 1 or self.range_window % 2 == 0:
             raise ValueError(f"range_window must be odd and positive, not {self.range_window}")
+        if not self.cosine and (self.aggregate_cosine or self.cross_check):
+            raise ValueError("aggregate_cosine and cross_check read the cosine, which this spec leaves out")
+        if not self.cosine and not self.aggregated:
+            raise ValueError("a spec without the cosine needs an aggregated NCC (its winner ranges and pruning)")
 
     @classmethod
     def from_card(cls, card: ModelCard) -> FusionSpec:
@@ -301,11 +311,12 @@ class FusionSpec:
             sgm_directions=entry.get("sgm_directions"),
             cross_check=bool(entry.get("cross_check", False)),
             range_window=int(entry.get("range_window", RANGE_WINDOW)),
+            cosine=bool(entry.get("cosine", True)),
         )
 
     @property
     def costs(self) -> int:
-        return len(self.windows) + len(self.aggregated) + int(self.aggregate_cosine) + 1
+        return len(self.windows) + len(self.aggregated) + int(self.aggregate_cosine) + int(self.cosine)
 
     @property
     def inputs(self) -> int:
@@ -314,7 +325,8 @@ class FusionSpec:
 
     @property
     def prune_costs(self) -> tuple[int, ...]:
-        """The costs a pruned cell must be hopeless in: the aggregated ones and the cosine."""
+        """The costs a pruned cell must be hopeless in: the aggregated ones and the cosine (when
+        the spec has it)."""
         return tuple(range(len(self.windows), self.costs)) if np.isfinite(self.prune) else ()
 
     def as_card(self) -> dict:
@@ -328,6 +340,7 @@ class FusionSpec:
             "prune": self.prune if np.isfinite(self.prune) else None,
             "cross_check": self.cross_check,
             "range_window": self.range_window,
+            "cosine": self.cosine,
             "inputs": self.inputs,
         }
 
@@ -352,12 +365,13 @@ class FusedCost(MatchingCost):
         self.threads = threads
         self.precision = precision
         self.spec: FusionSpec = spec or (mirrored_of.spec if mirrored_of else FusionSpec.from_card(card))
+        self.learned: LearnedCost | None
         if mirrored_of is None:
             self.nccs = [ZeroMeanNCC(w) for w in self.spec.windows]
-            self.learned = LearnedCost(card, "cosine", threads, precision=precision)
+            self.learned = LearnedCost(card, "cosine", threads, precision=precision) if self.spec.cosine else None
         else:
             self.nccs = [c.mirror() for c in mirrored_of.nccs]
-            self.learned = mirrored_of.learned.mirror()
+            self.learned = mirrored_of.learned.mirror() if mirrored_of.learned is not None else None
         self.classifier = classifier
         self.session = sessions.get_session(card.fusion, threads) if classifier else None
         self.name = f"{card.name}/fused" + ("/int8" if precision == "int8" else "")
@@ -372,7 +386,7 @@ class FusedCost(MatchingCost):
 
     @property
     def feature_seconds(self) -> float:
-        return self.learned.feature_seconds
+        return self.learned.feature_seconds if self.learned is not None else 0.0
 
     def _cost(self, logits: np.ndarray) -> np.ndarray:
         """Cost of the cells: NLL_SCALE * min(-log p, NLL_CLIP), p = sigmoid(logit)."""
@@ -391,7 +405,8 @@ class FusedCost(MatchingCost):
         return FusedCost(self.card, self.threads, self.precision, mirrored_of=self, classifier=self.classifier)
 
     def prepare(self, left, right, left_valid, right_valid) -> None:
-        self.learned.prepare(left, right, left_valid, right_valid)
+        if self.learned is not None:
+            self.learned.prepare(left, right, left_valid, right_valid)
         for c in self.nccs:
             c.prepare(left, right, left_valid, right_valid)
         self.guide = left.astype(np.float32, copy=False)
@@ -470,20 +485,27 @@ class FusedCost(MatchingCost):
 
     def _source_blocks(self, source: int | None, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
         """An aggregated input's source costs as row blocks (NCC fills its blocks directly)."""
-        return self.learned.blocks(rows, lo, hi) if source is None else self.nccs[source].blocks(rows, lo, hi)
+        if source is None:
+            assert self.learned is not None  # aggregate_cosine needs the cosine (FusionSpec)
+            return self.learned.blocks(rows, lo, hi)
+        return self.nccs[source].blocks(rows, lo, hi)
 
     def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
-        ones, the cosine) and their common offset. The aggregated ones' vertical paths enter
+        ones, the cosine when the spec has it) and their common offset. The aggregated ones' vertical paths enter
         with the states ``plan_rows`` kept for these rows, else they start at the rows' edges."""
         ncc_blocks = [c.blocks(rows, lo, hi) for c in self.nccs]
         vols = [BandedVolume.from_blocks(b, lo, hi) for b in ncc_blocks]
-        cos = self.learned.volume(rows, lo, hi)
+        cos = self.learned.volume(rows, lo, hi) if self.learned is not None else None
         n = self.guide.shape[0]
         agg = []
         for j, (source, pen) in enumerate(self._aggregated()):
             # the source's blocks, and the layout their sums go back to
-            blocks, vol = (to_blocks(cos), cos) if source is None else (ncc_blocks[source], vols[source])
+            if source is None:
+                assert cos is not None  # aggregate_cosine needs the cosine (FusionSpec)
+                blocks, vol = to_blocks(cos), cos
+            else:
+                blocks, vol = ncc_blocks[source], vols[source]
             enter = {}
             if self.states is not None:
                 for step, row in ((1, rows.start - 1), (-1, rows.stop)):
@@ -496,7 +518,7 @@ class FusedCost(MatchingCost):
             a = sums_volume(sums, vol)
             a *= np.float32(1.0 / len(self._directions()))
             agg.append(a)
-        return [v.cost for v in vols] + agg + [cos.cost], vols[0].offset
+        return [v.cost for v in vols] + agg + ([cos.cost] if cos is not None else []), vols[0].offset
 
     def inputs(self, rows: slice, lo: np.ndarray, hi: np.ndarray, core: slice | None = None):
         """Yield (first row, last row + 1, inputs (F, N), candidate mask, kept mask) for blocks of
@@ -521,6 +543,7 @@ class FusedCost(MatchingCost):
         have = hi >= lo
         if not have.any():
             return np.full(lo.shape, np.nan, np.float32)
+        assert self.learned is not None  # cross_check needs the cosine (FusionSpec)
         return self.learned.right_winners(rows, int(lo[have].min()), int(hi[have].max()))
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
