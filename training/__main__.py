@@ -138,6 +138,14 @@ def main(argv: list[str] | None = None) -> int:
         help="learning rate: step (3e-3, then 1e-3 after an epoch) or cosine (3e-3 to 0 over --minutes)",
     )
     fu.add_argument(
+        "--weak-features",
+        nargs="+",
+        default=[],
+        metavar="DIR",
+        help="model folders holding the same model with a less trained feature graph: the same pixels again "
+        "with its cosine, so that the classifier sees a cosine fail and checks it against NCC",
+    )
+    fu.add_argument(
         "--without-cosine",
         action="store_true",
         help="fuse the NCC inputs alone (winner ranges from the aggregated NCC): the feature network never runs",
@@ -250,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             middlebury_scenes=scenes,
             range_window=args.range_window if args.range_window is not None else RANGE_WINDOW,
             cosine=not args.without_cosine,
+            weak_features=tuple(args.weak_features),
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

@@ -259,10 +259,11 @@ def sample_recipe(
     extra_pixels: int | None = None,
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
+    weak: Sequence[registry.ModelCard] = (),
 ) -> dict:
-    """What a collection of samples depends on (``collect``'s arguments and the feature graph's
-    SHA-256), as recorded in a ``--cache`` file. The sampling seed is not part of it: a cache
-    drawn with another seed is another draw of the same recipe."""
+    """What a collection of samples depends on (``collect``'s arguments and the SHA-256 of the
+    feature graph and of the ``weak`` ones), as recorded in a ``--cache`` file. The sampling
+    seed is not part of it: a cache drawn with another seed is another draw of the same recipe."""
     return {
         "features_sha256": card.sha256.get(card.features.name),
         "inputs": spec.as_card(),
@@ -273,6 +274,7 @@ def sample_recipe(
         "middlebury_pixels": middlebury_pixels if middlebury_pixels is not None else pixels,
         "extra": [s.source for s in extra],
         "extra_pixels": (extra_pixels if extra_pixels is not None else pixels) if extra else None,
+        "weak_features_sha256": [w.sha256.get(w.features.name) for w in weak],
     }
 
 
@@ -294,6 +296,23 @@ def read_cache(path: str | Path, recipe: dict) -> tuple[np.ndarray, np.ndarray, 
             detail = "; ".join(f"{k}: cached {cached.get(k)!r}, asked {asked.get(k)!r}" for k in differ)
             raise ValueError(f"{path} was collected with another recipe ({detail}); delete it or name another")
         return z["x"], z["y"], [str(v) for v in z["names"]], int(z["seed"])
+
+
+def weak_cards(card: registry.ModelCard, folders: Sequence[str | Path]) -> list[registry.ModelCard]:
+    """The cards of ``card``'s model in ``folders`` (other feature graphs of its architecture);
+    ValueError when one has none, another architecture or the same graph."""
+    cards = []
+    for folder in folders:
+        try:
+            weak = registry.get(card.name, Path(folder))
+        except Exception as exc:
+            raise ValueError(f"weak features {folder}: {exc}") from exc
+        if weak.architecture != card.architecture:
+            raise ValueError(f"weak features {folder}: architecture {weak.architecture}, not {card.architecture}")
+        if weak.sha256.get(weak.features.name) == card.sha256.get(card.features.name):
+            raise ValueError(f"weak features {folder}: the same feature graph as the model's")
+        cards.append(weak)
+    return cards
 
 
 def train_classifier(
@@ -453,6 +472,7 @@ def fuse(
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
     range_window: int = RANGE_WINDOW,
     cosine: bool = True,
+    weak_features: Sequence[str] = (),
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -482,6 +502,7 @@ def fuse(
         + (f" --saturated {saturated}" if saturated else "")
         + (f" --range-window {range_window}" if range_window != RANGE_WINDOW else "")
         + ("" if cosine else " --without-cosine")
+        + (f" --weak-features {' '.join(map(str, weak_features))}" if weak_features else "")
         + (
             f" --middlebury-scenes {' '.join(middlebury_scenes)}"
             if tuple(middlebury_scenes) != MIDDLEBURY_TRAINING
@@ -505,6 +526,7 @@ def fuse(
         schedule=schedule,
         saturated=saturated,
         middlebury_scenes=middlebury_scenes,
+        weak_features=weak_features,
         log=log,
     )
 
@@ -528,10 +550,13 @@ def fit(
     schedule: str = "step",
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
+    weak_features: Sequence[str | Path] = (),
     log=print,
 ) -> dict:
     """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
-    features (the base's recipe, ``spec``), adding ``extra`` pseudo-labelled pairs to the scenes;
+    features (the base's recipe, ``spec``), adding ``extra`` pseudo-labelled pairs to the scenes
+    and, for each folder of ``weak_features`` (a card of the same model there, its feature graph
+    less trained), the same pixels again with that graph's cosine (``weak_cards``);
     writes ``root/<name>-fusion.onnx``, records it in the card (replacing an earlier fusion
     graph) and returns the card's ``fusion`` entry. The schedule and the Middlebury scenes are
     checked before any work."""
@@ -541,6 +566,9 @@ def fit(
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
     card = registry.get(model_name, root)
+    if weak_features and not spec.cosine:
+        raise ValueError("weak features give other cosines, and this spec leaves the cosine out")
+    weak = weak_cards(card, weak_features)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
     recipe = sample_recipe(
@@ -554,6 +582,7 @@ def fit(
         extra_pixels,
         saturated,
         middlebury_scenes,
+        weak,
     )
     if cache and Path(cache).is_file():
         x, y, names, drawn = read_cache(cache, recipe)
@@ -573,6 +602,27 @@ def fit(
             middlebury_scenes,
             log=log,
         )
+        for w, folder in zip(weak, weak_features, strict=True):
+            # the same seed draws the same pixels and bands: only the cosine inputs (and so the
+            # pruned cells) differ
+            log(f"the same pixels with the cosine of {folder}")
+            xw, yw, nw = collect(
+                w,
+                middlebury_root,
+                scenes,
+                np.random.default_rng(seed),
+                spec,
+                pixels,
+                middlebury_pixels,
+                extra,
+                extra_pixels,
+                saturated,
+                middlebury_scenes,
+                log=log,
+            )
+            sha = w.sha256.get(w.features.name, "")[:12]
+            x, y = np.concatenate([x, xw]), np.concatenate([y, yw])
+            names += [f"{n} (cosine of the weak features {sha})" for n in nw]
         if cache:
             write_cache(cache, x, y, names, recipe, seed)
     t_collect = time.perf_counter() - t0
@@ -604,6 +654,9 @@ def fit(
             "sgm_directions": spec.sgm_directions or 4,
             "hidden": [hidden, hidden],
             "trained_on": names,
+            "weak_features": [
+                {"features_sha256": w.sha256.get(w.features.name), "training": w.card.get("training", {})} for w in weak
+            ],
             "cells": int(x.shape[0]),
             "steps": int(model.steps),
             "seconds": round(time.perf_counter() - t0, 1),

@@ -457,3 +457,44 @@ def test_a_classifier_trained_without_the_cosine_runs_without_features(tmp_path,
     r = match(left, np.roll(left, -2, axis=1), -4, 6, config=config)
     assert np.isfinite(r.disparity).all()
     assert registry.get("msaff", models).fusion is not None
+
+
+def test_weak_features_add_the_same_cells_with_their_cosine(tmp_path, monkeypatch):
+    """``training fuse --weak-features DIR``: the same pixels again, with the cosine of DIR's
+    feature graph (here the shipped one with its weights perturbed): without pruning (which reads
+    the cosine) twice the cells; the card names the weak graph; the model's own graph is refused."""
+    import json
+    import shutil
+
+    import onnx
+    from onnx import numpy_helper
+
+    from service.inference import card as card_schema
+    from training.__main__ import main as training_main
+
+    models = _models_with(tmp_path)
+    weak = tmp_path / "weak"
+    shutil.copytree(models, weak)
+    graph = onnx.load(str(weak / "msaff.onnx"))
+    rng = np.random.default_rng(0)
+    for init in graph.graph.initializer:
+        w = numpy_helper.to_array(init)
+        if w.ndim == 4:  # convolution weights
+            init.CopyFrom(numpy_helper.from_array((w * rng.uniform(0.5, 1.5, w.shape)).astype(w.dtype), init.name))
+    onnx.save(graph, str(weak / "msaff.onnx"))
+    doc = card_schema.load(weak / "msaff.card.json")
+    doc.record_file(weak / "msaff.onnx")
+    card_schema.save(doc, weak / "msaff.card.json")
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
+    args = ["fuse", "--middlebury", "", "--scenes", "1", "--minutes", "0.02", "--pixels", "300", "--check-scenes", "1"]
+    args += ["--prune", "inf"]
+    cells = {}
+    for extra in ([], ["--weak-features", str(weak)]):
+        assert training_main([*args, "--aggregated", "0", *extra]) == 0
+        entry = json.loads((models / "msaff.card.json").read_text())["fusion"]
+        cells[bool(extra)] = entry["cells"]
+    assert cells[True] == 2 * cells[False]
+    assert entry["weak_features"][0]["features_sha256"] == doc.files["msaff.onnx"].sha256
+    assert "--weak-features" in entry["command"] and len(entry["trained_on"]) == 4
+    with pytest.raises(ValueError, match="the same feature graph"):
+        training_main([*args, "--weak-features", str(models)])
