@@ -138,6 +138,12 @@ def main(argv: list[str] | None = None) -> int:
         help="learning rate: step (3e-3, then 1e-3 after an epoch) or cosine (3e-3 to 0 over --minutes)",
     )
     fu.add_argument(
+        "--steps",
+        type=int,
+        help="train the classifier for this many optimiser steps instead of --minutes (the same "
+        "classifier on a faster or a busier machine)",
+    )
+    fu.add_argument(
         "--weak-features",
         nargs="+",
         default=[],
@@ -259,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
             range_window=args.range_window if args.range_window is not None else RANGE_WINDOW,
             cosine=not args.without_cosine,
             weak_features=tuple(args.weak_features),
+            steps=args.steps,
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

@@ -323,14 +323,19 @@ def train_classifier(
     seed: int = 0,
     schedule: str = "step",
     log=print,
+    steps: int | None = None,
 ):
     """A two-hidden-layer MLP (ReLU) trained with BCE on soft targets, inputs standardised
     inside the model. Returns the torch module (eval mode).
 
-    ``schedule``: ``step`` (Adam at 3e-3 for one epoch, then 1e-3 until the time is up: the
-    final iterate keeps Adam's noise) or ``cosine`` (3e-3 decayed to 0 over the time budget by
-    elapsed wall time, so the run ends on a settled iterate whatever its speed)."""
+    The budget is ``minutes`` of wall time, or with ``steps`` that many optimiser steps (the
+    same classifier whatever the machine's speed). ``schedule``: ``step`` (Adam at 3e-3 for one
+    epoch, then 1e-3 until the budget is spent: the final iterate keeps Adam's noise) or
+    ``cosine`` (3e-3 decayed to 0 over the budget, by elapsed time or steps, so the run ends on a
+    settled iterate)."""
     check_schedule(schedule)
+    if steps is not None and steps < 1:
+        raise ValueError(f"steps must be positive, not {steps}")
     import torch
 
     torch.manual_seed(seed)
@@ -362,16 +367,23 @@ def train_classifier(
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     loss_fn = torch.nn.BCEWithLogitsLoss()
-    batch = 16384
+    batch = min(16384, xt.shape[0])
     t0 = time.perf_counter()
     step = 0
     deadline = t0 + 60 * minutes
+
+    def spent() -> float:
+        """The share of the budget spent."""
+        if steps is not None:
+            return step / steps
+        return (time.perf_counter() - t0) / (deadline - t0)
+
     total_steps = None
-    while time.perf_counter() < deadline:
+    while spent() < 1.0:
         perm = torch.randperm(xt.shape[0])
         for s in range(0, xt.shape[0] - batch + 1, batch):
             if schedule == "cosine":
-                done = min(1.0, (time.perf_counter() - t0) / (deadline - t0))
+                done = min(1.0, spent())
                 for g in opt.param_groups:
                     g["lr"] = 3e-3 * 0.5 * (1.0 + np.cos(np.pi * done))
             idx = perm[s : s + batch]
@@ -382,7 +394,7 @@ def train_classifier(
             step += 1
             if step % 500 == 0:
                 log(f"step {step} loss {loss.item():.4f} ({time.perf_counter() - t0:.0f} s)")
-            if time.perf_counter() >= deadline:
+            if spent() >= 1.0:
                 break
         if total_steps is None and schedule == "step":  # after the first epoch, a lower rate
             total_steps = step
@@ -473,6 +485,7 @@ def fuse(
     range_window: int = RANGE_WINDOW,
     cosine: bool = True,
     weak_features: Sequence[str] = (),
+    steps: int | None = None,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -489,8 +502,9 @@ def fuse(
         cosine=cosine,
     )
     command = (
-        f"python -m training fuse --model {model_name} --scenes {scenes} --minutes {minutes} "
-        f"--hidden {hidden} --pixels {pixels} "
+        f"python -m training fuse --model {model_name} --scenes {scenes} "
+        + (f"--steps {steps} " if steps is not None else f"--minutes {minutes} ")
+        + f"--hidden {hidden} --pixels {pixels} "
         + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
         + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
         + f"--aggregated {' '.join(map(str, aggregated))} "
@@ -527,6 +541,7 @@ def fuse(
         saturated=saturated,
         middlebury_scenes=middlebury_scenes,
         weak_features=weak_features,
+        steps=steps,
         log=log,
     )
 
@@ -551,6 +566,7 @@ def fit(
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
     weak_features: Sequence[str | Path] = (),
+    steps: int | None = None,
     log=print,
 ) -> dict:
     """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
@@ -562,6 +578,8 @@ def fit(
     checked before any work."""
     check_schedule(schedule)
     check_middlebury_scenes(middlebury_scenes)
+    if steps is not None and steps < 1:
+        raise ValueError(f"steps must be positive, not {steps}")
     import torch
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -627,7 +645,7 @@ def fit(
             write_cache(cache, x, y, names, recipe, seed)
     t_collect = time.perf_counter() - t0
     log(f"{x.shape[0]} cells, {x.shape[1]} inputs, positive mass {y.mean():.3f}; collected in {t_collect:.0f} s")
-    model = train_classifier(x, y, hidden, minutes, seed, schedule, log=log)
+    model = train_classifier(x, y, hidden, minutes, seed, schedule, log=log, steps=steps)
     check = evaluate_wta(card, model, spec, generated_scenes(check_scenes, SEED_CHECK, SEED_CHECK + 1, (256, 320)), rng)
     log(f"winner-take-all D1 on {check_scenes} generated check scenes: {check}")
     path = Path(root) / f"{model_name}-fusion.onnx"

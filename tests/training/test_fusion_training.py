@@ -21,12 +21,13 @@ def _cells(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("schedule", ["step", "cosine"])
 def test_classifier_learns_with_either_schedule(schedule):
+    """A step budget, not a time one: the test does not depend on how busy the machine is."""
     x, y = _cells(40000, 0)
-    model = train_classifier(x, y, hidden=8, minutes=0.1, schedule=schedule, log=lambda *_: None)
+    model = train_classifier(x, y, hidden=8, minutes=0.0, schedule=schedule, log=lambda *_: None, steps=600)
     xt, yt = _cells(20000, 1)
     with torch.no_grad():
         p = torch.sigmoid(model(torch.from_numpy(np.ascontiguousarray(xt.T)))).numpy()
-    assert model.steps > 0
+    assert model.steps == 600
     # the soft targets are matched closely on unseen cells; a constant guess is off by about 0.4
     assert np.abs(p - yt).mean() < 0.05
 
@@ -127,3 +128,16 @@ def test_sample_cache_refuses_another_recipe(tmp_path):
     np.savez(old, x=x, y=y, names=np.array(["a"]))
     with pytest.raises(ValueError, match="records no sampling recipe"):
         read_cache(old, recipe)
+
+
+def test_a_step_budget_gives_the_same_classifier_twice():
+    """With ``steps`` the budget is the optimiser's steps: two trainings with one seed agree
+    (a time budget stops wherever the machine's speed leaves it); fewer cells than a batch still
+    train, and a budget of no steps is refused."""
+    x, y = _cells(3000, 2)
+    a, b = (train_classifier(x, y, hidden=4, minutes=0.0, seed=5, log=lambda *_: None, steps=40) for _ in range(2))
+    assert a.steps == b.steps == 40
+    for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.equal(pa, pb)
+    with pytest.raises(ValueError, match="steps must be positive"):
+        train_classifier(x, y, steps=0)
