@@ -606,29 +606,21 @@ def fit(
         x, y, names, drawn = read_cache(cache, recipe)
         log(f"samples from {cache} (drawn with seed {drawn})")
     else:
-        x, y, names = collect(
-            card,
-            middlebury_root,
-            scenes,
-            rng,
-            spec,
-            pixels,
-            middlebury_pixels,
-            extra,
-            extra_pixels,
-            saturated,
-            middlebury_scenes,
-            log=log,
-        )
-        for w, folder in zip(weak, weak_features, strict=True):
-            # the same seed draws the same pixels and bands: only the cosine inputs (and so the
-            # pruned cells) differ
-            log(f"the same pixels with the cosine of {folder}")
-            xw, yw, nw = collect(
-                w,
+        # the weak graphs' draws take a fresh generator of the same seed: the same pixels and
+        # bands, so only the cosine inputs (and the cells their pruning keeps) differ
+        sources = [(card, rng, "")] + [
+            (w, np.random.default_rng(seed), f" (cosine of the weak features {w.sha256.get(w.features.name, '')[:12]})")
+            for w in weak
+        ]
+        parts = []
+        for source, draw, tag in sources:
+            if tag:
+                log(f"the same pixels again{tag}")
+            part = collect(
+                source,
                 middlebury_root,
                 scenes,
-                np.random.default_rng(seed),
+                draw,
                 spec,
                 pixels,
                 middlebury_pixels,
@@ -638,9 +630,12 @@ def fit(
                 middlebury_scenes,
                 log=log,
             )
-            sha = w.sha256.get(w.features.name, "")[:12]
-            x, y = np.concatenate([x, xw]), np.concatenate([y, yw])
-            names += [f"{n} (cosine of the weak features {sha})" for n in nw]
+            parts.append((part[0], part[1], [n + tag for n in part[2]]))
+        if len(parts) == 1:  # no copy of what may be a few hundred MB
+            x, y = parts[0][0], parts[0][1]
+        else:
+            x, y = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        names = [n for p in parts for n in p[2]]
         if cache:
             write_cache(cache, x, y, names, recipe, seed)
     t_collect = time.perf_counter() - t0
