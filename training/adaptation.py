@@ -266,7 +266,7 @@ def adapt(
     _inherit(new, card, out)
     refit = refit_fusion and new.fusion is not None
     new.training["adaptation"] = {
-        "base": {"name": base, "sha256": card.sha256.get(card.features.name)},
+        "base": {"name": base, "sha256": card.features_sha256},
         "manifest": str(manifest),
         "pairs": [  # the files' SHA-256 as labelling hashed them (label_all), not read again
             {"id": r.id, "files": {k: p.name for k, p in r.files().items()}, "sha256": sha[r.id]} for r in rows

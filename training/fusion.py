@@ -20,6 +20,7 @@ import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 from scipy.ndimage import maximum_filter, minimum_filter
@@ -62,6 +63,13 @@ def check_schedule(schedule: str) -> str:
     if schedule not in SCHEDULES:
         raise ValueError(f"schedule must be {' or '.join(SCHEDULES)}, not {schedule!r}")
     return schedule
+
+
+def check_steps(steps: int | None) -> int | None:
+    """``steps`` if it is None (a time budget) or positive; ValueError otherwise."""
+    if steps is not None and steps < 1:
+        raise ValueError(f"steps must be positive, not {steps}")
+    return steps
 
 
 def generated_scenes(
@@ -248,6 +256,20 @@ def collect(
     return np.concatenate(xs), np.concatenate(ys), names
 
 
+class _Sampling(TypedDict):
+    """The arguments ``collect`` and ``sample_recipe`` share (``fit`` passes one set to both)."""
+
+    spec: FusionSpec
+    middlebury_root: str | None
+    scenes: int
+    pixels: int
+    middlebury_pixels: int | None
+    extra: Sequence[StereoSample]
+    extra_pixels: int | None
+    saturated: int
+    middlebury_scenes: Sequence[str]
+
+
 def sample_recipe(
     card: registry.ModelCard,
     spec: FusionSpec,
@@ -265,7 +287,7 @@ def sample_recipe(
     feature graph and of the ``weak`` ones), as recorded in a ``--cache`` file. The sampling
     seed is not part of it: a cache drawn with another seed is another draw of the same recipe."""
     return {
-        "features_sha256": card.sha256.get(card.features.name),
+        "features_sha256": card.features_sha256,
         "inputs": spec.as_card(),
         "middlebury_scenes": list(middlebury_scenes) if middlebury_root else [],
         "scenes": scenes,
@@ -274,7 +296,7 @@ def sample_recipe(
         "middlebury_pixels": middlebury_pixels if middlebury_pixels is not None else pixels,
         "extra": [s.source for s in extra],
         "extra_pixels": (extra_pixels if extra_pixels is not None else pixels) if extra else None,
-        "weak_features_sha256": [w.sha256.get(w.features.name) for w in weak],
+        "weak_features_sha256": [w.features_sha256 for w in weak],
     }
 
 
@@ -309,7 +331,7 @@ def weak_cards(card: registry.ModelCard, folders: Sequence[str | Path]) -> list[
             raise ValueError(f"weak features {folder}: {exc}") from exc
         if weak.architecture != card.architecture:
             raise ValueError(f"weak features {folder}: architecture {weak.architecture}, not {card.architecture}")
-        if weak.sha256.get(weak.features.name) == card.sha256.get(card.features.name):
+        if weak.features_sha256 == card.features_sha256:
             raise ValueError(f"weak features {folder}: the same feature graph as the model's")
         cards.append(weak)
     return cards
@@ -334,8 +356,7 @@ def train_classifier(
     ``cosine`` (3e-3 decayed to 0 over the budget, by elapsed time or steps, so the run ends on a
     settled iterate)."""
     check_schedule(schedule)
-    if steps is not None and steps < 1:
-        raise ValueError(f"steps must be positive, not {steps}")
+    check_steps(steps)
     import torch
 
     torch.manual_seed(seed)
@@ -574,12 +595,11 @@ def fit(
     and, for each folder of ``weak_features`` (a card of the same model there, its feature graph
     less trained), the same pixels again with that graph's cosine (``weak_cards``);
     writes ``root/<name>-fusion.onnx``, records it in the card (replacing an earlier fusion
-    graph) and returns the card's ``fusion`` entry. The schedule and the Middlebury scenes are
-    checked before any work."""
+    graph) and returns the card's ``fusion`` entry. The schedule, the step budget and the
+    Middlebury scenes are checked before any work."""
     check_schedule(schedule)
     check_middlebury_scenes(middlebury_scenes)
-    if steps is not None and steps < 1:
-        raise ValueError(f"steps must be positive, not {steps}")
+    check_steps(steps)
     import torch
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -589,19 +609,19 @@ def fit(
     weak = weak_cards(card, weak_features)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
-    recipe = sample_recipe(
-        card,
-        spec,
-        middlebury_root,
-        scenes,
-        pixels,
-        middlebury_pixels,
-        extra,
-        extra_pixels,
-        saturated,
-        middlebury_scenes,
-        weak,
-    )
+    # what every collection reads besides its card and generator, and what the cache records
+    sampling: _Sampling = {
+        "spec": spec,
+        "middlebury_root": middlebury_root,
+        "scenes": scenes,
+        "pixels": pixels,
+        "middlebury_pixels": middlebury_pixels,
+        "extra": extra,
+        "extra_pixels": extra_pixels,
+        "saturated": saturated,
+        "middlebury_scenes": middlebury_scenes,
+    }
+    recipe = sample_recipe(card, weak=weak, **sampling)
     if cache and Path(cache).is_file():
         x, y, names, drawn = read_cache(cache, recipe)
         log(f"samples from {cache} (drawn with seed {drawn})")
@@ -609,27 +629,14 @@ def fit(
         # the weak graphs' draws take a fresh generator of the same seed: the same pixels and
         # bands, so only the cosine inputs (and the cells their pruning keeps) differ
         sources = [(card, rng, "")] + [
-            (w, np.random.default_rng(seed), f" (cosine of the weak features {w.sha256.get(w.features.name, '')[:12]})")
+            (w, np.random.default_rng(seed), f" (cosine of the weak features {(w.features_sha256 or '')[:12]})")
             for w in weak
         ]
         parts = []
         for source, draw, tag in sources:
             if tag:
                 log(f"the same pixels again{tag}")
-            part = collect(
-                source,
-                middlebury_root,
-                scenes,
-                draw,
-                spec,
-                pixels,
-                middlebury_pixels,
-                extra,
-                extra_pixels,
-                saturated,
-                middlebury_scenes,
-                log=log,
-            )
+            part = collect(source, rng=draw, log=log, **sampling)
             parts.append((part[0], part[1], [n + tag for n in part[2]]))
         if len(parts) == 1:  # no copy of what may be a few hundred MB
             x, y = parts[0][0], parts[0][1]
@@ -668,7 +675,7 @@ def fit(
             "hidden": [hidden, hidden],
             "trained_on": names,
             "weak_features": [
-                {"features_sha256": w.sha256.get(w.features.name), "training": w.card.get("training", {})} for w in weak
+                {"features_sha256": w.features_sha256, "training": w.card.get("training", {})} for w in weak
             ],
             "cells": int(x.shape[0]),
             "steps": int(model.steps),

@@ -46,6 +46,11 @@ class ModelCard:
     #: the cost-fusion classifier (``similarity fused``), when shipped
     fusion: Path | None = None
 
+    @property
+    def features_sha256(self) -> str | None:
+        """The SHA-256 (hex) the card records for its feature graph."""
+        return self.sha256.get(self.features.name)
+
     def graphs(self) -> list[Path]:
         """Every ONNX graph of the model."""
         return [self.features] + [p for p in (self.mlp, self.int8, self.mlp_embed, self.mlp_head, self.fusion) if p]

@@ -492,8 +492,9 @@ class FusedCost(MatchingCost):
 
     def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
-        ones, the cosine when the spec has it) and their common offset. The aggregated ones' vertical paths enter
-        with the states ``plan_rows`` kept for these rows, else they start at the rows' edges."""
+        ones, the cosine when the spec has it) and their common offset. The aggregated ones'
+        vertical paths enter with the states ``plan_rows`` kept for these rows, else they start at
+        the rows' edges."""
         ncc_blocks = [c.blocks(rows, lo, hi) for c in self.nccs]
         vols = [BandedVolume.from_blocks(b, lo, hi) for b in ncc_blocks]
         cos = self.learned.volume(rows, lo, hi) if self.learned is not None else None
