@@ -132,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
         help="more generated scenes with clipped shadows and highlights (flat regions)",
     )
     fu.add_argument(
+        "--steep",
+        type=int,
+        default=0,
+        help="more warped scenes with a floor (0.3-1 px of disparity a row) and layers slanted up to 0.5 px/px",
+    )
+    fu.add_argument(
         "--schedule",
         choices=["step", "cosine"],
         default="step",
@@ -261,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             schedule=args.schedule,
             saturated=args.saturated,
+            steep=args.steep,
             middlebury_scenes=scenes,
             range_window=args.range_window if args.range_window is not None else RANGE_WINDOW,
             cosine=not args.without_cosine,

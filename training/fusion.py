@@ -37,6 +37,13 @@ SEED_AERIAL, SEED_WARPED, SEED_CHECK = 4101, 4102, 4103
 #: seeds of the saturated scenes (``saturated_scenes``: aerial, warped, tone curves); 4104 is the
 #: warped check scenes'
 SEED_SATURATED = 4105
+#: seed of the steep scenes (``steep_scenes``: floors and slanted layers); 4106 is the saturated
+#: scenes' tone curves
+SEED_STEEP = 4107
+#: the steep scenes' floors rise this fast towards the image bottom (px of disparity per row)
+#: and their layers slant up to ``STEEP_SLANT`` px per px
+STEEP_FLOOR = (0.3, 1.0)
+STEEP_SLANT = 0.5
 MIDDLEBURY_TRAINING = ("tsukuba", "venus", "teddy")
 #: learning-rate schedules of ``train_classifier``
 SCHEDULES = ("step", "cosine")
@@ -94,6 +101,18 @@ def saturated_scenes(count: int, size: tuple[int, int] = (256, 384)) -> list[Ste
 
     rng = np.random.default_rng(SEED_SATURATED + 2)
     return [saturate(s, rng) for s in generated_scenes(count, SEED_SATURATED, SEED_SATURATED + 1, size)]
+
+
+def steep_scenes(count: int, size: tuple[int, int] = (256, 384)) -> list[StereoSample]:
+    """``count`` warped photographs with a floor below a random horizon (disparity rising by
+    0.3 to 1 px a row towards the bottom, as a floor or a road seen from eye height) and layers
+    slanted up to 0.5 px per px: the generated scenes slant 0.1 at most, the real pairs' floors
+    and roofs far more, and on such slants a 3 x 3 window and the features' 170 px field each
+    see rows of other disparities."""
+    from training.data.warping import warped_scene
+
+    rng = np.random.default_rng(SEED_STEEP)
+    return [warped_scene(rng, size, slant=STEEP_SLANT, floor=STEEP_FLOOR) for _ in range(count)]
 
 
 def _level_truth(disp: np.ndarray, occluded: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
@@ -211,12 +230,14 @@ def collect(
     extra_pixels: int | None = None,
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
+    steep: int = 0,
     log=print,
 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Classifier samples of the Middlebury training scenes, ``scenes`` generated ones and
     ``extra`` (pseudo-labelled pairs, NaN where unlabelled; ``extra_pixels`` each, default
     ``pixels``), with their names; ``saturated`` more generated scenes with clipped tones
-    (``saturated_scenes``, ``pixels`` each); ``middlebury_scenes`` (default all three) leaves
+    (``saturated_scenes``, ``pixels`` each); ``steep`` more with floors and steep slants
+    (``steep_scenes``, ``pixels`` each); ``middlebury_scenes`` (default all three) leaves
     a training scene out, so that it measures the classifier on a real pair it never saw."""
     samples: list[StereoSample] = []
     names: list[str] = []
@@ -237,6 +258,9 @@ def collect(
             f"generated saturated aerial seed {SEED_SATURATED} x {saturated // 2}",
             f"generated saturated warped seed {SEED_SATURATED + 1} x {saturated - saturated // 2}",
         ]
+    if steep:
+        samples += steep_scenes(steep)
+        names.append(f"generated steep warped seed {SEED_STEEP} x {steep}")
     samples += list(extra)
     names += [s.source for s in extra]
     xs, ys = [], []
@@ -268,6 +292,7 @@ class _Sampling(TypedDict):
     extra_pixels: int | None
     saturated: int
     middlebury_scenes: Sequence[str]
+    steep: int
 
 
 def sample_recipe(
@@ -281,12 +306,14 @@ def sample_recipe(
     extra_pixels: int | None = None,
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
+    steep: int = 0,
     weak: Sequence[registry.ModelCard] = (),
 ) -> dict:
     """What a collection of samples depends on (``collect``'s arguments and the SHA-256 of the
     feature graph and of the ``weak`` ones), as recorded in a ``--cache`` file. The sampling
-    seed is not part of it: a cache drawn with another seed is another draw of the same recipe."""
-    return {
+    seed is not part of it: a cache drawn with another seed is another draw of the same recipe.
+    ``steep`` is recorded only when used, so that caches drawn before it existed still match."""
+    recipe = {
         "features_sha256": card.features_sha256,
         "inputs": spec.as_card(),
         "middlebury_scenes": list(middlebury_scenes) if middlebury_root else [],
@@ -298,6 +325,9 @@ def sample_recipe(
         "extra_pixels": (extra_pixels if extra_pixels is not None else pixels) if extra else None,
         "weak_features_sha256": [w.features_sha256 for w in weak],
     }
+    if steep:
+        recipe["steep"] = steep
+    return recipe
 
 
 def write_cache(path: str | Path, x: np.ndarray, y: np.ndarray, names: Sequence[str], recipe: dict, seed: int) -> None:
@@ -507,6 +537,7 @@ def fuse(
     cosine: bool = True,
     weak_features: Sequence[str] = (),
     steps: int | None = None,
+    steep: int = 0,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -535,6 +566,7 @@ def fuse(
         + (f" --seed {seed}" if seed else "")
         + (f" --schedule {schedule}" if schedule != "step" else "")
         + (f" --saturated {saturated}" if saturated else "")
+        + (f" --steep {steep}" if steep else "")
         + (f" --range-window {range_window}" if range_window != RANGE_WINDOW else "")
         + ("" if cosine else " --without-cosine")
         + (f" --weak-features {' '.join(map(str, weak_features))}" if weak_features else "")
@@ -563,6 +595,7 @@ def fuse(
         middlebury_scenes=middlebury_scenes,
         weak_features=weak_features,
         steps=steps,
+        steep=steep,
         log=log,
     )
 
@@ -588,6 +621,7 @@ def fit(
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
     weak_features: Sequence[str | Path] = (),
     steps: int | None = None,
+    steep: int = 0,
     log=print,
 ) -> dict:
     """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
@@ -600,6 +634,9 @@ def fit(
     check_schedule(schedule)
     check_middlebury_scenes(middlebury_scenes)
     check_steps(steps)
+    for what, count in (("scenes", scenes), ("saturated", saturated), ("steep", steep)):
+        if count < 0:
+            raise ValueError(f"{what} must be 0 or more scenes, not {count}")
     import torch
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -620,6 +657,7 @@ def fit(
         "extra_pixels": extra_pixels,
         "saturated": saturated,
         "middlebury_scenes": middlebury_scenes,
+        "steep": steep,
     }
     recipe = sample_recipe(card, weak=weak, **sampling)
     if cache and Path(cache).is_file():

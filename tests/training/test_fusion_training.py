@@ -70,6 +70,24 @@ def test_saturated_scenes_hold_flat_regions():
         assert np.isfinite(s.disparity).any()
 
 
+def test_steep_scenes_hold_floors_and_keep_to_their_range():
+    """Each steep scene has a floor: rows below a horizon whose disparity rises by 0.3 to 1 px a
+    row, where the default warped photographs slant 0.1 px a row at most, and its disparities
+    stay inside the warping range."""
+    from training.fusion import generated_scenes, steep_scenes
+
+    for s in steep_scenes(3, size=(96, 128)):
+        d = s.disparity
+        assert np.nanmin(d) >= -30.0 and np.nanmax(d) <= 40.0
+        rise = np.diff(d, axis=0)
+        steep = (rise > 0.25) & (rise < 1.1)  # a floor's rows; depth jumps are larger steps
+        assert steep[-20:].mean() > 0.3
+    warped = generated_scenes(2, size=(96, 128))[1]
+    assert warped.source == "warped"
+    flat = np.abs(np.diff(warped.disparity, axis=0))
+    assert np.mean((flat > 0.25) & (flat < 1.1)) < 0.01
+
+
 def test_middlebury_scenes_leave_one_out_but_never_cones():
     from training.fusion import check_middlebury_scenes
 
@@ -107,6 +125,8 @@ def test_fit_checks_its_recipe_before_any_work(tmp_path):
         fit(*args, schedule="linear")
     with pytest.raises(ValueError, match="cones is held out"):
         fit(*args, middlebury_scenes=("cones",))
+    with pytest.raises(ValueError, match="steep must be 0 or more"):
+        fit(*args, steep=-1)
 
 
 def test_sample_cache_refuses_another_recipe(tmp_path):
@@ -124,6 +144,8 @@ def test_sample_cache_refuses_another_recipe(tmp_path):
         read_cache(path, {**recipe, "saturated": 0})
     with pytest.raises(ValueError, match="features_sha256"):
         read_cache(path, {**recipe, "features_sha256": "cd"})
+    with pytest.raises(ValueError, match="steep: cached None, asked 6"):
+        read_cache(path, {**recipe, "steep": 6})
     old = tmp_path / "old.npz"
     np.savez(old, x=x, y=y, names=np.array(["a"]))
     with pytest.raises(ValueError, match="records no sampling recipe"):

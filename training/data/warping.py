@@ -88,7 +88,13 @@ def warped_scene(
     layers: tuple[int, int] = (2, 8),
     disp_range: tuple[float, float] = (-30.0, 40.0),
     photos: tuple[np.ndarray, ...] | None = None,
+    slant: float = 0.1,
+    floor: tuple[float, float] | None = None,
 ) -> StereoSample:
+    """A pair of photo-textured layers. ``slant``: the largest |slope| of a layer's disparity
+    (px per px, both axes; the background's is half of it, at most 0.05 px). ``floor``: a
+    ground plane below a random horizon whose disparity grows towards the image bottom at a
+    slope drawn in that range (px per row), as a floor or a road seen from eye height."""
     photos = photos or photo_bank()
     h, w = size
     lo_d, hi_d = disp_range
@@ -97,8 +103,17 @@ def warped_scene(
     ys, xs = np.mgrid[0:h, 0:n].astype(np.float64)
     xs = xs / SUB - margin
     base = rng.uniform(lo_d, lo_d + 0.5 * (hi_d - lo_d))
-    height = base + rng.uniform(-0.05, 0.05) * xs + rng.uniform(-0.05, 0.05) * ys
+    tilt = min(0.05, slant / 2)
+    height = base + rng.uniform(-tilt, tilt) * xs + rng.uniform(-tilt, tilt) * ys
     albedo = _crop_sampler(rng, photos[rng.integers(len(photos))], ys, xs)
+    if floor is not None:
+        horizon = rng.uniform(0.5, 0.8) * h
+        # steep enough to be a floor, not so steep that it leaves the range before the bottom row
+        rise = min(rng.uniform(*floor), (hi_d - 2 - base) / (h - horizon))
+        ground = base + rise * (ys - horizon) + rng.uniform(-tilt, tilt) * xs
+        below = (ys > horizon) & (ground > height)
+        height = np.where(below, ground, height)
+        albedo = np.where(below, _crop_sampler(rng, photos[rng.integers(len(photos))], ys, xs), albedo)
     for _ in range(rng.integers(*layers, endpoint=True)):
         cx, cy = rng.uniform(-margin, w + margin), rng.uniform(0, h)
         rx, ry = rng.uniform(5, 0.4 * w), rng.uniform(5, 0.4 * h)
@@ -112,7 +127,7 @@ def warped_scene(
             dist = np.abs((xs - cx) * np.sin(ang) - (ys - cy) * np.cos(ang))
             along = np.abs((xs - cx) * np.cos(ang) + (ys - cy) * np.sin(ang))
             inside = (dist <= rng.uniform(1.0, 4.0)) & (along <= rx)
-        z = rng.uniform(lo_d, hi_d) + rng.uniform(-0.1, 0.1) * (xs - cx) + rng.uniform(-0.1, 0.1) * (ys - cy)
+        z = rng.uniform(lo_d, hi_d) + rng.uniform(-slant, slant) * (xs - cx) + rng.uniform(-slant, slant) * (ys - cy)
         front = inside & (z > height)
         if not front.any():
             continue
