@@ -83,6 +83,9 @@ def quantize(model: Path, middlebury: str | None, count: int = 32, out: Path | N
             per_channel=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
+            # 7-bit weights: without VNNI (AVX2 only) onnxruntime's u8s8 kernels add pairs of
+            # products in int16 and saturate with full 8-bit weights
+            reduce_range=True,
             op_types_to_quantize=["Conv"],
             calibrate_method=CalibrationMethod.Percentile,
             # histograms are updated every few tiles instead of holding every activation in memory
@@ -94,7 +97,7 @@ def quantize(model: Path, middlebury: str | None, count: int = 32, out: Path | N
         value=json.dumps(
             {
                 "format": "QDQ",
-                "weights": "int8 per-channel",
+                "weights": "int8 per-channel, 7-bit range",
                 "activations": "uint8",
                 "ops": ["Conv"],
                 "calibration": f"{count} tiles of {CALIBRATION_TILE} px: procedural aerial, warped photographs"

@@ -98,15 +98,22 @@ def test_nan_only_at_nodata_for_random_masks(seed, holes, band_rows):
     assert np.array_equal(np.isnan(r.disparity), ~lv)
     assert all(np.where(t["valid"], t["hi"] - t["lo"] + 1, 0).max() <= 24 for t in trace)
     assert ((r.similarity >= 0) & (r.similarity <= 1)).all()
-    # strips do not change results: a budget of a few 16-row strips per level, bit for bit
+    # strips do not change results: a budget of a few 16-row strips per level, the masks exactly
+    # and the disparities to float rounding (NumPy's SIMD sums round by row count on AVX2 CPUs)
     small = match(s.left, s.right, -12, 16, lv, rv, MatchConfig(max_band=24, memory_budget_mb=0.4))
     assert _strips(small) > 1
-    _same(r, small)
+    _same(r, small, atol=1e-5)
 
 
-def _same(a, b) -> None:
+def _same(a, b, atol: float = 0.0) -> None:
+    """The same outputs: bit for bit, or with ``atol`` the masks exactly and the float maps to
+    within ``atol`` (NaN where the other is NaN)."""
     for name in ("disparity", "similarity", "occlusion", "mismatch"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        x, y = getattr(a, name), getattr(b, name)
+        if atol and np.issubdtype(np.asarray(x).dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=0, atol=atol, equal_nan=True, err_msg=name)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=name)
 
 
 def _strips(result) -> int:
@@ -154,7 +161,9 @@ def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypa
 def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_path, monkeypatch):
     """The fused cost's SGM-aggregated NCC input crosses the strips as the matcher's SGM does
     (its paths' states from a downward and an upward scan ahead, in memory or on disk), and its
-    winner-range inputs read the rows beyond each strip: the outputs are those of one strip."""
+    winner-range inputs read the rows beyond each strip: the outputs are those of one strip, to
+    float rounding (on AVX2-only CPUs onnxruntime's kernels round the features and the classifier
+    differently with the number of rows in a call: a few cells by 1 ulp, seen on an AMD EPYC)."""
     import tempfile
 
     from service.pipeline import seams
@@ -171,7 +180,7 @@ def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_p
     cache = 8192 if on_disk else 0  # the cost blocks on disk, or those beyond the share computed again
     parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget, cost_cache_mb=cache, **cfg))
     assert _strips(whole) == 1 and parts.levels[-1].strips > 2
-    _same(whole, parts)
+    _same(whole, parts, atol=1e-5)
     assert bool(written) == on_disk and not list(tmp_path.iterdir())
 
 
