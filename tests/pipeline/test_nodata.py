@@ -99,7 +99,7 @@ def test_nan_only_at_nodata_for_random_masks(seed, holes, band_rows):
     assert all(np.where(t["valid"], t["hi"] - t["lo"] + 1, 0).max() <= 24 for t in trace)
     assert ((r.similarity >= 0) & (r.similarity <= 1)).all()
     # strips do not change results: a budget of a few 16-row strips per level, the masks exactly
-    # and the disparities to float rounding (NumPy's SIMD sums round by row count on AVX2 CPUs)
+    # and the disparities to float rounding (1-ulp differences seen on an AVX2-only AMD EPYC)
     small = match(s.left, s.right, -12, 16, lv, rv, MatchConfig(max_band=24, memory_budget_mb=0.4))
     assert _strips(small) > 1
     _same(r, small, atol=1e-5)
@@ -162,8 +162,8 @@ def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_p
     """The fused cost's SGM-aggregated NCC input crosses the strips as the matcher's SGM does
     (its paths' states from a downward and an upward scan ahead, in memory or on disk), and its
     winner-range inputs read the rows beyond each strip: the outputs are those of one strip, to
-    float rounding (on AVX2-only CPUs onnxruntime's kernels round the features and the classifier
-    differently with the number of rows in a call: a few cells by 1 ulp, seen on an AMD EPYC)."""
+    float rounding (a few cells differ by 1 ulp on an AVX2-only AMD EPYC; kernels that round by
+    the number of rows in a call are the likely cause, not traced)."""
     import tempfile
 
     from service.pipeline import seams
