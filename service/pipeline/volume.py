@@ -68,10 +68,15 @@ class BandedVolume:
 
     @staticmethod
     def _layout(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, int]:
-        """The offsets (int32) and band of the intervals' volume."""
-        lo = lo.astype(np.int32)
-        width = hi.astype(np.int32) - lo + 1
-        return lo, int(max(1, width.max(initial=1)))
+        return banded_layout(lo, hi)
+
+
+def banded_layout(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, int]:
+    """The offsets (int32, (H, W)) and band (candidates) of the banded volume of the intervals
+    [lo, hi] (inclusive, pixels)."""
+    lo = lo.astype(np.int32)
+    width = hi.astype(np.int32) - lo + 1
+    return lo, int(max(1, width.max(initial=1)))
 
 
 @dataclass

@@ -498,3 +498,40 @@ def test_weak_features_add_the_same_cells_with_their_cosine(tmp_path, monkeypatc
     assert "--weak-features" in entry["command"] and len(entry["trained_on"]) == 4
     with pytest.raises(ValueError, match="the same feature graph"):
         training_main([*args, "--weak-features", str(models)])
+
+
+def test_a_strip_of_the_fused_cost_holds_what_its_memory_model_counts(card, monkeypatch):
+    """NumPy's allocations while one view's fused cost makes a strip's row blocks (tracemalloc,
+    which NumPy reports its buffers to; onnxruntime's own are not seen) peak within what
+    ``strip_bytes_of`` counts for a view: per cell its base volumes and FUSED_WORK_CELL_BYTES,
+    per pixel each cost's statistics and the NCC strips; and above 60% of it (the model is not
+    loose). The classifier's per-run arrays are made small here, and the strip is 1024 px wide as
+    a level's are: at a level's size the per-run arrays are a few MB beside hundreds, and the
+    cosine's per-chunk temporaries (64 columns) a small share of the strip's cells."""
+    import tracemalloc
+
+    from service.pipeline.matching_cost import fused
+    from service.pipeline.matching_cost.ncc import ZeroMeanNCC
+
+    monkeypatch.setattr(fused, "CELLS_PER_RUN", 4096)
+    h, w = 32, 1024
+    left = _texture(h, w, seed=4)
+    right = np.roll(left, -6, axis=1)
+    ok = np.ones(left.shape, bool)
+    lo, hi = np.full(left.shape, -10, np.int32), np.full(left.shape, 30, np.int32)
+    cost = fused.FusedCost(card, threads=1)
+    cost.prepare(left, right, ok, ok)
+    rows = slice(0, h)
+    cost.blocks(rows, lo, hi)  # the strip's features, inferred once and cached
+    tracemalloc.start()
+    try:
+        blocks = cost.blocks(rows, lo, hi)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    spec = cost.spec
+    cells, pixels = h * w * (hi - lo + 1).max(), h * w
+    per_pixel = 8 * spec.costs + fused.PIXEL_STATS_BYTES + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel
+    model = cells * (4 * spec.costs + fused.FUSED_WORK_CELL_BYTES) + pixels * per_pixel
+    assert sum(b.cost.size for b in blocks) == cells
+    assert 0.6 * model < peak <= model, (peak, model, peak / cells)

@@ -43,8 +43,16 @@ from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
-from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, sums_volume, vertical_states
-from service.pipeline.volume import INVALID_THRESHOLD, BandedVolume, RowBlock, to_blocks
+from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
+from service.pipeline.volume import (
+    INVALID,
+    INVALID_THRESHOLD,
+    BandedVolume,
+    RowBlock,
+    banded_layout,
+    blocks_cells,
+    to_blocks,
+)
 
 #: NCC windows fused with the learned cosine (odd, pixels)
 FUSION_WINDOWS = (3,)
@@ -71,6 +79,17 @@ NLL_SCALE = np.float32(0.1)
 NLL_CLIP = np.float32(6.0)
 #: candidate cells per classifier call
 CELLS_PER_RUN = 1 << 18
+#: bytes per cell one view's fused cost holds besides its base volumes, at the peak of its work:
+#: an aggregated input's source blocks, sums and horizontal copies, or the candidate mask, a
+#: masked copy of a cost and the fused volume (``strip_bytes_of``; ``python -m
+#: benchmarks.memory_large --sizes 1024 --model msaff --similarity fused --learned-levels 0``)
+FUSED_WORK_CELL_BYTES = 8
+#: the SGM work per cell and view that the matcher counts in every strip (half of
+#: ``matcher.STRIP_BYTES_PER_CELL``, both views): a view's cost work comes before its SGM
+SGM_CELL_BYTES_PER_VIEW = 16
+#: bytes per pixel of ``pixel_stats`` besides each cost's best and margin: winners, winner
+#: ranges, the candidate flag and the band index of the winner
+PIXEL_STATS_BYTES = 24
 
 
 def input_count(costs: int, cross_check: bool = False) -> int:
@@ -79,12 +98,19 @@ def input_count(costs: int, cross_check: bool = False) -> int:
 
 
 def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
-    """(bytes per cell, bytes per pixel) a fused cost of ``spec`` adds to a strip: the base
-    volumes, SGM's work volume for the aggregated ones and the classifier inputs per cell; the
-    learned features and each NCC window's strip arrays per pixel."""
-    per_cell = 4 * (spec.costs + (2 if spec.aggregated else 0)) + 4 * spec.inputs
+    """(bytes per cell, bytes per pixel) a fused cost of ``spec`` adds to a strip, both views.
+
+    Per cell: while one view's cost is computed it holds its base volumes (4 bytes per cost)
+    and ``FUSED_WORK_CELL_BYTES`` (``base_volumes``, ``volume``); the two views may do so at
+    once, and that replaces, rather than adds to, the SGM work the matcher counts per view
+    (``SGM_CELL_BYTES_PER_VIEW``), which comes after a view's cost. Per pixel: the learned
+    features, each NCC window's strip arrays, each cost's best and margin and the winner
+    ranges (``pixel_stats``), per view."""
+    per_view = 4 * spec.costs + FUSED_WORK_CELL_BYTES
+    per_cell = max(0, 2 * (per_view - SGM_CELL_BYTES_PER_VIEW))
     learned = LearnedCost.bytes_per_pixel if spec.cosine else 0
-    per_pixel = learned + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + 4 * spec.cross_check
+    stats = 2 * (8 * spec.costs + PIXEL_STATS_BYTES)
+    per_pixel = learned + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + 4 * spec.cross_check + stats
     return per_cell, per_pixel
 
 
@@ -452,15 +478,21 @@ class FusedCost(MatchingCost):
         up = Counter(b for _, b in spans if b < n)
         self.states = SeamStore(budget_bytes)
         blocks_kept = SeamStore(0, disk_bytes)
+        # each scan runs only as far as the last row whose state a request reads, and the
+        # downward one keeps only the blocks the upward one reaches
+        last_down = max(down, default=-1)
+        last_up = min(up, default=n)
         try:
             for j, (source, pen) in enumerate(self._aggregated()):
                 for step, want, order in ((1, down, chunks), (-1, up, chunks[::-1])):
                     state = None
                     for c in order:
+                        if (step > 0 and c.start > last_down) or (step < 0 and c.stop <= last_up):
+                            break
                         blocks = kept_blocks(blocks_kept, c, j) if step < 0 else None
                         if blocks is None:
                             blocks = self._source_blocks(source, c, lo[c], hi[c])
-                            if step > 0:
+                            if step > 0 and c.stop > last_up:
                                 keep_blocks(blocks_kept, blocks, c.start, j)
                         edge = c.stop - 1 if step > 0 else c.start
                         mine = {r for r in want if c.start <= r < c.stop}
@@ -494,32 +526,49 @@ class FusedCost(MatchingCost):
         """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
         ones, the cosine when the spec has it) and their common offset. The aggregated ones'
         vertical paths enter with the states ``plan_rows`` kept for these rows, else they start at
-        the rows' edges."""
-        ncc_blocks = [c.blocks(rows, lo, hi) for c in self.nccs]
-        vols = [BandedVolume.from_blocks(b, lo, hi) for b in ncc_blocks]
+        the rows' edges.
+
+        They are made one source at a time, so that few strip-sized arrays live at once
+        (``strip_bytes_of``): each NCC window's row blocks are aggregated, then put on the
+        banded layout and dropped; the cosine comes last."""
+        todo = self._aggregated()
+        agg: list[np.ndarray | None] = [None] * len(todo)
+        vols = []
+        offset, band = banded_layout(lo, hi)
+        for i, c in enumerate(self.nccs):
+            blocks = c.blocks(rows, lo, hi)
+            for j, (source, pen) in enumerate(todo):
+                if source == i:
+                    agg[j] = self._aggregate(j, blocks, offset, band, pen, rows)
+            vols.append(BandedVolume.from_blocks(blocks, lo, hi))
+            del blocks
         cos = self.learned.volume(rows, lo, hi) if self.learned is not None else None
-        n = self.guide.shape[0]
-        agg = []
-        for j, (source, pen) in enumerate(self._aggregated()):
-            # the source's blocks, and the layout their sums go back to
+        for j, (source, pen) in enumerate(todo):
             if source is None:
                 assert cos is not None  # aggregate_cosine needs the cosine (FusionSpec)
-                blocks, vol = to_blocks(cos), cos
-            else:
-                blocks, vol = ncc_blocks[source], vols[source]
-            enter = {}
-            if self.states is not None:
-                for step, row in ((1, rows.start - 1), (-1, rows.stop)):
-                    if 0 <= row < n:
-                        state = self.states.pop((j, step, row))
-                        if state is None:
-                            raise RuntimeError(f"rows {rows.start}..{rows.stop} were not planned (plan_rows)")
-                        enter[step] = state
-            sums = aggregate_blocks(blocks, pen, self.guide, self._directions(), None, rows.start, enter)
-            a = sums_volume(sums, vol)
-            a *= np.float32(1.0 / len(self._directions()))
-            agg.append(a)
-        return [v.cost for v in vols] + agg + ([cos.cost] if cos is not None else []), vols[0].offset
+                agg[j] = self._aggregate(j, to_blocks(cos), offset, band, pen, rows)
+        costs = [v.cost for v in vols] + [a for a in agg if a is not None] + ([cos.cost] if cos is not None else [])
+        return costs, offset
+
+    def _aggregate(
+        self, j: int, blocks: list[RowBlock], offset: np.ndarray, band: int, pen: Penalties, rows: slice
+    ) -> np.ndarray:
+        """The ``j``-th aggregated input of ``rows`` from its source's row blocks, on the banded
+        layout (``offset``, ``band``), divided by the number of paths."""
+        n = self.guide.shape[0]
+        enter = {}
+        if self.states is not None:
+            for step, row in ((1, rows.start - 1), (-1, rows.stop)):
+                if 0 <= row < n:
+                    state = self.states.pop((j, step, row))
+                    if state is None:
+                        raise RuntimeError(f"rows {rows.start}..{rows.stop} were not planned (plan_rows)")
+                    enter[step] = state
+        sums = aggregate_blocks(blocks, pen, self.guide, self._directions(), None, rows.start, enter)
+        a = blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], offset, band)
+        del sums
+        a *= np.float32(1.0 / len(self._directions()))
+        return a
 
     def inputs(self, rows: slice, lo: np.ndarray, hi: np.ndarray, core: slice | None = None):
         """Yield (first row, last row + 1, inputs (F, N), candidate mask, kept mask) for blocks of
@@ -550,8 +599,8 @@ class FusedCost(MatchingCost):
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """The fused costs of ``rows``; after ``plan_rows``, those one request of the whole level
         gives (the inputs are computed on the rows the winner-range window reads too)."""
-        out = BandedVolume.from_intervals(lo, hi)
-        k = out.band
+        offset, k = banded_layout(lo, hi)
+        out: BandedVolume | None = None  # made after the pixel statistics, beside whose temporaries it would sit
         if self.level_lo is not None and self.level_hi is not None:
             e0, e1 = self._extended(rows, self.guide.shape[0])
             core = slice(rows.start - e0, rows.stop - e0)
@@ -560,6 +609,8 @@ class FusedCost(MatchingCost):
         else:
             blocks = self.inputs(rows, lo, hi)
         for a, b, x, valid, kept in blocks:
+            if out is None:
+                out = BandedVolume(np.full((*offset.shape, k), INVALID, np.float32), offset)
             valid, kept = valid[:, :, :k], kept[:, :, :k]  # cells beyond these rows' band are no candidates
             block = out.cost[a:b]
             block[valid] = NLL_SCALE * NLL_CLIP  # pruned cells: the largest cost
@@ -567,4 +618,4 @@ class FusedCost(MatchingCost):
                 continue
             logits = sessions.run(self.session, {"inputs": x})[0].reshape(-1)
             block[kept] = self._cost(logits)
-        return out
+        return out if out is not None else BandedVolume.from_intervals(lo, hi)
