@@ -500,13 +500,14 @@ def _upward_states(
     view: _View, strips: list[tuple[int, int, int, int]], config: MatchConfig, timings: dict[str, float]
 ) -> tuple[SeamStore, SeamStore]:
     """The upward paths' state at the row below each strip (``e1``), from one upward scan over
-    the level's strip cores, bottom first: what each strip's upward paths enter with, so that
-    strips give the sums of one pass over the level. Costs the upward paths twice; the states
-    take at most ``seams.SEAM_SHARE`` of the budget in memory (half for each view), the rest
-    waits on disk. The cost blocks computed here are kept for the strips that read them
-    (``_cost_cache``); those that do not fit are computed again there. The view's cost is told
-    the rows it will be asked for first (``plan_rows``: the cores here, then the strips with
-    their margins). Returns (the states, the cost blocks)."""
+    the level's strip cores, bottom first, as far up as the highest such row: what each strip's
+    upward paths enter with, so that strips give the sums of one pass over the level. Costs
+    the upward paths twice below that row; the states take at most ``seams.SEAM_SHARE`` of the
+    budget in memory (half for each view), the rest waits on disk. The cost blocks computed
+    here are kept for the strips that read them (``_cost_cache``); those that do not fit are
+    computed again there. The view's cost is told the rows it will be asked for first
+    (``plan_rows``: the cores here, then the strips with their margins). Returns (the
+    states, the cost blocks)."""
     want = {e1 for *_, e1 in strips if e1 < view.guide.shape[0]}
     other = view.other if view.penalties.edges else None
     budget = config.memory_budget_mb * 2**20 / 2
@@ -519,18 +520,20 @@ def _upward_states(
     costs = _cost_cache(config)
     reads = Counter(r for *_, e0, e1 in strips for r in range(e0, e1, ROW_BLOCK))
     state = None
+    highest = min(want, default=view.guide.shape[0])
     for r0, r1, _, _ in strips[::-1]:
         rows = slice(r0, r1)
         blocks = _cost_blocks(view, rows, timings)
         t = time.perf_counter()
         mine = {r for r in want if r0 <= r < r1}
-        got = vertical_states(
-            blocks, view.penalties, view.guide, _directions(view, config), other, r0, -1, state, mine | {r0}
-        )
+        if r1 > highest:  # above the highest row whose state is read, the scan has no use
+            got = vertical_states(
+                blocks, view.penalties, view.guide, _directions(view, config), other, r0, -1, state, mine | {r0}
+            )
+            state = got.get(r0)
+            for r in mine:
+                states.put(r, got[r])
         timings["sgm"] += time.perf_counter() - t
-        state = got.get(r0)
-        for r in mine:
-            states.put(r, got[r])
         t = time.perf_counter()
         keep_blocks(costs, blocks, r0, reads=reads.__getitem__)
         timings["cost"] += time.perf_counter() - t
