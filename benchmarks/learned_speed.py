@@ -2,7 +2,7 @@
 stage (features, similarity, SGM), fp32 and int8 against NCC, and the feature extractor's
 multiply-add rate against this machine's float32 floor (a large NumPy matrix product).
 
-Run: ``python -m benchmarks.learned_speed [--size 1024] [--model msaff]`` (needs onnx, from the
+Run: ``python -m benchmarks.learned_speed [--size 1024] [--model msaff] [--repeats 2]`` (needs onnx, from the
 training or bench extra, to count the graph's multiply-adds).
 """
 
@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from service.inference import registry, sessions
-from service.pipeline.matcher import match
+from service.pipeline.matcher import MatchResult, match
 from service.synthetic import random_dot_scene
 
 
@@ -91,6 +91,7 @@ def main() -> None:
     ap.add_argument("--model", default="msaff")
     ap.add_argument("--disp-min", type=int, default=-48)
     ap.add_argument("--disp-max", type=int, default=63)
+    ap.add_argument("--repeats", type=int, default=2, help="rounds of the end-to-end runs; each method's best counts")
     ap.add_argument(
         "--methods",
         nargs="*",
@@ -134,19 +135,29 @@ def main() -> None:
         "(features of both views and both matching directions; stage times are summed over the two "
         "views, which run in two threads):"
     )
-    base = None
+    # the methods run in turn, ``--repeats`` rounds: each one's best run is its time, so that a
+    # busy moment of a shared machine does not land on one method only
+    best: dict[str, tuple[float, MatchResult]] = {}
+    seen: dict[str, list[float]] = {spec: [] for spec in methods}
+    for _ in range(args.repeats):
+        for spec in methods:
+            cfg = parse_spec(spec)
+            t = time.perf_counter()
+            r = match(s.left, s.right, args.disp_min, args.disp_max, config=cfg)
+            total = time.perf_counter() - t
+            seen[spec].append(total)
+            if spec not in best or total < best[spec][0]:
+                best[spec] = (total, r)
+    base_spec = next((m for m in (f"{args.model}/cosine", args.model) if m in best), None)
+    base = best[base_spec][0] if base_spec else None
     for spec in methods:
-        cfg = parse_spec(spec)
-        t = time.perf_counter()
-        r = match(s.left, s.right, args.disp_min, args.disp_max, config=cfg)
-        total = time.perf_counter() - t
-        if spec == f"{args.model}/cosine":
-            base = total
+        total, r = best[spec]
         d1 = 100.0 * float((np.abs(r.disparity - s.disparity)[ok] > 1).mean())
         stages = {k: v / mp for k, v in r.timings.items() if v > 0.005}
         ratio = f"  {total / base:4.2f}x {args.model}/cosine" if base else ""
+        runs = "/".join(f"{v / mp:.1f}" for v in seen[spec])
         print(
-            f"  {spec:<20} {total / mp:6.2f} s/MP  D1 {d1:5.2f}%{ratio}  per stage s/MP: "
+            f"  {spec:<20} {total / mp:6.2f} s/MP (runs {runs})  D1 {d1:5.2f}%{ratio}  per stage s/MP: "
             + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()),
             flush=True,
         )
