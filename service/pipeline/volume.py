@@ -57,18 +57,14 @@ class BandedVolume:
 
         Pixels with lo > hi get an empty interval (all cells stay INVALID).
         """
-        lo, band = cls._layout(lo, hi)
+        lo, band = banded_layout(lo, hi)
         return cls(np.full((*lo.shape, band), INVALID, np.float32), lo)
 
     @classmethod
     def from_blocks(cls, blocks: list[RowBlock], lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """Row blocks' costs on the banded layout of the intervals [lo, hi] (``from_intervals``'s)."""
-        lo, band = cls._layout(lo, hi)
+        lo, band = banded_layout(lo, hi)
         return cls(blocks_cells([(b.r0, b.r1, b.offset, b.cost) for b in blocks], lo, band), lo)
-
-    @staticmethod
-    def _layout(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, int]:
-        return banded_layout(lo, hi)
 
 
 def banded_layout(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, int]:

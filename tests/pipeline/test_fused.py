@@ -503,8 +503,8 @@ def test_weak_features_add_the_same_cells_with_their_cosine(tmp_path, monkeypatc
 def test_a_strip_of_the_fused_cost_holds_what_its_memory_model_counts(card, monkeypatch):
     """NumPy's allocations while one view's fused cost makes a strip's row blocks (tracemalloc,
     which NumPy reports its buffers to; onnxruntime's own are not seen) peak within what
-    ``strip_bytes_of`` counts for a view: per cell its base volumes and FUSED_WORK_CELL_BYTES,
-    per pixel each cost's statistics and the NCC strips; and above 60% of it (the model is not
+    ``view_work_bytes`` counts for a view (per cell its base volumes and FUSED_WORK_CELL_BYTES,
+    per pixel each cost's statistics) and its NCC strips; and above 60% of it (the model is not
     loose). The classifier's per-run arrays are made small here, and the strip is 1024 px wide as
     a level's are: at a level's size the per-run arrays are a few MB beside hundreds, and the
     cosine's per-chunk temporaries (64 columns) a small share of the strip's cells."""
@@ -531,7 +531,7 @@ def test_a_strip_of_the_fused_cost_holds_what_its_memory_model_counts(card, monk
         tracemalloc.stop()
     spec = cost.spec
     cells, pixels = h * w * (hi - lo + 1).max(), h * w
-    per_pixel = 8 * spec.costs + fused.PIXEL_STATS_BYTES + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel
-    model = cells * (4 * spec.costs + fused.FUSED_WORK_CELL_BYTES) + pixels * per_pixel
+    per_cell, per_pixel = fused.view_work_bytes(spec)
+    model = cells * per_cell + pixels * (per_pixel + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel)
     assert sum(b.cost.size for b in blocks) == cells
     assert 0.6 * model < peak <= model, (peak, model, peak / cells)

@@ -45,7 +45,6 @@ from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
 from service.pipeline.volume import (
-    INVALID,
     INVALID_THRESHOLD,
     BandedVolume,
     RowBlock,
@@ -100,18 +99,23 @@ def input_count(costs: int, cross_check: bool = False) -> int:
 def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
     """(bytes per cell, bytes per pixel) a fused cost of ``spec`` adds to a strip, both views.
 
-    Per cell: while one view's cost is computed it holds its base volumes (4 bytes per cost)
-    and ``FUSED_WORK_CELL_BYTES`` (``base_volumes``, ``volume``); the two views may do so at
-    once, and that replaces, rather than adds to, the SGM work the matcher counts per view
-    (``SGM_CELL_BYTES_PER_VIEW``), which comes after a view's cost. Per pixel: the learned
-    features, each NCC window's strip arrays, each cost's best and margin and the winner
-    ranges (``pixel_stats``), per view."""
-    per_view = 4 * spec.costs + FUSED_WORK_CELL_BYTES
-    per_cell = max(0, 2 * (per_view - SGM_CELL_BYTES_PER_VIEW))
+    Per cell: while one view's cost is computed it holds ``view_work_bytes`` (``base_volumes``,
+    ``volume``); the two views may do so at once, and that replaces, rather than adds to, the
+    SGM work the matcher counts per view (``SGM_CELL_BYTES_PER_VIEW``), which comes after a
+    view's cost. Per pixel: the learned features, each NCC window's strip arrays and each
+    view's ``view_work_bytes``."""
+    view_cell, view_pixel = view_work_bytes(spec)
+    per_cell = max(0, 2 * (view_cell - SGM_CELL_BYTES_PER_VIEW))
     learned = LearnedCost.bytes_per_pixel if spec.cosine else 0
-    stats = 2 * (8 * spec.costs + PIXEL_STATS_BYTES)
-    per_pixel = learned + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + 4 * spec.cross_check + stats
+    per_pixel = learned + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + 4 * spec.cross_check + 2 * view_pixel
     return per_cell, per_pixel
+
+
+def view_work_bytes(spec: FusionSpec) -> tuple[int, int]:
+    """(bytes per cell, bytes per pixel) one view's fused cost of ``spec`` holds at the peak of
+    a strip's work: its base volumes and ``FUSED_WORK_CELL_BYTES`` per cell, each cost's best
+    and margin and ``PIXEL_STATS_BYTES`` per pixel (``pixel_stats``)."""
+    return 4 * spec.costs + FUSED_WORK_CELL_BYTES, 8 * spec.costs + PIXEL_STATS_BYTES
 
 
 def seam_bytes_of(spec: FusionSpec, strips: int, width: int, band: int) -> int:
@@ -599,7 +603,6 @@ class FusedCost(MatchingCost):
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """The fused costs of ``rows``; after ``plan_rows``, those one request of the whole level
         gives (the inputs are computed on the rows the winner-range window reads too)."""
-        offset, k = banded_layout(lo, hi)
         out: BandedVolume | None = None  # made after the pixel statistics, beside whose temporaries it would sit
         if self.level_lo is not None and self.level_hi is not None:
             e0, e1 = self._extended(rows, self.guide.shape[0])
@@ -610,7 +613,8 @@ class FusedCost(MatchingCost):
             blocks = self.inputs(rows, lo, hi)
         for a, b, x, valid, kept in blocks:
             if out is None:
-                out = BandedVolume(np.full((*offset.shape, k), INVALID, np.float32), offset)
+                out = BandedVolume.from_intervals(lo, hi)
+            k = out.band
             valid, kept = valid[:, :, :k], kept[:, :, :k]  # cells beyond these rows' band are no candidates
             block = out.cost[a:b]
             block[valid] = NLL_SCALE * NLL_CLIP  # pruned cells: the largest cost
