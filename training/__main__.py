@@ -104,6 +104,13 @@ def main(argv: list[str] | None = None) -> int:
         default=[0],
         help="indices of the NCC windows whose SGM-aggregated volume is an input too",
     )
+    fu.add_argument(
+        "--census",
+        type=int,
+        nargs="*",
+        default=[],
+        help="census windows (odd, 3 to 7 px) whose raw Hamming costs are inputs too (none by default)",
+    )
     fu.add_argument("--directions", type=int, default=8, choices=[4, 8], help="SGM paths of the aggregated inputs")
     fu.add_argument(
         "--prune",
@@ -256,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
             args.hidden,
             args.pixels,
             aggregated=tuple(args.aggregated),
+            census=tuple(args.census),
             cache=args.cache,
             directions=args.directions,
             prune=args.prune,

@@ -503,9 +503,10 @@ def evaluate_wta(
             d = lo + np.argmin(v, axis=2)
             bad[j] += float((np.abs(d - truth) > 1)[ok].sum())
         total += int(ok.sum())
+    raw = [f"ncc{w}" for w in spec.windows] + [f"census{w}" for w in spec.census]
     names = (
-        [f"ncc{w}" for w in spec.windows]
-        + [f"sgm-ncc{spec.windows[i]}" for i in spec.aggregated]
+        raw
+        + [f"sgm-{raw[i]}" for i in spec.aggregated]
         + (["sgm-cosine"] if spec.aggregate_cosine else [])
         + (["cosine"] if spec.cosine else [])
         + ["fused"]
@@ -522,6 +523,7 @@ def fuse(
     pixels: int = 20000,
     seed: int = 0,
     aggregated: tuple[int, ...] = (0,),
+    census: tuple[int, ...] = (),
     cache: str | None = None,
     directions: int = 8,
     prune: float = 0.2,
@@ -544,6 +546,7 @@ def fuse(
     ``<name>-fusion.onnx`` beside its card and record it there (file, SHA-256, inputs, training
     data, WTA check)."""
     spec = FusionSpec(
+        census=census,
         aggregated=aggregated,
         directions=directions,
         prune=prune,
@@ -560,7 +563,8 @@ def fuse(
         + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
         + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
         + f"--aggregated {' '.join(map(str, aggregated))} "
-        f"--directions {directions} --prune {prune}"
+        + (f"--census {' '.join(map(str, census))} " if census else "")
+        + f"--directions {directions} --prune {prune}"
         + (" --aggregate-cosine" if aggregate_cosine else "")
         + (" --cross-check" if cross_check else "")
         + (f" --seed {seed}" if seed else "")

@@ -2,9 +2,9 @@
 matching costs and their confidences gives the matching probability of each candidate cell.
 
 Per cell (pixel, candidate disparity inside its interval) the inputs are, for every base cost
-(zero-mean NCC at the card's windows, those NCC volumes aggregated by SGM where the card says so,
-and the model's cosine cost unless the spec leaves it out, when the feature network never runs;
-``FusionSpec``):
+(zero-mean NCC at the card's windows, census at its census windows, those NCC volumes aggregated
+by SGM where the card says so, and the model's cosine cost unless the spec leaves it out, when
+the feature network never runs; ``FusionSpec``):
 
 - the cell's cost, in [0, 1];
 - the cell's cost minus the pixel's best cost in its band (0 at the pixel's winner);
@@ -40,6 +40,7 @@ from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
 from service.inference import sessions
 from service.inference.registry import ModelCard, ModelError
 from service.pipeline.matching_cost.base import MatchingCost
+from service.pipeline.matching_cost.census import Census
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
@@ -107,7 +108,8 @@ def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
     view_cell, view_pixel = view_work_bytes(spec)
     per_cell = max(0, 2 * (view_cell - SGM_CELL_BYTES_PER_VIEW))
     learned = LearnedCost.bytes_per_pixel if spec.cosine else 0
-    per_pixel = learned + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + 4 * spec.cross_check + 2 * view_pixel
+    windows = len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + len(spec.census) * Census.bytes_per_pixel
+    per_pixel = learned + windows + 4 * spec.cross_check + 2 * view_pixel
     return per_cell, per_pixel
 
 
@@ -291,10 +293,13 @@ def fusion_inputs(
 @dataclass(frozen=True)
 class FusionSpec:
     """What a fusion classifier reads (recorded in the card's ``fusion`` entry): NCC at
-    ``windows``, then for each of ``aggregated`` (an index into ``windows``) that NCC volume
-    aggregated by SGM with ``penalties`` and divided by the number of paths, then the cosine."""
+    ``windows``, census at ``census`` windows, then for each of ``aggregated`` (an index into
+    those raw costs, NCC windows first) that volume aggregated by SGM with ``penalties`` and
+    divided by the number of paths, then the cosine."""
 
     windows: tuple[int, ...] = FUSION_WINDOWS
+    #: census windows (odd, 3 to 7 px), after the NCC windows among the raw costs
+    census: tuple[int, ...] = ()
     aggregated: tuple[int, ...] = ()
     penalties: dict = field(default_factory=lambda: dict(AGGREGATION_PENALTIES))
     #: SGM paths of the aggregated inputs (8 or 4)
@@ -319,6 +324,12 @@ class FusionSpec:
     cosine: bool = True
 
     def __post_init__(self) -> None:
+        for w in self.census:
+            if w < 3 or w % 2 == 0 or w > 7:
+                raise ValueError(f"census windows must be odd, 3 to 7 px, not {w}")
+        raw = len(self.windows) + len(self.census)
+        if any(not 0 <= i < raw for i in self.aggregated):
+            raise ValueError(f"aggregated {self.aggregated} must index the {raw} raw costs (NCC windows, then census)")
         if self.range_window < 1 or self.range_window % 2 == 0:
             raise ValueError(f"range_window must be odd and positive, not {self.range_window}")
         if not self.cosine and (self.aggregate_cosine or self.cross_check):
@@ -332,6 +343,7 @@ class FusionSpec:
         prune = entry.get("prune")
         return cls(
             windows=tuple(entry.get("windows", FUSION_WINDOWS)),
+            census=tuple(entry.get("census", ())),
             aggregated=tuple(entry.get("aggregated", ())),
             penalties=dict(entry.get("aggregation_penalties", AGGREGATION_PENALTIES)),
             directions=int(entry.get("aggregation_directions", 8)),
@@ -346,7 +358,8 @@ class FusionSpec:
 
     @property
     def costs(self) -> int:
-        return len(self.windows) + len(self.aggregated) + int(self.aggregate_cosine) + int(self.cosine)
+        raw = len(self.windows) + len(self.census)
+        return raw + len(self.aggregated) + int(self.aggregate_cosine) + int(self.cosine)
 
     @property
     def inputs(self) -> int:
@@ -357,11 +370,13 @@ class FusionSpec:
     def prune_costs(self) -> tuple[int, ...]:
         """The costs a pruned cell must be hopeless in: the aggregated ones and the cosine (when
         the spec has it)."""
-        return tuple(range(len(self.windows), self.costs)) if np.isfinite(self.prune) else ()
+        raw = len(self.windows) + len(self.census)
+        return tuple(range(raw, self.costs)) if np.isfinite(self.prune) else ()
 
     def as_card(self) -> dict:
         return {
             "windows": list(self.windows),
+            "census": list(self.census),
             "aggregated": list(self.aggregated),
             "aggregation_penalties": dict(self.penalties),
             "aggregation_directions": self.directions,
@@ -398,9 +413,11 @@ class FusedCost(MatchingCost):
         self.learned: LearnedCost | None
         if mirrored_of is None:
             self.nccs = [ZeroMeanNCC(w) for w in self.spec.windows]
+            self.censuses = [Census(w) for w in self.spec.census]
             self.learned = LearnedCost(card, "cosine", threads, precision=precision) if self.spec.cosine else None
         else:
             self.nccs = [c.mirror() for c in mirrored_of.nccs]
+            self.censuses = [c.mirror() for c in mirrored_of.censuses]
             self.learned = mirrored_of.learned.mirror() if mirrored_of.learned is not None else None
         self.classifier = classifier
         self.session = sessions.get_session(card.fusion, threads) if classifier else None
@@ -437,7 +454,7 @@ class FusedCost(MatchingCost):
     def prepare(self, left, right, left_valid, right_valid) -> None:
         if self.learned is not None:
             self.learned.prepare(left, right, left_valid, right_valid)
-        for c in self.nccs:
+        for c in self.raw_costs:
             c.prepare(left, right, left_valid, right_valid)
         self.guide = left.astype(np.float32, copy=False)
         if self.source is None:
@@ -449,7 +466,7 @@ class FusedCost(MatchingCost):
         self.right_edge = self.right_context[:, :, 2]
 
     def _aggregated(self) -> list[tuple[int | None, Penalties]]:
-        """The aggregated inputs in order: (index into ``windows``, or None for the cosine;
+        """The aggregated inputs in order: (index into the raw costs, or None for the cosine;
         their penalties)."""
         todo: list[tuple[int | None, Penalties]] = [(i, Penalties(**self.spec.penalties)) for i in self.spec.aggregated]
         if self.spec.aggregate_cosine:
@@ -524,22 +541,27 @@ class FusedCost(MatchingCost):
         if source is None:
             assert self.learned is not None  # aggregate_cosine needs the cosine (FusionSpec)
             return self.learned.blocks(rows, lo, hi)
-        return self.nccs[source].blocks(rows, lo, hi)
+        return self.raw_costs[source].blocks(rows, lo, hi)
+
+    @property
+    def raw_costs(self) -> list[ZeroMeanNCC | Census]:
+        """The raw window costs in the spec's order: NCC per window, then census per window."""
+        return [*self.nccs, *self.censuses]
 
     def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
-        """The classifier's input volumes of ``rows`` in order (NCC per window, the aggregated
-        ones, the cosine when the spec has it) and their common offset. The aggregated ones'
+        """The classifier's input volumes of ``rows`` in order (NCC per window, census per
+        window, the aggregated ones, the cosine when the spec has it) and their common offset. The aggregated ones'
         vertical paths enter with the states ``plan_rows`` kept for these rows, else they start at
         the rows' edges.
 
         They are made one source at a time, so that few strip-sized arrays live at once
-        (``strip_bytes_of``): each NCC window's row blocks are aggregated, then put on the
+        (``strip_bytes_of``): each raw cost's row blocks are aggregated, then put on the
         banded layout and dropped; the cosine comes last."""
         todo = self._aggregated()
         agg: list[np.ndarray | None] = [None] * len(todo)
         vols = []
         offset, band = banded_layout(lo, hi)
-        for i, c in enumerate(self.nccs):
+        for i, c in enumerate(self.raw_costs):
             blocks = c.blocks(rows, lo, hi)
             for j, (source, pen) in enumerate(todo):
                 if source == i:

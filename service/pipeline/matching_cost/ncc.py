@@ -11,8 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import minimum_filter, uniform_filter
 
-from service.pipeline.matching_cost.base import MatchingCost
-from service.pipeline.volume import INVALID, BandedVolume, RowBlock, block_spans
+from service.pipeline.matching_cost.window import WindowCost
 
 
 def symmetric_index(idx: np.ndarray, n: int) -> np.ndarray:
@@ -23,7 +22,7 @@ def symmetric_index(idx: np.ndarray, n: int) -> np.ndarray:
     return np.where(idx >= n, period - 1 - idx, idx)
 
 
-class ZeroMeanNCC(MatchingCost):
+class ZeroMeanNCC(WindowCost):
     """Zero-mean NCC whose window statistics are computed per row strip (only the strip's rows
     and their window margins are held), so the level costs no whole-image arrays of its own."""
 
@@ -40,15 +39,6 @@ class ZeroMeanNCC(MatchingCost):
 
     def mirror(self) -> ZeroMeanNCC:
         return ZeroMeanNCC(self.window, float(self.eps))
-
-    def prepare(self, left, right, left_valid, right_valid) -> None:
-        self.left = left
-        self.right = right
-        self.shape = left.shape
-        self.left_valid = left_valid
-        self.right_valid = right_valid
-        #: no nodata in either view: every window is whole, no masked statistics needed
-        self.all_valid = bool(left_valid.all() and right_valid.all())
 
     def _strip(self, r0: int, r1: int) -> None:
         """Padded images (rows r0 - half .. r1 + half, columns padded by half) and window
@@ -97,76 +87,22 @@ class ZeroMeanNCC(MatchingCost):
         np.clip(ncc, -1.0, 1.0, out=ncc)
         return ((1.0 - ncc) * np.float32(0.5)).astype(np.float32), n * (w * w) >= max(3.0, w * w / 3.0)
 
-    #: columns per block: each block loops only over its own disparities, on the bounding
-    #: box of the pixels that need each one, so the work follows the band, not the range
-    block = 128
-
-    def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
-        """The row blocks' costs (``blocks``) on the banded layout: filling blocks, whose
-        disparities are slices, and moving them costs less than writing cells one by one."""
-        return BandedVolume.from_blocks(self.blocks(rows, lo, hi), lo, hi)
-
-    def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
-        """Row blocks filled directly: each disparity's costs are a slice of each block's band."""
-        self._strip(rows.start, rows.stop)
-        n, w = lo.shape
-        out = [
-            RowBlock(r0, r1, off, np.full((r1 - r0, k, w), INVALID, np.float32))
-            for r0, r1, off, k in block_spans(lo, hi)
-        ]
-
-        def put(d: int, ra: int, rb: int, x0: int, x1: int, cost: np.ndarray, ok: np.ndarray) -> None:
-            for b in out[ra // out[0].cost.shape[0] :]:
-                if b.r0 >= rb:
-                    break
-                j = d - b.offset
-                a, z = max(ra, b.r0), min(rb, b.r1)
-                if a < z and 0 <= j < b.cost.shape[1]:
-                    np.copyto(b.cost[a - b.r0 : z - b.r0, j, x0:x1], cost[a - ra : z - ra], where=ok[a - ra : z - ra])
-
-        for c0 in range(0, w, self.block):
-            c1 = min(w, c0 + self.block)
-            self._fill_block(put, rows.start, c0, lo[:, c0:c1], hi[:, c0:c1])
-        return out
-
-    def _fill_block(self, put, r0: int, c0: int, lo: np.ndarray, hi: np.ndarray) -> None:
-        """Costs of columns [c0, c0 + lo.shape[1]) of the strip starting at image row r0, one
-        disparity at a time: ``put(d, ra, rb, x0, x1, cost, candidate)`` stores the costs of strip
-        rows [ra, rb) and image columns [x0, x1)."""
-        assert self.shape is not None, "prepare() first"
-        h_img, w_img = self.shape
+    def _box(self, ra: int, rb: int, x0: int, x1: int, d: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """NCC costs of the box; where a window reaches nodata, over the valid pairs only."""
         half = self.window // 2
-        have = hi >= lo
-        if not have.any():
-            return
-        for d in range(int(lo[have].min()), int(hi[have].max()) + 1):
-            need = have & (lo <= d) & (d <= hi)
-            rows_any = np.flatnonzero(need.any(axis=1))
-            cols_any = np.flatnonzero(need.any(axis=0))
-            if rows_any.size == 0:
-                continue
-            ra, rb = int(rows_any[0]), int(rows_any[-1]) + 1
-            # image columns of the box, narrowed to those whose right pixel x - d exists
-            x0 = max(c0 + int(cols_any[0]), d)
-            x1 = min(c0 + int(cols_any[-1]) + 1, w_img + d)
-            if x0 >= x1:
-                continue
-            ya, yb = r0 + ra, r0 + rb  # image rows; the strip's arrays start at row r0
-            prod = (
-                self.left_pad[ra : rb + 2 * half, x0 : x1 + 2 * half]
-                * self.right_pad[ra : rb + 2 * half, x0 - d : x1 - d + 2 * half]
-            )
-            cross = uniform_filter(prod, self.window, mode="constant")[half : half + rb - ra, half : half + x1 - x0]
-            cross -= self.mean_l[ra:rb, x0:x1] * self.mean_r[ra:rb, x0 - d : x1 - d]
-            cross /= self.std_l[ra:rb, x0:x1] * self.std_r[ra:rb, x0 - d : x1 - d]
-            np.clip(cross, -1.0, 1.0, out=cross)
-            cost = (1.0 - cross) * np.float32(0.5)
-            la, lb = x0 - c0, x1 - c0  # block-local columns
-            ok = need[ra:rb, la:lb] & self.left_valid[ya:yb, x0:x1] & self.right_valid[ya:yb, x0 - d : x1 - d]
-            if not self.all_valid:  # windows that reach nodata: statistics over the valid pairs only
-                partial = ok & ~(self.full_l[ra:rb, x0:x1] & self.full_r[ra:rb, x0 - d : x1 - d])
-                if partial.any():
-                    masked, enough = self._masked(ra, rb, x0, x1, d)
-                    cost = np.where(partial, masked, cost)
-                    ok &= ~partial | enough
-            put(d, ra, rb, x0, x1, cost, ok)
+        prod = (
+            self.left_pad[ra : rb + 2 * half, x0 : x1 + 2 * half]
+            * self.right_pad[ra : rb + 2 * half, x0 - d : x1 - d + 2 * half]
+        )
+        cross = uniform_filter(prod, self.window, mode="constant")[half : half + rb - ra, half : half + x1 - x0]
+        cross -= self.mean_l[ra:rb, x0:x1] * self.mean_r[ra:rb, x0 - d : x1 - d]
+        cross /= self.std_l[ra:rb, x0:x1] * self.std_r[ra:rb, x0 - d : x1 - d]
+        np.clip(cross, -1.0, 1.0, out=cross)
+        cost = (1.0 - cross) * np.float32(0.5)
+        if not self.all_valid:  # windows that reach nodata: statistics over the valid pairs only
+            partial = ok & ~(self.full_l[ra:rb, x0:x1] & self.full_r[ra:rb, x0 - d : x1 - d])
+            if partial.any():
+                masked, enough = self._masked(ra, rb, x0, x1, d)
+                cost = np.where(partial, masked, cost)
+                ok &= ~partial | enough
+        return cost, ok

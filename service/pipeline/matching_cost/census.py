@@ -1,0 +1,70 @@
+"""Census transform on a square window, compared by Hamming distance, as a banded cost.
+
+Each pixel's code has one bit per other pixel of its window: set where that pixel is darker
+than the centre (Zabih and Woodfill, ECCV 1994). cost = Hamming(code_left(x), code_right(x - d))
+/ bits, in [0, 1]. It depends only on the order of grey values, so any monotonic change of
+either image's tones leaves it unchanged (Hirschmueller and Scharstein, PAMI 2009, measured it
+the most robust of the costs they compared). Codes use the image's symmetric borders and are
+computed per row strip; a cell is a candidate only when its right pixel x - d is inside the
+right image and both pixels are valid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.pipeline.matching_cost.ncc import symmetric_index
+from service.pipeline.matching_cost.window import WindowCost
+
+#: widest window whose code fits in 64 bits
+MAX_WINDOW = 7
+
+
+class Census(WindowCost):
+    """Census codes of one row strip at a time (uint64 per pixel and view)."""
+
+    name = "census"
+    #: the strip's codes of both views (uint64) and one box's XOR and count (bytes per pixel)
+    bytes_per_pixel = 2 * 8 + 8 + 4
+
+    def __init__(self, window: int = 5) -> None:
+        if window < 3 or window % 2 == 0 or window > MAX_WINDOW:
+            raise ValueError(f"census window must be odd, 3 to {MAX_WINDOW}, not {window}")
+        self.window = window
+        self.bits = window * window - 1
+        self.scale = np.float32(1.0 / self.bits)
+        self.shape: tuple[int, int] | None = None
+
+    def mirror(self) -> Census:
+        return Census(self.window)
+
+    def codes(self, image: np.ndarray, r0: int, r1: int) -> np.ndarray:
+        """(r1 - r0, W) uint64 census codes of image rows [r0, r1)."""
+        h, w = image.shape
+        half = self.window // 2
+        rows = symmetric_index(np.arange(r0 - half, r1 + half), h)
+        cols = symmetric_index(np.arange(-half, w + half), w)
+        slab = np.asarray(image, np.float32)[np.ix_(rows, cols)]
+        n = r1 - r0
+        centre = slab[half : half + n, half : half + w]
+        code = np.zeros((n, w), np.uint64)
+        bit = np.uint64(1)
+        for dy in range(self.window):
+            for dx in range(self.window):
+                if dy == half and dx == half:
+                    continue
+                code[slab[dy : dy + n, dx : dx + w] < centre] |= bit
+                bit <<= np.uint64(1)
+        return code
+
+    def _strip(self, r0: int, r1: int) -> None:
+        assert self.shape is not None, "prepare() first"
+        self.code_l = self.codes(self.left, r0, r1)
+        self.code_r = self.codes(self.right, r0, r1)
+
+    def _box(self, ra: int, rb: int, x0: int, x1: int, d: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised Hamming distances of the box's codes."""
+        diff = np.bitwise_xor(self.code_l[ra:rb, x0:x1], self.code_r[ra:rb, x0 - d : x1 - d])
+        cost = np.bitwise_count(diff).astype(np.float32)
+        cost *= self.scale
+        return cost, ok
