@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         nargs="*",
         default=[0],
-        help="indices of the NCC windows whose SGM-aggregated volume is an input too",
+        help="indices of the raw costs (NCC windows, then --census windows) whose SGM-aggregated volume is an input",
     )
     fu.add_argument(
         "--census",

@@ -20,6 +20,13 @@ from service.pipeline.matching_cost.window import WindowCost
 MAX_WINDOW = 7
 
 
+def check_window(window: int) -> int:
+    """``window`` if it is a census window (odd, 3 to ``MAX_WINDOW`` px), else ValueError."""
+    if window < 3 or window % 2 == 0 or window > MAX_WINDOW:
+        raise ValueError(f"census windows must be odd, 3 to {MAX_WINDOW} px, not {window}")
+    return window
+
+
 class Census(WindowCost):
     """Census codes of one row strip at a time (uint64 per pixel and view)."""
 
@@ -28,9 +35,7 @@ class Census(WindowCost):
     bytes_per_pixel = 2 * 8 + 8 + 4
 
     def __init__(self, window: int = 5) -> None:
-        if window < 3 or window % 2 == 0 or window > MAX_WINDOW:
-            raise ValueError(f"census window must be odd, 3 to {MAX_WINDOW}, not {window}")
-        self.window = window
+        self.window = check_window(window)
         self.bits = window * window - 1
         self.scale = np.float32(1.0 / self.bits)
         self.shape: tuple[int, int] | None = None

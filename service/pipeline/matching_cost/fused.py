@@ -40,7 +40,7 @@ from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
 from service.inference import sessions
 from service.inference.registry import ModelCard, ModelError
 from service.pipeline.matching_cost.base import MatchingCost
-from service.pipeline.matching_cost.census import Census
+from service.pipeline.matching_cost.census import Census, check_window
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
@@ -325,11 +325,11 @@ class FusionSpec:
 
     def __post_init__(self) -> None:
         for w in self.census:
-            if w < 3 or w % 2 == 0 or w > 7:
-                raise ValueError(f"census windows must be odd, 3 to 7 px, not {w}")
-        raw = len(self.windows) + len(self.census)
-        if any(not 0 <= i < raw for i in self.aggregated):
-            raise ValueError(f"aggregated {self.aggregated} must index the {raw} raw costs (NCC windows, then census)")
+            check_window(w)
+        if any(not 0 <= i < self.raw for i in self.aggregated):
+            raise ValueError(
+                f"aggregated {self.aggregated} must index the {self.raw} raw costs (NCC windows, then census)"
+            )
         if self.range_window < 1 or self.range_window % 2 == 0:
             raise ValueError(f"range_window must be odd and positive, not {self.range_window}")
         if not self.cosine and (self.aggregate_cosine or self.cross_check):
@@ -357,9 +357,13 @@ class FusionSpec:
         )
 
     @property
+    def raw(self) -> int:
+        """The raw window costs: NCC windows, then census windows."""
+        return len(self.windows) + len(self.census)
+
+    @property
     def costs(self) -> int:
-        raw = len(self.windows) + len(self.census)
-        return raw + len(self.aggregated) + int(self.aggregate_cosine) + int(self.cosine)
+        return self.raw + len(self.aggregated) + int(self.aggregate_cosine) + int(self.cosine)
 
     @property
     def inputs(self) -> int:
@@ -370,8 +374,7 @@ class FusionSpec:
     def prune_costs(self) -> tuple[int, ...]:
         """The costs a pruned cell must be hopeless in: the aggregated ones and the cosine (when
         the spec has it)."""
-        raw = len(self.windows) + len(self.census)
-        return tuple(range(raw, self.costs)) if np.isfinite(self.prune) else ()
+        return tuple(range(self.raw, self.costs)) if np.isfinite(self.prune) else ()
 
     def as_card(self) -> dict:
         return {
