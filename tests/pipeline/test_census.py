@@ -86,6 +86,35 @@ def test_census_strips_and_nodata():
     assert whole[20, 33, 2 + 2] <= 1.0
 
 
+def test_census_near_nodata_ignores_the_values_under_it():
+    """Where a window reaches nodata, the distance counts the bits valid in both windows only:
+    whatever the nodata pixels hold, the costs are the same, and they equal a per-cell count."""
+    left = _texture(30, 40, seed=5)
+    right = np.roll(left, -2, axis=1)
+    ok_l = np.ones(left.shape, bool)
+    ok_l[10:14, 18:21] = False
+    ok_r = np.ones(left.shape, bool)
+    ok_r[20:, 5:8] = False
+    lo, hi = np.full(left.shape, 0, np.int32), np.full(left.shape, 4, np.int32)
+    vols = []
+    for fill in (0.0, 1.0, np.nan):
+        c = Census(5)
+        c.prepare(np.where(ok_l, left, fill), np.where(ok_r, right, fill), ok_l, ok_r)
+        vols.append(c.volume(slice(0, 30), lo, hi).cost)
+    assert np.array_equal(vols[0], vols[1]) and np.array_equal(vols[0], vols[2])
+    # left (12, 22) at d = 2: its window reaches the left hole; count over the bits valid in both
+    y, x, d = 12, 22, 2
+    bits = [(dy, dx) for dy in range(-2, 3) for dx in range(-2, 3) if (dy, dx) != (0, 0)]
+    both = [(dy, dx) for dy, dx in bits if ok_l[y + dy, x + dx] and ok_r[y + dy, x - d + dx]]
+    differ = sum(
+        (left[y + dy, x + dx] < left[y, x]) != (right[y + dy, x - d + dx] < right[y, x - d]) for dy, dx in both
+    )
+    assert 0 < len(both) < len(bits)
+    assert vols[0][y, x, d] == np.float32(differ / len(both))
+    # a centre pixel under nodata is no candidate
+    assert vols[0][11, 19, 0] == INVALID
+
+
 def test_bad_census_windows_are_refused():
     from service.pipeline.matching_cost.fused import FusionSpec
 

@@ -6,7 +6,9 @@ than the centre (Zabih and Woodfill, ECCV 1994). cost = Hamming(code_left(x), co
 either image's tones leaves it unchanged (Hirschmueller and Scharstein, PAMI 2009, measured it
 the most robust of the costs they compared). Codes use the image's symmetric borders and are
 computed per row strip; a cell is a candidate only when its right pixel x - d is inside the
-right image and both pixels are valid.
+right image and both pixels are valid. Where either window reaches nodata, the distance counts
+only the bits whose neighbour is valid in both windows (a cell with fewer than a third of them is
+no candidate), so the values under nodata never reach the cost.
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ class Census(WindowCost):
     """Census codes of one row strip at a time (uint64 per pixel and view)."""
 
     name = "census"
-    #: the strip's codes of both views (uint64) and one box's XOR and count (bytes per pixel)
-    bytes_per_pixel = 2 * 8 + 8 + 4
+    #: the strip's codes of both views (uint64), their valid-neighbour codes where there is nodata,
+    #: and one box's XOR, common valid bits and two counts (bytes per pixel)
+    bytes_per_pixel = 2 * 8 + 2 * 8 + 2 * 8 + 2 * 4
 
     def __init__(self, window: int = 5) -> None:
         self.window = check_window(window)
@@ -43,33 +46,57 @@ class Census(WindowCost):
     def mirror(self) -> Census:
         return Census(self.window)
 
-    def codes(self, image: np.ndarray, r0: int, r1: int) -> np.ndarray:
-        """(r1 - r0, W) uint64 census codes of image rows [r0, r1)."""
+    def _neighbours(self, image: np.ndarray, r0: int, r1: int):
+        """(centre, [neighbour]) views of rows [r0, r1) with the image's symmetric borders, the
+        neighbours in bit order."""
         h, w = image.shape
         half = self.window // 2
         rows = symmetric_index(np.arange(r0 - half, r1 + half), h)
         cols = symmetric_index(np.arange(-half, w + half), w)
-        slab = np.asarray(image, np.float32)[np.ix_(rows, cols)]
+        slab = np.asarray(image)[np.ix_(rows, cols)]
         n = r1 - r0
-        centre = slab[half : half + n, half : half + w]
-        code = np.zeros((n, w), np.uint64)
+        offsets = [(dy, dx) for dy in range(self.window) for dx in range(self.window) if (dy, dx) != (half, half)]
+        return slab[half : half + n, half : half + w], [slab[dy : dy + n, dx : dx + w] for dy, dx in offsets]
+
+    def codes(self, image: np.ndarray, r0: int, r1: int) -> np.ndarray:
+        """(r1 - r0, W) uint64 census codes of image rows [r0, r1)."""
+        centre, neighbours = self._neighbours(np.asarray(image, np.float32), r0, r1)
+        code = np.zeros(centre.shape, np.uint64)
         bit = np.uint64(1)
-        for dy in range(self.window):
-            for dx in range(self.window):
-                if dy == half and dx == half:
-                    continue
-                code[slab[dy : dy + n, dx : dx + w] < centre] |= bit
-                bit <<= np.uint64(1)
+        for nb in neighbours:
+            code[nb < centre] |= bit
+            bit <<= np.uint64(1)
+        return code
+
+    def valid_codes(self, valid: np.ndarray, r0: int, r1: int) -> np.ndarray:
+        """(r1 - r0, W) uint64 codes with the bits set whose neighbour is valid, in the bit order
+        of ``codes``."""
+        _, neighbours = self._neighbours(np.asarray(valid, bool), r0, r1)
+        code = np.zeros(neighbours[0].shape, np.uint64)
+        bit = np.uint64(1)
+        for nb in neighbours:
+            code[nb] |= bit
+            bit <<= np.uint64(1)
         return code
 
     def _strip(self, r0: int, r1: int) -> None:
         assert self.shape is not None, "prepare() first"
         self.code_l = self.codes(self.left, r0, r1)
         self.code_r = self.codes(self.right, r0, r1)
+        if not self.all_valid:
+            self.valid_l = self.valid_codes(self.left_valid, r0, r1)
+            self.valid_r = self.valid_codes(self.right_valid, r0, r1)
 
     def _box(self, ra: int, rb: int, x0: int, x1: int, d: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Normalised Hamming distances of the box's codes."""
+        """Normalised Hamming distances of the box's codes; where a window reaches nodata, over
+        the bits valid in both windows only."""
         diff = np.bitwise_xor(self.code_l[ra:rb, x0:x1], self.code_r[ra:rb, x0 - d : x1 - d])
-        cost = np.bitwise_count(diff).astype(np.float32)
-        cost *= self.scale
-        return cost, ok
+        if self.all_valid:
+            cost = np.bitwise_count(diff).astype(np.float32)
+            cost *= self.scale
+            return cost, ok
+        both = np.bitwise_and(self.valid_l[ra:rb, x0:x1], self.valid_r[ra:rb, x0 - d : x1 - d])
+        count = np.bitwise_count(both).astype(np.float32)
+        cost = np.bitwise_count(np.bitwise_and(diff, both, out=diff)).astype(np.float32)
+        cost /= np.maximum(count, np.float32(1))
+        return cost, ok & (count >= self.bits / 3)
