@@ -105,6 +105,13 @@ def main(argv: list[str] | None = None) -> int:
         help="indices of the raw costs (NCC windows, then --census windows) whose SGM-aggregated volume is an input",
     )
     fu.add_argument(
+        "--windows",
+        type=int,
+        nargs="*",
+        default=[3],
+        help="NCC windows (odd px) whose raw costs are inputs (3 by default; none: census alone)",
+    )
+    fu.add_argument(
         "--census",
         type=int,
         nargs="*",
@@ -264,6 +271,7 @@ def main(argv: list[str] | None = None) -> int:
             args.pixels,
             aggregated=tuple(args.aggregated),
             census=tuple(args.census),
+            windows=tuple(args.windows),
             cache=args.cache,
             directions=args.directions,
             prune=args.prune,

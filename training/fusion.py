@@ -28,7 +28,7 @@ from scipy.ndimage import maximum_filter, minimum_filter
 from service.inference import card as card_schema
 from service.inference import registry
 from service.pipeline import pyramid
-from service.pipeline.matching_cost.fused import RANGE_WINDOW, FusedCost, FusionSpec
+from service.pipeline.matching_cost.fused import FUSION_WINDOWS, RANGE_WINDOW, FusedCost, FusionSpec
 from training.data.sample import StereoSample
 
 #: seeds of the generated fusion scenes (the validation sets use 777/778, the held-out aerial
@@ -524,6 +524,7 @@ def fuse(
     seed: int = 0,
     aggregated: tuple[int, ...] = (0,),
     census: tuple[int, ...] = (),
+    windows: tuple[int, ...] = FUSION_WINDOWS,
     cache: str | None = None,
     directions: int = 8,
     prune: float = 0.2,
@@ -546,6 +547,7 @@ def fuse(
     ``<name>-fusion.onnx`` beside its card and record it there (file, SHA-256, inputs, training
     data, WTA check)."""
     spec = FusionSpec(
+        windows=windows,
         census=census,
         aggregated=aggregated,
         directions=directions,
@@ -563,6 +565,7 @@ def fuse(
         + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
         + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
         + f"--aggregated {' '.join(map(str, aggregated))} "
+        + (f"--windows {' '.join(map(str, windows))} " if tuple(windows) != FUSION_WINDOWS else "")
         + (f"--census {' '.join(map(str, census))} " if census else "")
         + f"--directions {directions} --prune {prune}"
         + (" --aggregate-cosine" if aggregate_cosine else "")

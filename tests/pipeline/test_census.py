@@ -153,6 +153,14 @@ def test_fused_census_inputs_come_after_the_ncc_ones():
     vol = census_cost.volume(slice(0, 40), lo, hi).cost
     kept = np.concatenate([b[4] for b in blocks])
     assert np.array_equal(with_census[3], vol[kept])
+    # the census alone, without NCC windows: its raw and aggregated costs in NCC's places
+    alone = FusionSpec(windows=(), census=(5,), aggregated=(0,), prune=0.2)
+    assert alone.inputs == input_count(3) and alone.as_card()["windows"] == []
+    cost = FusedCost(card, spec=alone, classifier=False)
+    cost.prepare(left, right, ok, ok)
+    blocks = list(cost.inputs(slice(0, 40), lo, hi))
+    kept = np.concatenate([b[4] for b in blocks])
+    assert np.array_equal(np.concatenate([b[2] for b in blocks], axis=1)[0], vol[kept])
 
 
 def test_an_aggregated_census_in_strips_gives_the_whole_levels_volumes():
