@@ -565,7 +565,7 @@ def fuse(
         + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
         + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
         + f"--aggregated {' '.join(map(str, aggregated))} "
-        + (f"--windows {' '.join(map(str, windows))} " if tuple(windows) != FUSION_WINDOWS else "")
+        + ("--windows" + "".join(f" {w}" for w in windows) + " " if tuple(windows) != FUSION_WINDOWS else "")
         + (f"--census {' '.join(map(str, census))} " if census else "")
         + f"--directions {directions} --prune {prune}"
         + (" --aggregate-cosine" if aggregate_cosine else "")
