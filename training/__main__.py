@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         "--windows",
         type=int,
         nargs="*",
-        default=[3],
+        default=None,
         help="NCC windows (odd px) whose raw costs are inputs (3 by default; none: census alone)",
     )
     fu.add_argument(
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else (first_dir / "selection.json" if first_dir else None)
         select(checkpoints, args.middlebury or None, args.reference, models_dir(), out)
     elif args.command == "fuse":
-        from service.pipeline.matching_cost.fused import RANGE_WINDOW
+        from service.pipeline.matching_cost.fused import FUSION_WINDOWS, RANGE_WINDOW
         from training.fusion import MIDDLEBURY_TRAINING, check_middlebury_scenes, fuse
 
         scenes = tuple(args.middlebury_scenes) if args.middlebury_scenes is not None else MIDDLEBURY_TRAINING
@@ -271,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
             args.pixels,
             aggregated=tuple(args.aggregated),
             census=tuple(args.census),
-            windows=tuple(args.windows),
+            windows=tuple(args.windows) if args.windows is not None else FUSION_WINDOWS,
             cache=args.cache,
             directions=args.directions,
             prune=args.prune,

@@ -58,26 +58,27 @@ class Census(WindowCost):
         offsets = [(dy, dx) for dy in range(self.window) for dx in range(self.window) if (dy, dx) != (half, half)]
         return slab[half : half + n, half : half + w], [slab[dy : dy + n, dx : dx + w] for dy, dx in offsets]
 
+    @staticmethod
+    def _pack(bits) -> np.ndarray:
+        """uint64 codes whose bit k is set where the k-th boolean array of ``bits`` is true."""
+        code: np.ndarray | None = None
+        bit = np.uint64(1)
+        for k, b in enumerate(bits):
+            if code is None:
+                code = np.zeros(b.shape, np.uint64)
+            code[b] |= bit << np.uint64(k)
+        assert code is not None
+        return code
+
     def codes(self, image: np.ndarray, r0: int, r1: int) -> np.ndarray:
         """(r1 - r0, W) uint64 census codes of image rows [r0, r1)."""
         centre, neighbours = self._neighbours(np.asarray(image, np.float32), r0, r1)
-        code = np.zeros(centre.shape, np.uint64)
-        bit = np.uint64(1)
-        for nb in neighbours:
-            code[nb < centre] |= bit
-            bit <<= np.uint64(1)
-        return code
+        return self._pack(nb < centre for nb in neighbours)
 
     def valid_codes(self, valid: np.ndarray, r0: int, r1: int) -> np.ndarray:
         """(r1 - r0, W) uint64 codes with the bits set whose neighbour is valid, in the bit order
         of ``codes``."""
-        _, neighbours = self._neighbours(np.asarray(valid, bool), r0, r1)
-        code = np.zeros(neighbours[0].shape, np.uint64)
-        bit = np.uint64(1)
-        for nb in neighbours:
-            code[nb] |= bit
-            bit <<= np.uint64(1)
-        return code
+        return self._pack(self._neighbours(np.asarray(valid, bool), r0, r1)[1])
 
     def _strip(self, r0: int, r1: int) -> None:
         assert self.shape is not None, "prepare() first"
