@@ -193,6 +193,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     fu.add_argument("--check-scenes", type=int, default=4, help="generated scenes of the winner-take-all check")
     fu.add_argument(
+        "--pseudo",
+        nargs="+",
+        default=[],
+        metavar="PATH",
+        help="pseudo-labelled real pairs (the .npz files of `training adapt`'s labels folder, or such folders): "
+        "their labelled pixels join the scenes",
+    )
+    fu.add_argument(
+        "--pseudo-pixels", type=int, help="pixels sampled per pseudo-labelled pair and level (default --pixels)"
+    )
+    fu.add_argument(
         "--cache",
         help="an .npz of collected samples: read when it exists, else written (a rerun that "
         "changes only the classifier or its seed skips the collection); a cache collected with other "
@@ -288,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
             range_window=args.range_window if args.range_window is not None else RANGE_WINDOW,
             cosine=not args.without_cosine,
             weak_features=tuple(args.weak_features),
+            pseudo=tuple(args.pseudo),
+            pseudo_pixels=args.pseudo_pixels,
             steps=args.steps,
         )
     elif args.command == "split-mlp":

@@ -541,11 +541,15 @@ def fuse(
     weak_features: Sequence[str] = (),
     steps: int | None = None,
     steep: int = 0,
+    pseudo: Sequence[str | Path] = (),
+    pseudo_pixels: int | None = None,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
     ``<name>-fusion.onnx`` beside its card and record it there (file, SHA-256, inputs, training
-    data, WTA check)."""
+    data, WTA check). ``pseudo``: pseudo-labelled pairs (``training.data.pseudo`` files, or
+    folders of them), ``pseudo_pixels`` pixels each (default ``pixels``)."""
+    extra = pseudo_pairs(pseudo)
     spec = FusionSpec(
         windows=windows,
         census=census,
@@ -582,6 +586,8 @@ def fuse(
             if tuple(middlebury_scenes) != MIDDLEBURY_TRAINING
             else ""
         )
+        + (f" --pseudo {' '.join(map(str, pseudo))}" if pseudo else "")
+        + (f" --pseudo-pixels {pseudo_pixels}" if pseudo and pseudo_pixels is not None else "")
     )
     return fit(
         model_name,
@@ -603,8 +609,33 @@ def fuse(
         weak_features=weak_features,
         steps=steps,
         steep=steep,
+        extra=extra,
+        extra_pixels=pseudo_pixels,
         log=log,
     )
+
+
+def pseudo_pairs(paths: Sequence[str | Path]) -> list[StereoSample]:
+    """The pseudo-labelled pairs of ``paths`` (``.npz`` files, or folders whose ``*.npz`` are
+    read in name order); a path that holds none, or a pair without a single label, is refused."""
+    from training.data import pseudo
+
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(q for q in p.glob("*.npz") if not q.name.endswith(".tmp.npz"))
+            if not found:
+                raise ValueError(f"no pseudo-labelled pair (.npz) in {p}")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise ValueError(f"no pseudo-labelled pair at {p}")
+    pairs = [pseudo.load(f) for f in files]
+    for f, s in zip(files, pairs):
+        if not np.isfinite(s.disparity).any():
+            raise ValueError(f"{f} has no labelled pixel")
+    return pairs
 
 
 def fit(

@@ -163,3 +163,36 @@ def test_a_step_budget_gives_the_same_classifier_twice():
         assert torch.equal(pa, pb)
     with pytest.raises(ValueError, match="steps must be positive"):
         train_classifier(x, y, steps=0)
+
+
+def test_pseudo_labelled_pairs_are_read_and_bad_paths_refused(tmp_path):
+    """``fuse --pseudo`` takes label files or folders of them (in name order); a missing path, a
+    folder without labels and a pair without a single label are refused before any work."""
+    from training.data import pseudo
+    from training.data.sample import StereoSample
+    from training.fusion import pseudo_pairs
+
+    rng = np.random.default_rng(0)
+    grey = rng.random((8, 12), dtype=np.float32)
+    labels = np.full((8, 12), np.nan, np.float32)
+    labels[2:5, 3:9] = 4.0
+    folder = tmp_path / "labels"
+    folder.mkdir()
+    for name in ("b", "a"):
+        pseudo.save(folder / f"{name}.npz", StereoSample(grey, grey, labels, np.zeros((8, 12), bool)))
+    single = tmp_path / "c.npz"
+    pseudo.save(single, StereoSample(grey, grey, labels, np.zeros((8, 12), bool)))
+
+    pairs = pseudo_pairs([folder, single])
+    assert [p.source for p in pairs] == ["pseudo/a", "pseudo/b", "pseudo/c"]
+    assert int(np.isfinite(pairs[0].disparity).sum()) == 18 and not pairs[0].occluded.any()
+
+    with pytest.raises(ValueError, match="no pseudo-labelled pair at"):
+        pseudo_pairs([tmp_path / "missing"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no pseudo-labelled pair \\(.npz\\) in"):
+        pseudo_pairs([tmp_path / "empty"])
+    blank = tmp_path / "blank.npz"
+    pseudo.save(blank, StereoSample(grey, grey, np.full((8, 12), np.nan, np.float32), np.zeros((8, 12), bool)))
+    with pytest.raises(ValueError, match="has no labelled pixel"):
+        pseudo_pairs([blank])
