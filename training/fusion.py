@@ -586,6 +586,7 @@ def fuse(
             if tuple(middlebury_scenes) != MIDDLEBURY_TRAINING
             else ""
         )
+        + ("" if middlebury_root else " --middlebury ''")
         + (f" --pseudo {' '.join(map(str, pseudo))}" if pseudo else "")
         + (f" --pseudo-pixels {pseudo_pixels}" if pseudo and pseudo_pixels is not None else "")
     )
