@@ -43,7 +43,10 @@ def platform_description() -> str:
     import os
     import platform
 
-    return f"{platform.machine()} CPU, {os.cpu_count()} cores, torch {torch.__version__} (bf16 autocast)"
+    from training.loop import native_bf16
+
+    autocast = "bf16 autocast" if native_bf16(torch.device("cpu")) else "float32: no native bf16"
+    return f"{platform.machine()} CPU, {os.cpu_count()} cores, torch {torch.__version__} ({autocast})"
 
 
 def _commit() -> str:

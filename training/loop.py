@@ -141,6 +141,21 @@ class _Batches(torch.utils.data.IterableDataset):
         yield from _stream(self.config, build_sources(self.config["data"], rng, tile, margin, rows), rng, self.shape)
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bf16 natively: CUDA that supports it, or a CPU whose oneDNN has
+    bf16 kernels (AVX-512 or AMX). On an AVX2-only CPU bf16 autocast is emulated and a training
+    step took 9 times as long as in float32 (MS-AFF, 128 px tiles, batch 4, 2 cores, first step:
+    ``python -m training adapt ... --set bf16=false`` against the default)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    if probe is not None:
+        return bool(probe())
+    return torch.backends.cpu.get_cpu_capability() not in ("DEFAULT", "NO AVX", "AVX2")
+
+
 def _save(path: Path, obj: dict) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(obj, tmp)
@@ -201,6 +216,13 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     tile = tuple(config.get("tile", (128, 128)))
     margin = int(config.get("margin", 64))
     bf16 = bool(config.get("bf16", True))
+    if bf16 and not native_bf16(device):
+        log(
+            f"bf16 autocast asked for, but this {device.type} has no native bf16 "
+            f"({torch.backends.cpu.get_cpu_capability() if device.type == 'cpu' else device}): "
+            "running float32, as emulated bf16 is many times slower (see native_bf16)"
+        )
+        bf16 = False
     rows = int(config.get("context_rows", 0))
     left_context = bool(config.get("left_context", False))
     workers = int(config.get("workers", 0))
@@ -286,6 +308,7 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
                 "occ_sim": float(((s.occ_a + s.occ_b) / 2)[s.occ].mean()) if s.occ.any() else None,
                 "seconds": round(time.perf_counter() - t0, 3),
                 "data_seconds": round(t_data, 3),
+                "precision": "bf16" if bf16 else "fp32",
             }
         metrics.write(json.dumps(rec) + "\n")
         metrics.flush()

@@ -371,3 +371,17 @@ def test_card_curriculum_counts_only_the_steps_a_checkpoint_ran():
     assert curriculum_text(stages) == "1200 x (alpha 0, b 1-4); 400 x (alpha 0, b 1-4, occlusion)"
     assert curriculum_text(stages, 1200) == "1200 x (alpha 0, b 1-4)"
     assert curriculum_text(stages, 1300) == "1200 x (alpha 0, b 1-4); 100 x (alpha 0, b 1-4, occlusion)"
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_runs_only_where_the_device_has_it(tmp_path, monkeypatch, native):
+    """A config asking for bf16 autocast gets it where the device computes bf16 natively, and
+    float32 with a logged reason where bf16 would only be emulated (many times slower)."""
+    import training.loop as loop
+
+    monkeypatch.setattr(loop, "native_bf16", lambda device: native)
+    said: list[str] = []
+    loop.train({**_tiny_config("msaff", 1), "bf16": True}, tmp_path / "run", log=said.append)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["precision"] == ("bf16" if native else "fp32")
+    assert any("no native bf16" in s for s in said) is not native
