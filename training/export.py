@@ -39,14 +39,45 @@ class NormalisedFeatures(torch.nn.Module):
         return F.normalize(self.backbone(image), dim=1)
 
 
-def platform_description() -> str:
+def recorded_hardware(run_dir: Path) -> list[tuple[str, str]]:
+    """The (device, precision) pairs (``cpu`` or a CUDA device's name; ``bf16`` or ``fp32``) that
+    the steps of ``run_dir/metrics.jsonl`` recorded, in the order they first ran; empty when the
+    file or the fields are missing (runs before they were recorded)."""
+    seen: list[tuple[str, str]] = []
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return seen
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and row.get("precision"):
+            pair = (str(row.get("device", "cpu")), str(row["precision"]))
+            if pair not in seen:
+                seen.append(pair)
+    return seen
+
+
+def platform_description(recorded: list[tuple[str, str]] | None = None) -> str:
+    """What trained the checkpoint: the devices and precisions its run recorded when given
+    (``recorded_hardware``), else this machine and the precision its CPU would run
+    (``training.loop.native_bf16``)."""
     import os
     import platform
 
     from training.loop import native_bf16
 
+    names = {"bf16": "bf16 autocast", "fp32": "float32"}
+    here = f"{platform.machine()} CPU, {os.cpu_count()} cores"
+    if recorded:
+        ran = " then ".join(
+            f"{here if device == 'cpu' else device} ({names.get(precision, precision)})"
+            for device, precision in recorded
+        )
+        return f"{ran}, torch {torch.__version__}, as its metrics recorded"
     autocast = "bf16 autocast" if native_bf16(torch.device("cpu")) else "float32: no native bf16"
-    return f"{platform.machine()} CPU, {os.cpu_count()} cores, torch {torch.__version__} ({autocast})"
+    return f"{here}, torch {torch.__version__} ({autocast})"
 
 
 def _commit() -> str:
@@ -338,7 +369,7 @@ def export_checkpoint(
             ),
             "negatives": {"candidates": int(cfg.get("negatives", 1)), "far_px": cfg.get("far_negatives")},
             "config": cfg,
-            "hardware": hardware or platform_description(),
+            "hardware": hardware or platform_description(recorded_hardware(Path(checkpoint).parent)),
         },
     }
     if cfg.get("init") and str(cfg["init"]).endswith(".onnx"):

@@ -216,6 +216,8 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
     tile = tuple(config.get("tile", (128, 128)))
     margin = int(config.get("margin", 64))
     bf16 = bool(config.get("bf16", True))
+    #: what each metrics row says ran the step (the card's hardware line reads it)
+    device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
     if bf16 and not native_bf16(device):
         log(
             f"bf16 autocast asked for, but this {device.type} has no native bf16 "
@@ -309,6 +311,7 @@ def train(config: dict, out_dir: str | Path, resume: bool = True, log=print) -> 
                 "seconds": round(time.perf_counter() - t0, 3),
                 "data_seconds": round(t_data, 3),
                 "precision": "bf16" if bf16 else "fp32",
+                "device": device_name,
             }
         metrics.write(json.dumps(rec) + "\n")
         metrics.flush()

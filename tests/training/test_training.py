@@ -385,3 +385,10 @@ def test_bf16_runs_only_where_the_device_has_it(tmp_path, monkeypatch, native):
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["precision"] == ("bf16" if native else "fp32")
     assert any("no native bf16" in s for s in said) is not native
+    # the exported card's hardware line says what ran, read from the run's rows
+    from training.export import platform_description, recorded_hardware
+
+    ran = recorded_hardware(tmp_path / "run")
+    assert ran == [("cpu", "bf16" if native else "fp32")]
+    line = platform_description(ran)
+    assert ("bf16 autocast" in line) is native and ("float32" in line) is not native
