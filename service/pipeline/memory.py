@@ -40,10 +40,10 @@ LEARNED_INFERENCE_BYTES_PER_LEVEL_PIXEL = 2100.0
 #: its whole range): typical of scenes with depth jumps, capped by ``MatchConfig.max_band``
 TYPICAL_ROW_BAND = 96
 #: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
-#: project's 2-CPU machines: the mean of two runs of ``python -m benchmarks.learned_speed
-#: --methods ncc msaff/cosine msaff/fused msaff/fused:0`` (fused: the mean of every level learned
-#: and ``:0``, the card's default plan); mlp from an older run
-SECONDS_PER_MP = {"ncc": 14.0, "cosine": 32.0, "mlp": 90.0, "fused": 57.0}
+#: project's 2-CPU machines: ``python -m benchmarks.learned_speed --methods ncc msaff msaff/fused:0
+#: msaff/fused --repeats 2``, two commands (fused: the shipped classifier, which reads no cosine,
+#: the mean of every level learned and ``:0``); mlp from an older run
+SECONDS_PER_MP = {"ncc": 14.0, "cosine": 34.0, "mlp": 90.0, "fused": 29.0}
 #: the share of a level's time its upward pass adds when it runs in several strips, beside the
 #: rows of the strips' margins (``python -m benchmarks.memory_large --sizes 2048``, before and
 #: after the pass)
