@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Literal, get_args
 
-#: learned similarities: the features' cosine, the MLP decision network, or NCC and cosine
-#: fused by the model's classifier
+#: learned similarities: the features' cosine, the MLP decision network, or hand-crafted costs
+#: (and the cosine where the card says so) fused by the model's classifier
 Similarity = Literal["cosine", "mlp", "fused"]
 #: learned feature graphs: float32, or statically quantised int8
 Precision = Literal["fp32", "int8"]

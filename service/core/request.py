@@ -66,8 +66,8 @@ class MatchParams(BaseModel):
     )
     similarity: Similarity | None = Field(
         None,
-        description="learned similarity: cosine, mlp, or fused (NCC and "
-        "cosine fused by the model's classifier); default: "
+        description="learned similarity: cosine, mlp, or fused (hand-crafted costs, and the "
+        "cosine where the card says so, fused by the model's classifier); default: "
         "the one the model's card names",
     )
     precision: Precision = Field(

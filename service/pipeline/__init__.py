@@ -3,8 +3,8 @@
 - ``volume``: banded cost volumes (H x W x K with a per-pixel offset)
 - ``pyramid``: image pyramid and per-level plan
 - ``matching_cost``: cost functions behind one interface (``base``): zero-mean NCC, the learned
-  models' cosine and MLP similarities (``learned``), NCC and cosine fused by the model's
-  classifier (``fused``)
+  models' cosine and MLP similarities (``learned``), the census (``census``), hand-crafted costs
+  (and the cosine where the card says so) fused by the model's classifier (``fused``)
 - ``intervals``: interval propagation from one level to the next
 - ``sgm``: semi-global optimisation on banded volumes
 - ``disparity``: winner-take-all and sub-pixel refinement
