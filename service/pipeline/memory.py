@@ -41,9 +41,9 @@ LEARNED_INFERENCE_BYTES_PER_LEVEL_PIXEL = 2100.0
 TYPICAL_ROW_BAND = 96
 #: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
 #: project's 2-CPU machines: ``python -m benchmarks.learned_speed --methods ncc msaff msaff/fused:0
-#: msaff/fused --repeats 2``, two commands (fused: the shipped classifier, which reads no cosine,
-#: the mean of every level learned and ``:0``); mlp from an older run
-SECONDS_PER_MP = {"ncc": 14.0, "cosine": 34.0, "mlp": 90.0, "fused": 29.0}
+#: msaff/fused --repeats 2`` (README, "The classifier without the cosine"; fused: the shipped
+#: classifier, the mean of every level learned and ``:0``); mlp from an older run
+SECONDS_PER_MP = {"ncc": 13.0, "cosine": 34.0, "mlp": 90.0, "fused": 41.0}
 #: the share of a level's time its upward pass adds when it runs in several strips, beside the
 #: rows of the strips' margins (``python -m benchmarks.memory_large --sizes 2048``, before and
 #: after the pass)
@@ -108,6 +108,8 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
     fusion = _fusion_spec(config)
     per_cell, per_pixel = _cost_bytes(fusion) if config.model != "ncc" else (0, 0)
+    #: a fusion that reads no cosine never runs the feature network (its card's ``fusion.cosine``)
+    runs_features = fusion is None or fusion.cosine
     levels, peak = [], 0.0
     # each level's pixels, weighted by the rows its strips compute (margins) and the upward pass
     work = 0.0
@@ -127,7 +129,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
         level_mb = (strip_mb + seams) / 2**20
         computed = sum(e1 - e0 for _, _, e0, e1 in strips) / h
         work += h * w * computed * (1 + UPWARD_PASS_SHARE if len(strips) > 1 else 1)
-        if is_learned and max(h, w) <= WHOLE_FEATURE_SIDE:
+        if is_learned and runs_features and max(h, w) <= WHOLE_FEATURE_SIDE:
             # the features are inferred whole first, then held while the strips run
             level_mb += LEARNED_BYTES_PER_LEVEL_PIXEL * h * w / 2**20
             level_mb = max(level_mb, LEARNED_INFERENCE_BYTES_PER_LEVEL_PIXEL * h * w / 2**20)

@@ -157,9 +157,9 @@ def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypa
     assert bool(written) == on_disk and not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("budget, share, on_disk", [(0.6, 0.0, True), (3.0, 1.0, False)])
+@pytest.mark.parametrize("budget, share, on_disk", [(0.6, 0.0, True), (4.0, 1.0, False)])
 def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_path, monkeypatch):
-    """The fused cost's SGM-aggregated NCC input crosses the strips as the matcher's SGM does
+    """The fused cost's SGM-aggregated inputs cross the strips as the matcher's SGM does
     (its paths' states from a downward and an upward scan ahead, in memory or on disk), and its
     winner-range inputs read the rows beyond each strip: the outputs are those of one strip, to
     float rounding (a few cells differ by 1 ulp on an AVX2-only AMD EPYC; kernels that round by
@@ -177,7 +177,9 @@ def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_p
     gl, gr = _grey(left, lv, right, rv)
     cfg = {"model": "msaff", "similarity": "fused", "learned_levels": (0,)}
     whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024, **cfg))
-    cache = 8192 if on_disk else 0  # the cost blocks on disk, or those beyond the share computed again
+    # the cost blocks on disk, or those beyond the share computed again; 4 MB keeps the shipped
+    # classifier's two aggregated volumes' seams in memory, in more than two strips
+    cache = 8192 if on_disk else 0
     parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget, cost_cache_mb=cache, **cfg))
     assert _strips(whole) == 1 and parts.levels[-1].strips > 2
     _same(whole, parts, atol=1e-5)
