@@ -65,6 +65,12 @@ def resolve_model(params: MatchParams) -> tuple[str, str, registry.ModelCard | N
         card.features_for(params.precision)
     except registry.ModelError as exc:
         raise RequestError.one("precision", str(exc)) from None
+    if params.precision not in card.precisions_for(sim):
+        raise RequestError.one(
+            "precision",
+            f"model {name!r}'s {sim} similarity runs no feature graph (its classifier reads no cosine), "
+            f"so precision {params.precision} would change nothing; use precision fp32",
+        )
     return name, sim, card
 
 

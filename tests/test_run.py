@@ -56,6 +56,33 @@ def test_a_similarity_the_model_lacks_names_the_field(tmp_path, monkeypatch):
     assert info.value.field == "similarity" and "does not ship the fused similarity" in str(info.value)
 
 
+def test_int8_is_refused_where_the_fusion_runs_no_feature_graph(tmp_path, monkeypatch):
+    """A fusion that reads no cosine runs no feature graph, so int8 would be a silent no-op: the
+    request is refused on its precision field; a fusion that reads the cosine accepts int8."""
+    import json
+    import shutil
+
+    from service.inference import registry
+
+    src = registry.models_dir()
+    for f in src.glob("msaff*"):
+        shutil.copy(f, tmp_path / f.name)
+    card = json.loads((tmp_path / "msaff.card.json").read_text())
+    for reads in (False, True):
+        card["fusion"]["cosine"] = reads
+        (tmp_path / "msaff.card.json").write_text(json.dumps(card))
+        monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(tmp_path))
+        assert registry.get("msaff").precisions_for("fused") == (["fp32", "int8"] if reads else ["fp32"])
+        assert resolve_model(MatchParams(model="msaff", similarity="cosine", precision="int8"))[1] == "cosine"
+        params = MatchParams(model="msaff", similarity="fused", precision="int8")
+        if reads:
+            assert resolve_model(params)[1] == "fused"
+            continue
+        with pytest.raises(RequestError) as info:
+            resolve_model(params)
+        assert info.value.field == "precision" and "runs no feature graph" in str(info.value)
+
+
 def test_penalty_overrides_reach_ncc_and_learned_levels():
     cfg = MatchConfig(p1=0.25, p2=2.0, p2_mode="constant")
     ncc = _penalties(cfg, "ncc", ZeroMeanNCC(3))

@@ -71,7 +71,9 @@ class MatchParams(BaseModel):
         "the one the model's card names",
     )
     precision: Precision = Field(
-        "fp32", description="learned feature graph: fp32, or int8 (statically quantised; faster)"
+        "fp32",
+        description="learned feature graph: fp32, or int8 (statically quantised; faster); refused "
+        "for a fused similarity whose classifier reads no cosine, which runs no feature graph",
     )
     levels: int | None = Field(None, ge=1, le=16, description="pyramid levels (default: from the range and size)")
     learned_levels: tuple[int, ...] | None = Field(

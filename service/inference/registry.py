@@ -66,6 +66,19 @@ class ModelCard:
         return ["fp32"] + (["int8"] if self.int8 else [])
 
     @property
+    def fusion_reads_features(self) -> bool:
+        """Whether the fusion classifier reads the feature network's cosine (the card's
+        ``fusion.cosine``, true when unset); without it ``fused`` runs no feature graph."""
+        return bool((self.card.get("fusion") or {}).get("cosine", True))
+
+    def precisions_for(self, similarity: str) -> list[str]:
+        """The feature-graph precisions that change ``similarity``: fp32 only for a fusion that
+        runs no feature graph (int8 would be a no-op), else ``precisions``."""
+        if similarity == "fused" and not self.fusion_reads_features:
+            return ["fp32"]
+        return self.precisions
+
+    @property
     def default_similarity(self) -> str:
         """The similarity the card names as its default (``default_similarity``), else cosine."""
         return str(self.card.get("default_similarity", "cosine"))

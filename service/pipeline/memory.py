@@ -22,6 +22,11 @@ from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 BASE_MB = 105.0
 #: a learned model's sessions and their arenas (MiB)
 LEARNED_FIXED_MB = 250.0
+#: a fusion classifier's session alone, for a fusion that reads no cosine and so loads no feature
+#: graph (MiB): ``python -m benchmarks.memory_large --sizes 128 --disp-min -16 --disp-max 16`` with
+#: ``--model ncc`` and with ``--model msaff --similarity fused --learned-levels 0``, the difference
+#: of their peaks with a margin
+FUSION_FIXED_MB = 60.0
 #: whole-image bytes per full-resolution pixel of an NCC match at its finest level: both views'
 #: masks and nodata-filled images, their int16 intervals and the output maps (about 28), and what
 #: the allocator keeps of the levels and the reading before them (``service.core.allocator``)
@@ -104,12 +109,14 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
         shape, disp_min, disp_max, matchers, config.levels, config.max_coarse_range, config.min_coarse_size
     )
     h0, w0 = shape
-    fixed = BASE_MB + (LEARNED_FIXED_MB if any(lv.matcher != "ncc" for lv in plan) else 0.0)
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
     fusion = _fusion_spec(config)
     per_cell, per_pixel = _cost_bytes(fusion) if config.model != "ncc" else (0, 0)
     #: a fusion that reads no cosine never runs the feature network (its card's ``fusion.cosine``)
     runs_features = fusion is None or fusion.cosine
+    fixed = BASE_MB
+    if any(lv.matcher != "ncc" for lv in plan):
+        fixed += LEARNED_FIXED_MB if runs_features else FUSION_FIXED_MB
     levels, peak = [], 0.0
     # each level's pixels, weighted by the rows its strips compute (margins) and the upward pass
     work = 0.0

@@ -413,6 +413,11 @@ class FusedCost(MatchingCost):
         self.threads = threads
         self.precision = precision
         self.spec: FusionSpec = spec or (mirrored_of.spec if mirrored_of else FusionSpec.from_card(card))
+        if precision == "int8" and not self.spec.cosine:
+            raise ModelError(
+                f"model {card.name!r}'s fusion reads no cosine, so it runs no feature graph and precision "
+                "int8 would change nothing; use precision fp32"
+            )
         self.learned: LearnedCost | None
         if mirrored_of is None:
             self.nccs = [ZeroMeanNCC(w) for w in self.spec.windows]
