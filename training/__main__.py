@@ -95,7 +95,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     fu.add_argument("--scenes", type=int, default=24, help="generated scenes (half aerial, half warped photographs)")
     fu.add_argument("--minutes", type=float, default=3.0, help="training time of the classifier")
-    fu.add_argument("--hidden", type=int, default=16, help="width of its two hidden layers")
+    fu.add_argument("--hidden", type=int, default=16, help="width of its two hidden layers (per member)")
+    fu.add_argument(
+        "--members",
+        type=int,
+        default=1,
+        help="MLPs trained on the same cells from seeds --seed, --seed + 1, ..., shipped as one graph "
+        "whose logit is their mean (default 1)",
+    )
     fu.add_argument("--pixels", type=int, default=20000, help="pixels sampled per scene and level")
     fu.add_argument(
         "--aggregated",
@@ -302,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             pseudo=tuple(args.pseudo),
             pseudo_pixels=args.pseudo_pixels,
             steps=args.steps,
+            members=args.members,
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

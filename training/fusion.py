@@ -376,20 +376,26 @@ def train_classifier(
     schedule: str = "step",
     log=print,
     steps: int | None = None,
+    members: int = 1,
 ):
     """A two-hidden-layer MLP (ReLU) trained with BCE on soft targets, inputs standardised
     inside the model. Returns the torch module (eval mode).
 
     The budget is ``minutes`` of wall time, or with ``steps`` that many optimiser steps (the
-    same classifier whatever the machine's speed). ``schedule``: ``step`` (Adam at 3e-3 for one
-    epoch, then 1e-3 until the budget is spent: the final iterate keeps Adam's noise) or
-    ``cosine`` (3e-3 decayed to 0 over the budget, by elapsed time or steps, so the run ends on a
-    settled iterate)."""
+    same classifier whatever the machine's speed), per member. ``schedule``: ``step`` (Adam at
+    3e-3 for one epoch, then 1e-3 until the budget is spent: the final iterate keeps Adam's
+    noise) or ``cosine`` (3e-3 decayed to 0 over the budget, by elapsed time or steps, so the run
+    ends on a settled iterate). ``members`` > 1 trains that many MLPs on the same cells (seeds
+    ``seed``, ``seed + 1``, ...: their initialisation and batch order differ) and returns their
+    average as one MLP of ``members * hidden`` units a layer (the first layers stacked, the second
+    block-diagonal, the output weights divided by ``members``): its logit is exactly the mean of
+    the members' logits."""
     check_schedule(schedule)
     check_steps(steps)
+    if members < 1:
+        raise ValueError(f"members must be 1 or more, not {members}")
     import torch
 
-    torch.manual_seed(seed)
     f = x.shape[1]
     mean = torch.tensor(x.mean(axis=0))
     std = torch.tensor(x.std(axis=0) + 1e-4)
@@ -398,14 +404,14 @@ def train_classifier(
         """Reads (F, N), one input per row (the layout ``fusion_inputs`` writes), so that the
         graph runs column-major matrix products without a transpose."""
 
-        def __init__(self) -> None:
+        def __init__(self, width: int) -> None:
             super().__init__()
             self.register_buffer("mean", mean[:, None])
             self.register_buffer("std", std[:, None])
-            self.l1 = torch.nn.Linear(f, hidden)
-            self.l2 = torch.nn.Linear(hidden, hidden)
-            self.l3 = torch.nn.Linear(hidden, 1)
-            #: optimiser steps taken (recorded in the card)
+            self.l1 = torch.nn.Linear(f, width)
+            self.l2 = torch.nn.Linear(width, width)
+            self.l3 = torch.nn.Linear(width, 1)
+            #: optimiser steps taken (recorded in the card; summed over the members)
             self.steps = 0
 
         def forward(self, inputs):
@@ -414,46 +420,64 @@ def train_classifier(
             z = torch.relu(self.l2.weight @ z + self.l2.bias[:, None])
             return (self.l3.weight @ z + self.l3.bias[:, None])[0]
 
-    model = Fusion()
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     loss_fn = torch.nn.BCEWithLogitsLoss()
     batch = min(16384, xt.shape[0])
-    t0 = time.perf_counter()
-    step = 0
-    deadline = t0 + 60 * minutes
 
-    def spent() -> float:
-        """The share of the budget spent."""
-        if steps is not None:
-            return step / steps
-        return (time.perf_counter() - t0) / (deadline - t0)
+    def train_one(member_seed: int, tag: str) -> Fusion:
+        torch.manual_seed(member_seed)
+        model = Fusion(hidden)
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        t0 = time.perf_counter()
+        step = 0
+        deadline = t0 + 60 * minutes
 
-    total_steps = None
-    while spent() < 1.0:
-        perm = torch.randperm(xt.shape[0])
-        for s in range(0, xt.shape[0] - batch + 1, batch):
-            if schedule == "cosine":
-                done = min(1.0, spent())
+        def spent() -> float:
+            """The share of the budget spent."""
+            if steps is not None:
+                return step / steps
+            return (time.perf_counter() - t0) / (deadline - t0)
+
+        total_steps = None
+        while spent() < 1.0:
+            perm = torch.randperm(xt.shape[0])
+            for s in range(0, xt.shape[0] - batch + 1, batch):
+                if schedule == "cosine":
+                    done = min(1.0, spent())
+                    for g in opt.param_groups:
+                        g["lr"] = 3e-3 * 0.5 * (1.0 + np.cos(np.pi * done))
+                idx = perm[s : s + batch]
+                loss = loss_fn(model(xt[idx].T), yt[idx])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                step += 1
+                if step % 500 == 0:
+                    log(f"{tag}step {step} loss {loss.item():.4f} ({time.perf_counter() - t0:.0f} s)")
+                if spent() >= 1.0:
+                    break
+            if total_steps is None and schedule == "step":  # after the first epoch, a lower rate
+                total_steps = step
                 for g in opt.param_groups:
-                    g["lr"] = 3e-3 * 0.5 * (1.0 + np.cos(np.pi * done))
-            idx = perm[s : s + batch]
-            loss = loss_fn(model(xt[idx].T), yt[idx])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            step += 1
-            if step % 500 == 0:
-                log(f"step {step} loss {loss.item():.4f} ({time.perf_counter() - t0:.0f} s)")
-            if spent() >= 1.0:
-                break
-        if total_steps is None and schedule == "step":  # after the first epoch, a lower rate
-            total_steps = step
-            for g in opt.param_groups:
-                g["lr"] = 1e-3
-    model.eval()
-    model.steps = step
-    return model
+                    g["lr"] = 1e-3
+        model.eval()
+        model.steps = step
+        return model
+
+    if members == 1:
+        return train_one(seed, "")
+    trained = [train_one(seed + k, f"member {k + 1}/{members}: ") for k in range(members)]
+    merged = Fusion(members * hidden)
+    with torch.no_grad():
+        merged.l1.weight.copy_(torch.cat([m.l1.weight for m in trained]))
+        merged.l1.bias.copy_(torch.cat([m.l1.bias for m in trained]))
+        merged.l2.weight.copy_(torch.block_diag(*[m.l2.weight for m in trained]))
+        merged.l2.bias.copy_(torch.cat([m.l2.bias for m in trained]))
+        merged.l3.weight.copy_(torch.cat([m.l3.weight for m in trained], dim=1) / members)
+        merged.l3.bias.copy_(torch.stack([m.l3.bias for m in trained]).mean(dim=0))
+    merged.eval()
+    merged.steps = sum(m.steps for m in trained)
+    return merged
 
 
 def export_classifier(model, path: Path, inputs: int) -> None:
@@ -543,6 +567,7 @@ def fuse(
     steep: int = 0,
     pseudo: Sequence[str | Path] = (),
     pseudo_pixels: int | None = None,
+    members: int = 1,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -589,6 +614,7 @@ def fuse(
         + ("" if middlebury_root else " --middlebury ''")
         + (f" --pseudo {' '.join(map(str, pseudo))}" if pseudo else "")
         + (f" --pseudo-pixels {pseudo_pixels}" if pseudo and pseudo_pixels is not None else "")
+        + (f" --members {members}" if members != 1 else "")
     )
     return fit(
         model_name,
@@ -612,6 +638,7 @@ def fuse(
         steep=steep,
         extra=extra,
         extra_pixels=pseudo_pixels,
+        members=members,
         log=log,
     )
 
@@ -661,6 +688,7 @@ def fit(
     weak_features: Sequence[str | Path] = (),
     steps: int | None = None,
     steep: int = 0,
+    members: int = 1,
     log=print,
 ) -> dict:
     """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
@@ -673,6 +701,8 @@ def fit(
     check_schedule(schedule)
     check_middlebury_scenes(middlebury_scenes)
     check_steps(steps)
+    if members < 1:
+        raise ValueError(f"members must be 1 or more, not {members}")
     for what, count in (("scenes", scenes), ("saturated", saturated), ("steep", steep)):
         if count < 0:
             raise ValueError(f"{what} must be 0 or more scenes, not {count}")
@@ -724,7 +754,7 @@ def fit(
             write_cache(cache, x, y, names, recipe, seed)
     t_collect = time.perf_counter() - t0
     log(f"{x.shape[0]} cells, {x.shape[1]} inputs, positive mass {y.mean():.3f}; collected in {t_collect:.0f} s")
-    model = train_classifier(x, y, hidden, minutes, seed, schedule, log=log, steps=steps)
+    model = train_classifier(x, y, hidden, minutes, seed, schedule, log=log, steps=steps, members=members)
     check = evaluate_wta(card, model, spec, generated_scenes(check_scenes, SEED_CHECK, SEED_CHECK + 1, (256, 320)), rng)
     log(f"winner-take-all D1 on {check_scenes} generated check scenes: {check}")
     path = Path(root) / f"{model_name}-fusion.onnx"
@@ -749,7 +779,8 @@ def fit(
             # paths of the matcher's SGM over the fused cost: 4 measured better than 8 (the aggregated
             # inputs carry 8 paths already; README, "Learned cost fusion")
             "sgm_directions": spec.sgm_directions or 4,
-            "hidden": [hidden, hidden],
+            "hidden": [members * hidden, members * hidden],
+            "members": members,
             "trained_on": names,
             "weak_features": [
                 {"features_sha256": w.features_sha256, "training": w.card.get("training", {})} for w in weak

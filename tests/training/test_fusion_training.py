@@ -196,3 +196,23 @@ def test_pseudo_labelled_pairs_are_read_and_bad_paths_refused(tmp_path):
     pseudo.save(blank, StereoSample(grey, grey, np.full((8, 12), np.nan, np.float32), np.zeros((8, 12), bool)))
     with pytest.raises(ValueError, match="has no labelled pixel"):
         pseudo_pairs([blank])
+
+
+def test_members_ship_as_one_mlp_whose_logit_is_their_mean():
+    """``members`` MLPs from seeds seed, seed + 1, ... merge into one MLP of members * hidden units a
+    layer whose logit equals the mean of the members trained alone (same cells, same seeds), and
+    differs from each member's; fewer than one member is refused."""
+    x, y = _cells(3000, 2)
+    quiet = {"minutes": 0.0, "log": lambda *_: None, "steps": 30}
+    merged = train_classifier(x, y, hidden=4, seed=7, members=3, **quiet)
+    alone = [train_classifier(x, y, hidden=4, seed=7 + k, **quiet) for k in range(3)]
+    assert merged.l1.out_features == merged.l2.out_features == 12 and merged.steps == 90
+    probe = torch.from_numpy(np.ascontiguousarray(_cells(500, 3)[0].T))
+    with torch.no_grad():
+        logits = [m(probe) for m in alone]
+        mean = torch.stack(logits).mean(dim=0)
+        got = merged(probe)
+    torch.testing.assert_close(got, mean, rtol=1e-5, atol=1e-5)
+    assert all((got - one).abs().max() > 1e-3 for one in logits)
+    with pytest.raises(ValueError, match="members must be 1 or more"):
+        train_classifier(x, y, hidden=4, members=0, **quiet)
