@@ -88,11 +88,12 @@ class Server:
                 pass
         return total
 
-    def stop(self) -> None:
+    def stop(self, wait_s: float = 30.0) -> None:
+        """SIGTERM, then up to ``wait_s`` seconds for the server to drain and exit before SIGKILL."""
         if self.proc and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
-                self.proc.wait(30)
+                self.proc.wait(wait_s)
             except subprocess.TimeoutExpired:
                 self.kill()
         if hasattr(self, "_log"):

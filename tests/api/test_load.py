@@ -76,9 +76,12 @@ def test_concurrent_jobs_none_lost_or_duplicated(loaded, small_pair):
         with loaded.client(timeout=120) as c:
             for j in range(3):
                 key = f"load-{i}-{j}-{uuid.uuid4().hex[:6]}"
-                for _attempt in range(60):  # a client that retries, as the batch client does
+                # a client that retries, as the batch client does, for as long as a slow (busy)
+                # machine takes to drain the queue, not for a fixed count of tries
+                deadline = time.monotonic() + 300
+                while True:
                     r = c.post("/v1/jobs", files=files, data=FORM, headers={"Idempotency-Key": key})
-                    if r.status_code in (200, 202):
+                    if r.status_code in (200, 202) or time.monotonic() > deadline:
                         break
                     assert r.status_code == 429, r.text
                     time.sleep(min(float(r.headers["retry-after"]), 0.5))

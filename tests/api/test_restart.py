@@ -99,7 +99,7 @@ def test_sigterm_drains_a_running_job(tmp_path, slow_pair):
     with srv.client() as c:
         jid = _post(c, slow_pair, {"disp_min": "-24", "disp_max": "32"})
         wait_for(c, jid, statuses=("running",), timeout=60)
-    srv.stop()  # SIGTERM, then waits
+    srv.stop(wait_s=90)  # SIGTERM, then waits past the grace period (not SIGKILL before it ends)
     assert srv.proc.returncode in (0, -15)
     srv2 = Server(tmp_path / "data").start()
     try:
