@@ -46,9 +46,9 @@ LEARNED_INFERENCE_BYTES_PER_LEVEL_PIXEL = 2100.0
 TYPICAL_ROW_BAND = 96
 #: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
 #: project's 2-CPU machines: ``python -m benchmarks.learned_speed --methods ncc msaff msaff/fused:0
-#: msaff/fused --repeats 2`` (README, "The classifier without the cosine"; fused: the shipped
-#: classifier, the mean of every level learned and ``:0``); mlp from an older run
-SECONDS_PER_MP = {"ncc": 13.0, "cosine": 34.0, "mlp": 90.0, "fused": 41.0}
+#: msaff/fused --repeats 2`` (README, "Three members"; fused: the shipped classifier, the mean
+#: of every level learned and ``:0``); ncc and mlp from older runs
+SECONDS_PER_MP = {"ncc": 13.0, "cosine": 35.0, "mlp": 90.0, "fused": 44.0}
 #: the share of a level's time its upward pass adds when it runs in several strips, beside the
 #: rows of the strips' margins (``python -m benchmarks.memory_large --sizes 2048``, before and
 #: after the pass)
