@@ -68,7 +68,7 @@ def resolve_model(params: MatchParams) -> tuple[str, str, registry.ModelCard | N
     if params.precision not in card.precisions_for(sim):
         raise RequestError.one(
             "precision",
-            f"model {name!r}'s {sim} similarity runs no feature graph (its classifier reads no cosine), "
+            f"the {sim} similarity of model {name!r} runs no feature graph (its classifier reads no cosine), "
             f"so precision {params.precision} would change nothing; use precision fp32",
         )
     return name, sim, card

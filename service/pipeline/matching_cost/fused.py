@@ -415,7 +415,7 @@ class FusedCost(MatchingCost):
         self.spec: FusionSpec = spec or (mirrored_of.spec if mirrored_of else FusionSpec.from_card(card))
         if precision == "int8" and not self.spec.cosine:
             raise ModelError(
-                f"model {card.name!r}'s fusion reads no cosine, so it runs no feature graph and precision "
+                f"the fusion of model {card.name!r} reads no cosine, so it runs no feature graph and precision "
                 "int8 would change nothing; use precision fp32"
             )
         self.learned: LearnedCost | None
