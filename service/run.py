@@ -62,15 +62,9 @@ def resolve_model(params: MatchParams) -> tuple[str, str, registry.ModelCard | N
             "similarity", f"model {name!r} does not ship the {sim} similarity; it offers {', '.join(card.similarities)}"
         )
     try:
-        card.features_for(params.precision)
+        card.check_precision(sim, params.precision)
     except registry.ModelError as exc:
         raise RequestError.one("precision", str(exc)) from None
-    if params.precision not in card.precisions_for(sim):
-        raise RequestError.one(
-            "precision",
-            f"the {sim} similarity of model {name!r} runs no feature graph (its classifier reads no cosine), "
-            f"so precision {params.precision} would change nothing; use precision fp32",
-        )
     return name, sim, card
 
 

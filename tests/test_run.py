@@ -1,6 +1,10 @@
 """service.run: the request resolved against the cards into a MatchConfig, and applied as given."""
 
 import dataclasses
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 
@@ -8,6 +12,19 @@ from service.core.request import MatchParams, MatchRequest, RequestError
 from service.pipeline.matcher import NCC_PENALTIES, MatchConfig, _penalties
 from service.pipeline.matching_cost import ZeroMeanNCC
 from service.run import config_for, resolve_model, run_match
+
+
+def _models_copy(folder: Path, edit: Callable[[dict], None]) -> Path:
+    """``folder`` holding the shipped msaff graphs and its card, changed by ``edit``."""
+    from service.inference import registry
+
+    for f in registry.models_dir().glob("msaff*"):
+        shutil.copy(f, folder / f.name)
+    card_path = folder / "msaff.card.json"
+    card = json.loads(card_path.read_text())
+    edit(card)
+    card_path.write_text(json.dumps(card))
+    return folder
 
 
 def test_config_for_leaves_its_base_alone():
@@ -36,20 +53,13 @@ def test_unset_model_and_similarity_take_the_cards_defaults():
 
 
 def test_a_similarity_the_model_lacks_names_the_field(tmp_path, monkeypatch):
-    # a copy of the shipped card without its fusion classifier
-    import json
-    import shutil
-
     from service.inference import registry
 
-    src = registry.models_dir()
-    for f in src.glob("msaff*"):
-        shutil.copy(f, tmp_path / f.name)
-    card = json.loads((tmp_path / "msaff.card.json").read_text())
-    card.pop("fusion")
-    del card["files"]["msaff-fusion.onnx"]
-    (tmp_path / "msaff.card.json").write_text(json.dumps(card))
-    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(tmp_path))
+    def without_fusion(card: dict) -> None:
+        card.pop("fusion")
+        del card["files"]["msaff-fusion.onnx"]
+
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(_models_copy(tmp_path, without_fusion)))
     assert "fused" not in registry.get("msaff").similarities
     with pytest.raises(RequestError) as info:
         resolve_model(MatchParams(model="msaff", similarity="fused"))
@@ -59,19 +69,16 @@ def test_a_similarity_the_model_lacks_names_the_field(tmp_path, monkeypatch):
 def test_int8_is_refused_where_the_fusion_runs_no_feature_graph(tmp_path, monkeypatch):
     """A fusion that reads no cosine runs no feature graph, so int8 would be a silent no-op: the
     request is refused on its precision field; a fusion that reads the cosine accepts int8."""
-    import json
-    import shutil
-
     from service.inference import registry
 
-    src = registry.models_dir()
-    for f in src.glob("msaff*"):
-        shutil.copy(f, tmp_path / f.name)
-    card = json.loads((tmp_path / "msaff.card.json").read_text())
     for reads in (False, True):
-        card["fusion"]["cosine"] = reads
-        (tmp_path / "msaff.card.json").write_text(json.dumps(card))
-        monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(tmp_path))
+
+        def reading(card: dict, reads: bool = reads) -> None:
+            card["fusion"]["cosine"] = reads
+
+        folder = tmp_path / f"cosine-{reads}"
+        folder.mkdir()
+        monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(_models_copy(folder, reading)))
         assert registry.get("msaff").precisions_for("fused") == (["fp32", "int8"] if reads else ["fp32"])
         assert resolve_model(MatchParams(model="msaff", similarity="cosine", precision="int8"))[1] == "cosine"
         params = MatchParams(model="msaff", similarity="fused", precision="int8")

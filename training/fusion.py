@@ -72,6 +72,13 @@ def check_schedule(schedule: str) -> str:
     return schedule
 
 
+def check_members(members: int) -> int:
+    """``members`` if it is 1 or more; ValueError otherwise."""
+    if members < 1:
+        raise ValueError(f"members must be 1 or more, not {members}")
+    return members
+
+
 def check_steps(steps: int | None) -> int | None:
     """``steps`` if it is None (a time budget) or positive; ValueError otherwise."""
     if steps is not None and steps < 1:
@@ -392,8 +399,7 @@ def train_classifier(
     the members' logits."""
     check_schedule(schedule)
     check_steps(steps)
-    if members < 1:
-        raise ValueError(f"members must be 1 or more, not {members}")
+    check_members(members)
     import torch
 
     f = x.shape[1]
@@ -701,8 +707,7 @@ def fit(
     check_schedule(schedule)
     check_middlebury_scenes(middlebury_scenes)
     check_steps(steps)
-    if members < 1:
-        raise ValueError(f"members must be 1 or more, not {members}")
+    check_members(members)
     for what, count in (("scenes", scenes), ("saturated", saturated), ("steep", steep)):
         if count < 0:
             raise ValueError(f"{what} must be 0 or more scenes, not {count}")

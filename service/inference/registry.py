@@ -78,6 +78,13 @@ class ModelCard:
             return ["fp32"]
         return self.precisions
 
+    def check_precision(self, similarity: str, precision: str) -> None:
+        """ModelError unless ``precision`` is shipped (``features_for``) and changes ``similarity``
+        (``precisions_for``)."""
+        self.features_for(precision)
+        if precision not in self.precisions_for(similarity):
+            raise no_feature_graph(self.name, precision)
+
     @property
     def default_similarity(self) -> str:
         """The similarity the card names as its default (``default_similarity``), else cosine."""
@@ -120,6 +127,15 @@ class ModelCard:
         None when the card has none."""
         entry = (self.card.get("sgm") or {}).get(similarity)
         return dict(entry["penalties"]) if entry else None
+
+
+def no_feature_graph(name: str, precision: str) -> ModelError:
+    """The refusal of a feature-graph ``precision`` for a fusion of model ``name`` that reads no
+    cosine, and so runs no feature graph."""
+    return ModelError(
+        f"the fused similarity of model {name!r} runs no feature graph (its classifier reads no cosine), "
+        f"so precision {precision} would change nothing; use precision fp32"
+    )
 
 
 def models_dir() -> Path:

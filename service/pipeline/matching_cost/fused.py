@@ -38,7 +38,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter, uniform_filter
 
 from service.inference import sessions
-from service.inference.registry import ModelCard, ModelError
+from service.inference.registry import ModelCard, ModelError, no_feature_graph
 from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.census import Census, check_window
 from service.pipeline.matching_cost.learned import LearnedCost
@@ -353,7 +353,7 @@ class FusionSpec:
             sgm_directions=entry.get("sgm_directions"),
             cross_check=bool(entry.get("cross_check", False)),
             range_window=int(entry.get("range_window", RANGE_WINDOW)),
-            cosine=bool(entry.get("cosine", True)),
+            cosine=card.fusion_reads_features,
         )
 
     @property
@@ -414,10 +414,7 @@ class FusedCost(MatchingCost):
         self.precision = precision
         self.spec: FusionSpec = spec or (mirrored_of.spec if mirrored_of else FusionSpec.from_card(card))
         if precision == "int8" and not self.spec.cosine:
-            raise ModelError(
-                f"the fusion of model {card.name!r} reads no cosine, so it runs no feature graph and precision "
-                "int8 would change nothing; use precision fp32"
-            )
+            raise no_feature_graph(card.name, precision)
         self.learned: LearnedCost | None
         if mirrored_of is None:
             self.nccs = [ZeroMeanNCC(w) for w in self.spec.windows]
