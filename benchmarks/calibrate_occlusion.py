@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
+import shlex
+import sys
 
 import numpy as np
 
@@ -59,7 +61,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--model", default="msaff")
     ap.add_argument("--similarity", default="cosine", choices=["cosine", "mlp", "fused"])
-    ap.add_argument("--learned-levels", default="", help="learned levels, e.g. 0 (default: the card's)")
+    ap.add_argument(
+        "--learned-levels", default="", help="learned levels, e.g. 0, or paper (0,1,2; default: the card's)"
+    )
     ap.add_argument("--thresholds", nargs="*", type=float, default=list(THRESHOLDS))
     ap.add_argument("--write-card", action="store_true", help="record the best threshold in the model's card")
     args = ap.parse_args()
@@ -86,8 +90,7 @@ def main() -> None:
                 "f1": round(results[best]["f1"], 1),
                 "f1_without": round(results[0.0]["f1"], 1) if 0.0 in results else None,
                 "d1": round(results[best]["d1"], 2),
-                "command": f"python -m benchmarks.calibrate_occlusion --model {args.model} "
-                f"--similarity {args.similarity} --write-card",
+                "command": shlex.join(["python", "-m", "benchmarks.calibrate_occlusion", *sys.argv[1:]]),
                 "date": _dt.date.today().isoformat(),
             }
         )
