@@ -5,25 +5,26 @@ seed 12345, which no training run, calibration or tuning uses. Same error measur
 ``benchmarks.eval_middlebury`` (non-occluded pixels with known truth; holes count as errors),
 pooled over the scenes. Each method gets the scene's true range widened by 2 px on each side.
 
-Run: ``python -m benchmarks.eval_aerial [--models ncc msaff msaff@int8]`` (needs the training
-extra, which draws the scenes).
+Run: ``python -m benchmarks.eval_aerial [--models ncc msaff msaff/cosine@int8:paper]`` (needs the
+training extra, which draws the scenes). Methods are ``benchmarks.eval_middlebury.parse_spec``
+specs; ``msaff`` alone runs its card's defaults.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 
 import numpy as np
 
 from benchmarks.eval_middlebury import errors
 from benchmarks.peers import sgbm
-from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.matcher import match
 
 
 def evaluate(models: tuple[str, ...] = ("ncc", "msaff"), count: int = 6) -> dict[str, dict[str, float]]:
     """Pooled D1/D2/D3 per method (deepsim_<model>, sgbm) over the held-out aerial scenes."""
+    from benchmarks.eval_middlebury import parse_spec
     from training.evaluation import held_out_aerial
 
     scenes = held_out_aerial(count=count)
@@ -34,8 +35,7 @@ def evaluate(models: tuple[str, ...] = ("ncc", "msaff"), count: int = 6) -> dict
         lo = int(np.floor(np.nanmin(s.disparity))) - 2
         hi = int(np.ceil(np.nanmax(s.disparity))) + 2
         for model in models:
-            name, _, precision = model.partition("@")
-            cfg = dataclasses.replace(MatchConfig(), model=name, precision=precision or "fp32")
+            cfg = parse_spec(model)
             disp[f"deepsim_{model}"].append(match(s.left, s.right, lo, hi, config=cfg).disparity)
         to8 = lambda x: np.clip(x * 255.0 + 0.5, 0, 255).astype(np.uint8)  # noqa: E731
         disp["sgbm"].append(sgbm(to8(s.left), to8(s.right), lo, hi))

@@ -97,7 +97,9 @@ def main() -> None:
         nargs="*",
         default=None,
         help="end-to-end methods as MODEL[/SIMILARITY][@PRECISION][:LEVELS] (default: ncc, the model's "
-        "cosine fp32 and int8, fused and fused:0 when it ships them); ratios are against MODEL/cosine",
+        "cosine fp32 and int8 at the paper's split, fused at the paper's split and at full resolution "
+        "only when it ships them); ratios are against MODEL/cosine:paper (the pipeline before the card "
+        "named default levels), else the first MODEL/cosine or MODEL given",
     )
     args = ap.parse_args()
     threads = len(os.sched_getaffinity(0))
@@ -127,8 +129,8 @@ def main() -> None:
     from benchmarks.eval_middlebury import parse_spec
 
     methods = args.methods or (
-        ["ncc", f"{args.model}/cosine", f"{args.model}/cosine@int8"]
-        + ([f"{args.model}/fused", f"{args.model}/fused:0"] if card.fusion else [])
+        ["ncc", f"{args.model}/cosine:paper", f"{args.model}/cosine@int8:paper"]
+        + ([f"{args.model}/fused:paper", f"{args.model}/fused:0"] if card.fusion else [])
     )
     print(
         f"end to end, {args.size}x{args.size} random-dot pair, range {args.disp_min}..{args.disp_max} "
@@ -148,13 +150,13 @@ def main() -> None:
             seen[spec].append(total)
             if spec not in best or total < best[spec][0]:
                 best[spec] = (total, r)
-    base_spec = next((m for m in (f"{args.model}/cosine", args.model) if m in best), None)
+    base_spec = next((m for m in (f"{args.model}/cosine:paper", f"{args.model}/cosine", args.model) if m in best), None)
     base = best[base_spec][0] if base_spec else None
     for spec in methods:
         total, r = best[spec]
         d1 = 100.0 * float((np.abs(r.disparity - s.disparity)[ok] > 1).mean())
         stages = {k: v / mp for k, v in r.timings.items() if v > 0.005}
-        ratio = f"  {total / base:4.2f}x {args.model}/cosine" if base else ""
+        ratio = f"  {total / base:4.2f}x {base_spec}" if base else ""
         runs = "/".join(f"{v / mp:.1f}" for v in seen[spec])
         print(
             f"  {spec:<20} {total / mp:6.2f} s/MP (runs {runs})  D1 {d1:5.2f}%{ratio}  per stage s/MP: "

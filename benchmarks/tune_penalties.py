@@ -49,7 +49,11 @@ def main() -> None:
     ap.add_argument("--data", default="../shared/data/middlebury-v2")
     ap.add_argument("--model", default="msaff")
     ap.add_argument("--similarity", default="cosine", choices=["cosine", "mlp", "fused"])
-    ap.add_argument("--learned-levels", default="", help="learned levels while tuning, e.g. 0 (default: the card's)")
+    ap.add_argument(
+        "--learned-levels",
+        default="",
+        help="learned levels while tuning, e.g. 0, or paper (0,1,2; default: the card's)",
+    )
     ap.add_argument("--scenes", nargs="*", default=["tsukuba", "venus", "teddy"])
     ap.add_argument("--p1", nargs="*", type=float, default=[0.2, 0.4, 0.8, 1.0, 1.2])
     ap.add_argument("--p2", nargs="*", type=float, default=[1.0, 2.0, 3.0])

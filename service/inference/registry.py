@@ -182,7 +182,7 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
         mlps = [f for f in files if f.endswith("-mlp.onnx")]
         if not feats:
             raise ModelError(f"model card {path.name}: it lists no feature graph")
-        out[doc.name] = ModelCard(
+        loaded = ModelCard(
             name=doc.name,
             architecture=doc.architecture or doc.name,
             features=root / feats[0],
@@ -195,6 +195,12 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
             mlp_head=root / split.head if split else None,
             fusion=root / fusion if fusion else None,
         )
+        if doc.default_similarity is not None and doc.default_similarity not in loaded.similarities:
+            raise ModelError(
+                f"model card {path.name}: default_similarity {doc.default_similarity!r} is not a similarity "
+                f"it ships ({', '.join(loaded.similarities)})"
+            )
+        out[doc.name] = loaded
     return out
 
 

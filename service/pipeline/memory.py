@@ -45,9 +45,10 @@ LEARNED_INFERENCE_BYTES_PER_LEVEL_PIXEL = 2100.0
 #: its whole range): typical of scenes with depth jumps, capped by ``MatchConfig.max_band``
 TYPICAL_ROW_BAND = 96
 #: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
-#: project's 2-CPU machines: ``python -m benchmarks.learned_speed --methods ncc msaff msaff/fused:0
-#: msaff/fused --repeats 2`` (README, "Three members"; fused: the shipped classifier, the mean
-#: of every level learned and ``:0``); ncc and mlp from older runs
+#: project's 2-CPU machines (the slower, AVX2-only one): ``python -m benchmarks.learned_speed
+#: --methods ncc msaff/cosine:paper msaff/fused:0 msaff/fused:paper --repeats 2`` (README, "Three
+#: members"; fused: the shipped classifier, the mean of both level sets); ncc and mlp from older
+#: runs
 SECONDS_PER_MP = {"ncc": 13.0, "cosine": 35.0, "mlp": 90.0, "fused": 44.0}
 #: the share of a level's time its upward pass adds when it runs in several strips, beside the
 #: rows of the strips' margins (``python -m benchmarks.memory_large --sizes 2048``, before and

@@ -163,7 +163,11 @@ def test_a_job_carries_its_estimate_and_one_that_cannot_fit_is_refused(tmp_path,
             est = ok.json()["estimate"]
             assert 0 < est["peak_memory_mb"] < 256 and est["levels"][-1]["shape"] == [96, 96]
             assert c.get(ok.headers["Location"]).json()["estimate"] == est
-            big = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data={**FORM, "model": "msaff"})
+            big = c.post(
+                "/v1/jobs",
+                files=_files(small_pair, "left", "right"),
+                data={**FORM, "model": "msaff", "similarity": "cosine"},
+            )
             assert big.status_code == 413, big.text
             body = big.json()
             assert body["type"].endswith("too-much-memory") and body["estimate"]["peak_memory_mb"] > 256

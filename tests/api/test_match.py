@@ -9,6 +9,7 @@ import numpy as np
 import tifffile
 
 from service.cli import main
+from service.inference import registry
 
 FORM = {"disp_min": "-12", "disp_max": "16"}
 
@@ -62,7 +63,7 @@ def test_sync_match_npz(server, small_pair):
     z = np.load(io.BytesIO(r.content))
     assert z["disparity"].shape == (96, 96) and z["disparity"].dtype == np.float32
     assert z["occlusion"].dtype == np.uint8
-    assert json.loads(str(z["metadata"]))["model"]["name"] == "ncc"
+    assert json.loads(str(z["metadata"]))["model"]["name"] == registry.default_model()  # no model asked
 
 
 def test_sync_match_takes_the_sgm_overrides(server, small_pair):

@@ -78,6 +78,8 @@ def test_int8_pipeline_matches_like_fp32(tmp_path):
                 str(tmp_path / precision),
                 "--model",
                 "msaff",
+                "--similarity",
+                "cosine",
                 "--precision",
                 precision,
                 "--disp-min",
@@ -106,6 +108,22 @@ def test_checksum_mismatch_is_refused(card, tmp_path, graph):
     bad = corrupted_models(card.features.parent, tmp_path / "models", name)
     with pytest.raises(ModelError, match=f"{name} does not match the SHA-256"):
         registry.get(card.name, bad)
+
+
+def test_a_default_similarity_the_card_does_not_ship_is_refused_on_loading(card, tmp_path):
+    """The shipped card's defaults name what it ships; a card whose default_similarity is not
+    among its similarities is refused when the models are read, naming the card."""
+    import shutil
+
+    assert card.default_similarity in card.similarities
+    assert registry.default_model() == card.name and card.default_learned_levels == (0,)
+    dest = tmp_path / "models"
+    shutil.copytree(card.features.parent, dest)
+    doc = json.loads((dest / "msaff.card.json").read_text())
+    doc["default_similarity"] = "census"
+    (dest / "msaff.card.json").write_text(json.dumps(doc))
+    with pytest.raises(ModelError, match=r"msaff.card.json: default_similarity 'census' is not a similarity it ships"):
+        registry.get(card.name, dest)
 
 
 def test_unknown_model_is_refused():
@@ -410,6 +428,8 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
                 str(tmp_path / "o"),
                 "--model",
                 "msaff",
+                "--similarity",
+                "cosine",
                 "--levels",
                 "2",
                 "--learned-levels",
@@ -439,6 +459,8 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
                 str(tmp_path / "o2"),
                 "--model",
                 "msaff",
+                "--similarity",
+                "cosine",
                 "--levels",
                 "2",
                 "--learned-levels",

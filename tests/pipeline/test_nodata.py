@@ -283,7 +283,7 @@ def _estimate_and_peak(tmp_path, size: int, options: list[str]) -> tuple[dict, f
 
 
 def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
-    estimate, peak_mb, lv = _estimate_and_peak(tmp_path, 768, ["--memory-mb", "128"])
+    estimate, peak_mb, lv = _estimate_and_peak(tmp_path, 768, ["--model", "ncc", "--memory-mb", "128"])
     assert abs(estimate["peak_memory_mb"] - peak_mb) <= 0.25 * peak_mb, (estimate, peak_mb)
     # the budget bounds the strip work: the peak stays under the fixed and whole-image parts plus it
     from service.pipeline import memory
@@ -292,6 +292,14 @@ def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
     assert peak_mb < bound, (peak_mb, bound)
     d = tifffile.imread(tmp_path / "o" / "disparity.tif")
     assert np.array_equal(np.isnan(d), ~lv)
+
+
+def test_the_default_pipelines_estimate_is_never_under_its_peak(tmp_path):
+    """The default (the card's: fused at full resolution) is estimated on the safe side: the
+    fused cost's declared bytes per cell overcount what it holds (README, "Command line", the estimate), so the
+    estimate is above the peak, by less than twice it."""
+    estimate, peak_mb, _ = _estimate_and_peak(tmp_path, 768, ["--memory-mb", "128"])
+    assert peak_mb <= estimate["peak_memory_mb"] < 2 * peak_mb, (estimate, peak_mb)
 
 
 def test_the_estimate_counts_the_inference_of_whole_level_features(tmp_path):
