@@ -57,6 +57,7 @@ def test_a_similarity_the_model_lacks_names_the_field(tmp_path, monkeypatch):
 
     def without_fusion(card: dict) -> None:
         card.pop("fusion")
+        card.pop("default_similarity", None)  # a card may not name as its default what it lacks
         del card["files"]["msaff-fusion.onnx"]
 
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(_models_copy(tmp_path, without_fusion)))

@@ -311,6 +311,7 @@ def test_a_similarity_the_model_does_not_ship_is_refused(tmp_path, monkeypatch, 
     models = _models_with(tmp_path)
     doc = json.loads((models / "msaff.card.json").read_text())
     del doc["fusion"]
+    doc.pop("default_similarity", None)  # a card may not name as its default what it lacks
     (models / "msaff.card.json").write_text(json.dumps(doc))
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
     left, right = _pair(tmp_path)
