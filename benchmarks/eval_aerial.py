@@ -17,14 +17,13 @@ import json
 
 import numpy as np
 
-from benchmarks.eval_middlebury import errors
+from benchmarks.eval_middlebury import errors, parse_spec
 from benchmarks.peers import sgbm
 from service.pipeline.matcher import match
 
 
 def evaluate(models: tuple[str, ...] = ("ncc", "msaff"), count: int = 6) -> dict[str, dict[str, float]]:
     """Pooled D1/D2/D3 per method (deepsim_<model>, sgbm) over the held-out aerial scenes."""
-    from benchmarks.eval_middlebury import parse_spec
     from training.evaluation import held_out_aerial
 
     scenes = held_out_aerial(count=count)

@@ -22,12 +22,11 @@ from benchmarks.adaptation_real import ETH3D_RANGE, RANGES
 from benchmarks.eval_middlebury import parse_spec
 from service.pipeline.matcher import match
 from service.pipeline.validation import left_right_check
-from service.run import read_pair
+from service.run import Pair, read_pair
 
 
-def consistency(left: Path, right: Path, lo: int, hi: int, spec: str) -> tuple[float, float]:
+def consistency(pair: Pair, lo: int, hi: int, spec: str) -> tuple[float, float]:
     """(% of valid left pixels consistent, % mismatched) of method ``spec`` on one pair."""
-    pair = read_pair(left, right)
     cfg = parse_spec(spec)
     d_left = match(pair.left_grey, pair.right_grey, lo, hi, pair.left_valid, pair.right_valid, cfg).disparity
     mirrored = match(
@@ -61,7 +60,8 @@ def main() -> None:
     for p in pairs:
         lo, hi = RANGES.get(p.name) or ETH3D_RANGE[p.name[-1]]
         lo, hi = lo - args.margin, hi + args.margin
-        cells = [consistency(p / "left.png", p / "right.png", lo, hi, m) for m in args.methods]
+        pair = read_pair(p / "left.png", p / "right.png")
+        cells = [consistency(pair, lo, hi, m) for m in args.methods]
         row = " ".join(f"{c:>13.2f} / {x:6.2f}" for c, x in cells)
         print(f"{p.name:16s} {f'{lo}..{hi}':>9s} {row}", flush=True)
 
