@@ -24,17 +24,23 @@ from service.pipeline.sgm import Penalties
 from training.data.validation import validation_set
 
 
-def write_card(model: str, similarity: str, best: Penalties, score: dict, scenes: list[str], command: str) -> None:
+def write_card(
+    model: str, similarity: str, best: Penalties, score: dict, scenes: list[str], validation: bool, command: str
+) -> None:
     path = card_schema.card_path(registry.models_dir(), model)
     card = card_schema.load(path)
     card.sgm[similarity] = card_schema.SgmEntry.model_validate(
         {
             "penalties": dataclasses.asdict(best),
             "tuned_on": scenes
-            + [
-                "generated validation set (benchmarks.calibrate_occlusion: aerial seed 777, "
-                "warped photographs seed 778)"
-            ],
+            + (
+                [
+                    "generated validation set (benchmarks.calibrate_occlusion: aerial seed 777, "
+                    "warped photographs seed 778)"
+                ]
+                if validation
+                else []
+            ),
             "D1_percent": score,
             "command": command,
             "date": _dt.date.today().isoformat(),
@@ -54,7 +60,12 @@ def main() -> None:
         default="",
         help="learned levels while tuning, e.g. 0, or paper (0,1,2; default: the card's)",
     )
-    ap.add_argument("--scenes", nargs="*", default=["tsukuba", "venus", "teddy"])
+    ap.add_argument(
+        "--scenes",
+        nargs="*",
+        default=["tsukuba", "venus", "teddy"],
+        help="Middlebury training scenes in the score; none (--scenes with no name) scores the validation set alone",
+    )
     ap.add_argument("--p1", nargs="*", type=float, default=[0.2, 0.4, 0.8, 1.0, 1.2])
     ap.add_argument("--p2", nargs="*", type=float, default=[1.0, 2.0, 3.0])
     ap.add_argument("--beta", nargs="*", type=float, default=[0.1], help="edge sharpness of the adaptive P2")
@@ -69,6 +80,8 @@ def main() -> None:
     args = ap.parse_args()
     if "cones" in args.scenes:
         ap.error("cones is held out: tune on training scenes only")
+    if not args.scenes and args.no_validation:
+        ap.error("--scenes with no scene and --no-validation leave nothing to score")
     learned = args.model != "ncc"
     if args.write_card and not learned:
         ap.error("--write-card is for learned models (NCC's penalties live in MatchConfig)")
@@ -95,16 +108,20 @@ def main() -> None:
             spec += f":{args.learned_levels}"
         base = parse_spec(spec)
         cfg = dataclasses.replace(base, learned_penalties=pen) if learned else dataclasses.replace(base, penalties=pen)
-        rows = evaluate(args.data, args.scenes, cfg, models=(spec,))
-        d1 = [r[f"deepsim_{spec}"]["D1"] for r in rows]
-        score = {"middlebury": round(sum(d1) / len(d1), 3)}
+        score = {}
+        d1 = []
+        if args.scenes:
+            rows = evaluate(args.data, args.scenes, cfg, models=(spec,))
+            d1 = [r[f"deepsim_{spec}"]["D1"] for r in rows]
+            score["middlebury"] = round(sum(d1) / len(d1), 3)
         if samples is not None:
             score["validation"] = round(scores(samples, cfg)["d1"], 3)
         mean = sum(score.values()) / len(score)
         results.append((mean, pen, score))
         print(
-            f"P1 {p1:<5} P2 {p2:<5} {shape_text} Middlebury D1 {d1} mean {score['middlebury']:.2f}"
-            + (f", validation D1 {score['validation']:.2f}" if samples is not None else "")
+            f"P1 {p1:<5} P2 {p2:<5} {shape_text}"
+            + (f" Middlebury D1 {d1} mean {score['middlebury']:.2f}" if d1 else "")
+            + (f"{',' if d1 else ''} validation D1 {score['validation']:.2f}" if samples is not None else "")
             + f"; score {mean:.2f}",
             flush=True,
         )
@@ -114,7 +131,11 @@ def main() -> None:
         levels = f"--learned-levels {args.learned_levels} " if args.learned_levels else ""
         command = (
             f"python -m benchmarks.tune_penalties --model {args.model} --similarity {args.similarity} {levels}"
-            f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} "
+            "--scenes"
+            + "".join(f" {name}" for name in args.scenes)
+            + " "
+            + ("--no-validation " if args.no_validation else "")
+            + f"--p1 {' '.join(map(str, args.p1))} --p2 {' '.join(map(str, args.p2))} "
             + (
                 f"--form edges --tau {' '.join(map(str, args.tau))} --q1 {' '.join(map(str, args.q1))} "
                 f"--q2 {' '.join(map(str, args.q2))} --vertical {' '.join(map(str, args.vertical))} --write-card"
@@ -122,7 +143,7 @@ def main() -> None:
                 else f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card"
             )
         )
-        write_card(args.model, args.similarity, best[1], best[2], args.scenes, command)
+        write_card(args.model, args.similarity, best[1], best[2], args.scenes, samples is not None, command)
 
 
 if __name__ == "__main__":
