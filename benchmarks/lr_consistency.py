@@ -8,7 +8,7 @@ consistent when its right match ``x - d`` carries a disparity within 1 px of its
 same pair flags a gross failure on that imagery; a higher share is no proof of accuracy (a
 method can be consistently wrong).
 
-Run: ``python -m benchmarks.lr_consistency [--group aerial] [--methods ncc msaff/fused:0]``.
+Run: ``python -m benchmarks.lr_consistency [--group aerial] [--pairs NAME ...] [--methods ncc msaff/fused:0]``.
 """
 
 from __future__ import annotations
@@ -48,13 +48,20 @@ def main() -> None:
     ap.add_argument("--data", default="../shared/data/unlabeled", help="folder of the unlabeled groups")
     ap.add_argument("--group", default="aerial", help="aerial or eth3d")
     ap.add_argument("--limit", type=int, help="the first N pairs of the group only")
+    ap.add_argument("--pairs", nargs="+", help="these pairs of the group only (folder names)")
     ap.add_argument("--margin", type=int, default=8, help="px added on both sides of each pair's estimated range")
     ap.add_argument("--methods", nargs="+", default=["ncc", "msaff/fused:0"], help="method specs (make eval's)")
     args = ap.parse_args()
     root = Path(args.data) / args.group
     if not root.is_dir():
         raise SystemExit(f"no folder {root}: give --data, the folder holding aerial/ and eth3d/")
-    pairs = sorted(p for p in root.iterdir() if (p / "left.png").is_file())[: args.limit]
+    pairs = sorted(p for p in root.iterdir() if (p / "left.png").is_file())
+    if args.pairs:
+        unknown = sorted(set(args.pairs) - {p.name for p in pairs})
+        if unknown:
+            raise SystemExit(f"no pair {', '.join(unknown)} in {root}")
+        pairs = [p for p in pairs if p.name in args.pairs]
+    pairs = pairs[: args.limit]
     print(f"{'pair':16s} {'range':>9s} " + " ".join(f"{m:>22s}" for m in args.methods))
     print(f"{'':16s} {'':9s} " + " ".join(f"{'consistent / mismatched':>22s}" for _ in args.methods))
     for p in pairs:
