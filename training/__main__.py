@@ -189,6 +189,11 @@ def main(argv: list[str] | None = None) -> int:
         help="one more input per cell: d minus the right view's cosine winner at x - d (left-right check)",
     )
     fu.add_argument(
+        "--noise-input",
+        action="store_true",
+        help="one more context input per pixel: the share of its 5 x 5 grey deviation the pair's noise explains",
+    )
+    fu.add_argument(
         "--middlebury-pixels", type=int, help="pixels sampled per Middlebury scene and level (default --pixels)"
     )
     fu.add_argument(
@@ -298,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
             middlebury_pixels=args.middlebury_pixels,
             sgm_directions=args.sgm_directions,
             cross_check=args.cross_check,
+            noise_input=args.noise_input,
             seed=args.seed,
             schedule=args.schedule,
             saturated=args.saturated,

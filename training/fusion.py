@@ -563,6 +563,7 @@ def fuse(
     middlebury_pixels: int | None = None,
     sgm_directions: int = 4,
     cross_check: bool = False,
+    noise_input: bool = False,
     schedule: str = "step",
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
@@ -592,6 +593,7 @@ def fuse(
         cross_check=cross_check,
         range_window=range_window,
         cosine=cosine,
+        noise_input=noise_input,
     )
     command = (
         f"python -m training fuse --model {model_name} --scenes {scenes} "
@@ -605,6 +607,7 @@ def fuse(
         + f"--directions {directions} --prune {prune}"
         + (" --aggregate-cosine" if aggregate_cosine else "")
         + (" --cross-check" if cross_check else "")
+        + (" --noise-input" if noise_input else "")
         + (f" --seed {seed}" if seed else "")
         + (f" --schedule {schedule}" if schedule != "step" else "")
         + (f" --saturated {saturated}" if saturated else "")

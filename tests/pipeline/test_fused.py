@@ -3,6 +3,8 @@ matcher (a known shift is recovered, the card lists it, the classifier's checksu
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -84,10 +86,16 @@ def _reference(
 
 
 @pytest.mark.parametrize(
-    "prune, cross, window",
-    [(None, False, RANGE_WINDOW), (0.3, False, RANGE_WINDOW), (0.3, True, RANGE_WINDOW), (0.3, False, 5)],
+    "prune, cross, window, noise",
+    [
+        (None, False, RANGE_WINDOW, False),
+        (0.3, False, RANGE_WINDOW, False),
+        (0.3, True, RANGE_WINDOW, False),
+        (0.3, False, 5, False),
+        (0.3, True, RANGE_WINDOW, True),
+    ],
 )
-def test_fusion_inputs_match_a_per_cell_reference(prune, cross, window):
+def test_fusion_inputs_match_a_per_cell_reference(prune, cross, window, noise):
     rng = np.random.default_rng(0)
     n, w, k = 12, 30, 7
     costs = [rng.random((n, w, k)).astype(np.float32) for _ in range(3)]
@@ -95,7 +103,7 @@ def test_fusion_inputs_match_a_per_cell_reference(prune, cross, window):
         c[rng.random((n, w, k)) < 0.15] = INVALID
     costs[0][3, 4] = INVALID  # a pixel with no candidate at all
     img = rng.random((n, w)).astype(np.float32)
-    ctx = context_features(img)
+    ctx = context_features(img, 0.05 if noise else None)
     offset = rng.integers(-5, 5, (n, w)).astype(np.int32)
     offset[:, 10:] += 20  # most winners far above those around the pixel without candidates
     args = ((1, 2), prune) if prune is not None else ()
@@ -105,7 +113,7 @@ def test_fusion_inputs_match_a_per_cell_reference(prune, cross, window):
         seen[rng.random((n, w)) < 0.1] = np.nan
     x, valid, kept = fusion_inputs(costs, ctx, offset, ctx[:, :, 2], *args, right_winner=seen, range_window=window)
     ref, ref_valid, ref_kept = _reference(costs, ctx, offset, ctx[:, :, 2], *args, right_winner=seen, window=window)
-    assert x.shape == (input_count(3, cross), int(kept.sum())) == ref.T.shape
+    assert x.shape == (input_count(3, cross, noise), int(kept.sum())) == ref.T.shape
     if cross:  # every case of the input occurs: outside the image, no winner, clipped, in between
         last = ref[:, -1]
         assert (last == 2.0).any() and (last == -2.0).any() and ((np.abs(last) < 2) & (last != 0)).any()
@@ -129,6 +137,55 @@ def test_context_features_are_bounded_and_find_edges():
     assert dist[5, 10] == pytest.approx(9 / 16)
 
 
+def test_image_noise_reads_added_noise_and_not_texture():
+    """On a flat image the estimate follows the added noise (a quarter low: it keeps the flattest
+    blocks); strong texture beside a flat half does not raise it; nodata pixels play no part."""
+    from service.pipeline.matching_cost.fused import image_noise, pair_noise
+
+    rng = np.random.default_rng(3)
+    flat = np.full((160, 240), 0.5, np.float32)
+    assert image_noise(flat) == 0.0
+    reads = [image_noise(flat + rng.normal(0, s, flat.shape).astype(np.float32)) for s in (1 / 255, 3 / 255, 5 / 255)]
+    for s, r in zip((1 / 255, 3 / 255, 5 / 255), reads, strict=True):
+        assert 0.6 * s < r < 1.0 * s
+    noisy = flat + rng.normal(0, 3 / 255, flat.shape).astype(np.float32)
+    textured = noisy.copy()
+    textured[:, 120:] += _texture(160, 120, 4) - 0.5  # grey std about 0.2 on the right half
+    assert image_noise(textured) == pytest.approx(image_noise(noisy[:, :120]), rel=0.15)
+    holes = textured.copy()
+    valid = np.ones(holes.shape, bool)
+    valid[:, 120:] = False
+    holes[:, 120:] = 0.0  # nodata: a flat zero would read as no noise at all if it counted
+    assert image_noise(holes, valid) == pytest.approx(image_noise(noisy[:, :120]), rel=0.15)
+    assert pair_noise(noisy, textured) == pytest.approx(0.5 * (image_noise(noisy) + image_noise(textured)))
+
+
+def test_the_noise_channel_is_the_share_of_grey_deviation_noise_explains():
+    rng = np.random.default_rng(5)
+    img = np.full((64, 96), 0.5, np.float32)
+    img[:, 48:] = _texture(64, 48, 6)
+    img += rng.normal(0, 3 / 255, img.shape).astype(np.float32)
+    ctx = context_features(img, 3 / 255)
+    assert ctx.shape == (64, 96, CONTEXT_CHANNELS + 1)
+    np.testing.assert_array_equal(ctx[..., :CONTEXT_CHANNELS], context_features(img))
+    share = ctx[..., CONTEXT_CHANNELS]
+    assert share.min() >= 0.0 and share.max() <= 1.0
+    assert np.median(share[:, 4:40]) > 0.8  # a flat noisy wall: its deviation is the noise
+    assert np.median(share[:, 56:92]) < 0.1  # strong texture
+
+
+def test_a_spec_with_the_noise_input_counts_it_and_round_trips_through_a_card(card):
+    from service.pipeline.matching_cost.fused import FusionSpec
+
+    plain = FusionSpec(census=(5,), aggregated=(0, 1), cosine=False)
+    noisy = FusionSpec(census=(5,), aggregated=(0, 1), cosine=False, noise_input=True)
+    assert noisy.inputs == plain.inputs + 1 == input_count(plain.costs, False, True)
+    assert "noise_input" not in plain.as_card() and noisy.as_card()["noise_input"] is True
+    entry = {**card.card["fusion"], **noisy.as_card()}
+    copy = dataclasses.replace(card, card={**card.card, "fusion": entry})
+    assert FusionSpec.from_card(copy).noise_input is True
+
+
 def _texture(h, w, seed=0):
     from scipy.ndimage import gaussian_filter
 
@@ -148,7 +205,7 @@ def test_card_offers_the_fused_similarity(card):
 
     assert "fused" in card.similarities and card.fusion is not None
     spec = FusionSpec.from_card(card)
-    assert card.card["fusion"]["inputs"] == spec.inputs == input_count(spec.costs, spec.cross_check)
+    assert card.card["fusion"]["inputs"] == spec.inputs == input_count(spec.costs, spec.cross_check, spec.noise_input)
 
 
 def test_right_winners_are_the_right_views_cosine_winner_take_all(card):

@@ -13,8 +13,10 @@ the feature network never runs; ``FusionSpec``):
 
 and per pixel of the left view: the grey gradient magnitude, the grey standard deviation over
 5 x 5 and the distance to the nearest strong grey edge (clipped at ``EDGE_DISTANCE_CLIP`` px,
-divided by it); per cell, its place between the lowest and highest cosine winners nearby and the
-right image's edge distance at x - d (``fusion_inputs``). The classifier is an ONNX graph
+divided by it), and where the spec asks (``FusionSpec.noise_input``) the share of that standard
+deviation the pair's sensor noise explains (``pair_noise``); per cell, its place between the
+lowest and highest cosine winners nearby and the right image's edge distance at x - d
+(``fusion_inputs``). The classifier is an ONNX graph
 shipped with the model (``fusion`` in its card); it reads ``inputs`` (F, N) float32 (one input
 per row, one cell per column) and writes ``logits`` (N,). The cost is the match's negative
 log-likelihood, -log sigmoid(logit), clipped and scaled (``NLL_SCALE``, ``NLL_CLIP``).
@@ -92,9 +94,9 @@ SGM_CELL_BYTES_PER_VIEW = 16
 PIXEL_STATS_BYTES = 24
 
 
-def input_count(costs: int, cross_check: bool = False) -> int:
-    """Classifier inputs per cell for ``costs`` base costs (and the cross-check input)."""
-    return 3 * costs + CONTEXT_CHANNELS + 3 + int(cross_check)
+def input_count(costs: int, cross_check: bool = False, noise_input: bool = False) -> int:
+    """Classifier inputs per cell for ``costs`` base costs (and the cross-check and noise inputs)."""
+    return 3 * costs + CONTEXT_CHANNELS + int(noise_input) + 3 + int(cross_check)
 
 
 def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
@@ -129,9 +131,53 @@ def seam_bytes_of(spec: FusionSpec, strips: int, width: int, band: int) -> int:
     return 2 * 4 * max(0, strips - 1) * aggregated * paths * band * width * 4
 
 
-def context_features(image: np.ndarray) -> np.ndarray:
+#: side (px) of the blocks ``pair_noise`` ranks, and the share of the flattest it averages
+NOISE_BLOCK = 8
+NOISE_FLAT_SHARE = 0.1
+
+
+def image_noise(image: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Sensor noise of a grey image (its standard deviation, in the image's grey units), after
+    Immerkaer (1996): the mean absolute response to the Laplacian-difference mask, times
+    sqrt(pi / 2) / 6, over the flattest ``NOISE_FLAT_SHARE`` of the ``NOISE_BLOCK`` px blocks
+    whose pixels are all valid (texture leaks into the others); 0 when no block is."""
+    img = image.astype(np.float32, copy=False)
+    h, w = img.shape
+    if h < 3 or w < 3:
+        return 0.0
+    r = np.abs(
+        img[:-2, :-2]
+        + img[:-2, 2:]
+        + img[2:, :-2]
+        + img[2:, 2:]
+        - 2 * (img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:])
+        + 4 * img[1:-1, 1:-1]
+    )
+    ok = np.ones(r.shape, bool) if valid is None else minimum_filter(valid, 3, mode="constant", cval=False)[1:-1, 1:-1]
+    b = NOISE_BLOCK
+    nh, nw = r.shape[0] // b, r.shape[1] // b
+    if nh == 0 or nw == 0:
+        return 0.0
+    blocks = r[: nh * b, : nw * b].reshape(nh, b, nw, b).mean(axis=(1, 3))
+    full = ok[: nh * b, : nw * b].reshape(nh, b, nw, b).all(axis=(1, 3))
+    values = np.sort(blocks[full])
+    if values.size == 0:
+        return 0.0
+    flat = values[: max(1, int(NOISE_FLAT_SHARE * values.size))]
+    return float(np.sqrt(np.pi / 2) / 6 * flat.mean())
+
+
+def pair_noise(left: np.ndarray, right: np.ndarray, left_valid=None, right_valid=None) -> float:
+    """``image_noise`` of a pair: the mean of its views' (the same for the pair and its mirror)."""
+    return 0.5 * (image_noise(left, left_valid) + image_noise(right, right_valid))
+
+
+def context_features(image: np.ndarray, noise: float | None = None) -> np.ndarray:
     """(H, W, 3) float32 per-pixel context of a grey image in about 0..1: gradient magnitude,
-    5 x 5 standard deviation, distance to the nearest strong edge / ``EDGE_DISTANCE_CLIP``."""
+    5 x 5 standard deviation, distance to the nearest strong edge / ``EDGE_DISTANCE_CLIP``; with
+    ``noise`` (the pair's, ``pair_noise``) a fourth channel, min(noise / std, 1): the share of
+    the local grey variation that noise alone would give (near 1 on a flat noisy wall: the estimate keeps
+    the flattest blocks, so it reads a flat image's noise about a quarter low)."""
     img = image.astype(np.float32, copy=False)
     gx = np.zeros_like(img)
     gy = np.zeros_like(img)
@@ -146,7 +192,10 @@ def context_features(image: np.ndarray) -> np.ndarray:
     else:
         dist = np.full(img.shape, EDGE_DISTANCE_CLIP, np.float32)
     dist = np.minimum(dist, EDGE_DISTANCE_CLIP) / np.float32(EDGE_DISTANCE_CLIP)
-    return np.stack([grad, std, dist], axis=2).astype(np.float32)
+    channels = [grad, std, dist]
+    if noise is not None:
+        channels.append(np.minimum(np.float32(noise) / np.maximum(std, np.float32(1e-6)), 1.0))
+    return np.stack(channels, axis=2).astype(np.float32)
 
 
 def _best_and_margin(masked: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -227,15 +276,16 @@ def cell_inputs(
     cell = np.flatnonzero(kept)  # C-order cell indices
     pix = cell // k
     band = (cell - pix * k).astype(np.int32)
-    out = np.empty((input_count(len(costs), right_winner is not None), cell.size), np.float32)
+    channels = context.shape[2]
+    out = np.empty((3 * len(costs) + channels + 3 + int(right_winner is not None), cell.size), np.float32)
     for j, (c, b, m) in enumerate(zip(costs, best, stats.margin, strict=True)):
         np.take(c, cell, out=out[3 * j])
         np.subtract(out[3 * j], np.take(b, pix), out=out[3 * j + 1])
         np.take(m[rows], pix, out=out[3 * j + 2])
     j = 3 * len(costs)
-    for ch in range(CONTEXT_CHANNELS):
+    for ch in range(channels):
         np.take(context[rows, :, ch], pix, out=out[j + ch])
-    j += CONTEXT_CHANNELS
+    j += channels
     d = np.take(offset[rows], pix) + band
     np.clip((d - np.take(stats.wmin[rows], pix)) / RANGE_SCALE, -2.0, 2.0, out=out[j])
     np.clip((np.take(stats.wmax[rows], pix) - d) / RANGE_SCALE, -2.0, 2.0, out=out[j + 1])
@@ -264,7 +314,7 @@ def fusion_inputs(
     """Classifier inputs of the candidate cells of banded volumes sharing one offset.
 
     ``costs``: base cost volumes (n, W, K) float32 (``INVALID`` at non-candidates), the learned
-    cosine last; ``context``: (n, W, 3) from ``context_features`` of the left image; ``offset``:
+    cosine last; ``context``: (n, W, 3 or 4) from ``context_features`` of the left image; ``offset``:
     (n, W) disparity of band index 0; ``right_edge``: (n, W) the right image's edge-distance
     channel. A cell is a candidate when every cost has it. A candidate whose cost exceeds its
     pixel's best by more than ``prune`` in every cost of ``prune_costs`` is pruned: hopeless for
@@ -322,6 +372,9 @@ class FusionSpec:
     #: the model's cosine among the costs; without it the classifier fuses NCC alone (its winner
     #: ranges from the last aggregated NCC) and the feature network never runs
     cosine: bool = True
+    #: one more context input per pixel: the share of its 5 x 5 grey deviation the pair's noise
+    #: explains (``context_features``)
+    noise_input: bool = False
 
     def __post_init__(self) -> None:
         for w in self.census:
@@ -354,6 +407,7 @@ class FusionSpec:
             cross_check=bool(entry.get("cross_check", False)),
             range_window=int(entry.get("range_window", RANGE_WINDOW)),
             cosine=card.fusion_reads_features,
+            noise_input=bool(entry.get("noise_input", False)),
         )
 
     @property
@@ -368,7 +422,7 @@ class FusionSpec:
     @property
     def inputs(self) -> int:
         """Classifier inputs per cell."""
-        return input_count(self.costs, self.cross_check)
+        return input_count(self.costs, self.cross_check, self.noise_input)
 
     @property
     def prune_costs(self) -> tuple[int, ...]:
@@ -389,6 +443,8 @@ class FusionSpec:
             "cross_check": self.cross_check,
             "range_window": self.range_window,
             "cosine": self.cosine,
+            # only when set, so that the cards and sample caches written before it still match
+            **({"noise_input": True} if self.noise_input else {}),
             "inputs": self.inputs,
         }
 
@@ -463,8 +519,9 @@ class FusedCost(MatchingCost):
             c.prepare(left, right, left_valid, right_valid)
         self.guide = left.astype(np.float32, copy=False)
         if self.source is None:
-            self.context = context_features(left)
-            self.right_context = context_features(right)
+            noise = pair_noise(left, right, left_valid, right_valid) if self.spec.noise_input else None
+            self.context = context_features(left, noise)
+            self.right_context = context_features(right, noise)
         else:  # the mirrored pair: the left view's context images, mirrored (the features are symmetric)
             self.context = self.source.right_context[:, ::-1]
             self.right_context = self.source.context[:, ::-1]
