@@ -189,6 +189,12 @@ def main(argv: list[str] | None = None) -> int:
         help="one more input per cell: d minus the right view's cosine winner at x - d (left-right check)",
     )
     fu.add_argument(
+        "--aggregation-scale",
+        type=float,
+        default=1.0,
+        help="the aggregated inputs' SGM penalties (P1 and the adaptive P2) times this",
+    )
+    fu.add_argument(
         "--noise-input",
         action="store_true",
         help="one more context input per pixel: the share of its 5 x 5 grey deviation the pair's noise explains",
@@ -280,6 +286,8 @@ def main(argv: list[str] | None = None) -> int:
         from training.fusion import MIDDLEBURY_TRAINING, check_middlebury_scenes, fuse
 
         scenes = tuple(args.middlebury_scenes) if args.middlebury_scenes is not None else MIDDLEBURY_TRAINING
+        if not args.aggregation_scale > 0:
+            ap.error(f"--aggregation-scale must be positive, not {args.aggregation_scale}")
         try:
             check_middlebury_scenes(scenes)
         except ValueError as exc:
@@ -304,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
             sgm_directions=args.sgm_directions,
             cross_check=args.cross_check,
             noise_input=args.noise_input,
+            aggregation_scale=args.aggregation_scale,
             seed=args.seed,
             schedule=args.schedule,
             saturated=args.saturated,

@@ -28,7 +28,13 @@ from scipy.ndimage import maximum_filter, minimum_filter
 from service.inference import card as card_schema
 from service.inference import registry
 from service.pipeline import pyramid
-from service.pipeline.matching_cost.fused import FUSION_WINDOWS, RANGE_WINDOW, FusedCost, FusionSpec
+from service.pipeline.matching_cost.fused import (
+    AGGREGATION_PENALTIES,
+    FUSION_WINDOWS,
+    RANGE_WINDOW,
+    FusedCost,
+    FusionSpec,
+)
 from training.data.sample import StereoSample
 
 #: seeds of the generated fusion scenes (the validation sets use 777/778, the held-out aerial
@@ -223,6 +229,15 @@ def scene_samples(
         xs.append(x[keep])
         ys.append(target[valid][keep].astype(np.float32))
     return np.concatenate(xs), np.concatenate(ys)
+
+
+def aggregation_penalties(scale: float = 1.0) -> dict:
+    """The aggregated inputs' SGM penalties (``AGGREGATION_PENALTIES``) with P1 and the adaptive
+    P2 (its alpha and gamma) times ``scale``: its edge shape kept."""
+    scaled = dict(AGGREGATION_PENALTIES)
+    for key in ("p1", "p2", "alpha", "gamma"):
+        scaled[key] = round(scaled[key] * scale, 9)
+    return scaled
 
 
 def collect(
@@ -564,6 +579,7 @@ def fuse(
     sgm_directions: int = 4,
     cross_check: bool = False,
     noise_input: bool = False,
+    aggregation_scale: float = 1.0,
     schedule: str = "step",
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
@@ -594,6 +610,7 @@ def fuse(
         range_window=range_window,
         cosine=cosine,
         noise_input=noise_input,
+        penalties=aggregation_penalties(aggregation_scale),
     )
     command = (
         f"python -m training fuse --model {model_name} --scenes {scenes} "
@@ -608,6 +625,7 @@ def fuse(
         + (" --aggregate-cosine" if aggregate_cosine else "")
         + (" --cross-check" if cross_check else "")
         + (" --noise-input" if noise_input else "")
+        + (f" --aggregation-scale {aggregation_scale}" if aggregation_scale != 1.0 else "")
         + (f" --seed {seed}" if seed else "")
         + (f" --schedule {schedule}" if schedule != "step" else "")
         + (f" --saturated {saturated}" if saturated else "")

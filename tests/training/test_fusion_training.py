@@ -1,6 +1,8 @@
 """The fusion classifier's training (``training.fusion.train_classifier``): both learning-rate
 schedules learn, an unknown one is refused before anything trains."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -216,3 +218,15 @@ def test_members_ship_as_one_mlp_whose_logit_is_their_mean():
     assert all((got - one).abs().max() > 1e-3 for one in logits)
     with pytest.raises(ValueError, match="members must be 1 or more"):
         train_classifier(x, y, hidden=4, members=0, **quiet)
+
+
+def test_aggregation_scale_multiplies_the_aggregated_inputs_penalties_and_keeps_their_edge_shape():
+    from service.pipeline.matching_cost.fused import AGGREGATION_PENALTIES
+    from service.pipeline.sgm import Penalties
+    from training.fusion import aggregation_penalties
+
+    assert aggregation_penalties() == AGGREGATION_PENALTIES  # the shipped cards' and caches' value
+    base, scaled = Penalties(**AGGREGATION_PENALTIES), Penalties(**aggregation_penalties(3.0))
+    assert scaled.p1 == pytest.approx(3 * base.p1) and scaled.p2 == pytest.approx(3 * base.p2)
+    assert scaled == dataclasses.replace(base.with_p2(scaled.p2), p1=scaled.p1)  # alpha, gamma follow P2
+    assert scaled.adaptive and scaled.beta == base.beta
