@@ -15,6 +15,7 @@ from seeds that no validation or evaluation set uses. Run:
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import time
@@ -35,6 +36,7 @@ from service.pipeline.matching_cost.fused import (
     FusedCost,
     FusionSpec,
 )
+from service.pipeline.sgm import Penalties
 from training.data.sample import StereoSample
 
 #: seeds of the generated fusion scenes (the validation sets use 777/778, the held-out aerial
@@ -234,10 +236,9 @@ def scene_samples(
 def aggregation_penalties(scale: float = 1.0) -> dict:
     """The aggregated inputs' SGM penalties (``AGGREGATION_PENALTIES``) with P1 and the adaptive
     P2 (its alpha and gamma) times ``scale``: its edge shape kept."""
-    scaled = dict(AGGREGATION_PENALTIES)
-    for key in ("p1", "p2", "alpha", "gamma"):
-        scaled[key] = round(scaled[key] * scale, 9)
-    return scaled
+    base = Penalties(**AGGREGATION_PENALTIES)
+    scaled = dataclasses.replace(base.with_p2(round(base.p2 * scale, 9)), p1=round(base.p1 * scale, 9))
+    return {key: getattr(scaled, key) for key in AGGREGATION_PENALTIES}  # the card's keys, as shipped
 
 
 def collect(

@@ -37,7 +37,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter, uniform_filter
+from scipy.ndimage import correlate, distance_transform_edt, maximum_filter, minimum_filter, uniform_filter
 
 from service.inference import sessions
 from service.inference.registry import ModelCard, ModelError, no_feature_graph
@@ -64,7 +64,7 @@ EDGE_DISTANCE_CLIP = 16.0
 #: per-pixel context channels (gradient, 5 x 5 deviation, edge distance)
 CONTEXT_CHANNELS = 3
 #: SGM penalties of the aggregated NCC inputs (the NCC pipeline's: Penalties.edge_adaptive(0.4, 1.0, 0.1, 0.3))
-AGGREGATION_PENALTIES = {"p1": 0.4, "p2": 1.0, "adaptive": True, "alpha": 0.1, "beta": 0.1, "gamma": 0.3}
+AGGREGATION_PENALTIES: dict = {"p1": 0.4, "p2": 1.0, "adaptive": True, "alpha": 0.1, "beta": 0.1, "gamma": 0.3}
 #: SGM penalties of the aggregated cosine input (those tuned for the shipped msaff cosine:
 #: Penalties.edge_adaptive(0.4, 2.0, 0.02, 0.1))
 COSINE_AGGREGATION_PENALTIES = {"p1": 0.4, "p2": 2.0, "adaptive": True, "alpha": 0.04, "beta": 0.02, "gamma": 0.2}
@@ -131,6 +131,8 @@ def seam_bytes_of(spec: FusionSpec, strips: int, width: int, band: int) -> int:
     return 2 * 4 * max(0, strips - 1) * aggregated * paths * band * width * 4
 
 
+#: Immerkaer's mask: the difference of two Laplacians, blind to grey planes and ramps
+IMMERKAER_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 #: side (px) of the blocks ``pair_noise`` ranks, and the share of the flattest it averages
 NOISE_BLOCK = 8
 NOISE_FLAT_SHARE = 0.1
@@ -145,14 +147,7 @@ def image_noise(image: np.ndarray, valid: np.ndarray | None = None) -> float:
     h, w = img.shape
     if h < 3 or w < 3:
         return 0.0
-    r = np.abs(
-        img[:-2, :-2]
-        + img[:-2, 2:]
-        + img[2:, :-2]
-        + img[2:, 2:]
-        - 2 * (img[:-2, 1:-1] + img[2:, 1:-1] + img[1:-1, :-2] + img[1:-1, 2:])
-        + 4 * img[1:-1, 1:-1]
-    )
+    r = np.abs(correlate(img, IMMERKAER_MASK)[1:-1, 1:-1])
     ok = np.ones(r.shape, bool) if valid is None else minimum_filter(valid, 3, mode="constant", cval=False)[1:-1, 1:-1]
     b = NOISE_BLOCK
     nh, nw = r.shape[0] // b, r.shape[1] // b
@@ -277,7 +272,8 @@ def cell_inputs(
     pix = cell // k
     band = (cell - pix * k).astype(np.int32)
     channels = context.shape[2]
-    out = np.empty((3 * len(costs) + channels + 3 + int(right_winner is not None), cell.size), np.float32)
+    noise_input = channels > CONTEXT_CHANNELS
+    out = np.empty((input_count(len(costs), right_winner is not None, noise_input), cell.size), np.float32)
     for j, (c, b, m) in enumerate(zip(costs, best, stats.margin, strict=True)):
         np.take(c, cell, out=out[3 * j])
         np.subtract(out[3 * j], np.take(b, pix), out=out[3 * j + 1])
