@@ -15,7 +15,6 @@ from seeds that no validation or evaluation set uses. Run:
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as _dt
 import json
 import time
@@ -236,8 +235,7 @@ def scene_samples(
 def aggregation_penalties(scale: float = 1.0) -> dict:
     """The aggregated inputs' SGM penalties (``AGGREGATION_PENALTIES``) with P1 and the adaptive
     P2 (its alpha and gamma) times ``scale``: its edge shape kept."""
-    base = Penalties(**AGGREGATION_PENALTIES)
-    scaled = dataclasses.replace(base.with_p2(round(base.p2 * scale, 9)), p1=round(base.p1 * scale, 9))
+    scaled = Penalties(**AGGREGATION_PENALTIES).scaled(scale)
     return {key: getattr(scaled, key) for key in AGGREGATION_PENALTIES}  # the card's keys, as shipped
 
 

@@ -286,7 +286,14 @@ def match(
         )
         widest = int(max(views[0].row_band.max(), views[1].row_band.max()))
         out = _match_level(views, config, timings, level_progress, last=i == len(plan) - 1)
-        plan[i] = lvl = replace(lvl, penalties=asdict(pen), widest_band=widest, capped_pixels=capped, strips=out[5])
+        plan[i] = lvl = replace(
+            lvl,
+            penalties=asdict(pen),
+            widest_band=widest,
+            capped_pixels=capped,
+            strips=out[5],
+            aggregation_scale=getattr(cost, "aggregation_scale", None),
+        )
         done += weights[i]
         disp, disp_r = out[0], out[4]
         if trace is not None:

@@ -32,6 +32,10 @@ class Level:
     #: row strips the level was matched in (``MatchConfig.memory_budget_mb``; results do not
     #: depend on them)
     strips: int | None = None
+    #: the fused cost's factor on its aggregated inputs' SGM penalties for this pair (its card's
+    #: ``fusion.noise_adaptive``: above 1 where sensor noise drowns the texture); None for
+    #: other costs
+    aggregation_scale: float | None = None
 
     def as_dict(self) -> dict:
         d = asdict(self)

@@ -96,6 +96,10 @@ class Penalties:
         k = p2 / self.p2 if self.p2 else 1.0
         return replace(self, p2=p2, alpha=round(self.alpha * k, 9), gamma=round(self.gamma * k, 9))
 
+    def scaled(self, k: float) -> Penalties:
+        """These penalties with P1 and P2 times ``k`` (``with_p2``: the edge shape kept)."""
+        return replace(self.with_p2(round(self.p2 * k, 9)), p1=round(self.p1 * k, 9))
+
 
 def _scan_groups(directions: tuple[tuple[int, int], ...]):
     """Group directions by scan order: (transposed, step, [secondary shifts])."""

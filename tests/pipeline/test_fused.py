@@ -186,6 +186,70 @@ def test_a_spec_with_the_noise_input_counts_it_and_round_trips_through_a_card(ca
     assert FusionSpec.from_card(copy).noise_input is True
 
 
+def test_the_noise_ratio_follows_noise_against_texture_and_sets_the_factor():
+    """``noise_ratio`` is the noise over the weaker texture: low on a clean textured pair, rising
+    with added noise, higher on faint texture; ``noise_scale`` is 1, then a ramp, then its max."""
+    from service.pipeline.matching_cost.fused import FusionSpec, noise_ratio, noise_scale
+
+    rng = np.random.default_rng(8)
+    left = _texture(96, 128, 1)
+    right = np.roll(left, -3, axis=1)
+    ratios = []
+    for s in (0.0, 2 / 255, 5 / 255):
+        a = left + rng.normal(0, s, left.shape).astype(np.float32)
+        b = right + rng.normal(0, s, right.shape).astype(np.float32)
+        ratios.append(noise_ratio(a, b))
+    assert ratios[0] < 0.1 and ratios[0] < ratios[1] < ratios[2]
+    faint = 0.5 + 0.1 * (left - 0.5)
+    noise = rng.normal(0, 2 / 255, left.shape).astype(np.float32)
+    assert noise_ratio(faint + noise, np.roll(faint, -3, axis=1) + noise) > ratios[1]
+    entry = {"from": 0.5, "to": 0.7, "max": 3.0}
+    assert noise_scale(10.0, None) == 1.0
+    assert [noise_scale(r, entry) for r in (0.0, 0.5, 0.6, 0.7, 5.0)] == pytest.approx([1, 1, 2, 3, 3])
+    for bad in ({"from": 0.7, "to": 0.5, "max": 3.0}, {"from": 0.5, "to": 0.7, "max": 0.5}, {"from": 0.5}):
+        with pytest.raises(ValueError, match="noise_adaptive"):
+            FusionSpec(census=(5,), aggregated=(0, 1), cosine=False, noise_adaptive=bad)
+
+
+def test_a_noisy_pair_smooths_the_aggregated_inputs_more_and_its_mirror_too(card):
+    """With ``noise_adaptive`` a clean pair keeps the card's aggregation penalties exactly (the
+    same volume as without the entry); a noisy faint pair gets them times the max, and so does
+    its mirrored view; the entry round-trips through the card."""
+    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec, noise_ratio
+    from service.pipeline.sgm import Penalties
+
+    base = FusionSpec.from_card(card)
+    spec = dataclasses.replace(base, noise_adaptive={"from": 0.5, "to": 0.7, "max": 3.0})
+    entry = {**card.card["fusion"], **spec.as_card()}
+    assert FusionSpec.from_card(dataclasses.replace(card, card={**card.card, "fusion": entry})) == spec
+    plain = dataclasses.replace(base, noise_adaptive=None)
+    assert "noise_adaptive" not in plain.as_card()
+    rng = np.random.default_rng(9)
+    left = _texture(48, 80, 2)
+    ok = np.ones(left.shape, bool)
+    lo, hi = np.full(left.shape, 0, np.int32), np.full(left.shape, 8, np.int32)
+    clean = FusedCost(card, spec=spec)
+    clean.prepare(left, np.roll(left, -4, axis=1), ok, ok)
+    assert clean.aggregation_scale == 1.0
+    assert [p for _, p in clean._aggregated()] == [Penalties(**spec.penalties)] * len(spec.aggregated)
+    without = FusedCost(card, spec=plain)
+    without.prepare(left, np.roll(left, -4, axis=1), ok, ok)
+    np.testing.assert_array_equal(clean.volume(slice(0, 48), lo, hi).cost, without.volume(slice(0, 48), lo, hi).cost)
+    faint = (0.5 + 0.05 * (left - 0.5) + rng.normal(0, 3 / 255, left.shape)).astype(np.float32)
+    faint_r = (np.roll(0.5 + 0.05 * (left - 0.5), -4, axis=1) + rng.normal(0, 3 / 255, left.shape)).astype(np.float32)
+    assert noise_ratio(faint, faint_r) > 0.7
+    noisy = FusedCost(card, spec=spec)
+    noisy.prepare(faint, faint_r, ok, ok)
+    assert noisy.aggregation_scale == 3.0
+    expected = Penalties(**spec.penalties).scaled(3.0)
+    assert [p for _, p in noisy._aggregated()] == [expected] * len(spec.aggregated)
+    assert expected.p1 == pytest.approx(3 * spec.penalties["p1"])
+    assert expected.p2 == pytest.approx(3 * spec.penalties["p2"])
+    mirror = noisy.mirror()
+    mirror.prepare(faint_r[:, ::-1], faint[:, ::-1], ok, ok)
+    assert mirror.aggregation_scale == 3.0
+
+
 def _texture(h, w, seed=0):
     from scipy.ndimage import gaussian_filter
 

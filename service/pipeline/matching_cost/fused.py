@@ -167,6 +167,42 @@ def pair_noise(left: np.ndarray, right: np.ndarray, left_valid=None, right_valid
     return 0.5 * (image_noise(left, left_valid) + image_noise(right, right_valid))
 
 
+#: the percentile of the left view's 5 x 5 grey deviation that ``noise_ratio`` divides by
+NOISE_TEXTURE_PERCENTILE = 25.0
+
+
+def grey_deviation(image: np.ndarray) -> np.ndarray:
+    """(H, W) float32 standard deviation of the grey over 5 x 5 (reflected at the borders)."""
+    img = image.astype(np.float32, copy=False)
+    mean = uniform_filter(img, 5, mode="reflect")
+    return np.sqrt(np.maximum(uniform_filter(img * img, 5, mode="reflect") - mean * mean, 0.0))
+
+
+def noise_ratio(left: np.ndarray, right: np.ndarray, left_valid=None, right_valid=None) -> float:
+    """How far sensor noise drowns a pair's texture: ``pair_noise`` over the
+    ``NOISE_TEXTURE_PERCENTILE``-th percentile of the left view's ``grey_deviation`` at its valid
+    pixels (0 when the pair has no noise or no valid pixel; inf on a noisy flat image)."""
+    noise = pair_noise(left, right, left_valid, right_valid)
+    dev = grey_deviation(left)
+    if left_valid is not None:
+        dev = dev[left_valid]
+    if noise <= 0 or dev.size == 0:
+        return 0.0
+    texture = float(np.percentile(dev, NOISE_TEXTURE_PERCENTILE))
+    return noise / texture if texture > 0 else float("inf")
+
+
+def noise_scale(ratio: float, adaptive: dict | None) -> float:
+    """The factor on the aggregated inputs' SGM penalties for a pair of ``noise_ratio`` ``ratio``:
+    1 up to ``adaptive["from"]``, rising linearly to ``adaptive["max"]`` at ``adaptive["to"]``
+    and kept there (the card's ``fusion.noise_adaptive``; None: always 1)."""
+    if not adaptive:
+        return 1.0
+    lo, hi, top = float(adaptive["from"]), float(adaptive["to"]), float(adaptive["max"])
+    share = min(max((ratio - lo) / (hi - lo), 0.0), 1.0)
+    return 1.0 + (top - 1.0) * share
+
+
 def context_features(image: np.ndarray, noise: float | None = None) -> np.ndarray:
     """(H, W, 3) float32 per-pixel context of a grey image in about 0..1: gradient magnitude,
     5 x 5 standard deviation, distance to the nearest strong edge / ``EDGE_DISTANCE_CLIP``; with
@@ -179,8 +215,7 @@ def context_features(image: np.ndarray, noise: float | None = None) -> np.ndarra
     gx[:, 1:-1] = 0.5 * (img[:, 2:] - img[:, :-2])
     gy[1:-1] = 0.5 * (img[2:] - img[:-2])
     grad = np.hypot(gx, gy)
-    mean = uniform_filter(img, 5, mode="reflect")
-    std = np.sqrt(np.maximum(uniform_filter(img * img, 5, mode="reflect") - mean * mean, 0.0))
+    std = grey_deviation(img)
     edges = grad > EDGE_THRESHOLD / 2  # central difference: half the step
     if edges.any():
         dist = distance_transform_edt(~edges).astype(np.float32)
@@ -371,6 +406,9 @@ class FusionSpec:
     #: one more context input per pixel: the share of its 5 x 5 grey deviation the pair's noise
     #: explains (``context_features``)
     noise_input: bool = False
+    #: the aggregated inputs' penalties follow the pair's ``noise_ratio`` (``noise_scale``:
+    #: ``{"from": r0, "to": r1, "max": s}``); None: as given whatever the pair
+    noise_adaptive: dict | None = None
 
     def __post_init__(self) -> None:
         for w in self.census:
@@ -385,6 +423,10 @@ class FusionSpec:
             raise ValueError("aggregate_cosine and cross_check read the cosine, which this spec leaves out")
         if not self.cosine and not self.aggregated:
             raise ValueError("a spec without the cosine needs an aggregated NCC (its winner ranges and pruning)")
+        if self.noise_adaptive is not None:
+            a = self.noise_adaptive
+            if set(a) != {"from", "to", "max"} or not (0 <= a["from"] < a["to"] and a["max"] >= 1):
+                raise ValueError(f"noise_adaptive must be {{from, to, max}} with 0 <= from < to and max >= 1, not {a}")
 
     @classmethod
     def from_card(cls, card: ModelCard) -> FusionSpec:
@@ -404,6 +446,7 @@ class FusionSpec:
             range_window=int(entry.get("range_window", RANGE_WINDOW)),
             cosine=card.fusion_reads_features,
             noise_input=bool(entry.get("noise_input", False)),
+            noise_adaptive=dict(entry["noise_adaptive"]) if entry.get("noise_adaptive") else None,
         )
 
     @property
@@ -441,6 +484,7 @@ class FusionSpec:
             "cosine": self.cosine,
             # only when set, so that the cards and sample caches written before it still match
             **({"noise_input": True} if self.noise_input else {}),
+            **({"noise_adaptive": dict(self.noise_adaptive)} if self.noise_adaptive else {}),
             "inputs": self.inputs,
         }
 
@@ -485,6 +529,8 @@ class FusedCost(MatchingCost):
         self.source = mirrored_of  # the left view's cost, whose context images this one mirrors
         self.bytes_per_cell, self.bytes_per_pixel = strip_bytes_of(self.spec)
         self.states: SeamStore | None = None
+        #: the factor on the aggregated inputs' penalties for the prepared pair (``noise_scale``)
+        self.aggregation_scale = 1.0
         self.level_lo: np.ndarray | None = None
         self.level_hi: np.ndarray | None = None
 
@@ -515,10 +561,14 @@ class FusedCost(MatchingCost):
             c.prepare(left, right, left_valid, right_valid)
         self.guide = left.astype(np.float32, copy=False)
         if self.source is None:
+            if self.spec.noise_adaptive:
+                ratio = noise_ratio(left, right, left_valid, right_valid)
+                self.aggregation_scale = noise_scale(ratio, self.spec.noise_adaptive)
             noise = pair_noise(left, right, left_valid, right_valid) if self.spec.noise_input else None
             self.context = context_features(left, noise)
             self.right_context = context_features(right, noise)
         else:  # the mirrored pair: the left view's context images, mirrored (the features are symmetric)
+            self.aggregation_scale = self.source.aggregation_scale
             self.context = self.source.right_context[:, ::-1]
             self.right_context = self.source.context[:, ::-1]
         self.right_edge = self.right_context[:, :, 2]
@@ -526,7 +576,10 @@ class FusedCost(MatchingCost):
     def _aggregated(self) -> list[tuple[int | None, Penalties]]:
         """The aggregated inputs in order: (index into the raw costs, or None for the cosine;
         their penalties)."""
-        todo: list[tuple[int | None, Penalties]] = [(i, Penalties(**self.spec.penalties)) for i in self.spec.aggregated]
+        ncc = Penalties(**self.spec.penalties)
+        if self.aggregation_scale != 1.0:
+            ncc = ncc.scaled(self.aggregation_scale)
+        todo: list[tuple[int | None, Penalties]] = [(i, ncc) for i in self.spec.aggregated]
         if self.spec.aggregate_cosine:
             todo.append((None, Penalties(**self.spec.cosine_penalties)))
         return todo
