@@ -1,8 +1,8 @@
 """Measure (and record) the fused cost's noise-adaptive aggregation: the aggregated inputs' SGM
 penalties times a factor that follows the pair's noise against its texture.
 
-``fused.noise_ratio`` is the pair's sensor noise (``pair_noise``) over the 25th percentile of the
-left view's 5 x 5 grey deviation; ``fused.noise_scale`` maps it to the factor: 1 up to ``--from``,
+``noise.noise_ratio`` is the pair's sensor noise (``pair_noise``) over the 25th percentile of the
+left view's 5 x 5 grey deviation; ``noise.noise_scale`` maps it to the factor: 1 up to ``--from``,
 rising linearly to ``--max`` at ``--to``. The run prints, without reading cones:
 
 1. the ratio and the factor of every clean pair at hand: tsukuba, venus, teddy, the generated
@@ -41,7 +41,7 @@ from service.inference import registry
 from service.io import middlebury
 from service.io.images import normalise, read_image, to_grey
 from service.pipeline.matcher import match
-from service.pipeline.matching_cost.fused import noise_ratio, noise_scale
+from service.pipeline.noise import check_ramp, noise_ratio, noise_scale
 
 #: the Middlebury scenes it reads (cones stays out: our held-out real pair)
 SCENES = ("tsukuba", "venus", "teddy")
@@ -141,7 +141,7 @@ def main() -> None:
     ap.add_argument("--write-card", action="store_true", help="record the entry in the model's card")
     args = ap.parse_args()
     entry = {"from": args.lo, "to": args.hi, "max": args.top}
-    noise_scale(0.0, entry)  # the same checks as the card's
+    check_ramp(entry)
 
     print(f"1. clean pairs: noise ratio and factor of {entry}")
     raised = []

@@ -10,6 +10,7 @@
 - ``disparity``: winner-take-all and sub-pixel refinement
 - ``validation``: left-right check and occlusion
 - ``filters``: median filter
+- ``noise``: a pair's sensor noise against its texture, and the penalty factor it calls for
 - ``matcher``: the multi-resolution driver (row strips bound the strip work) and ``MatchConfig``,
   which checks itself when built
 

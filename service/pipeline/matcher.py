@@ -30,6 +30,7 @@ from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
 from service.pipeline.intervals import interval_dtype, propagate
+from service.pipeline.noise import check_ramp, noise_ratio, noise_scale
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, PathState, Penalties, aggregate_blocks, vertical_states
 from service.pipeline.validation import fill_invalid, left_right_check
@@ -39,6 +40,10 @@ Progress = Callable[[float, str], None]
 
 #: NCC levels' penalties, tuned on the four Middlebury pairs for the NCC cost
 NCC_PENALTIES = Penalties.edge_adaptive(p1=0.4, p2=1.0, beta=0.1, floor=0.3)
+#: an NCC full-resolution level's penalty factor against its pair's ``noise.noise_ratio``
+#: (``noise.noise_scale``): 1 on every clean pair at hand, up to ``max`` where noise drowns the
+#: texture (README, "Noise-adaptive aggregation")
+NCC_NOISE_ADAPTIVE = {"from": 0.55, "to": 0.75, "max": 4.0}
 #: learned levels' penalties for a model whose card records none (the NCC values)
 UNTUNED_LEARNED_PENALTIES = NCC_PENALTIES
 #: occlusion threshold of a learned similarity whose card records none
@@ -82,6 +87,10 @@ class MatchConfig:
     fine_window: int = 3
     fine_from: int = 2
     penalties: Penalties = field(default_factory=lambda: NCC_PENALTIES)
+    #: an NCC full-resolution level's penalties times ``noise.noise_scale`` of its pair's
+    #: ``noise.noise_ratio`` under this ramp ({"from", "to", "max"}; None: as given whatever the
+    #: pair); coarser levels, where downsampling averages the noise, keep theirs
+    ncc_noise_adaptive: dict | None = field(default_factory=lambda: dict(NCC_NOISE_ADAPTIVE))
     #: penalties at the levels that use a learned cost; None: those tuned for the model and its
     #: similarity, recorded in its card (``sgm``), else ``UNTUNED_LEARNED_PENALTIES``
     learned_penalties: Penalties | None = None
@@ -179,6 +188,11 @@ class MatchConfig:
         for name in ("wm_sigma_grey", "wm_sigma_px"):
             if not getattr(self, name) > 0:
                 problems.append((name, f"{name} must be greater than 0, not {getattr(self, name)}"))
+        if self.ncc_noise_adaptive is not None:
+            try:
+                check_ramp(self.ncc_noise_adaptive)
+            except ValueError as e:
+                problems.append(("ncc_noise_adaptive", f"ncc_noise_adaptive: {e}"))
         if problems:
             raise ConfigError([FieldError(f, m) for f, m in problems])
 
@@ -278,7 +292,10 @@ def match(
             if progress:
                 progress(_done + weights[_i] * f, f"level {_index} {stage}")
 
-        pen = _penalties(config, lvl.matcher, cost)
+        noise_factor = 1.0
+        if lvl.matcher == "ncc" and lvl.index == 0 and config.ncc_noise_adaptive:
+            noise_factor = noise_scale(noise_ratio(img_l, img_r, ok_l, ok_r), config.ncc_noise_adaptive)
+        pen = _penalties(config, lvl.matcher, cost, noise_factor)
         tau = 0.0 if lvl.matcher == "ncc" else _occlusion_similarity(config, cost)
         views = (
             _View(cost, img_l, img_r, ok_l, lo, hi, pen, tau),
@@ -315,12 +332,16 @@ def learned_level_set(config: MatchConfig) -> set[int]:
     return set(range(config.fine_from + 1))
 
 
-def _penalties(config: MatchConfig, matcher: str, cost: matching_cost.MatchingCost) -> Penalties:
-    """The SGM penalties of a level: the configured NCC ones, or for a learned cost the configured
-    ones, else those tuned for the model (its card), else the untuned default; then the
-    config's P1, P2 and P2-mode overrides."""
+def _penalties(
+    config: MatchConfig, matcher: str, cost: matching_cost.MatchingCost, noise_factor: float = 1.0
+) -> Penalties:
+    """The SGM penalties of a level: the configured NCC ones (times ``noise_factor``), or for a
+    learned cost the configured ones, else those tuned for the model (its card), else the untuned
+    default; then the config's P1, P2 and P2-mode overrides."""
     if matcher == "ncc":
         pen = config.penalties
+        if noise_factor != 1.0:
+            pen = pen.scaled(noise_factor)
     elif config.learned_penalties is not None:
         pen = config.learned_penalties
     else:

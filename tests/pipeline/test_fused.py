@@ -140,7 +140,7 @@ def test_context_features_are_bounded_and_find_edges():
 def test_image_noise_reads_added_noise_and_not_texture():
     """On a flat image the estimate follows the added noise (a quarter low: it keeps the flattest
     blocks); strong texture beside a flat half does not raise it; nodata pixels play no part."""
-    from service.pipeline.matching_cost.fused import image_noise, pair_noise
+    from service.pipeline.noise import image_noise, pair_noise
 
     rng = np.random.default_rng(3)
     flat = np.full((160, 240), 0.5, np.float32)
@@ -189,7 +189,8 @@ def test_a_spec_with_the_noise_input_counts_it_and_round_trips_through_a_card(ca
 def test_the_noise_ratio_follows_noise_against_texture_and_sets_the_factor():
     """``noise_ratio`` is the noise over the weaker texture: low on a clean textured pair, rising
     with added noise, higher on faint texture; ``noise_scale`` is 1, then a ramp, then its max."""
-    from service.pipeline.matching_cost.fused import FusionSpec, noise_ratio, noise_scale
+    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.noise import noise_ratio, noise_scale
 
     rng = np.random.default_rng(8)
     left = _texture(96, 128, 1)
@@ -215,7 +216,8 @@ def test_a_noisy_pair_smooths_the_aggregated_inputs_more_and_its_mirror_too(card
     """With ``noise_adaptive`` a clean pair keeps the card's aggregation penalties exactly (the
     same volume as without the entry); a noisy faint pair gets them times the max, and so does
     its mirrored view; the entry round-trips through the card."""
-    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec, noise_ratio
+    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+    from service.pipeline.noise import noise_ratio
     from service.pipeline.sgm import Penalties
 
     base = FusionSpec.from_card(card)

@@ -84,6 +84,41 @@ def test_view_threads_is_checked():
         MatchConfig(view_threads="yes")  # type: ignore[arg-type]
 
 
+def test_a_noisy_pair_raises_the_full_resolution_ncc_penalties_only(scene, result):
+    """Level 0 runs with ``NCC_PENALTIES`` times its pair's factor, coarser levels with their
+    own: where noise drowns a faint texture the ramp's largest; 1 on a smooth texture. The
+    stereogram's pixel-wise random dots read as noise to the estimator (factor above 1), and
+    its accuracy stays (``test_random_dots_accuracy``). A bad ramp is refused."""
+    from dataclasses import asdict
+
+    from scipy.ndimage import gaussian_filter
+
+    from service.pipeline.matcher import NCC_NOISE_ADAPTIVE, NCC_PENALTIES, ConfigError
+    from service.pipeline.noise import noise_ratio, noise_scale
+
+    def factors(r):
+        assert r.levels[-1].index == 0 and len(r.levels) >= 2
+        assert all(lvl.penalties == asdict(NCC_PENALTIES) for lvl in r.levels[:-1])
+        return r.levels[-1].penalties["p1"] / NCC_PENALTIES.p1
+
+    dots = noise_scale(noise_ratio(scene.left, scene.right), NCC_NOISE_ADAPTIVE)
+    assert dots > 1 and factors(result) == pytest.approx(dots)
+    assert result.levels[-1].penalties == asdict(NCC_PENALTIES.scaled(dots))
+    smooth_l, smooth_r = (gaussian_filter(v, 1.5) for v in (scene.left, scene.right))
+    assert noise_ratio(smooth_l, smooth_r) < NCC_NOISE_ADAPTIVE["from"]
+    assert factors(match(smooth_l, smooth_r, -16, 20)) == 1.0
+    rng = np.random.default_rng(4)
+    faint_l, faint_r = (
+        (0.5 + 0.05 * (v - 0.5) + rng.normal(0, 3 / 255, v.shape)).astype(np.float32) for v in (smooth_l, smooth_r)
+    )
+    assert noise_ratio(faint_l, faint_r) > NCC_NOISE_ADAPTIVE["to"]
+    assert factors(match(faint_l, faint_r, -16, 20)) == pytest.approx(NCC_NOISE_ADAPTIVE["max"])
+    off = match(faint_l, faint_r, -16, 20, config=MatchConfig(ncc_noise_adaptive=None))
+    assert factors(off) == 1.0
+    with pytest.raises(ConfigError, match="ncc_noise_adaptive"):
+        MatchConfig(ncc_noise_adaptive={"from": 0.8, "to": 0.5, "max": 2.0})
+
+
 def test_interval_propagation_keeps_the_truth():
     """On smooth scenes the true disparity stays inside every level's interval."""
     for seed in range(3):

@@ -14,7 +14,7 @@ the feature network never runs; ``FusionSpec``):
 and per pixel of the left view: the grey gradient magnitude, the grey standard deviation over
 5 x 5 and the distance to the nearest strong grey edge (clipped at ``EDGE_DISTANCE_CLIP`` px,
 divided by it), and where the spec asks (``FusionSpec.noise_input``) the share of that standard
-deviation the pair's sensor noise explains (``pair_noise``); per cell, its place between the
+deviation the pair's sensor noise explains (``noise.pair_noise``); per cell, its place between the
 lowest and highest cosine winners nearby and the right image's edge distance at x - d
 (``fusion_inputs``). The classifier is an ONNX graph
 shipped with the model (``fusion`` in its card); it reads ``inputs`` (F, N) float32 (one input
@@ -37,7 +37,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import correlate, distance_transform_edt, maximum_filter, minimum_filter, uniform_filter
+from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
 
 from service.inference import sessions
 from service.inference.registry import ModelCard, ModelError, no_feature_graph
@@ -45,6 +45,7 @@ from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.census import Census, check_window
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
+from service.pipeline.noise import check_ramp, grey_deviation, noise_ratio, noise_scale, pair_noise
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
 from service.pipeline.volume import (
@@ -129,78 +130,6 @@ def seam_bytes_of(spec: FusionSpec, strips: int, width: int, band: int) -> int:
     aggregated = len(spec.aggregated) + int(spec.aggregate_cosine)
     paths = 3 if spec.directions == 8 else 1
     return 2 * 4 * max(0, strips - 1) * aggregated * paths * band * width * 4
-
-
-#: Immerkaer's mask: the difference of two Laplacians, blind to grey planes and ramps
-IMMERKAER_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
-#: side (px) of the blocks ``pair_noise`` ranks, and the share of the flattest it averages
-NOISE_BLOCK = 8
-NOISE_FLAT_SHARE = 0.1
-
-
-def image_noise(image: np.ndarray, valid: np.ndarray | None = None) -> float:
-    """Sensor noise of a grey image (its standard deviation, in the image's grey units), after
-    Immerkaer (1996): the mean absolute response to the Laplacian-difference mask, times
-    sqrt(pi / 2) / 6, over the flattest ``NOISE_FLAT_SHARE`` of the ``NOISE_BLOCK`` px blocks
-    whose pixels are all valid (texture leaks into the others); 0 when no block is."""
-    img = image.astype(np.float32, copy=False)
-    h, w = img.shape
-    if h < 3 or w < 3:
-        return 0.0
-    r = np.abs(correlate(img, IMMERKAER_MASK)[1:-1, 1:-1])
-    ok = np.ones(r.shape, bool) if valid is None else minimum_filter(valid, 3, mode="constant", cval=False)[1:-1, 1:-1]
-    b = NOISE_BLOCK
-    nh, nw = r.shape[0] // b, r.shape[1] // b
-    if nh == 0 or nw == 0:
-        return 0.0
-    blocks = r[: nh * b, : nw * b].reshape(nh, b, nw, b).mean(axis=(1, 3))
-    full = ok[: nh * b, : nw * b].reshape(nh, b, nw, b).all(axis=(1, 3))
-    values = np.sort(blocks[full])
-    if values.size == 0:
-        return 0.0
-    flat = values[: max(1, int(NOISE_FLAT_SHARE * values.size))]
-    return float(np.sqrt(np.pi / 2) / 6 * flat.mean())
-
-
-def pair_noise(left: np.ndarray, right: np.ndarray, left_valid=None, right_valid=None) -> float:
-    """``image_noise`` of a pair: the mean of its views' (the same for the pair and its mirror)."""
-    return 0.5 * (image_noise(left, left_valid) + image_noise(right, right_valid))
-
-
-#: the percentile of the left view's 5 x 5 grey deviation that ``noise_ratio`` divides by
-NOISE_TEXTURE_PERCENTILE = 25.0
-
-
-def grey_deviation(image: np.ndarray) -> np.ndarray:
-    """(H, W) float32 standard deviation of the grey over 5 x 5 (reflected at the borders)."""
-    img = image.astype(np.float32, copy=False)
-    mean = uniform_filter(img, 5, mode="reflect")
-    return np.sqrt(np.maximum(uniform_filter(img * img, 5, mode="reflect") - mean * mean, 0.0))
-
-
-def noise_ratio(left: np.ndarray, right: np.ndarray, left_valid=None, right_valid=None) -> float:
-    """How far sensor noise drowns a pair's texture: ``pair_noise`` over the
-    ``NOISE_TEXTURE_PERCENTILE``-th percentile of the left view's ``grey_deviation`` at its valid
-    pixels (0 when the pair has no noise or no valid pixel; inf on a noisy flat image)."""
-    noise = pair_noise(left, right, left_valid, right_valid)
-    dev = grey_deviation(left)
-    if left_valid is not None:
-        dev = dev[left_valid]
-    if noise <= 0 or dev.size == 0:
-        return 0.0
-    texture = float(np.percentile(dev, NOISE_TEXTURE_PERCENTILE))
-    return noise / texture if texture > 0 else float("inf")
-
-
-def noise_scale(ratio: float, adaptive: dict | None) -> float:
-    """The factor on the aggregated inputs' SGM penalties for a pair of ``noise_ratio`` ``ratio``:
-    1 up to ``adaptive["from"]``, rising linearly to ``adaptive["max"]`` at ``adaptive["to"]``
-    and kept there (the card's ``fusion.noise_adaptive``; None: always 1)."""
-    if not adaptive:
-        return 1.0
-    lo, hi, top = float(adaptive["from"]), float(adaptive["to"]), float(adaptive["max"])
-    share = min(max((ratio - lo) / (hi - lo), 0.0), 1.0)
-    return 1.0 + (top - 1.0) * share
 
 
 def context_features(image: np.ndarray, noise: float | None = None) -> np.ndarray:
@@ -424,9 +353,10 @@ class FusionSpec:
         if not self.cosine and not self.aggregated:
             raise ValueError("a spec without the cosine needs an aggregated NCC (its winner ranges and pruning)")
         if self.noise_adaptive is not None:
-            a = self.noise_adaptive
-            if set(a) != {"from", "to", "max"} or not (0 <= a["from"] < a["to"] and a["max"] >= 1):
-                raise ValueError(f"noise_adaptive must be {{from, to, max}} with 0 <= from < to and max >= 1, not {a}")
+            try:
+                check_ramp(self.noise_adaptive)
+            except ValueError as e:
+                raise ValueError(f"noise_adaptive: {e}") from None
 
     @classmethod
     def from_card(cls, card: ModelCard) -> FusionSpec:
