@@ -153,6 +153,20 @@ def main(argv: list[str] | None = None) -> int:
         help="more generated scenes with clipped shadows and highlights (flat regions)",
     )
     fu.add_argument(
+        "--noisy",
+        type=int,
+        default=0,
+        help="more warped scenes with Gaussian noise of 2-5 grey levels in both views",
+    )
+    fu.add_argument(
+        "--noise-adaptive",
+        nargs=3,
+        type=float,
+        metavar=("FROM", "TO", "MAX"),
+        help="the aggregated inputs' penalties follow the pair's noise ratio: factor 1 up to FROM, MAX from TO "
+        "(the card's fusion.noise_adaptive; in training as at inference)",
+    )
+    fu.add_argument(
         "--steep",
         type=int,
         default=0,
@@ -288,6 +302,13 @@ def main(argv: list[str] | None = None) -> int:
         scenes = tuple(args.middlebury_scenes) if args.middlebury_scenes is not None else MIDDLEBURY_TRAINING
         if not args.aggregation_scale > 0:
             ap.error(f"--aggregation-scale must be positive, not {args.aggregation_scale}")
+        if args.noise_adaptive is not None:
+            from service.pipeline.noise import check_ramp
+
+            try:
+                check_ramp(dict(zip(("from", "to", "max"), args.noise_adaptive, strict=True)))
+            except ValueError as exc:
+                ap.error(f"--noise-adaptive: {exc}")
         try:
             check_middlebury_scenes(scenes)
         except ValueError as exc:
@@ -325,6 +346,8 @@ def main(argv: list[str] | None = None) -> int:
             pseudo_pixels=args.pseudo_pixels,
             steps=args.steps,
             members=args.members,
+            noisy=args.noisy,
+            noise_adaptive=tuple(args.noise_adaptive) if args.noise_adaptive else None,
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

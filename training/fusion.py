@@ -15,6 +15,7 @@ from seeds that no validation or evaluation set uses. Run:
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import time
@@ -47,6 +48,10 @@ SEED_SATURATED = 4105
 #: seed of the steep scenes (``steep_scenes``: floors and slanted layers); 4106 is the saturated
 #: scenes' tone curves
 SEED_STEEP = 4107
+#: seed of the noisy scenes (``noisy_scenes``: warped photographs with sensor noise)
+SEED_NOISY = 4108
+#: the noisy scenes' Gaussian noise in both views (grey levels of 255, drawn per scene)
+NOISY_LEVELS = (2.0, 5.0)
 #: the steep scenes' floors rise this fast towards the image bottom (px of disparity per row)
 #: and their layers slant up to ``STEEP_SLANT`` px per px
 STEEP_FLOOR = (0.3, 1.0)
@@ -127,6 +132,22 @@ def steep_scenes(count: int, size: tuple[int, int] = (256, 384)) -> list[StereoS
 
     rng = np.random.default_rng(SEED_STEEP)
     return [warped_scene(rng, size, slant=STEEP_SLANT, floor=STEEP_FLOOR) for _ in range(count)]
+
+
+def noisy_scenes(count: int, size: tuple[int, int] = (256, 384)) -> list[StereoSample]:
+    """``count`` warped photographs with Gaussian noise of ``NOISY_LEVELS`` grey levels in both
+    views, drawn independently: pairs whose noise drowns part of the texture, where the fused
+    cost's aggregated inputs smooth more (``FusionSpec.noise_adaptive``)."""
+    from training.data.warping import warped_scene
+
+    rng = np.random.default_rng(SEED_NOISY)
+    out = []
+    for _ in range(count):
+        s = warped_scene(rng, size)
+        level = rng.uniform(*NOISY_LEVELS) / 255.0
+        noisy = [np.clip(v + rng.normal(0.0, level, v.shape), 0.0, 1.0).astype(np.float32) for v in (s.left, s.right)]
+        out.append(dataclasses.replace(s, left=noisy[0], right=noisy[1]))
+    return out
 
 
 def _level_truth(disp: np.ndarray, occluded: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
@@ -252,13 +273,15 @@ def collect(
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
     steep: int = 0,
+    noisy: int = 0,
     log=print,
 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Classifier samples of the Middlebury training scenes, ``scenes`` generated ones and
     ``extra`` (pseudo-labelled pairs, NaN where unlabelled; ``extra_pixels`` each, default
     ``pixels``), with their names; ``saturated`` more generated scenes with clipped tones
     (``saturated_scenes``, ``pixels`` each); ``steep`` more with floors and steep slants
-    (``steep_scenes``, ``pixels`` each); ``middlebury_scenes`` (default all three) leaves
+    (``steep_scenes``, ``pixels`` each); ``noisy`` more with sensor noise (``noisy_scenes``,
+    ``pixels`` each); ``middlebury_scenes`` (default all three) leaves
     a training scene out, so that it measures the classifier on a real pair it never saw."""
     samples: list[StereoSample] = []
     names: list[str] = []
@@ -282,6 +305,9 @@ def collect(
     if steep:
         samples += steep_scenes(steep)
         names.append(f"generated steep warped seed {SEED_STEEP} x {steep}")
+    if noisy:
+        samples += noisy_scenes(noisy)
+        names.append(f"generated noisy warped seed {SEED_NOISY} x {noisy}")
     samples += list(extra)
     names += [s.source for s in extra]
     xs, ys = [], []
@@ -314,6 +340,7 @@ class _Sampling(TypedDict):
     saturated: int
     middlebury_scenes: Sequence[str]
     steep: int
+    noisy: int
 
 
 def sample_recipe(
@@ -329,11 +356,13 @@ def sample_recipe(
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
     steep: int = 0,
     weak: Sequence[registry.ModelCard] = (),
+    noisy: int = 0,
 ) -> dict:
     """What a collection of samples depends on (``collect``'s arguments and the SHA-256 of the
     feature graph and of the ``weak`` ones), as recorded in a ``--cache`` file. The sampling
     seed is not part of it: a cache drawn with another seed is another draw of the same recipe.
-    ``steep`` is recorded only when used, so that caches drawn before it existed still match."""
+    ``steep`` and ``noisy`` are recorded only when used, so that caches drawn before they existed
+    still match."""
     recipe = {
         "features_sha256": card.features_sha256,
         "inputs": spec.as_card(),
@@ -348,6 +377,8 @@ def sample_recipe(
     }
     if steep:
         recipe["steep"] = steep
+    if noisy:
+        recipe["noisy"] = noisy
     return recipe
 
 
@@ -590,6 +621,8 @@ def fuse(
     pseudo: Sequence[str | Path] = (),
     pseudo_pixels: int | None = None,
     members: int = 1,
+    noisy: int = 0,
+    noise_adaptive: tuple[float, float, float] | None = None,
     log=print,
 ) -> dict:
     """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
@@ -610,6 +643,7 @@ def fuse(
         cosine=cosine,
         noise_input=noise_input,
         penalties=aggregation_penalties(aggregation_scale),
+        noise_adaptive=dict(zip(("from", "to", "max"), noise_adaptive, strict=True)) if noise_adaptive else None,
     )
     command = (
         f"python -m training fuse --model {model_name} --scenes {scenes} "
@@ -629,6 +663,8 @@ def fuse(
         + (f" --schedule {schedule}" if schedule != "step" else "")
         + (f" --saturated {saturated}" if saturated else "")
         + (f" --steep {steep}" if steep else "")
+        + (f" --noisy {noisy}" if noisy else "")
+        + (" --noise-adaptive " + " ".join(f"{v:g}" for v in noise_adaptive) if noise_adaptive else "")
         + (f" --range-window {range_window}" if range_window != RANGE_WINDOW else "")
         + ("" if cosine else " --without-cosine")
         + (f" --weak-features {' '.join(map(str, weak_features))}" if weak_features else "")
@@ -665,6 +701,7 @@ def fuse(
         extra=extra,
         extra_pixels=pseudo_pixels,
         members=members,
+        noisy=noisy,
         log=log,
     )
 
@@ -715,6 +752,7 @@ def fit(
     steps: int | None = None,
     steep: int = 0,
     members: int = 1,
+    noisy: int = 0,
     log=print,
 ) -> dict:
     """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
@@ -728,7 +766,7 @@ def fit(
     check_middlebury_scenes(middlebury_scenes)
     check_steps(steps)
     check_members(members)
-    for what, count in (("scenes", scenes), ("saturated", saturated), ("steep", steep)):
+    for what, count in (("scenes", scenes), ("saturated", saturated), ("steep", steep), ("noisy", noisy)):
         if count < 0:
             raise ValueError(f"{what} must be 0 or more scenes, not {count}")
     import torch
@@ -752,6 +790,7 @@ def fit(
         "saturated": saturated,
         "middlebury_scenes": middlebury_scenes,
         "steep": steep,
+        "noisy": noisy,
     }
     recipe = sample_recipe(card, weak=weak, **sampling)
     if cache and Path(cache).is_file():

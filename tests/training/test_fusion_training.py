@@ -129,6 +129,8 @@ def test_fit_checks_its_recipe_before_any_work(tmp_path):
         fit(*args, middlebury_scenes=("cones",))
     with pytest.raises(ValueError, match="steep must be 0 or more"):
         fit(*args, steep=-1)
+    with pytest.raises(ValueError, match="noisy must be 0 or more"):
+        fit(*args, noisy=-1)
 
 
 def test_sample_cache_refuses_another_recipe(tmp_path):
@@ -230,3 +232,43 @@ def test_aggregation_scale_multiplies_the_aggregated_inputs_penalties_and_keeps_
     assert scaled.p1 == pytest.approx(3 * base.p1) and scaled.p2 == pytest.approx(3 * base.p2)
     assert scaled == dataclasses.replace(base.with_p2(scaled.p2), p1=scaled.p1)  # alpha, gamma follow P2
     assert scaled.adaptive and scaled.beta == base.beta
+
+
+def test_noisy_scenes_carry_their_noise_and_the_recipe_records_them_only_when_used():
+    """The noisy scenes are the warped photographs of their seed with 2 to 5 grey levels of
+    independent noise in each view (Immerkaer's estimate reads it about a quarter low on flat
+    blocks, so the bounds are loose), the same on every call; ``noisy`` joins a cache's recipe
+    only when used, so the caches drawn before it still match."""
+    from service.pipeline.noise import image_noise
+    from training.fusion import NOISY_LEVELS, noisy_scenes, sample_recipe
+
+    a, b = noisy_scenes(3, size=(96, 128)), noisy_scenes(3, size=(96, 128))
+    for s, t in zip(a, b, strict=True):
+        assert np.array_equal(s.left, t.left) and np.array_equal(s.right, t.right)
+        assert s.source == "warped" and s.left.dtype == np.float32
+        assert 0.0 <= s.left.min() and s.left.max() <= 1.0
+        sigma = 255 * image_noise(s.left)
+        assert 0.5 * NOISY_LEVELS[0] < sigma < 1.2 * NOISY_LEVELS[1]
+        assert not np.array_equal(s.left - s.right, np.zeros_like(s.left))
+
+    class _Card:
+        features_sha256 = "ab"
+
+    from service.pipeline.matching_cost.fused import FusionSpec
+
+    spec = FusionSpec(census=(5,), aggregated=(0, 1), cosine=False)
+    plain = sample_recipe(_Card(), spec, None, 2, 10)  # type: ignore[arg-type]
+    assert "noisy" not in plain and sample_recipe(_Card(), spec, None, 2, 10, noisy=4)["noisy"] == 4  # type: ignore[arg-type]
+
+
+def test_fuse_refuses_a_bad_noise_ramp_before_any_work():
+    import subprocess
+    import sys
+
+    run = subprocess.run(
+        [sys.executable, "-m", "training", "fuse", "--noise-adaptive", "0.8", "0.5", "3"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 2 and "--noise-adaptive" in run.stderr and "from < to" in run.stderr
