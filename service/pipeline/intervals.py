@@ -40,6 +40,7 @@ def propagate(
     disp_max: int,
     dilate_disp: int = 7,
     dilate_plane: int = 3,
+    dilate_plane_up: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel search interval [lo, hi] (inclusive, ``interval_dtype``) at the finer level.
 
@@ -56,7 +57,8 @@ def propagate(
     low = minimum_filter(up, size=size, mode="nearest")
     up[missing] = -np.inf
     del missing
-    high = maximum_filter(up, size=size, mode="nearest")
+    size_up = size if dilate_plane_up is None else 2 * dilate_plane_up + 1
+    high = maximum_filter(up, size=size_up, mode="nearest")
     del up
     none = np.isinf(low)
     if none.all():

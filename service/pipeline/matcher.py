@@ -106,6 +106,10 @@ class MatchConfig:
     min_coarse_size: int = 64
     dilate_disp: int = 7
     dilate_plane: int = 3
+    #: the interval's upper (nearer) bound takes the coarse maximum over this radius instead
+    #: (px at the finer level; None: ``dilate_plane``): at a depth jump the coarse level pulls
+    #: a foreground's edge in, and the truth of its fine pixels lies above their interval
+    dilate_plane_up: int | None = 6
     lr_threshold: float = 1.0
     #: at learned levels, a pixel that passes the left-right check but whose similarity at the
     #: chosen disparity is under this is marked occluded too (0 turns it off). None: the
@@ -174,12 +178,14 @@ class MatchConfig:
         for name in (
             "dilate_disp",
             "dilate_plane",
+            "dilate_plane_up",
             "strip_margin",
             "max_coarse_range",
             "min_coarse_size",
             "cost_cache_mb",
         ):
-            if getattr(self, name) < 0:
+            value = getattr(self, name)
+            if value is not None and value < 0:
                 problems.append((name, f"{name} must be 0 or more"))
         if self.lr_threshold < 0:
             problems.append(("lr_threshold", "lr_threshold must be 0 or more"))
@@ -271,7 +277,14 @@ def match(
             lo_r, hi_r = lo.copy(), hi.copy()
         else:
             t = time.perf_counter()
-            args = (lvl.shape, lvl.disp_min, lvl.disp_max, config.dilate_disp, config.dilate_plane)
+            args = (
+                lvl.shape,
+                lvl.disp_min,
+                lvl.disp_max,
+                config.dilate_disp,
+                config.dilate_plane,
+                config.dilate_plane_up,
+            )
             assert disp_r is not None  # set with disp by the level above
             lo, hi = propagate(disp, *args)
             lo_r, hi_r = propagate(disp_r, *args)

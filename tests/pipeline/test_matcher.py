@@ -119,6 +119,20 @@ def test_a_noisy_pair_raises_the_full_resolution_ncc_penalties_only(scene, resul
         MatchConfig(ncc_noise_adaptive={"from": 0.8, "to": 0.5, "max": 2.0})
 
 
+def test_the_upper_bound_reaches_further_than_the_lower_one():
+    """With ``dilate_plane_up`` the nearer (upper) bound takes the coarse maximum over its own
+    radius and the lower bound keeps ``dilate_plane``'s: a foreground step reaches 6 px into the
+    background's upper bound, and the background reaches 3 px into the foreground's lower one."""
+    coarse = np.zeros((16, 16), np.float32)
+    coarse[:, 8:] = 10.0  # a foreground (disparity 20 at the finer level) from x = 16 on
+    lo, hi = propagate(coarse, (32, 32), 0, 40, dilate_disp=0, dilate_plane=3, dilate_plane_up=6)
+    same_lo, same_hi = propagate(coarse, (32, 32), 0, 40, dilate_disp=0, dilate_plane=3)
+    np.testing.assert_array_equal(lo, same_lo)
+    assert (hi[:, 10:16] == 20).all() and (hi[:, :10] == 0).all()
+    assert (same_hi[:, 13:16] == 20).all() and (same_hi[:, :13] == 0).all()
+    assert (lo[:, 16:19] == 0).all() and (lo[:, 19:] == 20).all()
+
+
 def test_interval_propagation_keeps_the_truth():
     """On smooth scenes the true disparity stays inside every level's interval."""
     for seed in range(3):
