@@ -58,12 +58,21 @@ def grey_deviation(image: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(uniform_filter(img * img, 5, mode="reflect") - mean * mean, 0.0))
 
 
-def noise_ratio(left: np.ndarray, right: np.ndarray, left_valid=None, right_valid=None) -> float:
+def noise_ratio(
+    left: np.ndarray,
+    right: np.ndarray,
+    left_valid=None,
+    right_valid=None,
+    noise: float | None = None,
+    deviation: np.ndarray | None = None,
+) -> float:
     """How far sensor noise drowns a pair's texture: ``pair_noise`` over the
     ``NOISE_TEXTURE_PERCENTILE``-th percentile of the left view's ``grey_deviation`` at its valid
-    pixels (0 when the pair has no noise or no valid pixel; inf on a noisy flat image)."""
-    noise = pair_noise(left, right, left_valid, right_valid)
-    dev = grey_deviation(left)
+    pixels (0 when the pair has no noise or no valid pixel; inf on a noisy flat image). A caller
+    that holds the pair's ``noise`` or the left view's ``deviation`` already passes them."""
+    if noise is None:
+        noise = pair_noise(left, right, left_valid, right_valid)
+    dev = grey_deviation(left) if deviation is None else deviation
     if left_valid is not None:
         dev = dev[left_valid]
     if noise <= 0 or dev.size == 0:

@@ -491,12 +491,14 @@ class FusedCost(MatchingCost):
             c.prepare(left, right, left_valid, right_valid)
         self.guide = left.astype(np.float32, copy=False)
         if self.source is None:
-            if self.spec.noise_adaptive:
-                ratio = noise_ratio(left, right, left_valid, right_valid)
+            wants_noise = self.spec.noise_input or self.spec.noise_adaptive
+            noise = pair_noise(left, right, left_valid, right_valid) if wants_noise else None
+            channel = noise if self.spec.noise_input else None
+            self.context = context_features(left, channel)
+            self.right_context = context_features(right, channel)
+            if self.spec.noise_adaptive:  # the context's second channel is the left grey deviation
+                ratio = noise_ratio(left, right, left_valid, right_valid, noise, self.context[:, :, 1])
                 self.aggregation_scale = noise_scale(ratio, self.spec.noise_adaptive)
-            noise = pair_noise(left, right, left_valid, right_valid) if self.spec.noise_input else None
-            self.context = context_features(left, noise)
-            self.right_context = context_features(right, noise)
         else:  # the mirrored pair: the left view's context images, mirrored (the features are symmetric)
             self.aggregation_scale = self.source.aggregation_scale
             self.context = self.source.right_context[:, ::-1]
