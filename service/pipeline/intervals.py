@@ -41,14 +41,19 @@ def propagate(
     dilate_disp: int = 7,
     dilate_plane: int = 3,
     dilate_plane_up: int | None = None,
+    flagged_raw: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel search interval [lo, hi] (inclusive, ``interval_dtype``) at the finer level.
 
     The coarse disparity (NaN where it has none) is upsampled x2, then the interval is
     [min - dilate_disp, max + dilate_disp] over a (2 * dilate_plane + 1)^2 neighbourhood,
-    clipped to [disp_min, disp_max]. Pixels with no coarse value around (isolated valid pixels
-    along nodata borders) take the interval of the nearest pixel that has one; only a level
-    with no coarse value at all gets the whole range.
+    clipped to [disp_min, disp_max]; with ``dilate_plane_up`` the maximum is taken over its own
+    (2 * dilate_plane_up + 1)^2 neighbourhood. ``flagged_raw`` (coarse shape, NaN elsewhere):
+    the coarse winner-take-all disparities, before the left-right fill, at the pixels whose
+    check failed; the maximum takes them too, so that a foreground edge the fill gave the
+    background (occluded) or a median (mismatched) stays under the upper bound. Pixels with no
+    coarse value around (isolated valid pixels along nodata borders) take the interval of the
+    nearest pixel that has one; only a level with no coarse value at all gets the whole range.
     """
     up = upsample_disparity(coarse_disp, shape)
     size = 2 * dilate_plane + 1
@@ -57,6 +62,10 @@ def propagate(
     low = minimum_filter(up, size=size, mode="nearest")
     up[missing] = -np.inf
     del missing
+    if flagged_raw is not None:  # the coarse level's own winners where its fill replaced them
+        raw = upsample_disparity(flagged_raw, shape)
+        np.fmax(up, raw, out=up)
+        del raw
     size_up = size if dilate_plane_up is None else 2 * dilate_plane_up + 1
     high = maximum_filter(up, size=size_up, mode="nearest")
     del up

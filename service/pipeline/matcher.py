@@ -110,6 +110,11 @@ class MatchConfig:
     #: (px at the finer level; None: ``dilate_plane``): at a depth jump the coarse level pulls
     #: a foreground's edge in, and the truth of its fine pixels lies above their interval
     dilate_plane_up: int | None = 6
+    #: the upper bound also takes the coarse level's raw winners (before the left-right fill)
+    #: at the pixels whose check failed: the fill gives an occluded pixel the background and a
+    #: mismatched one a median, and a foreground edge it took would otherwise fall out of the
+    #: finer intervals (``intervals.propagate``'s ``flagged_raw``)
+    upper_from_raw: bool = True
     lr_threshold: float = 1.0
     #: at learned levels, a pixel that passes the left-right check but whose similarity at the
     #: chosen disparity is under this is marked occluded too (0 turns it off). None: the
@@ -264,7 +269,7 @@ def match(
     weights = np.array([lvl.shape[0] * lvl.shape[1] for lvl in plan], float)
     weights /= weights.sum()
     done = 0.0
-    disp = disp_r = None
+    disp = disp_r = raw = raw_r = None
     out = None
     for i, lvl in enumerate(plan):
         (img_l, ok_l), (img_r, ok_r) = (p[lvl.index] for p in pyr)  # type: ignore[index]
@@ -286,9 +291,10 @@ def match(
                 config.dilate_plane_up,
             )
             assert disp_r is not None  # set with disp by the level above
-            lo, hi = propagate(disp, *args)
-            lo_r, hi_r = propagate(disp_r, *args)
-            disp = disp_r = out = None  # the coarser level's maps, read for the last time
+            on = config.upper_from_raw
+            lo, hi = propagate(disp, *args, flagged_raw=raw if on else None)
+            lo_r, hi_r = propagate(disp_r, *args, flagged_raw=raw_r if on else None)
+            disp = disp_r = raw = raw_r = out = None  # the coarser level's maps, read for the last time
             timings["intervals"] += time.perf_counter() - t
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
@@ -326,6 +332,7 @@ def match(
         )
         done += weights[i]
         disp, disp_r = out[0], out[4]
+        raw, raw_r = out[6], out[7]  # the raw winners where the check failed (None at level 0)
         if trace is not None:
             trace.append({"index": lvl.index, "lo": lo, "hi": hi, "valid": ok_l, "disparity": disp})
         # nothing of this level but its maps is needed by the next one
@@ -659,10 +666,12 @@ def _similarity_at(blocks: list[RowBlock], d: np.ndarray, cost) -> np.ndarray:
 def _match_level(
     views: tuple[_View, _View], config: MatchConfig, timings: dict[str, float], progress: Progress, last: bool = False
 ):
-    """Disparity, similarity, occlusion, mismatch of the left view, the right view's disparity
-    and the number of row strips of one level, computed in row strips. At the ``last``
-    (full-resolution) level nothing reads the right disparity after the left-right check, so it
-    is neither filled, filtered nor kept (None)."""
+    """Disparity, similarity, occlusion, mismatch of the left view, the right view's disparity,
+    the number of row strips of one level, computed in row strips, and each view's raw winners
+    at the pixels whose left-right check failed (NaN elsewhere; ``intervals.propagate``'s
+    ``flagged_raw``). At the ``last`` (full-resolution) level nothing reads the right disparity
+    after the left-right check, so it is neither filled, filtered nor kept, and nothing reads
+    the raw winners (None)."""
     left, right = views
     w = left.guide.shape[1]
     row_band = np.maximum(left.row_span, right.row_span)
@@ -726,6 +735,9 @@ def _match_strips(
     disp = np.empty((h, w), np.float32)
     # the right view's map feeds the next level only
     disp_r = None if last else np.empty((h, w), np.float32)
+    # the raw winners of the pixels whose check failed, for the next level's upper bounds
+    flagged = None if last else np.full((h, w), np.nan, np.float32)
+    flagged_r = None if last else np.full((h, w), np.nan, np.float32)
     sim = np.zeros((h, w), np.float32)
     occ = np.zeros((h, w), bool)
     mism = np.zeros((h, w), bool)
@@ -763,6 +775,9 @@ def _match_strips(
             tau = left.occlusion_similarity
             o |= ok & has & ~m & (_similarity_at(vol, d, left.cost) < tau)
             o_r |= ok_r & has_r & ~m_r[:, ::-1] & (_similarity_at(vol_r, dm, right.cost) < tau)[:, ::-1]
+        if flagged is not None and flagged_r is not None:
+            flagged[r0:r1] = np.where((o | m)[core], d[core], np.nan)
+            flagged_r[r0:r1] = np.where((o_r | m_r[:, ::-1])[core], dr[core], np.nan)
         d = _finish(d, o, m, ok, left.guide[ext], config)
         if not last:
             dr = _finish(dr, o_r, m_r[:, ::-1], ok_r, right.guide[ext][:, ::-1], config)
@@ -780,4 +795,4 @@ def _match_strips(
     if disp_r is not None:
         fill_missing(disp_r, right.valid[:, ::-1], lambda rows: right.prior(rows)[:, ::-1])
     timings["validation"] += time.perf_counter() - t
-    return disp, sim, occ, mism, disp_r, len(strips)
+    return disp, sim, occ, mism, disp_r, len(strips), flagged, flagged_r

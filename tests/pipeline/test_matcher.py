@@ -189,3 +189,41 @@ def test_plan_levels():
     assert [lv.index for lv in plan] == [2, 1, 0]
     assert plan[0].disp_min == -16 and plan[0].disp_max == 16
     assert plan[-1].shape == (4096, 4096)
+
+
+def test_the_upper_bound_keeps_the_raw_winners_of_flagged_pixels():
+    """``flagged_raw``: a coarse pixel whose check failed hands its raw winner to the upper
+    bound (the fill gave it the background), the lower bound and the other pixels keep theirs."""
+    coarse = np.zeros((16, 16), np.float32)
+    coarse[:, 12:] = 10.0  # a foreground from x = 24 at the finer level
+    flagged = np.full((16, 16), np.nan, np.float32)
+    flagged[:, 6:8] = 10.0  # its edge, filled with the background, whose raw winner saw it
+    lo, hi = propagate(coarse, (32, 32), 0, 40, dilate_disp=0, dilate_plane=3, flagged_raw=flagged)
+    plain_lo, plain_hi = propagate(coarse, (32, 32), 0, 40, dilate_disp=0, dilate_plane=3)
+    np.testing.assert_array_equal(lo, plain_lo)
+    assert (hi >= plain_hi).all()
+    assert (hi[:, 9:19] == 20).all() and (plain_hi[:, 9:19] == 0).all()
+    assert (hi[:, :9] == 0).all()
+    nowhere = np.full((16, 16), np.nan, np.float32)
+    same = propagate(coarse, (32, 32), 0, 40, dilate_disp=0, dilate_plane=3, flagged_raw=nowhere)
+    np.testing.assert_array_equal(same[1], plain_hi)
+
+
+def test_matcher_hands_flagged_raw_winners_to_the_upper_bounds():
+    """``MatchConfig.upper_from_raw``: the finer level's lower bounds are those without it and
+    its upper bounds are never lower (a layered scene with occlusions at its coarse level)."""
+    s = render(
+        (128, 192),
+        [Plane(2.0, 0.0, 0.0), Plane(18.0, rect=(40, 30, 100, 90)), Plane(30.0, rect=(120, 50, 170, 110))],
+        seed=3,
+        noise=0.01,
+    )
+    traces = []
+    for on in (True, False):
+        trace: list[dict] = []
+        match(s.left, s.right, 0, 40, config=MatchConfig(levels=2, upper_from_raw=on), trace=trace)
+        traces.append(trace[-1])
+    with_raw, without = traces
+    np.testing.assert_array_equal(with_raw["lo"], without["lo"])
+    assert (with_raw["hi"] >= without["hi"]).all()
+    assert (with_raw["hi"] > without["hi"]).any()
