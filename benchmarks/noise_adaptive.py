@@ -41,7 +41,7 @@ from service.inference import registry
 from service.io import middlebury
 from service.io.images import normalise, read_image, to_grey
 from service.pipeline.matcher import match
-from service.pipeline.noise import check_ramp, noise_ratio, noise_scale
+from service.pipeline.noise import noise_ratio, noise_scale, ramp
 
 #: the Middlebury scenes it reads (cones stays out: our held-out real pair)
 SCENES = ("tsukuba", "venus", "teddy")
@@ -140,8 +140,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--write-card", action="store_true", help="record the entry in the model's card")
     args = ap.parse_args()
-    entry = {"from": args.lo, "to": args.hi, "max": args.top}
-    check_ramp(entry)
+    try:
+        entry = ramp(args.lo, args.hi, args.top)
+    except ValueError as exc:
+        ap.error(str(exc))
 
     print(f"1. clean pairs: noise ratio and factor of {entry}")
     raised = []

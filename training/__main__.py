@@ -303,10 +303,10 @@ def main(argv: list[str] | None = None) -> int:
         if not args.aggregation_scale > 0:
             ap.error(f"--aggregation-scale must be positive, not {args.aggregation_scale}")
         if args.noise_adaptive is not None:
-            from service.pipeline.noise import check_ramp
+            from service.pipeline.noise import ramp
 
             try:
-                check_ramp(dict(zip(("from", "to", "max"), args.noise_adaptive, strict=True)))
+                ramp(*args.noise_adaptive)
             except ValueError as exc:
                 ap.error(f"--noise-adaptive: {exc}")
         try:

@@ -36,6 +36,7 @@ from service.pipeline.matching_cost.fused import (
     FusedCost,
     FusionSpec,
 )
+from service.pipeline.noise import ramp
 from service.pipeline.sgm import Penalties
 from training.data.sample import StereoSample
 
@@ -643,7 +644,7 @@ def fuse(
         cosine=cosine,
         noise_input=noise_input,
         penalties=aggregation_penalties(aggregation_scale),
-        noise_adaptive=dict(zip(("from", "to", "max"), noise_adaptive, strict=True)) if noise_adaptive else None,
+        noise_adaptive=ramp(*noise_adaptive) if noise_adaptive else None,
     )
     command = (
         f"python -m training fuse --model {model_name} --scenes {scenes} "

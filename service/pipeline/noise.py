@@ -81,6 +81,14 @@ def noise_ratio(
     return noise / texture if texture > 0 else float("inf")
 
 
+def ramp(start: float, end: float, top: float) -> dict:
+    """A ramp of ``noise_scale`` (as cards and configurations hold it): factor 1 up to the ratio
+    ``start``, ``top`` from ``end`` on; ValueError unless ``check_ramp`` accepts it."""
+    out = {"from": float(start), "to": float(end), "max": float(top)}
+    check_ramp(out)
+    return out
+
+
 def check_ramp(adaptive: dict) -> None:
     """ValueError unless ``adaptive`` is a ramp of ``noise_scale``: {"from", "to", "max"} with
     0 <= from < to and max >= 1."""

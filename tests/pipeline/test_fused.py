@@ -190,7 +190,7 @@ def test_the_noise_ratio_follows_noise_against_texture_and_sets_the_factor():
     """``noise_ratio`` is the noise over the weaker texture: low on a clean textured pair, rising
     with added noise, higher on faint texture; ``noise_scale`` is 1, then a ramp, then its max."""
     from service.pipeline.matching_cost.fused import FusionSpec
-    from service.pipeline.noise import noise_ratio, noise_scale
+    from service.pipeline.noise import noise_ratio, noise_scale, ramp
 
     rng = np.random.default_rng(8)
     left = _texture(96, 128, 1)
@@ -204,7 +204,10 @@ def test_the_noise_ratio_follows_noise_against_texture_and_sets_the_factor():
     faint = 0.5 + 0.1 * (left - 0.5)
     noise = rng.normal(0, 2 / 255, left.shape).astype(np.float32)
     assert noise_ratio(faint + noise, np.roll(faint, -3, axis=1) + noise) > ratios[1]
-    entry = {"from": 0.5, "to": 0.7, "max": 3.0}
+    entry = ramp(0.5, 0.7, 3)
+    assert entry == {"from": 0.5, "to": 0.7, "max": 3.0}
+    with pytest.raises(ValueError, match="noise ramp"):
+        ramp(0.7, 0.5, 3)
     assert noise_scale(10.0, None) == 1.0
     assert [noise_scale(r, entry) for r in (0.0, 0.5, 0.6, 0.7, 5.0)] == pytest.approx([1, 1, 2, 3, 3])
     for bad in ({"from": 0.7, "to": 0.5, "max": 3.0}, {"from": 0.5, "to": 0.7, "max": 0.5}, {"from": 0.5}):
