@@ -130,11 +130,19 @@ def _to_block(cost: np.ndarray, offset: np.ndarray, r0: int, r1: int) -> RowBloc
 def blocks_cells(parts: list[tuple[int, int, int, np.ndarray]], offset: np.ndarray, band: int) -> np.ndarray:
     """Row blocks' cells back on a banded volume's layout: (H, W, ``band``) float32 for the
     disparities ``offset[y, x] + k``, from parts (r0, r1, block offset, (rows, K_b, W) cells);
-    INVALID where a cell lies outside its block's band."""
+    INVALID where a cell lies outside its block's band. One gather per block (its pixels'
+    offsets differ: a masked copy per distinct shift would read the block once per shift)."""
     total = np.full((*offset.shape, band), INVALID, np.float32)
+    k = np.arange(band, dtype=np.int64)
     for r0, r1, off, cells in parts:
+        kb = cells.shape[1]
         # cell k of a pixel's band is cell k + (offset - the block's offset) of the block
-        copy_shifted(total[r0:r1].transpose(0, 2, 1), cells, off - offset[r0:r1].astype(np.int64))
+        index = (offset[r0:r1].astype(np.int64) - off)[:, :, None] + k
+        outside = (index < 0) | (index >= kb)
+        np.clip(index, 0, kb - 1, out=index)
+        got = np.take_along_axis(cells.transpose(0, 2, 1), index, axis=2)
+        got[outside] = INVALID
+        total[r0:r1] = got
     return total
 
 
