@@ -125,6 +125,11 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="census windows (odd, 3 to 7 px) whose raw Hamming costs are inputs too (none by default)",
     )
+    fu.add_argument(
+        "--bt",
+        action="store_true",
+        help="Birchfield and Tomasi's one-pixel dissimilarity among the raw costs too, after the census",
+    )
     fu.add_argument("--directions", type=int, default=8, choices=[4, 8], help="SGM paths of the aggregated inputs")
     fu.add_argument(
         "--prune",
@@ -323,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
             args.pixels,
             aggregated=tuple(args.aggregated),
             census=tuple(args.census),
+            bt=args.bt,
             windows=tuple(args.windows) if args.windows is not None else FUSION_WINDOWS,
             cache=args.cache,
             directions=args.directions,

@@ -579,7 +579,7 @@ def evaluate_wta(
             d = lo + np.argmin(v, axis=2)
             bad[j] += float((np.abs(d - truth) > 1)[ok].sum())
         total += int(ok.sum())
-    raw = [f"ncc{w}" for w in spec.windows] + [f"census{w}" for w in spec.census]
+    raw = [f"ncc{w}" for w in spec.windows] + [f"census{w}" for w in spec.census] + (["bt"] if spec.bt else [])
     names = (
         raw
         + [f"sgm-{raw[i]}" for i in spec.aggregated]
@@ -600,6 +600,7 @@ def fuse(
     seed: int = 0,
     aggregated: tuple[int, ...] = (0,),
     census: tuple[int, ...] = (),
+    bt: bool = False,
     windows: tuple[int, ...] = FUSION_WINDOWS,
     cache: str | None = None,
     directions: int = 8,
@@ -634,6 +635,7 @@ def fuse(
     spec = FusionSpec(
         windows=windows,
         census=census,
+        bt=bt,
         aggregated=aggregated,
         directions=directions,
         prune=prune,
@@ -655,6 +657,7 @@ def fuse(
         + f"--aggregated {' '.join(map(str, aggregated))} "
         + ("--windows" + "".join(f" {w}" for w in windows) + " " if tuple(windows) != FUSION_WINDOWS else "")
         + (f"--census {' '.join(map(str, census))} " if census else "")
+        + ("--bt " if bt else "")
         + f"--directions {directions} --prune {prune}"
         + (" --aggregate-cosine" if aggregate_cosine else "")
         + (" --cross-check" if cross_check else "")

@@ -127,22 +127,33 @@ def _to_block(cost: np.ndarray, offset: np.ndarray, r0: int, r1: int) -> RowBloc
     return RowBlock(r0, r1, lo, dense)
 
 
+#: cells per gather of ``blocks_cells`` (its index, mask and values: 13 bytes a cell)
+GATHER_CELLS = 1 << 17
+
+
 def blocks_cells(parts: list[tuple[int, int, int, np.ndarray]], offset: np.ndarray, band: int) -> np.ndarray:
     """Row blocks' cells back on a banded volume's layout: (H, W, ``band``) float32 for the
     disparities ``offset[y, x] + k``, from parts (r0, r1, block offset, (rows, K_b, W) cells);
-    INVALID where a cell lies outside its block's band. One gather per block (its pixels'
-    offsets differ: a masked copy per distinct shift would read the block once per shift)."""
-    total = np.full((*offset.shape, band), INVALID, np.float32)
+    INVALID where a cell lies outside its block's band. Gathers of a few rows, at most
+    ``GATHER_CELLS`` cells each (a masked copy per distinct shift read the block once per shift)."""
+    total = np.empty((*offset.shape, band), np.float32)
+    w = offset.shape[1]
     k = np.arange(band, dtype=np.int64)
+    step = max(1, GATHER_CELLS // max(1, w * band))
+    covered = np.zeros(offset.shape[0], bool)
     for r0, r1, off, cells in parts:
         kb = cells.shape[1]
-        # cell k of a pixel's band is cell k + (offset - the block's offset) of the block
-        index = (offset[r0:r1].astype(np.int64) - off)[:, :, None] + k
-        outside = (index < 0) | (index >= kb)
-        np.clip(index, 0, kb - 1, out=index)
-        got = np.take_along_axis(cells.transpose(0, 2, 1), index, axis=2)
-        got[outside] = INVALID
-        total[r0:r1] = got
+        covered[r0:r1] = True
+        for a in range(r0, r1, step):
+            b = min(r1, a + step)
+            # cell k of a pixel's band is cell k + (offset - the block's offset) of the block
+            index = (offset[a:b].astype(np.int64) - off)[:, :, None] + k
+            outside = (index < 0) | (index >= kb)
+            np.clip(index, 0, kb - 1, out=index)
+            got = np.take_along_axis(cells[a - r0 : b - r0].transpose(0, 2, 1), index, axis=2)
+            got[outside] = INVALID
+            total[a:b] = got
+    total[~covered] = INVALID
     return total
 
 

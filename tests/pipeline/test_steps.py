@@ -288,3 +288,32 @@ def test_winner_take_all_of_row_blocks_is_that_of_the_volume():
     assert np.array_equal(has, has_ref) and not has[5, 3]
     np.testing.assert_allclose(d[has], d_ref[has], atol=1e-5)
     assert np.isnan(d[~has]).all()
+
+
+def test_blocks_cells_puts_each_block_cell_on_its_pixels_band(monkeypatch):
+    """``volume.blocks_cells`` against a per-cell reference, gathering a few cells at a time
+    (``GATHER_CELLS``) so that chunks split the row blocks; cells outside a block's band and rows
+    no block covers are INVALID."""
+    from service.pipeline import volume
+
+    monkeypatch.setattr(volume, "GATHER_CELLS", 40)
+    rng = np.random.default_rng(7)
+    h, w = 37, 11
+    lo = rng.integers(-6, 6, (h, w))
+    hi = lo + rng.integers(-1, 9, (h, w))
+    parts = [
+        (r0, r1, off, rng.random((r1 - r0, k, w)).astype(np.float32))
+        for r0, r1, off, k in volume.block_spans(lo, hi)
+        if r0 < 32  # the last rows have no block
+    ]
+    offset, band = volume.banded_layout(lo, hi)
+    got = volume.blocks_cells(parts, offset, band)
+    want = np.full((h, w, band), volume.INVALID, np.float32)
+    for r0, r1, off, cells in parts:
+        for y in range(r0, r1):
+            for x in range(w):
+                for k in range(band):
+                    j = offset[y, x] + k - off
+                    if 0 <= j < cells.shape[1]:
+                        want[y, x, k] = cells[y - r0, j, x]
+    np.testing.assert_array_equal(got, want)

@@ -45,6 +45,7 @@ from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.census import Census, check_window
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
+from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
 from service.pipeline.noise import check_ramp, grey_deviation, noise_ratio, noise_scale, pair_noise
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
@@ -111,7 +112,11 @@ def strip_bytes_of(spec: FusionSpec) -> tuple[int, int]:
     view_cell, view_pixel = view_work_bytes(spec)
     per_cell = max(0, 2 * (view_cell - SGM_CELL_BYTES_PER_VIEW))
     learned = LearnedCost.bytes_per_pixel if spec.cosine else 0
-    windows = len(spec.windows) * ZeroMeanNCC.bytes_per_pixel + len(spec.census) * Census.bytes_per_pixel
+    windows = (
+        len(spec.windows) * ZeroMeanNCC.bytes_per_pixel
+        + len(spec.census) * Census.bytes_per_pixel
+        + spec.bt * BirchfieldTomasi.bytes_per_pixel
+    )
     per_pixel = learned + windows + 4 * spec.cross_check + 2 * view_pixel
     return per_cell, per_pixel
 
@@ -310,6 +315,9 @@ class FusionSpec:
     windows: tuple[int, ...] = FUSION_WINDOWS
     #: census windows (odd, 3 to 7 px), after the NCC windows among the raw costs
     census: tuple[int, ...] = ()
+    #: Birchfield and Tomasi's one-pixel dissimilarity (``pixelwise``), after the census among
+    #: the raw costs: the one expert no window carries across a depth jump
+    bt: bool = False
     aggregated: tuple[int, ...] = ()
     penalties: dict = field(default_factory=lambda: dict(AGGREGATION_PENALTIES))
     #: SGM paths of the aggregated inputs (8 or 4)
@@ -365,6 +373,7 @@ class FusionSpec:
         return cls(
             windows=tuple(entry.get("windows", FUSION_WINDOWS)),
             census=tuple(entry.get("census", ())),
+            bt=bool(entry.get("bt", False)),
             aggregated=tuple(entry.get("aggregated", ())),
             penalties=dict(entry.get("aggregation_penalties", AGGREGATION_PENALTIES)),
             directions=int(entry.get("aggregation_directions", 8)),
@@ -381,8 +390,8 @@ class FusionSpec:
 
     @property
     def raw(self) -> int:
-        """The raw window costs: NCC windows, then census windows."""
-        return len(self.windows) + len(self.census)
+        """The raw costs: NCC windows, then census windows, then BT."""
+        return len(self.windows) + len(self.census) + int(self.bt)
 
     @property
     def costs(self) -> int:
@@ -403,6 +412,8 @@ class FusionSpec:
         return {
             "windows": list(self.windows),
             "census": list(self.census),
+            # only when set, so that the cards and sample caches written before it still match
+            **({"bt": True} if self.bt else {}),
             "aggregated": list(self.aggregated),
             "aggregation_penalties": dict(self.penalties),
             "aggregation_directions": self.directions,
@@ -445,10 +456,12 @@ class FusedCost(MatchingCost):
         if mirrored_of is None:
             self.nccs = [ZeroMeanNCC(w) for w in self.spec.windows]
             self.censuses = [Census(w) for w in self.spec.census]
+            self.bts = [BirchfieldTomasi()] if self.spec.bt else []
             self.learned = LearnedCost(card, "cosine", threads, precision=precision) if self.spec.cosine else None
         else:
             self.nccs = [c.mirror() for c in mirrored_of.nccs]
             self.censuses = [c.mirror() for c in mirrored_of.censuses]
+            self.bts = [c.mirror() for c in mirrored_of.bts]
             self.learned = mirrored_of.learned.mirror() if mirrored_of.learned is not None else None
         self.classifier = classifier
         self.session = sessions.get_session(card.fusion, threads) if classifier else None
@@ -587,9 +600,9 @@ class FusedCost(MatchingCost):
         return self.raw_costs[source].blocks(rows, lo, hi)
 
     @property
-    def raw_costs(self) -> list[ZeroMeanNCC | Census]:
-        """The raw window costs in the spec's order: NCC per window, then census per window."""
-        return [*self.nccs, *self.censuses]
+    def raw_costs(self) -> list[ZeroMeanNCC | Census | BirchfieldTomasi]:
+        """The raw costs in the spec's order: NCC per window, census per window, then BT."""
+        return [*self.nccs, *self.censuses, *self.bts]
 
     def base_volumes(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """The classifier's input volumes of ``rows`` in order (NCC per window, census per
