@@ -291,9 +291,8 @@ def match(
                 config.dilate_plane_up,
             )
             assert disp_r is not None  # set with disp by the level above
-            on = config.upper_from_raw
-            lo, hi = propagate(disp, *args, flagged_raw=raw if on else None)
-            lo_r, hi_r = propagate(disp_r, *args, flagged_raw=raw_r if on else None)
+            lo, hi = propagate(disp, *args, flagged_raw=raw)
+            lo_r, hi_r = propagate(disp_r, *args, flagged_raw=raw_r)
             disp = disp_r = raw = raw_r = out = None  # the coarser level's maps, read for the last time
             timings["intervals"] += time.perf_counter() - t
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
@@ -332,7 +331,7 @@ def match(
         )
         done += weights[i]
         disp, disp_r = out[0], out[4]
-        raw, raw_r = out[6], out[7]  # the raw winners where the check failed (None at level 0)
+        raw, raw_r = out[6], out[7]  # the raw winners where the check failed (None at level 0, or off)
         if trace is not None:
             trace.append({"index": lvl.index, "lo": lo, "hi": hi, "valid": ok_l, "disparity": disp})
         # nothing of this level but its maps is needed by the next one
@@ -671,7 +670,7 @@ def _match_level(
     at the pixels whose left-right check failed (NaN elsewhere; ``intervals.propagate``'s
     ``flagged_raw``). At the ``last`` (full-resolution) level nothing reads the right disparity
     after the left-right check, so it is neither filled, filtered nor kept, and nothing reads
-    the raw winners (None)."""
+    the raw winners (None; None too without ``MatchConfig.upper_from_raw``)."""
     left, right = views
     w = left.guide.shape[1]
     row_band = np.maximum(left.row_span, right.row_span)
@@ -736,8 +735,9 @@ def _match_strips(
     # the right view's map feeds the next level only
     disp_r = None if last else np.empty((h, w), np.float32)
     # the raw winners of the pixels whose check failed, for the next level's upper bounds
-    flagged = None if last else np.full((h, w), np.nan, np.float32)
-    flagged_r = None if last else np.full((h, w), np.nan, np.float32)
+    hand_on = config.upper_from_raw and not last
+    flagged = np.full((h, w), np.nan, np.float32) if hand_on else None
+    flagged_r = np.full((h, w), np.nan, np.float32) if hand_on else None
     sim = np.zeros((h, w), np.float32)
     occ = np.zeros((h, w), bool)
     mism = np.zeros((h, w), bool)
