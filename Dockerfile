@@ -18,7 +18,7 @@ RUN python -m venv /opt/venv \
 
 FROM python:3.11-slim-bookworm
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends tini \
+    && apt-get install -y --no-install-recommends tini libgomp1 \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --system --uid 10001 --user-group --home-dir /data --shell /usr/sbin/nologin deepsim \
     && mkdir -p /data && chown deepsim:deepsim /data
@@ -29,7 +29,11 @@ ENV PATH=/opt/venv/bin:$PATH \
     DEEPSIM_HOST=0.0.0.0 \
     DEEPSIM_PORT=8000 \
     DEEPSIM_DATA_DIR=/data \
-    TMPDIR=/data/tmp
+    TMPDIR=/data/tmp \
+    NUMBA_CACHE_DIR=/opt/numba-cache
+# the numba kernels compiled once, here, into their disk cache (libgomp: OpenMP, the threadsafe
+# layer the two views' threads need); no request pays a compilation
+RUN deepsim warmup && chown -R deepsim:deepsim /opt/numba-cache
 VOLUME ["/data"]
 USER deepsim
 WORKDIR /data

@@ -36,7 +36,9 @@ format: venv
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
+# the numba kernels compiled into their disk cache first: the service's workers load them at start
 test: lint
+	$(VENV)/bin/deepsim warmup
 	$(PY) -m pytest -q tests
 
 demo: venv

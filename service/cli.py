@@ -46,6 +46,12 @@ def _parser() -> argparse.ArgumentParser:
         help="temporary disk a level cut into strips may fill with its costs, so that they are "
         "computed once (MiB, default 8192; 0: compute them twice)",
     )
+    m.add_argument(
+        "--kernels",
+        choices=("numpy", "numba"),
+        help="hot loops: numpy (the reference) or numba (compiled, the same maps); default "
+        "DEEPSIM_KERNELS, else numba where it runs",
+    )
     m.add_argument("--no-preview", action="store_true", help="do not draw preview.png")
     m.add_argument("--quiet", action="store_true", help="no progress on stderr")
     m.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -66,6 +72,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     w.add_argument("--workers", type=int, help="worker processes (DEEPSIM_WORKERS)")
     w.add_argument("--name", help="Celery node name (default deepsim-<pid>@<host>)")
+    sub.add_parser(
+        "warmup",
+        help="compile the numba kernels into their disk cache",
+        description="Compile the numba kernels (or load them from NUMBA_CACHE_DIR / DEEPSIM_KERNEL_CACHE_DIR), "
+        "so that no match pays a compilation. The Docker image runs it at build.",
+    )
     b = sub.add_parser(
         "batch",
         help="send the pairs of a manifest to a service",
@@ -257,6 +269,21 @@ def _progress_bar(quiet: bool) -> Iterator[Callable[[float, str], None] | None]:
         yield show
 
 
+def _warmup() -> int:
+    """Compile the numba kernels into their disk cache (or load them from it), so that no
+    match pays a compilation; prints the seconds per penalty form as JSON."""
+    import json
+
+    from service.pipeline.kernels import numba_status, warmup
+
+    why = numba_status()
+    if why is not None:
+        print(f"deepsim: the NumPy kernels will run: {why}", file=sys.stderr)
+        return 1
+    print(json.dumps({"kernels": "numba", "seconds": warmup()}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "serve":
@@ -267,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
         return _worker(args)
     if args.command == "models":
         return _models(args)
+    if args.command == "warmup":
+        return _warmup()
     if not args.out and not args.estimate:
         print("deepsim: error: --out is required (or --estimate)", file=sys.stderr)
         return 2
@@ -284,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
             ),
             label=cli_flag,
         )
-        budgets = {"memory_budget_mb": args.memory_mb, "cost_cache_mb": args.cache_disk_mb}
+        budgets = {"memory_budget_mb": args.memory_mb, "cost_cache_mb": args.cache_disk_mb, "kernels": args.kernels}
         base = MatchConfig(**{k: v for k, v in budgets.items() if v is not None})
         if args.estimate:
             import json

@@ -233,6 +233,7 @@ def metadata(
         "sign_convention": SIGN_CONVENTION,
         "levels": [lv.as_dict() for lv in result.levels],
         "parameters": config.as_dict(),
+        "kernels": result.kernels,
         "outputs": {
             "disparity.tif": "float32 pixels, NaN only at nodata input",
             "similarity.tif": "float32 in [0, 1] at the chosen disparity",

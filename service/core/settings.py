@@ -62,6 +62,9 @@ class Settings(BaseSettings):
     #: seconds a stopping server waits for running tasks before killing them
     shutdown_grace_s: float = Field(30.0, ge=0)
     log_level: str = "INFO"
+    #: where numba keeps its compiled kernels (``NUMBA_CACHE_DIR`` wins when set); default:
+    #: beside the package, or numba's per-user folder where that is read-only
+    kernel_cache_dir: Path | None = None
 
     #: job backend: local (SQLite + worker processes here) or celery (Redis + Celery workers anywhere)
     backend: Literal["local", "celery"] = "local"

@@ -98,6 +98,14 @@ def _logging(**_):
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
+@signals.worker_process_init.connect
+def _warm_kernels(**_):
+    """Each worker process loads (or compiles) the numba kernels before its first task."""
+    from service.pipeline.kernels import warmup
+
+    warmup()
+
+
 @signals.task_prerun.connect
 def _job_context(task_id=None, task=None, args=None, **_):
     from service.core import logs

@@ -50,10 +50,12 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
     from service.inference import registry, sessions
     from service.io.bundle import write_zip
     from service.jobs.protocol import Broken, Done, Failed, Progress, Ready, TaskMessage
+    from service.pipeline.kernels import warmup
     from service.run import run_match
 
     models = []
     try:
+        warmup()  # the numba kernels, from their disk cache or compiled: no task pays it
         for name, card in registry.discover().items():
             registry.verify(card)
             for path in card.graphs():

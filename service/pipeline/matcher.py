@@ -30,6 +30,7 @@ from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
 from service.pipeline.intervals import interval_dtype, propagate
+from service.pipeline.kernels import KERNELS, KernelsError, resolve
 from service.pipeline.noise import check_ramp, noise_ratio, noise_scale
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, PathState, Penalties, aggregate_blocks, vertical_states
@@ -145,9 +146,14 @@ class MatchConfig:
     #: pixels beside a large depth jump) are narrowed around their middle, and each level's
     #: metadata counts them (``capped_pixels``)
     max_band: int = 256
+    #: the hot loops' implementation: numpy (the reference) or numba (compiled, the same maps);
+    #: None: ``DEEPSIM_KERNELS``, else numba where it runs (``service.pipeline.kernels``)
+    kernels: str | None = None
 
     def __post_init__(self) -> None:
         problems = []
+        if self.kernels is not None and self.kernels not in KERNELS:
+            problems.append(("kernels", f"kernels must be one of {', '.join(KERNELS)}, not {self.kernels!r}"))
         if self.directions not in (4, 8):
             problems.append(("directions", f"SGM directions must be 4 or 8, not {self.directions}"))
         for name in ("window", "fine_window", "median_size"):
@@ -222,6 +228,8 @@ class MatchResult:
     mismatch: np.ndarray
     levels: list[pyramid.Level]
     timings: dict[str, float]
+    #: the kernels that ran (numpy or numba)
+    kernels: str = "numpy"
 
 
 def match(
@@ -241,6 +249,10 @@ def match(
     inspection and tests.
     """
     config = config or MatchConfig()
+    try:
+        kernels = resolve(config.kernels)
+    except KernelsError as e:
+        raise ConfigError([FieldError("kernels", str(e))]) from None
     if left.shape != right.shape:
         raise InputError(
             f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
@@ -302,8 +314,10 @@ def match(
         cost = matching_cost.create(
             lvl.matcher, window, config.similarity, config.threads, config.precision, config.mlp_split
         )
+        cost.kernels = kernels
         cost.prepare(img_l, img_r, ok_l, ok_r)
         cost_r = cost.mirror()
+        cost_r.kernels = kernels
         cost_r.prepare(img_r[:, ::-1], img_l[:, ::-1], ok_r[:, ::-1], ok_l[:, ::-1])
 
         def level_progress(f: float, stage: str, _i=i, _done=done, _index=lvl.index) -> None:
@@ -316,8 +330,10 @@ def match(
         pen = _penalties(config, lvl.matcher, cost, noise_factor)
         tau = 0.0 if lvl.matcher == "ncc" else _occlusion_similarity(config, cost)
         views = (
-            _View(cost, img_l, img_r, ok_l, lo, hi, pen, tau),
-            _View(cost_r, img_r[:, ::-1], img_l[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau),
+            _View(cost, img_l, img_r, ok_l, lo, hi, pen, tau, kernels),
+            _View(
+                cost_r, img_r[:, ::-1], img_l[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau, kernels
+            ),
         )
         widest = int(max(views[0].row_band.max(), views[1].row_band.max()))
         out = _match_level(views, config, timings, level_progress, last=i == len(plan) - 1)
@@ -340,7 +356,7 @@ def match(
     disp, sim, occ, mism = out[:4]
     if progress:
         progress(1.0, "done")
-    return MatchResult(disp, sim, occ.view(np.uint8), mism, plan, dict(timings))
+    return MatchResult(disp, sim, occ.view(np.uint8), mism, plan, dict(timings), kernels)
 
 
 def learned_level_set(config: MatchConfig) -> set[int]:
@@ -478,6 +494,8 @@ class _View:
     penalties: Penalties
     #: similarity under which a matched pixel counts as occluded (0: left-right check only)
     occlusion_similarity: float = 0.0
+    #: SGM's kernels (``kernels.resolve``'s answer for the run)
+    kernels: str = "numpy"
 
     #: the widest interval of each image row (candidates, at least 1; set from lo and hi)
     row_band: np.ndarray = field(init=False)
@@ -534,7 +552,7 @@ def _wta(
     other = view.other if view.penalties.edges else None
     kept: dict[tuple[int, int], PathState] = {}
     blocks = aggregate_blocks(
-        vol, view.penalties, view.guide, _directions(view, config), other, rows.start, enter, keep, kept
+        vol, view.penalties, view.guide, _directions(view, config), other, rows.start, enter, keep, kept, view.kernels
     )
     timings["sgm"] += time.perf_counter() - t
     t = time.perf_counter()
@@ -575,7 +593,16 @@ def _upward_states(
         mine = {r for r in want if r0 <= r < r1}
         if r1 > highest:  # above the highest row whose state is read, the scan has no use
             got = vertical_states(
-                blocks, view.penalties, view.guide, _directions(view, config), other, r0, -1, state, mine | {r0}
+                blocks,
+                view.penalties,
+                view.guide,
+                _directions(view, config),
+                other,
+                r0,
+                -1,
+                state,
+                mine | {r0},
+                view.kernels,
             )
             state = got.get(r0)
             for r in mine:

@@ -119,15 +119,17 @@ def aggregate(
     guide: np.ndarray | None = None,
     directions: tuple[tuple[int, int], ...] = DIRECTIONS_8,
     other: np.ndarray | None = None,
+    kernels: str | None = None,
 ) -> np.ndarray:
     """Sum of the SGM path costs over ``directions``: float32 (H, W, K), same offsets.
 
     ``guide`` is the left grey image (H, W), float32 in 0..1, required when the
     penalties are adaptive or ``edges``; ``other`` is the right image in the same frame
-    (pixel (y, x) at disparity d sees other[y, x - d]), required with ``edges``.
+    (pixel (y, x) at disparity d sees other[y, x - d]), required with ``edges``; ``kernels``
+    as ``aggregate_blocks`` takes it.
     """
     blocks = to_blocks(volume)
-    return sums_volume(aggregate_blocks(blocks, penalties, guide, directions, other), volume)
+    return sums_volume(aggregate_blocks(blocks, penalties, guide, directions, other, kernels=kernels), volume)
 
 
 def sums_volume(sums: list[BlockSums], like: BandedVolume) -> np.ndarray:
@@ -169,6 +171,7 @@ def aggregate_blocks(
     enter: dict[int, PathState] | None = None,
     keep: dict[int, set[int]] | None = None,
     kept: dict[tuple[int, int], PathState] | None = None,
+    kernels: str | None = None,
 ) -> list[BlockSums]:
     """``aggregate`` on row blocks (consecutive, from row 0): the SGM sums of each block, on its
     band; ``guide`` and ``other`` (H, W) as ``aggregate`` takes them.
@@ -178,11 +181,19 @@ def aggregate_blocks(
     ``enter[step]`` is the state of the vertical scan ``step`` (+1 downward, -1 upward) at the
     image row before the first one it reaches here; ``keep[step]`` names image rows whose state
     goes into ``kept[(step, row)]``. With both, a level cut into strips gets the sums of one
-    pass over it."""
+    pass over it. ``kernels``: numpy (this module, the reference) or numba
+    (``service.pipeline.kernels``: the same sums); None: ``kernels.resolve``'s default."""
     if (penalties.adaptive or penalties.edges) and guide is None:
         raise ValueError("adaptive or edge penalties need the guide image")
     if penalties.edges and (other is None or other.shape != guide.shape):  # type: ignore[union-attr]
         raise ValueError("edge penalties need the other image, shaped as the guide")
+    if _compiled(kernels, guide, other if penalties.edges else None):
+        from service.pipeline.kernels import sgm as compiled
+
+        sums = compiled.aggregate_blocks(
+            blocks, penalties, guide, directions, other, row0, enter, keep, kept, _scan_groups, PathState
+        )
+        return [BlockSums(rb.r0, rb.r1, rb.offset, s) for rb, s in zip(blocks, sums)]
     n1 = blocks[0].cost.shape[2]
     pairs = [(BlockSums(rb.r0, rb.r1, rb.offset, np.zeros_like(rb.cost)), rb.cost) for rb in blocks]
     edges_on = other is not None and penalties.edges
@@ -229,11 +240,18 @@ def vertical_states(
     step: int,
     enter: PathState | None,
     keep: set[int],
+    kernels: str | None = None,
 ) -> dict[int, PathState]:
     """Only the vertical scan ``step`` of ``aggregate_blocks`` over ``blocks`` (image rows
     ``row0 + r``), entering with ``enter``: its state at the image rows ``keep``, no sums. A
     matcher that cuts a level into strips runs the upward scan first, strip by strip from the
     bottom, to know the state each strip's upward paths enter with."""
+    if _compiled(kernels, guide, other if penalties.edges else None):
+        from service.pipeline.kernels import sgm as compiled
+
+        return compiled.vertical_states(
+            blocks, penalties, guide, directions, other, row0, step, enter, keep, _scan_groups, PathState
+        )
     shifts = next((sh for t, st, sh in _scan_groups(directions) if not t and st == step), None)
     if shifts is None:
         return {}
@@ -241,6 +259,17 @@ def vertical_states(
     slabs = [_RowSlabs(row0 + b.r0, row0 + b.r1, b.offset, c, None) for b, c in pairs]
     edges = _vertical_edges(pairs, other, row0, step, penalties)
     return _scan(slabs, guide, step, shifts, penalties, edges, enter, keep)
+
+
+def _compiled(kernels: str | None, guide: np.ndarray | None, other: np.ndarray | None) -> bool:
+    """Whether the compiled scans run: numba chosen (``kernels.resolve``) and the images float32."""
+    from service.pipeline.kernels import resolve
+
+    if resolve(kernels) != "numba":
+        return False
+    from service.pipeline.kernels.sgm import runs
+
+    return runs(guide, other)
 
 
 def _dense_offset(pairs: list[tuple[BlockSums, np.ndarray]], row0: int, n1: int) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""The vectorised SGM against a slow, obviously-correct per-pixel implementation."""
+"""The vectorised SGM against a slow, obviously-correct per-pixel implementation, with each of
+the kernels (the NumPy reference and the compiled numba scans)."""
 
 import itertools
 from dataclasses import replace
@@ -8,6 +9,13 @@ import pytest
 
 from service.pipeline.sgm import DIRECTIONS_8, Penalties, aggregate
 from service.pipeline.volume import INVALID, BandedVolume
+
+
+@pytest.fixture(autouse=True, params=["numpy", "numba"])
+def kernels(request, monkeypatch):
+    """Every test here runs on both kernels (``DEEPSIM_KERNELS``)."""
+    monkeypatch.setenv("DEEPSIM_KERNELS", request.param)
+    return request.param
 
 
 def _edge_penalties(pen: Penalties, guide, other, y, x, py, px, d, direction):

@@ -21,6 +21,9 @@ class MatchingCost(ABC):
     bytes_per_pixel: int = 0
     #: memory the cost holds per candidate cell of a strip, besides the volume it returns (bytes)
     bytes_per_cell: int = 0
+    #: the kernels of any SGM the cost runs itself (``service.pipeline.kernels``; None: the
+    #: default there); the matcher sets the run's
+    kernels: str | None = None
 
     @property
     def feature_seconds(self) -> float:

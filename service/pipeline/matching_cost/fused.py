@@ -574,7 +574,16 @@ class FusedCost(MatchingCost):
                         edge = c.stop - 1 if step > 0 else c.start
                         mine = {r for r in want if c.start <= r < c.stop}
                         got = vertical_states(
-                            blocks, pen, self.guide, self._directions(), None, c.start, step, state, mine | {edge}
+                            blocks,
+                            pen,
+                            self.guide,
+                            self._directions(),
+                            None,
+                            c.start,
+                            step,
+                            state,
+                            mine | {edge},
+                            kernels=self.kernels,
                         )
                         state = got.get(edge)
                         for r in mine:
@@ -646,7 +655,9 @@ class FusedCost(MatchingCost):
                     if state is None:
                         raise RuntimeError(f"rows {rows.start}..{rows.stop} were not planned (plan_rows)")
                     enter[step] = state
-        sums = aggregate_blocks(blocks, pen, self.guide, self._directions(), None, rows.start, enter)
+        sums = aggregate_blocks(
+            blocks, pen, self.guide, self._directions(), None, rows.start, enter, kernels=self.kernels
+        )
         a = blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], offset, band)
         del sums
         a *= np.float32(1.0 / len(self._directions()))

@@ -1,0 +1,92 @@
+"""Compiled kernels (numba) beside the NumPy reference, and the switch between them.
+
+``DEEPSIM_KERNELS=numpy|numba`` (or ``MatchConfig.kernels``) chooses; the default is numba when
+it imports and its threading layer starts, else NumPy. Both give the same maps: the kernels keep
+the reference's order of float32 operations (``tests/pipeline/test_kernels.py`` compares them bit
+for bit). numba's threads follow the one thread budget (``DEEPSIM_THREADS``, else the CPUs this
+process may use); its compiled code is cached on disk in ``NUMBA_CACHE_DIR`` (``deepsim warmup``
+fills it, the Dockerfile runs that at image build).
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+
+KERNELS = ("numpy", "numba")
+
+
+class KernelsError(ValueError):
+    """A kernels name that is not known, or numba asked for where it cannot run."""
+
+
+@lru_cache(maxsize=1)
+def numba_status() -> str | None:
+    """None when the numba kernels can run here, else why not (one line)."""
+    from service.core.settings import get_settings
+    from service.inference.sessions import cpu_budget
+
+    cache = get_settings().kernel_cache_dir
+    if cache is not None:
+        os.environ.setdefault("NUMBA_CACHE_DIR", str(cache))
+    # numba sizes its pool once, from the environment, when its threading layer starts
+    os.environ.setdefault("NUMBA_NUM_THREADS", str(cpu_budget()))
+    try:
+        import numba
+    except ImportError as e:  # pragma: no cover - numba is a dependency; kept for slim installs
+        return f"numba does not import: {e}"
+    # the views of a level run in two threads, each calling parallel kernels: only the
+    # threadsafe layers (tbb, OpenMP) take concurrent launches
+    numba.config.THREADING_LAYER = "threadsafe"  # type: ignore[attr-defined]
+    try:
+        from service.pipeline.kernels.sgm import probe
+
+        probe(1000)
+    except Exception as e:  # noqa: BLE001 - any failure to start the layer means "not here"
+        return f"numba has no threadsafe threading layer (tbb or OpenMP): {e}"
+    return None
+
+
+def resolve(name: str | None = None) -> str:
+    """The kernels to run: ``name``, else ``DEEPSIM_KERNELS``, else numba where it runs, else
+    numpy. An explicit numba that cannot run raises ``KernelsError`` with the reason."""
+    chosen = name or os.environ.get("DEEPSIM_KERNELS") or None
+    if chosen is None:
+        return "numba" if numba_status() is None else "numpy"
+    if chosen not in KERNELS:
+        raise KernelsError(f"kernels must be one of {', '.join(KERNELS)}, not {chosen!r}")
+    if chosen == "numba" and (why := numba_status()) is not None:
+        raise KernelsError(why)
+    return chosen
+
+
+def warmup() -> dict[str, float]:
+    """Compile (or load from the disk cache) every kernel for the argument types the pipeline
+    passes, on a tiny volume: after it no match pays a compilation. Returns seconds per step."""
+    import time
+
+    import numpy as np
+
+    if numba_status() is not None:
+        return {}
+    from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
+    from service.pipeline.volume import BandedVolume, to_blocks
+
+    rng = np.random.default_rng(0)
+    cost = rng.random((20, 12, 3), dtype=np.float32)
+    grey = rng.random((20, 12), dtype=np.float32)
+    out: dict[str, float] = {}
+    for name, pen in (
+        ("constant", Penalties()),
+        ("adaptive", Penalties.edge_adaptive(0.4, 1.0)),
+        ("edges", Penalties.two_image_edges(1.0, 4.0)),
+    ):
+        t = time.perf_counter()
+        for directions in (DIRECTIONS_8, DIRECTIONS_4):
+            blocks = to_blocks(BandedVolume(cost, np.zeros((20, 12), np.int32)))
+            kept: dict = {}
+            aggregate_blocks(blocks, pen, grey, directions, grey, 0, None, {1: {3}, -1: {17}}, kept, "numba")
+            aggregate_blocks(blocks, pen, grey, directions, grey, 0, {1: kept[(1, 3)]}, None, None, "numba")
+            vertical_states(blocks, pen, grey, directions, grey, 0, -1, None, {5}, "numba")
+        out[name] = round(time.perf_counter() - t, 3)
+    return out

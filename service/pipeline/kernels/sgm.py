@@ -1,0 +1,383 @@
+"""SGM path scans compiled with numba: the same recurrence, cells and float32 operations, in the
+same order, as ``service.pipeline.sgm`` (the reference), so that the sums are bit for bit equal.
+
+Per cell of a path r, with m the minimum of the previous pixel's L over its band:
+``L = min(min(L[d - 1], L[d + 1]) + P1, L[d], m + P2) - m + C``, where L[.] outside the previous
+pixel's band, and every L of a previous pixel outside the image, is ``INVALID``; a path starts
+(L = C) at the image border. ``mode`` picks the penalties: 0 constant, 1 adaptive P2 (Pandora's
+inverse gradient on the guide), 2 MC-CNN's edges on both images (a table ``lut1``, ``lut2``
+indexed by the left step + the right step, + 3 on the straight vertical path).
+
+Vertical scans run row after row, each row parallel over column chunks; horizontal scans run
+whole rows, parallel over the rows of a block. Units: disparities in pixels of the level, costs
+in the cost's units; blocks are (rows, K, W) disparity-major as ``volume.RowBlock``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+INV = np.float32(1e30)
+THRESHOLD = np.float32(1e29)
+#: columns per parallel task of a vertical row
+CHUNK = 64
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def probe(n: int) -> float:  # pragma: no cover - compiled
+    """A parallel sum: starts the threading layer (``kernels.numba_status``)."""
+    s = 0.0
+    for i in prange(n):
+        s += i
+    return s
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _step(a: np.ndarray, i: int, b: np.ndarray, j: int, tau: np.float32) -> int:  # pragma: no cover
+    """1 where |a[i] - b[j]| >= tau (both inside their rows), else 0: a grey step along a path."""
+    if i < 0 or i >= a.shape[0] or j < 0 or j >= b.shape[0]:
+        return 0
+    return 1 if abs(a[i] - b[j]) >= tau else 0
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def vertical(
+    cost: np.ndarray,
+    sums: np.ndarray,
+    rows: np.ndarray,
+    row0: int,
+    offset: int,
+    state: np.ndarray,
+    state_offset: int,
+    fresh: bool,
+    step: int,
+    shifts: np.ndarray,
+    mode: int,
+    p1: np.float32,
+    p2: np.float32,
+    alpha: np.float32,
+    beta: np.float32,
+    gamma: np.float32,
+    tau: np.float32,
+    lut1: np.ndarray,
+    lut2: np.ndarray,
+    guide: np.ndarray,
+    other: np.ndarray,
+) -> np.ndarray:  # pragma: no cover - compiled
+    """The vertical paths ``shifts`` (previous pixel (y - step, x - shift)) of one row block over
+    its rows ``rows`` (block-relative, in scan order), entering with ``state`` ((npath, Kp, W), the
+    L of image row ``row0 + rows[0] - step`` on band ``state_offset``; ``fresh``: the paths start
+    at ``rows[0]``); the L of each row added (summed over the paths in order) into ``sums``
+    (the block's shape, or empty: no sums). ``guide`` and ``other`` are the whole level (H, W)
+    (``row0``: the block's first image row). Returns the state at the last row, (npath, K, W)."""
+    npath = shifts.shape[0]
+    k = cost.shape[1]
+    w = cost.shape[2]
+    kp = state.shape[1]
+    add = sums.shape[0] > 0
+    delta = offset - state_offset
+    mprev = np.empty((npath, w), np.float32)
+    mcur = np.empty((npath, w), np.float32)
+    for q in range(npath):
+        for x in range(w):
+            mprev[q, x] = INV
+        if not fresh:
+            for j in range(kp):
+                for x in range(w):
+                    mprev[q, x] = min(mprev[q, x], state[q, j, x])
+    invrow = np.full(w, INV, np.float32)
+    nchunk = (w + CHUNK - 1) // CHUNK
+    pen2 = np.empty((nchunk, npath, CHUNK), np.float32)
+    e1a = np.empty((nchunk, npath, CHUNK), np.float32)
+    e1b = np.empty_like(e1a)
+    e2a = np.empty_like(e1a)
+    e2b = np.empty_like(e1a)
+    # the other image's steps of each path at the right pixels x - d: index x - j + k - 1
+    right = np.zeros((npath, w + k - 1), np.int8)
+    bufs = (np.empty((npath, k, w), np.float32), np.empty((npath, k, w), np.float32))
+    prev = state
+    for n in range(rows.shape[0]):
+        r = rows[n]
+        i = row0 + r
+        ip = i - step
+        cur = bufs[n % 2]
+        start = fresh and n == 0
+        if mode == 2 and not start:
+            for q in range(npath):
+                for a in range(-(offset + k - 1), w - offset):
+                    right[q, a + offset + k - 1] = _step(other[i], a, other[ip], a - shifts[q], tau)
+        for c in prange(nchunk):
+            x0 = c * CHUNK
+            x1 = min(w, x0 + CHUNK)
+            if not start:
+                for q in range(npath):
+                    t = shifts[q]
+                    pc = pen2[c, q]
+                    if mode == 1:
+                        for x in range(x0, x1):
+                            g = np.float32(0.0)
+                            if 0 <= x - t < w:
+                                g = guide[ip, x - t]
+                            v = alpha / (abs(guide[i, x] - g) + beta) + gamma
+                            pc[x - x0] = max(v, p1)
+                    elif mode == 2:
+                        vert = 3 if t == 0 else 0
+                        for x in range(x0, x1):
+                            e = _step(guide[i], x, guide[ip], x - t, tau) + vert
+                            e1a[c, q, x - x0] = lut1[e]
+                            e1b[c, q, x - x0] = lut1[e + 1]
+                            e2a[c, q, x - x0] = lut2[e]
+                            e2b[c, q, x - x0] = lut2[e + 1]
+                    else:
+                        for x in range(x0, x1):
+                            pc[x - x0] = p2
+            for j in range(k):
+                jp = j + delta
+                cj = cost[r, j]
+                for q in range(npath):
+                    t = shifts[q]
+                    # pixels whose previous one lies inside the image
+                    a0 = max(x0, t)
+                    a1 = min(x1, w + t)
+                    if start or a0 >= a1:
+                        a0 = x1
+                        a1 = x1
+                    ra = prev[q, jp - 1] if 0 <= jp - 1 < kp else invrow
+                    rb = prev[q, jp + 1] if 0 <= jp + 1 < kp else invrow
+                    rc = prev[q, jp] if 0 <= jp < kp else invrow
+                    mq = mprev[q]
+                    pc = pen2[c, q]
+                    rq = right[q]
+                    out = cur[q, j]
+                    for x in range(x0, a0):
+                        out[x] = np.float32(0.0) + cj[x]
+                    # views from the first pixel on, so that the loop indices start at 0
+                    nx = a1 - a0
+                    va = ra[a0 - t : a1 - t]
+                    vb = rb[a0 - t : a1 - t]
+                    vc = rc[a0 - t : a1 - t]
+                    vm = mq[a0 - t : a1 - t]
+                    vo = out[a0:a1]
+                    vcj = cj[a0:a1]
+                    if mode == 2:
+                        # the table's two entries a pixel can take: right step or not
+                        f1 = e1a[c, q, a0 - x0 : a1 - x0]
+                        g1 = e1b[c, q, a0 - x0 : a1 - x0]
+                        f2 = e2a[c, q, a0 - x0 : a1 - x0]
+                        g2 = e2b[c, q, a0 - x0 : a1 - x0]
+                        vr = rq[a0 - j + k - 1 : a1 - j + k - 1]
+                        for u in range(nx):
+                            flat = vr[u] == 0
+                            m = vm[u]
+                            v = min(va[u], vb[u]) + (f1[u] if flat else g1[u])
+                            v = min(v, vc[u])
+                            v = min(v, m + (f2[u] if flat else g2[u]))
+                            vo[u] = (v - m) + vcj[u]
+                    else:
+                        vp = pc[a0 - x0 : a1 - x0]
+                        for u in range(nx):
+                            m = vm[u]
+                            v = min(va[u], vb[u]) + p1
+                            v = min(v, vc[u])
+                            v = min(v, m + vp[u])
+                            vo[u] = (v - m) + vcj[u]
+                    for x in range(a1, x1):
+                        out[x] = np.float32(0.0) + cj[x]
+                    mc = mcur[q]
+                    if j == 0:
+                        for x in range(x0, x1):
+                            mc[x] = out[x]
+                    else:
+                        for x in range(x0, x1):
+                            mc[x] = min(mc[x], out[x])
+                if add:
+                    s = sums[r, j]
+                    for x in range(x0, x1):
+                        v = cur[0, j, x]
+                        for q in range(1, npath):
+                            v = v + cur[q, j, x]
+                        s[x] = s[x] + v
+        prev = cur
+        mprev, mcur = mcur, mprev
+        kp = k
+        delta = 0
+    return prev
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def horizontal(
+    cost: np.ndarray,
+    sums: np.ndarray,
+    row0: int,
+    offset: int,
+    steps: np.ndarray,
+    mode: int,
+    p1: np.float32,
+    p2: np.float32,
+    alpha: np.float32,
+    beta: np.float32,
+    gamma: np.float32,
+    tau: np.float32,
+    lut1: np.ndarray,
+    lut2: np.ndarray,
+    guide: np.ndarray,
+    other: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """The horizontal paths ``steps`` (previous pixel (y, x - step)) of one row block, each row on
+    the block's band: their L summed in order per cell and added into ``sums``; then every
+    non-candidate cell (cost at or above the threshold) of ``sums`` set to ``INV``, as the
+    reference ends its aggregation."""
+    nrow = cost.shape[0]
+    k = cost.shape[1]
+    w = cost.shape[2]
+    for r in prange(nrow):
+        i = row0 + r
+        ct = np.empty((w, k), np.float32)
+        for j in range(k):
+            for x in range(w):
+                ct[x, j] = cost[r, j, x]
+        acc = np.zeros((w, k), np.float32)
+        prev = np.empty(k + 2, np.float32)
+        cur = np.empty(k + 2, np.float32)
+        # the other image's steps at the right pixels x - d, reversed: index w - 1 - x + j
+        right = np.zeros(w + k - 1, np.int8)
+        for s in range(steps.shape[0]):
+            st = steps[s]
+            if mode == 2:
+                for a in range(-(offset + k - 1), w - offset):
+                    right[w - 1 - offset - a] = _step(other[i], a, other[i], a - st, tau)
+            xs = 0 if st > 0 else w - 1
+            # the border cells stay INV: only cells 1 .. k are written
+            prev[0] = INV
+            prev[k + 1] = INV
+            cur[0] = INV
+            cur[k + 1] = INV
+            m = INV
+            for n in range(w):
+                x = xs + n * st
+                cx = ct[x]
+                lo = prev[0:k]
+                hi = prev[2 : k + 2]
+                mid = prev[1 : k + 1]
+                out = cur[1 : k + 1]
+                if n == 0:
+                    for j in range(k):
+                        out[j] = np.float32(0.0) + cx[j]
+                elif mode == 2:
+                    lft = _step(guide[i], x, guide[i], x - st, tau)
+                    l1a, l1b, l2a, l2b = lut1[lft], lut1[lft + 1], lut2[lft], lut2[lft + 1]
+                    vr = right[w - 1 - x : w - 1 - x + k]
+                    for j in range(k):
+                        flat = vr[j] == 0
+                        v = min(lo[j], hi[j]) + (l1a if flat else l1b)
+                        v = min(v, mid[j])
+                        v = min(v, m + (l2a if flat else l2b))
+                        out[j] = (v - m) + cx[j]
+                else:
+                    pen = p2
+                    if mode == 1:
+                        pen = max(alpha / (abs(guide[i, x] - guide[i, x - st]) + beta) + gamma, p1)
+                    for j in range(k):
+                        v = min(lo[j], hi[j]) + p1
+                        v = min(v, mid[j])
+                        v = min(v, m + pen)
+                        out[j] = (v - m) + cx[j]
+                m = out[0]
+                for j in range(1, k):
+                    m = min(m, out[j])
+                ax = acc[x]
+                for j in range(k):
+                    ax[j] = ax[j] + out[j]
+                prev, cur = cur, prev
+        for j in range(k):
+            for x in range(w):
+                if cost[r, j, x] >= THRESHOLD:
+                    sums[r, j, x] = INV
+                else:
+                    sums[r, j, x] = sums[r, j, x] + acc[x, j]
+
+
+# --- the drivers: ``sgm.aggregate_blocks`` and ``sgm.vertical_states`` with these kernels ---
+
+
+def _params(pen, guide: np.ndarray | None, other: np.ndarray | None):
+    """The kernels' penalty arguments from ``sgm.Penalties`` (the reference's float32 values and
+    tables) and the guide and other images as contiguous float32 (empty where absent)."""
+    f32 = np.float32
+    mode = 2 if pen.edges else 1 if pen.adaptive else 0
+    div = np.array([1.0, pen.q1, pen.q1 * pen.q2], np.float64)
+    lut1 = np.concatenate([pen.p1 / div, pen.p1 / div / pen.vertical]).astype(f32)
+    lut2 = np.concatenate([pen.p2 / div, pen.p2 / div]).astype(f32)
+    empty = np.empty((0, 0), f32)
+    g = np.ascontiguousarray(guide) if guide is not None else empty
+    o = np.ascontiguousarray(other) if other is not None and pen.edges else empty
+    scalars = (f32(pen.p1), f32(pen.p2), f32(pen.alpha), f32(pen.beta), f32(pen.gamma), f32(pen.tau))
+    return (mode, *scalars, lut1, lut2, g, o)
+
+
+def runs(guide: np.ndarray | None, other: np.ndarray | None) -> bool:
+    """Whether these kernels take the images: float32 or absent (the reference computes in the
+    images' own precision)."""
+    return all(a is None or a.dtype == np.float32 for a in (guide, other))
+
+
+def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, keep, kept_out) -> None:
+    """One vertical scan (``step`` +1 down, -1 up) over the row blocks, entering with ``enter``
+    (a ``PathState`` or None); the states after the image rows ``keep`` into ``kept_out[row]``
+    as (values, offset)."""
+    sh = np.asarray(shifts, np.int64)
+    w = blocks[0].cost.shape[2]
+    if enter is None:
+        state, state_offset, fresh = np.full((len(sh), 1, w), INV, np.float32), 0, True
+    else:
+        state, state_offset, fresh = np.ascontiguousarray(enter.values), enter.offset, False
+    order = range(len(blocks)) if step > 0 else range(len(blocks) - 1, -1, -1)
+    for b in order:
+        rb = blocks[b]
+        cost = np.ascontiguousarray(rb.cost)
+        s = sums[b] if sums is not None else np.empty((0, 0, 0), np.float32)
+        rows = np.arange(rb.r1 - rb.r0) if step > 0 else np.arange(rb.r1 - rb.r0 - 1, -1, -1)
+        # cut the block's rows after each kept row: the state there is the kernel's result
+        cuts = [n + 1 for n, r in enumerate(rows) if row0 + rb.r0 + r in keep]
+        for a, z in zip([0, *cuts], [*cuts, len(rows)]):
+            if a == z:
+                continue
+            state = vertical(cost, s, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step, sh, *params)
+            state_offset, fresh = rb.offset, False
+            last = row0 + rb.r0 + int(rows[z - 1])
+            if last in keep:
+                kept_out[last] = (state.copy(), rb.offset)
+
+
+def aggregate_blocks(blocks, penalties, guide, directions, other, row0, enter, keep, kept, scan_groups, make_state):
+    """``sgm.aggregate_blocks`` (same arguments, checked there) with the compiled scans."""
+    params = _params(penalties, guide, other)
+    sums = [np.zeros_like(rb.cost) for rb in blocks]
+    groups = scan_groups(directions)
+    for t, step, shifts in groups:
+        if t:
+            continue
+        got: dict[int, tuple[np.ndarray, int]] = {}
+        _scan_vertical(
+            blocks, sums, params, row0, step, shifts, (enter or {}).get(step), (keep or {}).get(step, set()), got
+        )
+        if kept is not None:
+            kept.update({(step, r): make_state(v, o) for r, (v, o) in got.items()})
+    steps = np.asarray([step for t, step, _ in groups if t], np.int64)
+    for rb, s in zip(blocks, sums):
+        if steps.size:
+            horizontal(np.ascontiguousarray(rb.cost), s, row0 + rb.r0, rb.offset, steps, *params)
+        else:
+            s[rb.cost >= THRESHOLD] = INV
+    return sums
+
+
+def vertical_states(blocks, penalties, guide, directions, other, row0, step, enter, keep, scan_groups, make_state):
+    """``sgm.vertical_states`` with the compiled scan."""
+    shifts = next((sh for t, st, sh in scan_groups(directions) if not t and st == step), None)
+    if shifts is None:
+        return {}
+    got: dict[int, tuple[np.ndarray, int]] = {}
+    _scan_vertical(blocks, None, _params(penalties, guide, other), row0, step, shifts, enter, keep, got)
+    return {r: make_state(v, o) for r, (v, o) in got.items()}

@@ -1,0 +1,138 @@
+"""The compiled kernels (numba) against the NumPy reference: the same sums, states and maps, bit
+for bit, on random and ragged volumes with nodata, on strips with carried states and through
+the whole matcher; and the switch that chooses them."""
+
+import numpy as np
+import pytest
+
+from service.pipeline.kernels import KernelsError, numba_status, resolve
+from service.pipeline.matcher import ConfigError, MatchConfig, match
+from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
+from service.pipeline.volume import INVALID, ROW_BLOCK, BandedVolume, to_blocks
+from service.synthetic import random_dot_scene
+
+pytestmark = pytest.mark.skipif(numba_status() is not None, reason=f"numba cannot run here: {numba_status()}")
+
+FORMS = {
+    "constant": Penalties(p1=0.15, p2=0.6),
+    "adaptive": Penalties.edge_adaptive(p1=0.4, p2=1.0, beta=0.1, floor=0.3),
+    "edges": Penalties.two_image_edges(p1=0.2, p2=0.9, tau=0.3, q1=3.0, q2=2.0, vertical=1.5),
+}
+
+
+def ragged(rng: np.random.Generator, h: int = 3 * ROW_BLOCK + 5, w: int = 23, k: int = 7) -> BandedVolume:
+    """Blocks on drifting bands, scattered non-candidates and a nodata hole (no candidate at all)."""
+    cost = rng.random((h, w, k), dtype=np.float32)
+    width = rng.integers(0, k + 1, (h, w))
+    cost[np.arange(k)[None, None, :] >= width[:, :, None]] = INVALID
+    cost[rng.random((h, w, k)) < 0.05] = INVALID
+    cost[10:22, 4:9] = INVALID
+    drift = (np.arange(h) // 6)[:, None] * 3 - 8
+    return BandedVolume(cost, (drift + rng.integers(-3, 4, (h, w))).astype(np.int32))
+
+
+def images(rng: np.random.Generator, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    return rng.random(shape, dtype=np.float32), rng.random(shape, dtype=np.float32)
+
+
+@pytest.mark.parametrize("form", list(FORMS))
+@pytest.mark.parametrize("directions", [DIRECTIONS_8, DIRECTIONS_4], ids=["8", "4"])
+@pytest.mark.parametrize("dense", [False, True], ids=["ragged", "dense"])
+def test_sums_are_bit_for_bit_the_reference(form, directions, dense):
+    rng = np.random.default_rng(7)
+    vol = ragged(rng)
+    if dense:
+        cost = rng.random((40, 31, 9), dtype=np.float32)
+        cost[rng.random(cost.shape) < 0.05] = INVALID
+        cost[3:9, 20:25] = INVALID  # a nodata hole
+        vol = BandedVolume(cost, np.full((40, 31), -2, np.int32))
+    guide, other = images(rng, vol.shape[:2])
+    pen = FORMS[form]
+    ref = aggregate_blocks(to_blocks(vol), pen, guide, directions, other, kernels="numpy")
+    got = aggregate_blocks(to_blocks(vol), pen, guide, directions, other, kernels="numba")
+    assert len(ref) == len(got)
+    for a, b in zip(ref, got):
+        assert (a.r0, a.r1, a.offset) == (b.r0, b.r1, b.offset)
+        np.testing.assert_array_equal(a.sums, b.sums)
+    assert any((a.sums >= 1e29).any() for a in ref), "the volume must hold non-candidates"
+
+
+@pytest.mark.parametrize("form", list(FORMS))
+def test_strip_states_and_sums_are_the_reference(form):
+    """Entering a strip with carried states, keeping states at chosen rows, and the upward
+    scan alone (``vertical_states``): the same arrays from both kernels."""
+    rng = np.random.default_rng(11)
+    vol = ragged(rng, h=4 * ROW_BLOCK + 3)
+    guide, other = images(rng, vol.shape[:2])
+    pen = FORMS[form]
+    a, b = ROW_BLOCK, 3 * ROW_BLOCK
+    piece = to_blocks(BandedVolume(vol.cost[a:b], vol.offset[a:b]))
+    above = to_blocks(BandedVolume(vol.cost[:a], vol.offset[:a]))
+    below = to_blocks(BandedVolume(vol.cost[b:], vol.offset[b:]))
+    out = {}
+    for kernels in ("numpy", "numba"):
+        down = vertical_states(above, pen, guide, DIRECTIONS_8, other, 0, 1, None, {a - 1, 5}, kernels)
+        up = vertical_states(below, pen, guide, DIRECTIONS_8, other, b, -1, None, {b, b + 7}, kernels)
+        kept: dict = {}
+        keep = {1: {a + 3, b - 1}, -1: {a, a + ROW_BLOCK}}
+        sums = aggregate_blocks(
+            piece, pen, guide, DIRECTIONS_8, other, a, {1: down[a - 1], -1: up[b]}, keep, kept, kernels
+        )
+        out[kernels] = (down, up, kept, sums)
+    for ref, got in zip(out["numpy"][:3], out["numba"][:3]):
+        assert ref.keys() == got.keys()
+        for key in ref:
+            assert ref[key].offset == got[key].offset
+            np.testing.assert_array_equal(ref[key].values, got[key].values)
+    for x, y in zip(out["numpy"][3], out["numba"][3]):
+        np.testing.assert_array_equal(x.sums, y.sums)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return random_dot_scene(160, seed=5)
+
+
+@pytest.mark.parametrize("budget", [2048.0, 0.4], ids=["one-strip", "strips"])
+def test_ncc_maps_are_the_same_with_either_kernels(scene, budget):
+    lv = np.ones(scene.left.shape, bool)
+    lv[50:70, 30:60] = False
+    rv = np.ones(scene.left.shape, bool)
+    rv[:, :12] = False
+    runs = {
+        k: match(scene.left, scene.right, -16, 20, lv, rv, MatchConfig(kernels=k, memory_budget_mb=budget))
+        for k in ("numpy", "numba")
+    }
+    assert runs["numba"].kernels == "numba" and runs["numpy"].kernels == "numpy"
+    if budget < 1:
+        assert max(lvl.strips for lvl in runs["numba"].levels) > 1, "the budget must cut a level into strips"
+    for name in ("disparity", "similarity", "occlusion", "mismatch"):
+        assert np.array_equal(getattr(runs["numpy"], name), getattr(runs["numba"], name), equal_nan=True), name
+
+
+def test_the_fused_default_gives_the_same_maps_with_either_kernels(scene):
+    """The shipped default (fused cost: its aggregated inputs and the level's SGM, edge penalties)."""
+    from service.inference import registry
+
+    name = registry.default_model()
+    if name is None or registry.get(name).fusion is None:
+        pytest.fail("the shipped models must include the fused default")
+    cfg = {"model": name, "similarity": "fused", "learned_levels": (0,)}
+    runs = {
+        k: match(scene.left, scene.right, -16, 20, config=MatchConfig(kernels=k, **cfg)) for k in ("numpy", "numba")
+    }
+    for field in ("disparity", "similarity", "occlusion"):
+        assert np.array_equal(getattr(runs["numpy"], field), getattr(runs["numba"], field), equal_nan=True), field
+
+
+def test_the_switch(monkeypatch):
+    monkeypatch.setenv("DEEPSIM_KERNELS", "numpy")
+    assert resolve() == "numpy"
+    assert resolve("numba") == "numba"  # the explicit choice wins over the environment
+    monkeypatch.delenv("DEEPSIM_KERNELS")
+    assert resolve() == "numba"  # numba runs here (the module's skip condition)
+    monkeypatch.setenv("DEEPSIM_KERNELS", "fortran")
+    with pytest.raises(KernelsError, match="numpy, numba"):
+        resolve()
+    with pytest.raises(ConfigError, match="kernels"):
+        MatchConfig(kernels="fortran")
