@@ -20,6 +20,16 @@ from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 
 #: interpreter, NumPy, SciPy, onnxruntime and the image libraries, loaded (MiB)
 BASE_MB = 105.0
+#: numba, llvmlite and the compiled kernels, loaded, where the numba kernels run (MiB; the
+#: resident peak of ``deepsim warmup`` over an import of the matcher alone)
+NUMBA_MB = 125.0
+
+
+def base_mb(kernels: str | None) -> float:
+    """The fixed memory of a process that matches with ``kernels`` (``kernels.resolve``'s)."""
+    from service.pipeline.kernels import resolve
+
+    return BASE_MB + (NUMBA_MB if resolve(kernels) == "numba" else 0.0)
 #: a learned model's sessions and their arenas (MiB)
 LEARNED_FIXED_MB = 250.0
 #: a fusion classifier's session alone, for a fusion that reads no cosine and so loads no feature
@@ -115,7 +125,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     per_cell, per_pixel = _cost_bytes(fusion) if config.model != "ncc" else (0, 0)
     #: a fusion that reads no cosine never runs the feature network (its card's ``fusion.cosine``)
     runs_features = fusion is None or fusion.cosine
-    fixed = BASE_MB
+    fixed = base_mb(config.kernels)
     if any(lv.matcher != "ncc" for lv in plan):
         fixed += LEARNED_FIXED_MB if runs_features else FUSION_FIXED_MB
     levels, peak = [], 0.0
@@ -157,7 +167,7 @@ def max_pixels_for(memory_mb: float) -> int:
     learned model and the default strip budget (each job's own estimate is checked too)."""
     from service.pipeline.matcher import MatchConfig
 
-    free = memory_mb - BASE_MB - LEARNED_FIXED_MB - MatchConfig().memory_budget_mb
+    free = memory_mb - base_mb(None) - LEARNED_FIXED_MB - MatchConfig().memory_budget_mb
     return max(1_000_000, int(free * 2**20 / WHOLE_BYTES_PER_PIXEL))
 
 

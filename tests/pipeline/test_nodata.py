@@ -288,7 +288,7 @@ def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
     # the budget bounds the strip work: the peak stays under the fixed and whole-image parts plus it
     from service.pipeline import memory
 
-    bound = memory.BASE_MB + memory.WHOLE_BYTES_PER_PIXEL * 768 * 768 / 2**20 + 128 + 64
+    bound = memory.base_mb(None) + memory.WHOLE_BYTES_PER_PIXEL * 768 * 768 / 2**20 + 128 + 64
     assert peak_mb < bound, (peak_mb, bound)
     d = tifffile.imread(tmp_path / "o" / "disparity.tif")
     assert np.array_equal(np.isnan(d), ~lv)
