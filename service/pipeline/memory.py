@@ -30,6 +30,8 @@ def base_mb(kernels: str | None) -> float:
     from service.pipeline.kernels import resolve
 
     return BASE_MB + (NUMBA_MB if resolve(kernels) == "numba" else 0.0)
+
+
 #: a learned model's sessions and their arenas (MiB)
 LEARNED_FIXED_MB = 250.0
 #: a fusion classifier's session alone, for a fusion that reads no cosine and so loads no feature
