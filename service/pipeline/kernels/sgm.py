@@ -53,24 +53,16 @@ def vertical(
     fresh: bool,
     step: int,
     shifts: np.ndarray,
-    mode: int,
-    p1: np.float32,
-    p2: np.float32,
-    alpha: np.float32,
-    beta: np.float32,
-    gamma: np.float32,
-    tau: np.float32,
-    lut1: np.ndarray,
-    lut2: np.ndarray,
-    guide: np.ndarray,
-    other: np.ndarray,
+    pen: tuple,
 ) -> np.ndarray:  # pragma: no cover - compiled
     """The vertical paths ``shifts`` (previous pixel (y - step, x - shift)) of one row block over
     its rows ``rows`` (block-relative, in scan order), entering with ``state`` ((npath, Kp, W), the
     L of image row ``row0 + rows[0] - step`` on band ``state_offset``; ``fresh``: the paths start
     at ``rows[0]``); the L of each row added (summed over the paths in order) into ``sums``
-    (the block's shape, or empty: no sums). ``guide`` and ``other`` are the whole level (H, W)
-    (``row0``: the block's first image row). Returns the state at the last row, (npath, K, W)."""
+    (the block's shape, or empty: no sums). ``pen`` is ``_params``' tuple, whose guide and other
+    images are the whole level (H, W) (``row0``: the block's first image row). Returns the state
+    at the last row, (npath, K, W)."""
+    mode, p1, p2, alpha, beta, gamma, tau, lut1, lut2, guide, other = pen
     npath = shifts.shape[0]
     k = cost.shape[1]
     w = cost.shape[2]
@@ -212,22 +204,13 @@ def horizontal(
     row0: int,
     offset: int,
     steps: np.ndarray,
-    mode: int,
-    p1: np.float32,
-    p2: np.float32,
-    alpha: np.float32,
-    beta: np.float32,
-    gamma: np.float32,
-    tau: np.float32,
-    lut1: np.ndarray,
-    lut2: np.ndarray,
-    guide: np.ndarray,
-    other: np.ndarray,
+    pen: tuple,
 ) -> None:  # pragma: no cover - compiled
     """The horizontal paths ``steps`` (previous pixel (y, x - step)) of one row block, each row on
     the block's band: their L summed in order per cell and added into ``sums``; then every
     non-candidate cell (cost at or above the threshold) of ``sums`` set to ``INV``, as the
     reference ends its aggregation."""
+    mode, p1, p2, alpha, beta, gamma, tau, lut1, lut2, guide, other = pen
     nrow = cost.shape[0]
     k = cost.shape[1]
     w = cost.shape[2]
@@ -301,8 +284,9 @@ def horizontal(
 # --- the drivers: ``sgm.aggregate_blocks`` and ``sgm.vertical_states`` with these kernels ---
 
 
-def _params(pen, guide: np.ndarray | None, other: np.ndarray | None):
-    """The kernels' penalty arguments from ``sgm.Penalties`` (the reference's float32 values and
+def _params(pen, guide: np.ndarray | None, other: np.ndarray | None) -> tuple:
+    """The kernels' ``pen`` tuple (mode, p1, p2, alpha, beta, gamma, tau, lut1, lut2, guide,
+    other) from ``sgm.Penalties`` (the reference's float32 values and
     tables) and the guide and other images as contiguous float32 (empty where absent)."""
     f32 = np.float32
     mode = 2 if pen.edges else 1 if pen.adaptive else 0
@@ -343,7 +327,7 @@ def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, ke
         for a, z in zip([0, *cuts], [*cuts, len(rows)]):
             if a == z:
                 continue
-            state = vertical(cost, s, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step, sh, *params)
+            state = vertical(cost, s, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step, sh, params)
             state_offset, fresh = rb.offset, False
             last = row0 + rb.r0 + int(rows[z - 1])
             if last in keep:
@@ -367,7 +351,7 @@ def aggregate_blocks(blocks, penalties, guide, directions, other, row0, enter, k
     steps = np.asarray([step for t, step, _ in groups if t], np.int64)
     for rb, s in zip(blocks, sums):
         if steps.size:
-            horizontal(np.ascontiguousarray(rb.cost), s, row0 + rb.r0, rb.offset, steps, *params)
+            horizontal(np.ascontiguousarray(rb.cost), s, row0 + rb.r0, rb.offset, steps, params)
         else:
             s[rb.cost >= THRESHOLD] = INV
     return sums
