@@ -258,13 +258,13 @@ def horizontal(
                         v = min(v, m + (l2a if flat else l2b))
                         out[j] = (v - m) + cx[j]
                 else:
-                    pen = p2
+                    jump = p2
                     if mode == 1:
-                        pen = max(alpha / (abs(guide[i, x] - guide[i, x - st]) + beta) + gamma, p1)
+                        jump = max(alpha / (abs(guide[i, x] - guide[i, x - st]) + beta) + gamma, p1)
                     for j in range(k):
                         v = min(lo[j], hi[j]) + p1
                         v = min(v, mid[j])
-                        v = min(v, m + pen)
+                        v = min(v, m + jump)
                         out[j] = (v - m) + cx[j]
                 m = out[0]
                 for j in range(1, k):
