@@ -190,9 +190,11 @@ def aggregate_blocks(
     if _compiled(kernels, guide, other if penalties.edges else None):
         from service.pipeline.kernels import sgm as compiled
 
-        sums = compiled.aggregate_blocks(
-            blocks, penalties, guide, directions, other, row0, enter, keep, kept, _scan_groups, PathState
+        sums, got = compiled.aggregate_blocks(
+            blocks, penalties, guide, other, row0, _scan_groups(directions), enter, keep
         )
+        if kept is not None:
+            kept.update({key: PathState(v, o) for key, (v, o) in got.items()})
         return [BlockSums(rb.r0, rb.r1, rb.offset, s) for rb, s in zip(blocks, sums)]
     n1 = blocks[0].cost.shape[2]
     pairs = [(BlockSums(rb.r0, rb.r1, rb.offset, np.zeros_like(rb.cost)), rb.cost) for rb in blocks]
@@ -246,15 +248,14 @@ def vertical_states(
     ``row0 + r``), entering with ``enter``: its state at the image rows ``keep``, no sums. A
     matcher that cuts a level into strips runs the upward scan first, strip by strip from the
     bottom, to know the state each strip's upward paths enter with."""
-    if _compiled(kernels, guide, other if penalties.edges else None):
-        from service.pipeline.kernels import sgm as compiled
-
-        return compiled.vertical_states(
-            blocks, penalties, guide, directions, other, row0, step, enter, keep, _scan_groups, PathState
-        )
     shifts = next((sh for t, st, sh in _scan_groups(directions) if not t and st == step), None)
     if shifts is None:
         return {}
+    if _compiled(kernels, guide, other if penalties.edges else None):
+        from service.pipeline.kernels import sgm as compiled
+
+        got = compiled.vertical_states(blocks, penalties, guide, other, row0, step, shifts, enter, keep)
+        return {r: PathState(v, o) for r, (v, o) in got.items()}
     pairs = [(BlockSums(rb.r0, rb.r1, rb.offset, np.empty((0, 0, 0), np.float32)), rb.cost) for rb in blocks]
     slabs = [_RowSlabs(row0 + b.r0, row0 + b.r1, b.offset, c, None) for b, c in pairs]
     edges = _vertical_edges(pairs, other, row0, step, penalties)

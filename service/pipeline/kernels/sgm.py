@@ -334,11 +334,12 @@ def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, ke
                 kept_out[last] = (state.copy(), rb.offset)
 
 
-def aggregate_blocks(blocks, penalties, guide, directions, other, row0, enter, keep, kept, scan_groups, make_state):
-    """``sgm.aggregate_blocks`` (same arguments, checked there) with the compiled scans."""
+def aggregate_blocks(blocks, penalties, guide, other, row0, groups, enter, keep):
+    """``sgm.aggregate_blocks`` (its arguments, checked there; ``groups``: its scan groups) with
+    the compiled scans: each block's sums, and the kept states by (step, row) as (values, offset)."""
     params = _params(penalties, guide, other)
     sums = [np.zeros_like(rb.cost) for rb in blocks]
-    groups = scan_groups(directions)
+    kept: dict[tuple[int, int], tuple[np.ndarray, int]] = {}
     for t, step, shifts in groups:
         if t:
             continue
@@ -346,22 +347,19 @@ def aggregate_blocks(blocks, penalties, guide, directions, other, row0, enter, k
         _scan_vertical(
             blocks, sums, params, row0, step, shifts, (enter or {}).get(step), (keep or {}).get(step, set()), got
         )
-        if kept is not None:
-            kept.update({(step, r): make_state(v, o) for r, (v, o) in got.items()})
+        kept.update({(step, r): v for r, v in got.items()})
     steps = np.asarray([step for t, step, _ in groups if t], np.int64)
     for rb, s in zip(blocks, sums):
         if steps.size:
             horizontal(np.ascontiguousarray(rb.cost), s, row0 + rb.r0, rb.offset, steps, params)
         else:
             s[rb.cost >= THRESHOLD] = INV
-    return sums
+    return sums, kept
 
 
-def vertical_states(blocks, penalties, guide, directions, other, row0, step, enter, keep, scan_groups, make_state):
-    """``sgm.vertical_states`` with the compiled scan."""
-    shifts = next((sh for t, st, sh in scan_groups(directions) if not t and st == step), None)
-    if shifts is None:
-        return {}
+def vertical_states(blocks, penalties, guide, other, row0, step, shifts, enter, keep):
+    """``sgm.vertical_states`` (``shifts``: its scan's paths) with the compiled scan: the states
+    at the rows ``keep`` as (values, offset)."""
     got: dict[int, tuple[np.ndarray, int]] = {}
     _scan_vertical(blocks, None, _params(penalties, guide, other), row0, step, shifts, enter, keep, got)
-    return {r: make_state(v, o) for r, (v, o) in got.items()}
+    return got
