@@ -330,10 +330,8 @@ def match(
         pen = _penalties(config, lvl.matcher, cost, noise_factor)
         tau = 0.0 if lvl.matcher == "ncc" else _occlusion_similarity(config, cost)
         views = (
-            _View(cost, img_l, img_r, ok_l, lo, hi, pen, tau, kernels),
-            _View(
-                cost_r, img_r[:, ::-1], img_l[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau, kernels
-            ),
+            _View(cost, img_l, img_r, ok_l, lo, hi, pen, tau),
+            _View(cost_r, img_r[:, ::-1], img_l[:, ::-1], ok_r[:, ::-1], lo_r[:, ::-1], hi_r[:, ::-1], pen, tau),
         )
         widest = int(max(views[0].row_band.max(), views[1].row_band.max()))
         out = _match_level(views, config, timings, level_progress, last=i == len(plan) - 1)
@@ -494,8 +492,6 @@ class _View:
     penalties: Penalties
     #: similarity under which a matched pixel counts as occluded (0: left-right check only)
     occlusion_similarity: float = 0.0
-    #: SGM's kernels (``kernels.resolve``'s answer for the run)
-    kernels: str = "numpy"
 
     #: the widest interval of each image row (candidates, at least 1; set from lo and hi)
     row_band: np.ndarray = field(init=False)
@@ -552,7 +548,16 @@ def _wta(
     other = view.other if view.penalties.edges else None
     kept: dict[tuple[int, int], PathState] = {}
     blocks = aggregate_blocks(
-        vol, view.penalties, view.guide, _directions(view, config), other, rows.start, enter, keep, kept, view.kernels
+        vol,
+        view.penalties,
+        view.guide,
+        _directions(view, config),
+        other,
+        rows.start,
+        enter,
+        keep,
+        kept,
+        view.cost.kernels,
     )
     timings["sgm"] += time.perf_counter() - t
     t = time.perf_counter()
@@ -602,7 +607,7 @@ def _upward_states(
                 -1,
                 state,
                 mine | {r0},
-                view.kernels,
+                view.cost.kernels,
             )
             state = got.get(r0)
             for r in mine:
