@@ -129,13 +129,13 @@ def aggregate(
     as ``aggregate_blocks`` takes it.
     """
     blocks = to_blocks(volume)
-    return sums_volume(aggregate_blocks(blocks, penalties, guide, directions, other, kernels=kernels), volume)
+    return sums_volume(aggregate_blocks(blocks, penalties, guide, directions, other, kernels=kernels), volume, kernels)
 
 
-def sums_volume(sums: list[BlockSums], like: BandedVolume) -> np.ndarray:
+def sums_volume(sums: list[BlockSums], like: BandedVolume, kernels: str | None = None) -> np.ndarray:
     """Row blocks' sums back on the cells of the banded volume ``like``: (H, W, K) float32,
-    INVALID where a cell lies outside its block's band."""
-    return blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], like.offset, like.band)
+    INVALID where a cell lies outside its block's band (``kernels``: ``volume.blocks_cells``')."""
+    return blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], like.offset, like.band, kernels)
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.pipeline.kernels import compiled
+
 INVALID = np.float32(1e30)
 #: Any cost at or above this is a non-candidate (aggregation adds up to 8 INVALIDs).
 INVALID_THRESHOLD = np.float32(1e29)
@@ -61,10 +63,12 @@ class BandedVolume:
         return cls(np.full((*lo.shape, band), INVALID, np.float32), lo)
 
     @classmethod
-    def from_blocks(cls, blocks: list[RowBlock], lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
+    def from_blocks(
+        cls, blocks: list[RowBlock], lo: np.ndarray, hi: np.ndarray, kernels: str | None = None
+    ) -> BandedVolume:
         """Row blocks' costs on the banded layout of the intervals [lo, hi] (``from_intervals``'s)."""
         lo, band = banded_layout(lo, hi)
-        return cls(blocks_cells([(b.r0, b.r1, b.offset, b.cost) for b in blocks], lo, band), lo)
+        return cls(blocks_cells([(b.r0, b.r1, b.offset, b.cost) for b in blocks], lo, band, kernels), lo)
 
 
 def banded_layout(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, int]:
@@ -131,11 +135,18 @@ def _to_block(cost: np.ndarray, offset: np.ndarray, r0: int, r1: int) -> RowBloc
 GATHER_CELLS = 1 << 17
 
 
-def blocks_cells(parts: list[tuple[int, int, int, np.ndarray]], offset: np.ndarray, band: int) -> np.ndarray:
+def blocks_cells(
+    parts: list[tuple[int, int, int, np.ndarray]], offset: np.ndarray, band: int, kernels: str | None = None
+) -> np.ndarray:
     """Row blocks' cells back on a banded volume's layout: (H, W, ``band``) float32 for the
     disparities ``offset[y, x] + k``, from parts (r0, r1, block offset, (rows, K_b, W) cells);
     INVALID where a cell lies outside its block's band. Gathers of a few rows, at most
-    ``GATHER_CELLS`` cells each (a masked copy per distinct shift read the block once per shift)."""
+    ``GATHER_CELLS`` cells each (a masked copy per distinct shift read the block once per shift).
+    ``kernels``: numpy (this, the reference) or numba (``kernels.volume``: the same cells)."""
+    if compiled(kernels):
+        from service.pipeline.kernels import volume as kernel
+
+        return kernel.blocks_cells(parts, offset, band)
     total = np.empty((*offset.shape, band), np.float32)
     w = offset.shape[1]
     k = np.arange(band, dtype=np.int64)

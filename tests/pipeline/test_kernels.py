@@ -88,6 +88,28 @@ def test_strip_states_and_sums_are_the_reference(form):
         np.testing.assert_array_equal(x.sums, y.sums)
 
 
+@pytest.mark.parametrize("band", [1, 3, 9])
+def test_pixel_stats_are_the_reference(band):
+    """The fused cost's per-pixel statistics: candidates (where every cost has one, NaN none),
+    best, margin (bands too narrow for a second candidate included) and the winner range."""
+    from service.pipeline.matching_cost.fused import pixel_stats
+
+    rng = np.random.default_rng(3)
+    h, w = 2 * ROW_BLOCK + 3, 19
+    costs = [rng.random((h, w, band), dtype=np.float32) for _ in range(3)]
+    costs[0][rng.random((h, w, band)) < 0.2] = INVALID
+    costs[1][rng.random((h, w, band)) < 0.05] = np.nan
+    costs[2][4:9, 3:7] = INVALID  # pixels without a candidate
+    costs[2][0, 0, :] = np.float32(0.5)  # ties: the first cell wins
+    offset = rng.integers(-4, 5, (h, w)).astype(np.int32)
+    ref = pixel_stats(costs, offset, 5, kernels="numpy")
+    got = pixel_stats(costs, offset, 5, kernels="numba")
+    np.testing.assert_array_equal(ref.valid, got.valid)
+    for a, b in zip(ref.best + ref.margin + [ref.wmin, ref.wmax], got.best + got.margin + [got.wmin, got.wmax]):
+        np.testing.assert_array_equal(a, b)
+    assert not ref.valid[4:9, 3:7].any() and ref.valid.any()
+
+
 @pytest.fixture(scope="module")
 def scene():
     return random_dot_scene(160, seed=5)

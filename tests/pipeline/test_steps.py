@@ -290,10 +290,11 @@ def test_winner_take_all_of_row_blocks_is_that_of_the_volume():
     assert np.isnan(d[~has]).all()
 
 
-def test_blocks_cells_puts_each_block_cell_on_its_pixels_band(monkeypatch):
+@pytest.mark.parametrize("kernels", ["numpy", "numba"])
+def test_blocks_cells_puts_each_block_cell_on_its_pixels_band(monkeypatch, kernels):
     """``volume.blocks_cells`` against a per-cell reference, gathering a few cells at a time
-    (``GATHER_CELLS``) so that chunks split the row blocks; cells outside a block's band and rows
-    no block covers are INVALID."""
+    (``GATHER_CELLS``, the NumPy gather) so that chunks split the row blocks; cells outside a
+    block's band and rows no block covers are INVALID; both kernels."""
     from service.pipeline import volume
 
     monkeypatch.setattr(volume, "GATHER_CELLS", 40)
@@ -307,7 +308,7 @@ def test_blocks_cells_puts_each_block_cell_on_its_pixels_band(monkeypatch):
         if r0 < 32  # the last rows have no block
     ]
     offset, band = volume.banded_layout(lo, hi)
-    got = volume.blocks_cells(parts, offset, band)
+    got = volume.blocks_cells(parts, offset, band, kernels)
     want = np.full((h, w, band), volume.INVALID, np.float32)
     for r0, r1, off, cells in parts:
         for y in range(r0, r1):

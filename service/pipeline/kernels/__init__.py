@@ -60,6 +60,11 @@ def resolve(name: str | None = None) -> str:
     return chosen
 
 
+def compiled(name: str | None) -> bool:
+    """Whether the numba kernels run for ``name`` (``resolve``'s choice)."""
+    return resolve(name) == "numba"
+
+
 def warmup() -> dict[str, float]:
     """Compile (or load from the disk cache) every kernel for the argument types the pipeline
     passes, on a tiny volume: after it no match pays a compilation. Returns seconds per step."""
@@ -89,4 +94,12 @@ def warmup() -> dict[str, float]:
             aggregate_blocks(blocks, pen, grey, directions, grey, 0, {1: kept[(1, 3)]}, None, None, "numba")
             vertical_states(blocks, pen, grey, directions, grey, 0, -1, None, {5}, "numba")
         out[name] = round(time.perf_counter() - t, 3)
+    from service.pipeline.matching_cost.fused import pixel_stats
+
+    t = time.perf_counter()
+    blocks = to_blocks(BandedVolume(cost, np.zeros((20, 12), np.int32)))
+    lo = np.zeros((20, 12), np.int32)
+    vol = BandedVolume.from_blocks(blocks, lo, lo + 2, "numba")
+    pixel_stats([vol.cost, vol.cost], vol.offset, 3, "numba")
+    out["gathers"] = round(time.perf_counter() - t, 3)
     return out

@@ -41,6 +41,7 @@ from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
 
 from service.inference import sessions
 from service.inference.registry import ModelCard, ModelError, no_feature_graph
+from service.pipeline.kernels import compiled
 from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.matching_cost.census import Census, check_window
 from service.pipeline.matching_cost.learned import LearnedCost
@@ -193,19 +194,30 @@ class PixelStats:
     wmax: np.ndarray
 
 
-def pixel_stats(costs: list[np.ndarray], offset: np.ndarray, window: int = RANGE_WINDOW) -> PixelStats:
+def pixel_stats(
+    costs: list[np.ndarray], offset: np.ndarray, window: int = RANGE_WINDOW, kernels: str | None = None
+) -> PixelStats:
     """``PixelStats`` of base cost volumes (n, W, K) sharing ``offset`` (n, W), the cosine last
     (without it, the last aggregated NCC); the winner range of the last cost over ``window`` x
-    ``window`` pixels."""
-    n, w, k = costs[0].shape
-    valid = np.ones((n, w, k), bool)
-    for c in costs:
-        valid &= c < INVALID_THRESHOLD
+    ``window`` pixels. ``kernels``: numpy (here, the reference) or numba (``kernels.fused``: the
+    same statistics)."""
     best, margin = [], []
-    for c in costs:
-        b, kbest, m = _best_and_margin(np.where(valid, c, np.float32(np.inf)))
-        best.append(b)
-        margin.append(m)
+    if compiled(kernels):
+        from service.pipeline.kernels import fused as kernel
+
+        valid = kernel.pixel_candidates(costs)
+        for c in costs:
+            b, kbest, m = kernel.best_margins(c, valid)
+            best.append(b)
+            margin.append(m)
+    else:
+        valid = np.ones(costs[0].shape, bool)
+        for c in costs:
+            valid &= c < INVALID_THRESHOLD
+        for c in costs:
+            b, kbest, m = _best_and_margin(np.where(valid, c, np.float32(np.inf)))
+            best.append(b)
+            margin.append(m)
     # the last cost's (the cosine's) winners; a pixel without candidates has none and takes no
     # part (its own inputs do not exist, and every candidate's window holds its own pixel)
     winner = (offset + kbest).astype(np.float32)
@@ -631,7 +643,7 @@ class FusedCost(MatchingCost):
             for j, (source, pen) in enumerate(todo):
                 if source == i:
                     agg[j] = self._aggregate(j, blocks, offset, band, pen, rows)
-            vols.append(BandedVolume.from_blocks(blocks, lo, hi))
+            vols.append(BandedVolume.from_blocks(blocks, lo, hi, self.kernels))
             del blocks
         cos = self.learned.volume(rows, lo, hi) if self.learned is not None else None
         for j, (source, pen) in enumerate(todo):
@@ -658,7 +670,7 @@ class FusedCost(MatchingCost):
         sums = aggregate_blocks(
             blocks, pen, self.guide, self._directions(), None, rows.start, enter, kernels=self.kernels
         )
-        a = blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], offset, band)
+        a = blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], offset, band, self.kernels)
         del sums
         a *= np.float32(1.0 / len(self._directions()))
         return a
@@ -670,7 +682,7 @@ class FusedCost(MatchingCost):
         vols, offset = self.base_volumes(rows, lo, hi)
         n, w, k = vols[0].shape
         first, stop = (0, n) if core is None else (core.start, core.stop)
-        stats = pixel_stats(vols, offset, self.spec.range_window)
+        stats = pixel_stats(vols, offset, self.spec.range_window, self.kernels)
         step = max(1, CELLS_PER_RUN // max(1, w * k))
         ctx, redge = self.context[rows], self.right_edge[rows]
         spec = self.spec

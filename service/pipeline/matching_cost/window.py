@@ -46,7 +46,7 @@ class WindowCost(MatchingCost):
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
         """The row blocks' costs (``blocks``) on the banded layout: filling blocks, whose
         disparities are slices, and moving them costs less than writing cells one by one."""
-        return BandedVolume.from_blocks(self.blocks(rows, lo, hi), lo, hi)
+        return BandedVolume.from_blocks(self.blocks(rows, lo, hi), lo, hi, self.kernels)
 
     def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
         """Row blocks filled directly: each disparity's costs are a slice of each block's band."""

@@ -1,0 +1,71 @@
+"""The fused cost's per-pixel statistics compiled with numba: the same cells, comparisons and
+float32 subtractions as ``service.pipeline.matching_cost.fused.pixel_stats`` (the reference).
+
+Volumes are (n, W, K) float32 on one banded layout; a cell is a candidate where every cost is
+below ``INVALID_THRESHOLD``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+THRESHOLD = np.float32(1e29)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def and_candidates(cost: np.ndarray, valid: np.ndarray) -> None:  # pragma: no cover - compiled
+    """valid &= cost < INVALID_THRESHOLD, cell by cell."""
+    n, w, k = cost.shape
+    for y in prange(n):
+        for x in range(w):
+            for j in range(k):
+                valid[y, x, j] = valid[y, x, j] and cost[y, x, j] < THRESHOLD
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def best_and_margin(
+    cost: np.ndarray, valid: np.ndarray, best: np.ndarray, kbest: np.ndarray, margin: np.ndarray
+) -> None:  # pragma: no cover - compiled
+    """Per pixel over its candidates: the best cost (0 where none), its first band index (0
+    where none) and the margin to the best candidate at least two cells from it (1 where there
+    is none): ``fused._best_and_margin`` on the masked volume."""
+    n, w, k = cost.shape
+    inf = np.float32(np.inf)
+    for y in prange(n):
+        for x in range(w):
+            bv = inf
+            bi = 0
+            for j in range(k):
+                if valid[y, x, j] and cost[y, x, j] < bv:
+                    bv = cost[y, x, j]
+                    bi = j
+            second = inf
+            for j in range(k):
+                if valid[y, x, j] and (j < bi - 1 or j > bi + 1) and cost[y, x, j] < second:
+                    second = cost[y, x, j]
+            kbest[y, x] = bi
+            if bv < inf:
+                best[y, x] = bv
+                margin[y, x] = second - bv if second < inf else np.float32(1.0)
+            else:
+                best[y, x] = np.float32(0.0)
+                margin[y, x] = np.float32(1.0)
+
+
+def pixel_candidates(costs: list[np.ndarray]) -> np.ndarray:
+    """The candidate mask (n, W, K) of volumes sharing one layout."""
+    valid = np.ones(costs[0].shape, bool)
+    for c in costs:
+        and_candidates(np.ascontiguousarray(c), valid)
+    return valid
+
+
+def best_margins(cost: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(best, band index of the best, margin), (n, W) each, of one volume over ``valid``."""
+    n, w, _ = cost.shape
+    best = np.empty((n, w), np.float32)
+    kbest = np.empty((n, w), np.int64)
+    margin = np.empty((n, w), np.float32)
+    best_and_margin(np.ascontiguousarray(cost), valid, best, kbest, margin)
+    return best, kbest, margin
