@@ -30,7 +30,7 @@ from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
 from service.pipeline.intervals import interval_dtype, propagate
-from service.pipeline.kernels import KERNELS, KernelsError, resolve
+from service.pipeline.kernels import KERNELS, KernelsError, resolve, thread_share
 from service.pipeline.noise import check_ramp, noise_ratio, noise_scale
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, PathState, Penalties, aggregate_blocks, vertical_states
@@ -718,6 +718,7 @@ def _match_level(
             threads,
             partial(_upward_states, left, strips, config, t_left),
             partial(_upward_states, right, strips, config, t_right),
+            config.kernels,
         )
         progress(0.0, "upward paths")
     try:
@@ -738,13 +739,21 @@ def _views_in_threads(view: _View, config: MatchConfig) -> bool:
     return view.cost.name != "ncc" or view.guide.shape[1] >= THREADED_VIEWS_MIN_WIDTH
 
 
-def _both(threads: bool, first: Callable[[], Any], second: Callable[[], Any]) -> tuple[Any, Any]:
-    """(first(), second()), in two threads (NumPy and onnxruntime release the GIL) or in turn."""
+def _both(
+    threads: bool, first: Callable[[], Any], second: Callable[[], Any], kernels: str | None = None
+) -> tuple[Any, Any]:
+    """(first(), second()), in two threads (NumPy, onnxruntime and the kernels release the GIL)
+    or in turn; in threads, each launches its parallel kernels on half the thread budget."""
     if not threads:
         return first(), second()
+
+    def half(fn: Callable[[], Any]) -> Any:
+        with thread_share(2, kernels):
+            return fn()
+
     with ThreadPoolExecutor(2) as pool:
-        job = pool.submit(second)
-        return first(), job.result()
+        job = pool.submit(half, second)
+        return half(first), job.result()
 
 
 def _match_strips(
@@ -789,6 +798,7 @@ def _match_strips(
             threads,
             partial(_wta, left, ext, config, t_left, enter[0], keep, up[0][1]),
             partial(_wta, right, ext, config, t_right, enter[1], keep, up[1][1]),
+            config.kernels,
         )
         down = [{1: kept[(1, seam)]} if (1, seam) in kept else {} for kept in (kept_l, kept_r)]
         for part in (t_left, t_right):

@@ -58,6 +58,29 @@ def test_sums_are_bit_for_bit_the_reference(form, directions, dense):
 
 
 @pytest.mark.parametrize("form", list(FORMS))
+def test_sums_do_not_depend_on_the_threads_that_cut_the_rows(form):
+    """Vertical rows are cut into one column chunk per thread: the diagonal paths cross the cuts,
+    and the sums must be the reference's whatever the cut."""
+    import numba
+
+    rng = np.random.default_rng(3)
+    cost = rng.random((12, 2 * 64 + 37, 5), dtype=np.float32)
+    cost[rng.random(cost.shape) < 0.05] = INVALID
+    vol = BandedVolume(cost, rng.integers(-2, 3, cost.shape[:2]).astype(np.int32))
+    guide, other = images(rng, vol.shape[:2])
+    ref = aggregate_blocks(to_blocks(vol), FORMS[form], guide, DIRECTIONS_8, other, kernels="numpy")
+    before = numba.get_num_threads()
+    try:
+        for threads in range(1, numba.config.NUMBA_NUM_THREADS + 1):
+            numba.set_num_threads(threads)
+            got = aggregate_blocks(to_blocks(vol), FORMS[form], guide, DIRECTIONS_8, other, kernels="numba")
+            for a, b in zip(ref, got):
+                np.testing.assert_array_equal(a.sums, b.sums, err_msg=f"{threads} threads")
+    finally:
+        numba.set_num_threads(before)
+
+
+@pytest.mark.parametrize("form", list(FORMS))
 def test_strip_states_and_sums_are_the_reference(form):
     """Entering a strip with carried states, keeping states at chosen rows, and the upward
     scan alone (``vertical_states``): the same arrays from both kernels."""

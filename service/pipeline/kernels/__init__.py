@@ -11,6 +11,8 @@ fills it, the Dockerfile runs that at image build).
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import lru_cache
 
 KERNELS = ("numpy", "numba")
@@ -58,6 +60,25 @@ def resolve(name: str | None = None) -> str:
     if chosen == "numba" and (why := numba_status()) is not None:
         raise KernelsError(why)
     return chosen
+
+
+@contextmanager
+def thread_share(parts: int, name: str | None = None) -> Iterator[None]:
+    """Within it, the parallel kernels this thread launches use 1/``parts`` of numba's pool (at
+    least one thread): ``parts`` threads that launch kernels at once then share the budget
+    instead of each taking all of it (numba's thread count is per launching thread). Does
+    nothing where the kernels are NumPy (``name`` as ``resolve`` takes it)."""
+    if not compiled(name):
+        yield
+        return
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(max(1, numba.config.NUMBA_NUM_THREADS // max(1, parts)))  # type: ignore[attr-defined]
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def compiled(name: str | None) -> bool:

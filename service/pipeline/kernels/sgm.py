@@ -16,11 +16,11 @@ in the cost's units; blocks are (rows, K, W) disparity-major as ``volume.RowBloc
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
 INV = np.float32(1e30)
 THRESHOLD = np.float32(1e29)
-#: columns per parallel task of a vertical row
+#: fewest columns per parallel task of a vertical row
 CHUNK = 64
 
 
@@ -54,6 +54,7 @@ def vertical(
     step: int,
     shifts: np.ndarray,
     pen: tuple,
+    threads: int,
 ) -> np.ndarray:  # pragma: no cover - compiled
     """The vertical paths ``shifts`` (previous pixel (y - step, x - shift)) of one row block over
     its rows ``rows`` (block-relative, in scan order), entering with ``state`` ((npath, Kp, W), the
@@ -61,7 +62,8 @@ def vertical(
     at ``rows[0]``); the L of each row added (summed over the paths in order) into ``sums``
     (the block's shape, or empty: no sums). ``pen`` is ``_params``' tuple, whose guide and other
     images are the whole level (H, W) (``row0``: the block's first image row). Returns the state
-    at the last row, (npath, K, W)."""
+    at the last row, (npath, K, W). ``threads``: the launching thread's numba threads, one column
+    chunk each."""
     mode, p1, p2, alpha, beta, gamma, tau, lut1, lut2, guide, other = pen
     npath = shifts.shape[0]
     k = cost.shape[1]
@@ -79,9 +81,11 @@ def vertical(
                 for x in range(w):
                     mprev[q, x] = min(mprev[q, x], state[q, j, x])
     invrow = np.full(w, INV, np.float32)
-    nchunk = (w + CHUNK - 1) // CHUNK
-    pen2 = np.empty((nchunk, npath, CHUNK), np.float32)
-    e1a = np.empty((nchunk, npath, CHUNK), np.float32)
+    # one chunk of columns per thread (at least CHUNK wide): each (cell, path) loop is a long run
+    chunk = max(CHUNK, (w + threads - 1) // threads)
+    nchunk = (w + chunk - 1) // chunk
+    pen2 = np.empty((nchunk, npath, chunk), np.float32)
+    e1a = np.empty((nchunk, npath, chunk), np.float32)
     e1b = np.empty_like(e1a)
     e2a = np.empty_like(e1a)
     e2b = np.empty_like(e1a)
@@ -100,8 +104,8 @@ def vertical(
                 for a in range(-(offset + k - 1), w - offset):
                     right[q, a + offset + k - 1] = _step(other[i], a, other[ip], a - shifts[q], tau)
         for c in prange(nchunk):
-            x0 = c * CHUNK
-            x1 = min(w, x0 + CHUNK)
+            x0 = c * chunk
+            x1 = min(w, x0 + chunk)
             if not start:
                 for q in range(npath):
                     t = shifts[q]
@@ -209,7 +213,8 @@ def horizontal(
     """The horizontal paths ``steps`` (previous pixel (y, x - step)) of one row block, each row on
     the block's band: their L summed in order per cell and added into ``sums``; then every
     non-candidate cell (cost at or above the threshold) of ``sums`` set to ``INV``, as the
-    reference ends its aggregation."""
+    reference ends its aggregation. Cells are indexed, not sliced, in the per-pixel loops: a
+    row's band is short (tens of cells), so a view per pixel would cost as much as its cells."""
     mode, p1, p2, alpha, beta, gamma, tau, lut1, lut2, guide, other = pen
     nrow = cost.shape[0]
     k = cost.shape[1]
@@ -221,17 +226,18 @@ def horizontal(
             for x in range(w):
                 ct[x, j] = cost[r, j, x]
         acc = np.zeros((w, k), np.float32)
+        # L of the previous and current pixel at cells 1 .. k; cells 0 and k + 1 stay INV
         prev = np.empty(k + 2, np.float32)
         cur = np.empty(k + 2, np.float32)
         # the other image's steps at the right pixels x - d, reversed: index w - 1 - x + j
         right = np.zeros(w + k - 1, np.int8)
+        g = guide[i] if mode != 0 else guide[0:0].ravel()
         for s in range(steps.shape[0]):
             st = steps[s]
             if mode == 2:
                 for a in range(-(offset + k - 1), w - offset):
                     right[w - 1 - offset - a] = _step(other[i], a, other[i], a - st, tau)
             xs = 0 if st > 0 else w - 1
-            # the border cells stay INV: only cells 1 .. k are written
             prev[0] = INV
             prev[k + 1] = INV
             cur[0] = INV
@@ -239,39 +245,34 @@ def horizontal(
             m = INV
             for n in range(w):
                 x = xs + n * st
-                cx = ct[x]
-                lo = prev[0:k]
-                hi = prev[2 : k + 2]
-                mid = prev[1 : k + 1]
-                out = cur[1 : k + 1]
                 if n == 0:
                     for j in range(k):
-                        out[j] = np.float32(0.0) + cx[j]
+                        cur[j + 1] = np.float32(0.0) + ct[x, j]
                 elif mode == 2:
-                    lft = _step(guide[i], x, guide[i], x - st, tau)
+                    lft = _step(g, x, g, x - st, tau)
                     l1a, l1b, l2a, l2b = lut1[lft], lut1[lft + 1], lut2[lft], lut2[lft + 1]
-                    vr = right[w - 1 - x : w - 1 - x + k]
+                    base = w - 1 - x
                     for j in range(k):
-                        flat = vr[j] == 0
-                        v = min(lo[j], hi[j]) + (l1a if flat else l1b)
-                        v = min(v, mid[j])
+                        flat = right[base + j] == 0
+                        v = min(prev[j], prev[j + 2]) + (l1a if flat else l1b)
+                        v = min(v, prev[j + 1])
                         v = min(v, m + (l2a if flat else l2b))
-                        out[j] = (v - m) + cx[j]
+                        cur[j + 1] = (v - m) + ct[x, j]
                 else:
                     jump = p2
                     if mode == 1:
-                        jump = max(alpha / (abs(guide[i, x] - guide[i, x - st]) + beta) + gamma, p1)
+                        jump = max(alpha / (abs(g[x] - g[x - st]) + beta) + gamma, p1)
+                    mj = m + jump
                     for j in range(k):
-                        v = min(lo[j], hi[j]) + p1
-                        v = min(v, mid[j])
-                        v = min(v, m + jump)
-                        out[j] = (v - m) + cx[j]
-                m = out[0]
-                for j in range(1, k):
-                    m = min(m, out[j])
-                ax = acc[x]
+                        v = min(prev[j], prev[j + 2]) + p1
+                        v = min(v, prev[j + 1])
+                        v = min(v, mj)
+                        cur[j + 1] = (v - m) + ct[x, j]
+                m = cur[1]
+                for j in range(2, k + 1):
+                    m = min(m, cur[j])
                 for j in range(k):
-                    ax[j] = ax[j] + out[j]
+                    acc[x, j] = acc[x, j] + cur[j + 1]
                 prev, cur = cur, prev
         for j in range(k):
             for x in range(w):
@@ -317,6 +318,7 @@ def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, ke
     else:
         state, state_offset, fresh = np.ascontiguousarray(enter.values), enter.offset, False
     order = range(len(blocks)) if step > 0 else range(len(blocks) - 1, -1, -1)
+    threads = get_num_threads()
     for b in order:
         rb = blocks[b]
         cost = np.ascontiguousarray(rb.cost)
@@ -327,7 +329,9 @@ def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, ke
         for a, z in zip([0, *cuts], [*cuts, len(rows)]):
             if a == z:
                 continue
-            state = vertical(cost, s, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step, sh, params)
+            state = vertical(
+                cost, s, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step, sh, params, threads
+            )
             state_offset, fresh = rb.offset, False
             last = row0 + rb.r0 + int(rows[z - 1])
             if last in keep:
