@@ -111,6 +111,38 @@ def test_strip_states_and_sums_are_the_reference(form):
         np.testing.assert_array_equal(x.sums, y.sums)
 
 
+@pytest.mark.parametrize("cost", ["census3", "census5", "census7", "bt"])
+@pytest.mark.parametrize("nodata", [False, True], ids=["whole", "nodata"])
+def test_window_cost_blocks_are_the_reference(cost, nodata):
+    """Census and BT blocks filled cell by cell by the kernel: the same costs and candidates as
+    the reference's disparity boxes, on ragged intervals (some empty), a strip that starts below
+    row 0 of the level and, with nodata, holes in both views."""
+    from service.pipeline.matching_cost.census import Census
+    from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
+
+    rng = np.random.default_rng(11)
+    h, w = 3 * ROW_BLOCK + 7, 150
+    left, right = images(rng, (h, w))
+    lv, rv = np.ones((h, w), bool), np.ones((h, w), bool)
+    if nodata:
+        lv[5:14, 20:31] = False
+        rv[rng.random((h, w)) < 0.03] = False
+    lo = rng.integers(-6, 30, (h, w)).astype(np.int32)
+    hi = lo + rng.integers(-1, 12, (h, w)).astype(np.int32)  # hi < lo: no interval
+    rows = slice(ROW_BLOCK + 3, h)
+    got = {}
+    for kernels in ("numpy", "numba"):
+        c = Census(int(cost[-1])) if cost.startswith("census") else BirchfieldTomasi()
+        c.kernels = kernels
+        c.prepare(left, right, lv, rv)
+        got[kernels] = c.blocks(rows, lo[rows], hi[rows])
+    assert len(got["numpy"]) == len(got["numba"])
+    for a, b in zip(got["numpy"], got["numba"]):
+        assert (a.r0, a.r1, a.offset) == (b.r0, b.r1, b.offset)
+        np.testing.assert_array_equal(a.cost, b.cost)
+    assert any((a.cost < 1e29).any() and (a.cost >= 1e29).any() for a in got["numpy"])
+
+
 @pytest.mark.parametrize("band", [1, 3, 9])
 def test_pixel_stats_are_the_reference(band):
     """The fused cost's per-pixel statistics: candidates (where every cost has one, NaN none),

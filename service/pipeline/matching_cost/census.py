@@ -88,6 +88,21 @@ class Census(WindowCost):
             self.valid_l = self.valid_codes(self.left_valid, r0, r1)
             self.valid_r = self.valid_codes(self.right_valid, r0, r1)
 
+    compiled_blocks = True
+
+    def _kernel_block(
+        self, cost: np.ndarray, y0: int, b0: int, off: int, lo: np.ndarray, hi: np.ndarray, valid
+    ) -> None:
+        from service.pipeline.kernels.window import census_block
+
+        none = np.empty((0, 0), np.uint64)
+        census_block(  # type: ignore[call-arg] # numba dispatchers are typed as taking few arguments
+            cost, y0, b0, off, lo, hi, *valid,
+            self.code_l, self.code_r,
+            none if self.all_valid else self.valid_l, none if self.all_valid else self.valid_r,
+            self.scale, self.bits / 3,
+        )  # fmt: skip
+
     def _box(self, ra: int, rb: int, x0: int, x1: int, d: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normalised Hamming distances of the box's codes; where a window reaches nodata, over
         the bits valid in both windows only."""

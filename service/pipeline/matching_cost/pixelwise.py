@@ -56,6 +56,18 @@ class BirchfieldTomasi(WindowCost):
         self.min_l, self.max_l = half_pixel_range(self.grey_l)
         self.min_r, self.max_r = half_pixel_range(self.grey_r)
 
+    compiled_blocks = True
+
+    def _kernel_block(
+        self, cost: np.ndarray, y0: int, b0: int, off: int, lo: np.ndarray, hi: np.ndarray, valid
+    ) -> None:
+        from service.pipeline.kernels.window import bt_block
+
+        bt_block(  # type: ignore[call-arg] # numba dispatchers are typed as taking few arguments
+            cost, y0, b0, off, lo, hi, *valid, self.grey_l, self.grey_r,
+            self.min_l, self.max_l, self.min_r, self.max_r, BT_SCALE,
+        )  # fmt: skip
+
     def _box(self, ra: int, rb: int, x0: int, x1: int, d: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """min(1, BT / BT_SCALE) of the box's cells, BT the smaller of both directions."""
         il = self.grey_l[ra:rb, x0:x1]

@@ -13,6 +13,7 @@ from abc import abstractmethod
 
 import numpy as np
 
+from service.pipeline.kernels import compiled
 from service.pipeline.matching_cost.base import MatchingCost
 from service.pipeline.volume import INVALID, BandedVolume, RowBlock, block_spans
 
@@ -48,10 +49,31 @@ class WindowCost(MatchingCost):
         disparities are slices, and moving them costs less than writing cells one by one."""
         return BandedVolume.from_blocks(self.blocks(rows, lo, hi), lo, hi, self.kernels)
 
+    #: a compiled kernel fills whole blocks (``_kernel_block``) when the numba kernels run
+    compiled_blocks = False
+
+    def _kernel_block(
+        self, cost: np.ndarray, y0: int, b0: int, off: int, lo: np.ndarray, hi: np.ndarray, valid
+    ) -> None:
+        """Fill one block (``RowBlock.cost``, strip rows from ``b0``, band offset ``off``) of the
+        strip starting at image row ``y0`` with the compiled kernel, every cell written; ``valid``:
+        both views' masks (whole level, contiguous)."""
+        raise NotImplementedError
+
     def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
-        """Row blocks filled directly: each disparity's costs are a slice of each block's band."""
+        """Row blocks filled directly: each disparity's costs are a slice of each block's band
+        (the reference), or every cell of a block at once by the compiled kernel."""
         self._strip(rows.start, rows.stop)
         n, w = lo.shape
+        if self.compiled_blocks and compiled(self.kernels):
+            lo_c, hi_c = np.ascontiguousarray(lo, np.int32), np.ascontiguousarray(hi, np.int32)
+            valid = (np.ascontiguousarray(self.left_valid, bool), np.ascontiguousarray(self.right_valid, bool))
+            done = []
+            for r0, r1, off, k in block_spans(lo, hi):
+                cells = np.empty((r1 - r0, k, w), np.float32)
+                self._kernel_block(cells, rows.start, r0, off, lo_c, hi_c, valid)
+                done.append(RowBlock(r0, r1, off, cells))
+            return done
         out = [
             RowBlock(r0, r1, off, np.full((r1 - r0, k, w), INVALID, np.float32))
             for r0, r1, off, k in block_spans(lo, hi)

@@ -1,0 +1,117 @@
+"""Census and Birchfield-Tomasi costs written straight into row blocks, compiled with numba: the
+same cells and float32 operations as ``matching_cost.census`` and ``matching_cost.pixelwise``
+(the reference, which fills the blocks one disparity box at a time), so the same costs bit for
+bit.
+
+Blocks are (rows, K_b, W) disparity-major (``volume.RowBlock``): cell (i, j, x) of a block at
+band offset ``off`` is disparity ``off + j`` (pixels) of strip row ``b0 + i``. A cell gets a cost
+when its disparity lies in the pixel's interval [lo, hi], its right pixel x - d is inside the
+image and both pixels are valid; every other cell is ``INV``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+INV = np.float32(1e30)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _popcount(v: np.uint64) -> int:  # pragma: no cover - compiled
+    """Set bits of a 64-bit code (the SWAR sum, which LLVM turns into popcnt where it exists)."""
+    v = v - ((v >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    v = (v & np.uint64(0x3333333333333333)) + ((v >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    v = (v + (v >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return int((v * np.uint64(0x0101010101010101)) >> np.uint64(56))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _wanted(lo, hi, lvalid, rvalid, s: int, y: int, x: int, d: int, w: int) -> bool:  # pragma: no cover
+    """Whether cell (strip row s, image row y, column x, disparity d) is a candidate."""
+    xr = x - d
+    return lo[s, x] <= d and d <= hi[s, x] and xr >= 0 and xr < w and lvalid[y, x] and rvalid[y, xr]
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def census_block(
+    cost: np.ndarray,
+    y0: int,
+    b0: int,
+    off: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lvalid: np.ndarray,
+    rvalid: np.ndarray,
+    code_l: np.ndarray,
+    code_r: np.ndarray,
+    mask_l: np.ndarray,
+    mask_r: np.ndarray,
+    scale: np.float32,
+    min_bits: float,
+) -> None:  # pragma: no cover - compiled
+    """One block's census costs: Hamming(code_l(x), code_r(x - d)) * ``scale``; with nodata
+    (``mask_l`` not empty: each code's bits whose neighbour is valid) the distance over the bits
+    valid in both windows / their count, no candidate under ``min_bits`` of them. ``y0``: the
+    strip's first image row (the masks are the whole level's); codes and intervals are the
+    strip's."""
+    rows, kb, w = cost.shape
+    masked = mask_l.shape[0] > 0
+    for i in prange(rows):
+        s = b0 + i
+        y = y0 + s
+        for j in range(kb):
+            d = off + j
+            out = cost[i, j]
+            for x in range(w):
+                v = INV
+                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
+                    diff = code_l[s, x] ^ code_r[s, x - d]
+                    if masked:
+                        both = mask_l[s, x] & mask_r[s, x - d]
+                        count = np.float32(_popcount(both))
+                        if count >= min_bits:
+                            v = np.float32(_popcount(diff & both)) / max(count, np.float32(1.0))
+                    else:
+                        v = np.float32(_popcount(diff)) * scale
+                out[x] = v
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def bt_block(
+    cost: np.ndarray,
+    y0: int,
+    b0: int,
+    off: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lvalid: np.ndarray,
+    rvalid: np.ndarray,
+    grey_l: np.ndarray,
+    grey_r: np.ndarray,
+    min_l: np.ndarray,
+    max_l: np.ndarray,
+    min_r: np.ndarray,
+    max_r: np.ndarray,
+    bt_scale: np.float32,
+) -> None:  # pragma: no cover - compiled
+    """One block's BT costs: min(1, max(0, min(a, b)) / ``bt_scale``), a the left grey against
+    the right's half-pixel range at x - d, b the right grey against the left's at x."""
+    rows, kb, w = cost.shape
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    for i in prange(rows):
+        s = b0 + i
+        y = y0 + s
+        for j in range(kb):
+            d = off + j
+            out = cost[i, j]
+            for x in range(w):
+                v = INV
+                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
+                    il = grey_l[s, x]
+                    ir = grey_r[s, x - d]
+                    a = max(il - max_r[s, x - d], min_r[s, x - d] - il)
+                    b = max(ir - max_l[s, x], min_l[s, x] - ir)
+                    v = min(max(min(a, b), zero) / bt_scale, one)
+                out[x] = v
