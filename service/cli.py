@@ -274,8 +274,11 @@ def _warmup() -> int:
     match pays a compilation; prints the seconds per penalty form as JSON."""
     import json
 
-    from service.pipeline.kernels import numba_status, warmup
+    from service.pipeline.kernels import expected, numba_status, warmup
 
+    if expected() == "numpy":
+        print(json.dumps({"kernels": "numpy", "seconds": {}}))
+        return 0
     why = numba_status()
     if why is not None:
         print(f"deepsim: the NumPy kernels will run: {why}", file=sys.stderr)

@@ -26,10 +26,11 @@ NUMBA_MB = 125.0
 
 
 def base_mb(kernels: str | None) -> float:
-    """The fixed memory of a process that matches with ``kernels`` (``kernels.resolve``'s)."""
-    from service.pipeline.kernels import resolve
+    """The fixed memory of a process that matches with ``kernels`` (``kernels.expected``'s: the
+    planning process need not load numba)."""
+    from service.pipeline.kernels import expected
 
-    return BASE_MB + (NUMBA_MB if resolve(kernels) == "numba" else 0.0)
+    return BASE_MB + (NUMBA_MB if expected(kernels) == "numba" else 0.0)
 
 
 #: a learned model's sessions and their arenas (MiB)

@@ -62,8 +62,14 @@ def test_concurrent_sync_matches(loaded, small_pair):
     assert statuses.count(200) >= CLIENTS  # the workers kept serving
     print(f"\nsync: {statuses.count(200)} ok, {statuses.count(429)} x 429, peak RSS {sampler.peak / 2**20:.0f} MiB")
     # the API process and two workers, each holding every shipped graph's session (about 350 MiB
-    # measured with this test's -s output); a leak of the 80 uploads or their results would show
-    assert sampler.peak < 768 * 2**20
+    # measured with this test's -s output) and, where the numba kernels run, numba with its
+    # compiled kernels (``memory.NUMBA_MB`` each); a leak of the 80 uploads or their results
+    # would show
+    from service.pipeline.kernels import expected
+    from service.pipeline.memory import NUMBA_MB
+
+    kernels_mb = 2 * NUMBA_MB if expected() == "numba" else 0.0
+    assert sampler.peak < (768 + kernels_mb) * 2**20
 
 
 def test_concurrent_jobs_none_lost_or_duplicated(loaded, small_pair):

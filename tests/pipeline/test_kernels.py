@@ -213,3 +213,24 @@ def test_the_switch(monkeypatch):
         resolve()
     with pytest.raises(ConfigError, match="kernels"):
         MatchConfig(kernels="fortran")
+
+
+def test_planning_loads_no_numba():
+    """A process that only estimates (the API) counts numba's memory for the workers without
+    importing it; with NumPy kernels chosen, the warm-up imports no numba either."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from service.pipeline import memory\n"
+        "from service.pipeline.kernels import warmup\n"
+        "print(memory.base_mb(None) == memory.BASE_MB + memory.NUMBA_MB, memory.base_mb('numpy') == memory.BASE_MB)\n"
+        "print('numba' in sys.modules)\n"
+        "import os; os.environ['DEEPSIM_KERNELS'] = 'numpy'\n"
+        "print(warmup(), 'numba' in sys.modules)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "DEEPSIM_KERNELS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.split("\n")[:3] == ["True True", "False", "{} False"], out.stdout + out.stderr

@@ -62,6 +62,22 @@ def resolve(name: str | None = None) -> str:
     return chosen
 
 
+def expected(name: str | None = None) -> str:
+    """The kernels ``resolve`` would choose, without starting numba where nothing has yet: a
+    process that only plans (the API's estimates) loads no numba; a numba that imports but
+    cannot start its threads is found by the workers, which then run NumPy."""
+    chosen = name or os.environ.get("DEEPSIM_KERNELS") or None
+    if chosen is not None:
+        if chosen not in KERNELS:
+            raise KernelsError(f"kernels must be one of {', '.join(KERNELS)}, not {chosen!r}")
+        return chosen
+    if numba_status.cache_info().currsize:
+        return resolve(None)
+    import importlib.util
+
+    return "numba" if importlib.util.find_spec("numba") is not None else "numpy"
+
+
 @contextmanager
 def thread_share(parts: int, name: str | None = None) -> Iterator[None]:
     """Within it, the parallel kernels this thread launches use 1/``parts`` of numba's pool (at
@@ -88,12 +104,13 @@ def compiled(name: str | None) -> bool:
 
 def warmup() -> dict[str, float]:
     """Compile (or load from the disk cache) every kernel for the argument types the pipeline
-    passes, on a tiny volume: after it no match pays a compilation. Returns seconds per step."""
+    passes, on a tiny volume: after it no match pays a compilation. Returns seconds per step;
+    nothing where the kernels are NumPy (then numba is not even imported)."""
     import time
 
     import numpy as np
 
-    if numba_status() is not None:
+    if expected() == "numpy" or numba_status() is not None:
         return {}
     from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
     from service.pipeline.volume import BandedVolume, to_blocks
