@@ -310,32 +310,44 @@ def runs(guide: np.ndarray | None, other: np.ndarray | None) -> bool:
 def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, keep, kept_out) -> None:
     """One vertical scan (``step`` +1 down, -1 up) over the row blocks, entering with ``enter``
     (a ``PathState`` or None); the states after the image rows ``keep`` into ``kept_out[row]``
-    as (values, offset)."""
+    as (values, offset).
+
+    Each block is scanned one path at a time (a row's L of one path stays in cache where those of
+    three would not), each path adding into the block's accumulator in the reference's order,
+    which is then added to the block's sums: ((L0 + L1) + L2), then sums + that, cell by cell."""
     sh = np.asarray(shifts, np.int64)
     w = blocks[0].cost.shape[2]
     if enter is None:
-        state, state_offset, fresh = np.full((len(sh), 1, w), INV, np.float32), 0, True
+        states = [np.full((1, 1, w), INV, np.float32) for _ in sh]
+        state_offset, fresh = 0, True
     else:
-        state, state_offset, fresh = np.ascontiguousarray(enter.values), enter.offset, False
+        values = np.ascontiguousarray(enter.values)
+        states = [np.ascontiguousarray(values[q : q + 1]) for q in range(len(sh))]
+        state_offset, fresh = enter.offset, False
     order = range(len(blocks)) if step > 0 else range(len(blocks) - 1, -1, -1)
     threads = get_num_threads()
+    none = np.empty((0, 0, 0), np.float32)
     for b in order:
         rb = blocks[b]
         cost = np.ascontiguousarray(rb.cost)
-        s = sums[b] if sums is not None else np.empty((0, 0, 0), np.float32)
+        acc = np.zeros_like(cost) if sums is not None else none
         rows = np.arange(rb.r1 - rb.r0) if step > 0 else np.arange(rb.r1 - rb.r0 - 1, -1, -1)
         # cut the block's rows after each kept row: the state there is the kernel's result
         cuts = [n + 1 for n, r in enumerate(rows) if row0 + rb.r0 + r in keep]
         for a, z in zip([0, *cuts], [*cuts, len(rows)]):
             if a == z:
                 continue
-            state = vertical(
-                cost, s, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step, sh, params, threads
-            )
+            for q in range(len(sh)):
+                states[q] = vertical(
+                    cost, acc, rows[a:z], row0 + rb.r0, rb.offset, states[q], state_offset, fresh, step,
+                    sh[q : q + 1], params, threads,
+                )  # fmt: skip
             state_offset, fresh = rb.offset, False
             last = row0 + rb.r0 + int(rows[z - 1])
             if last in keep:
-                kept_out[last] = (state.copy(), rb.offset)
+                kept_out[last] = (np.concatenate(states), rb.offset)
+        if sums is not None:
+            sums[b] += acc
 
 
 def aggregate_blocks(blocks, penalties, guide, other, row0, groups, enter, keep):
