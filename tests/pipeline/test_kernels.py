@@ -202,6 +202,23 @@ def test_the_fused_default_gives_the_same_maps_with_either_kernels(scene):
         assert np.array_equal(getattr(runs["numpy"], field), getattr(runs["numba"], field), equal_nan=True), field
 
 
+def test_no_match_compiles_after_the_warmup(scene):
+    """``warmup`` compiles every kernel signature the matches use: afterwards an NCC match with
+    nodata and the fused default add none (a request would pay seconds of compilation)."""
+    from service.inference import registry
+    from service.pipeline.kernels import fused, sgm, volume, warmup, window
+
+    warmup()
+    kernels = [f for mod in (sgm, volume, fused, window) for f in vars(mod).values() if hasattr(f, "signatures")]
+    before = {f.__name__: len(f.signatures) for f in kernels}
+    holes = np.ones(scene.left.shape, bool)
+    holes[5:20, 10:30] = False
+    match(scene.left, scene.right, -16, 20, holes, holes, config=MatchConfig(kernels="numba"))
+    cfg = {"model": registry.default_model(), "similarity": "fused", "learned_levels": (0,)}
+    match(scene.left, scene.right, -16, 20, holes, holes, config=MatchConfig(kernels="numba", **cfg))
+    assert {f.__name__: len(f.signatures) for f in kernels} == before
+
+
 def test_the_switch(monkeypatch):
     monkeypatch.setenv("DEEPSIM_KERNELS", "numpy")
     assert resolve() == "numpy"

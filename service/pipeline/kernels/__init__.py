@@ -140,4 +140,13 @@ def warmup() -> dict[str, float]:
     vol = BandedVolume.from_blocks(blocks, lo, lo + 2, "numba")
     pixel_stats([vol.cost, vol.cost], vol.offset, 3, "numba")
     out["gathers"] = round(time.perf_counter() - t, 3)
+    from service.pipeline.matching_cost.census import Census
+    from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
+
+    t = time.perf_counter()
+    for window_cost in (Census(5), BirchfieldTomasi()):
+        window_cost.kernels = "numba"
+        window_cost.prepare(grey, grey, np.ones((20, 12), bool), np.ones((20, 12), bool))
+        window_cost.blocks(slice(0, 20), lo, lo + 2)
+    out["window costs"] = round(time.perf_counter() - t, 3)
     return out

@@ -34,6 +34,7 @@ class WindowCost(MatchingCost):
         self.right_valid = right_valid
         #: no nodata in either view: every window is whole
         self.all_valid = bool(left_valid.all() and right_valid.all())
+        self._contiguous_valid: tuple[np.ndarray, np.ndarray] | None = None
 
     @abstractmethod
     def _strip(self, r0: int, r1: int) -> None:
@@ -67,7 +68,12 @@ class WindowCost(MatchingCost):
         n, w = lo.shape
         if self.compiled_blocks and compiled(self.kernels):
             lo_c, hi_c = np.ascontiguousarray(lo, np.int32), np.ascontiguousarray(hi, np.int32)
-            valid = (np.ascontiguousarray(self.left_valid, bool), np.ascontiguousarray(self.right_valid, bool))
+            if self._contiguous_valid is None:  # once per level: a mirrored view's masks are reversed views
+                self._contiguous_valid = (
+                    np.ascontiguousarray(self.left_valid, bool),
+                    np.ascontiguousarray(self.right_valid, bool),
+                )
+            valid = self._contiguous_valid
             done = []
             for r0, r1, off, k in block_spans(lo, hi):
                 cells = np.empty((r1 - r0, k, w), np.float32)
