@@ -307,47 +307,118 @@ def runs(guide: np.ndarray | None, other: np.ndarray | None) -> bool:
     return all(a is None or a.dtype == np.float32 for a in (guide, other))
 
 
+def _entry(enter, npath: int, w: int) -> tuple[list[np.ndarray], int, bool]:
+    """Each path's entering state (1, Kp, W), its band offset and whether the paths start fresh."""
+    if enter is None:
+        return [np.full((1, 1, w), INV, np.float32) for _ in range(npath)], 0, True
+    values = np.ascontiguousarray(enter.values)
+    return [np.ascontiguousarray(values[q : q + 1]) for q in range(npath)], enter.offset, False
+
+
+def _segments(rb, row0: int, step: int, keep) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """A block's rows in scan order, cut after each kept row (the state there is a kernel's
+    result): (rows, [(start, stop)] into them)."""
+    rows = np.arange(rb.r1 - rb.r0) if step > 0 else np.arange(rb.r1 - rb.r0 - 1, -1, -1)
+    cuts = [n + 1 for n, r in enumerate(rows) if row0 + rb.r0 + r in keep]
+    return rows, [(a, z) for a, z in zip([0, *cuts], [*cuts, len(rows)]) if a < z]
+
+
 def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, keep, kept_out) -> None:
     """One vertical scan (``step`` +1 down, -1 up) over the row blocks, entering with ``enter``
     (a ``PathState`` or None); the states after the image rows ``keep`` into ``kept_out[row]``
     as (values, offset).
 
-    Each block is scanned one path at a time (a row's L of one path stays in cache where those of
-    three would not), each path adding into the block's accumulator in the reference's order,
-    which is then added to the block's sums: ((L0 + L1) + L2), then sums + that, cell by cell."""
+    Each path is scanned on its own (a row's L of one path stays in cache where those of three
+    would not), adding into the block's accumulator in the reference's order, which is then added
+    to the block's sums: ((L0 + L1) + L2), then sums + that, cell by cell. With one thread the
+    paths run in turn, block by block. With more, the paths run in threads of one kernel thread
+    each, pipelined: path q takes a block once path q - 1 has added it, so no kernel launches a
+    parallel region per row (whose barrier stalls on a busy machine); a single path is cut into
+    column chunks, one per thread."""
     sh = np.asarray(shifts, np.int64)
     w = blocks[0].cost.shape[2]
-    if enter is None:
-        states = [np.full((1, 1, w), INV, np.float32) for _ in sh]
-        state_offset, fresh = 0, True
-    else:
-        values = np.ascontiguousarray(enter.values)
-        states = [np.ascontiguousarray(values[q : q + 1]) for q in range(len(sh))]
-        state_offset, fresh = enter.offset, False
-    order = range(len(blocks)) if step > 0 else range(len(blocks) - 1, -1, -1)
+    order = list(range(len(blocks))) if step > 0 else list(range(len(blocks) - 1, -1, -1))
     threads = get_num_threads()
     none = np.empty((0, 0, 0), np.float32)
-    for b in order:
-        rb = blocks[b]
-        cost = np.ascontiguousarray(rb.cost)
-        acc = np.zeros_like(cost) if sums is not None else none
-        rows = np.arange(rb.r1 - rb.r0) if step > 0 else np.arange(rb.r1 - rb.r0 - 1, -1, -1)
-        # cut the block's rows after each kept row: the state there is the kernel's result
-        cuts = [n + 1 for n, r in enumerate(rows) if row0 + rb.r0 + r in keep]
-        for a, z in zip([0, *cuts], [*cuts, len(rows)]):
-            if a == z:
-                continue
-            for q in range(len(sh)):
-                states[q] = vertical(
-                    cost, acc, rows[a:z], row0 + rb.r0, rb.offset, states[q], state_offset, fresh, step,
-                    sh[q : q + 1], params, threads,
-                )  # fmt: skip
-            state_offset, fresh = rb.offset, False
-            last = row0 + rb.r0 + int(rows[z - 1])
-            if last in keep:
-                kept_out[last] = (np.concatenate(states), rb.offset)
-        if sums is not None:
-            sums[b] += acc
+    if threads == 1 or len(sh) == 1:
+        states, state_offset, fresh = _entry(enter, len(sh), w)
+        for b in order:
+            rb = blocks[b]
+            cost = np.ascontiguousarray(rb.cost)
+            acc = np.zeros_like(cost) if sums is not None else none
+            rows, segments = _segments(rb, row0, step, keep)
+            for a, z in segments:
+                for q in range(len(sh)):
+                    states[q] = vertical(
+                        cost, acc, rows[a:z], row0 + rb.r0, rb.offset, states[q], state_offset, fresh, step,
+                        sh[q : q + 1], params, threads,
+                    )  # fmt: skip
+                state_offset, fresh = rb.offset, False
+                last = row0 + rb.r0 + int(rows[z - 1])
+                if last in keep:
+                    kept_out[last] = (np.concatenate(states), rb.offset)
+            if sums is not None:
+                sums[b] += acc
+        return
+    _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept_out, order, min(threads, len(sh)))
+
+
+def _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept_out, order, workers: int) -> None:
+    """``_scan_vertical``'s paths in ``workers`` threads, path q one block behind path q - 1."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numba
+
+    npath = len(sh)
+    w = blocks[0].cost.shape[2]
+    entry, entry_offset, entry_fresh = _entry(enter, npath, w)
+    done = [[threading.Event() for _ in order] for _ in range(npath)]
+    failed = threading.Event()
+    accs: dict[int, np.ndarray] = {}
+    kept_parts: dict[int, list] = {}
+    none = np.empty((0, 0, 0), np.float32)
+
+    def path(q: int) -> None:
+        numba.set_num_threads(1)  # this thread's launches: one kernel thread, no barrier
+        state, state_offset, fresh = entry[q], entry_offset, entry_fresh
+        try:
+            for i, b in enumerate(order):
+                if q > 0:
+                    done[q - 1][i].wait()
+                    if failed.is_set():
+                        return
+                rb = blocks[b]
+                cost = np.ascontiguousarray(rb.cost)
+                if q == 0:
+                    accs[b] = np.zeros_like(cost) if sums is not None else none
+                acc = accs[b]
+                rows, segments = _segments(rb, row0, step, keep)
+                for a, z in segments:
+                    state = vertical(
+                        cost, acc, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step,
+                        sh[q : q + 1], params, 1,
+                    )  # fmt: skip
+                    state_offset, fresh = rb.offset, False
+                    last = row0 + rb.r0 + int(rows[z - 1])
+                    if last in keep:
+                        kept_parts.setdefault(last, [None] * npath)[q] = (state, rb.offset)
+                if q == npath - 1:
+                    if sums is not None:
+                        sums[b] += acc
+                    del accs[b]
+                done[q][i].set()
+        except BaseException:
+            failed.set()
+            for event in done[q]:
+                event.set()
+            raise
+
+    with ThreadPoolExecutor(workers, thread_name_prefix="deepsim-sgm") as pool:
+        for job in [pool.submit(path, q) for q in range(npath)]:
+            job.result()
+    for row, parts in kept_parts.items():
+        kept_out[row] = (np.concatenate([v for v, _ in parts]), parts[0][1])
 
 
 def aggregate_blocks(blocks, penalties, guide, other, row0, groups, enter, keep):
