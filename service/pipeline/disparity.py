@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from service.pipeline.kernels import compiled
 from service.pipeline.volume import INVALID_THRESHOLD
 
 if TYPE_CHECKING:
@@ -23,11 +24,20 @@ def winner_take_all(aggregated: np.ndarray, offset: np.ndarray) -> tuple[np.ndar
     return _winner(aggregated, offset, axis=2)
 
 
-def winner_take_all_blocks(blocks: list[BlockSums], shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def winner_take_all_blocks(
+    blocks: list[BlockSums], shape: tuple[int, int], kernels: str | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(disparity, has-candidate) (H, W) of SGM sums in row blocks (``sgm.aggregate_blocks``),
-    the same as ``winner_take_all`` on the whole volume."""
+    the same as ``winner_take_all`` on the whole volume. ``kernels``: numpy (here, the reference)
+    or numba (``kernels.disparity``: the same maps)."""
     disp = np.empty(shape, np.float32)
     has = np.empty(shape, bool)
+    if compiled(kernels):
+        from service.pipeline.kernels.disparity import winner_block
+
+        for b in blocks:
+            winner_block(np.ascontiguousarray(b.sums), int(b.offset), disp[b.r0 : b.r1], has[b.r0 : b.r1])
+        return disp, has
     for b in blocks:
         disp[b.r0 : b.r1], _, has[b.r0 : b.r1] = _winner(b.sums, np.int32(b.offset), axis=1)
     return disp, has

@@ -561,7 +561,7 @@ def _wta(
     )
     timings["sgm"] += time.perf_counter() - t
     t = time.perf_counter()
-    d, has = winner_take_all_blocks(blocks, view.lo[rows].shape)
+    d, has = winner_take_all_blocks(blocks, view.lo[rows].shape, view.cost.kernels)
     timings["disparity"] += time.perf_counter() - t
     return vol, d, has, kept
 

@@ -143,6 +143,32 @@ def test_window_cost_blocks_are_the_reference(cost, nodata):
     assert any((a.cost < 1e29).any() and (a.cost >= 1e29).any() for a in got["numpy"])
 
 
+@pytest.mark.parametrize("band", [1, 2, 3, 8])
+def test_winners_are_the_reference(band):
+    """Winner-take-all and its parabola on SGM sums in row blocks: ties (the first wins), NaN (it
+    wins, as in np.argmin), non-candidates beside the winner and pixels without any."""
+    from service.pipeline.disparity import winner_take_all_blocks
+    from service.pipeline.sgm import BlockSums
+
+    rng = np.random.default_rng(5)
+    blocks = []
+    for r0 in range(0, 2 * ROW_BLOCK + 3, ROW_BLOCK):
+        r1 = min(2 * ROW_BLOCK + 3, r0 + ROW_BLOCK)
+        sums = rng.random((r1 - r0, band, 37), dtype=np.float32) * 4
+        sums[rng.random(sums.shape) < 0.15] = INVALID
+        sums[:, :, 30:] = INVALID  # pixels without a candidate
+        sums[0, :, 0] = np.float32(1.5)  # a tie over the whole band
+        sums[1, band // 2, 1] = np.nan
+        sums[2, :, 2] = np.round(sums[2, :, 2])  # ties beside the winner
+        blocks.append(BlockSums(r0, r1, int(rng.integers(-5, 6)), sums))
+    shape = (2 * ROW_BLOCK + 3, 37)
+    ref = winner_take_all_blocks(blocks, shape, "numpy")
+    got = winner_take_all_blocks(blocks, shape, "numba")
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(a, b)
+    assert ref[1].any() and not ref[1].all()
+
+
 @pytest.mark.parametrize("band", [1, 3, 9])
 def test_pixel_stats_are_the_reference(band):
     """The fused cost's per-pixel statistics: candidates (where every cost has one, NaN none),

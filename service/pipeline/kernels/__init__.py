@@ -139,6 +139,10 @@ def warmup() -> dict[str, float]:
     lo = np.zeros((20, 12), np.int32)
     vol = BandedVolume.from_blocks(blocks, lo, lo + 2, "numba")
     pixel_stats([vol.cost, vol.cost], vol.offset, 3, "numba")
+    from service.pipeline.disparity import winner_take_all_blocks
+
+    sums = aggregate_blocks(blocks, Penalties(), grey, DIRECTIONS_4, grey, 0, None, None, None, "numba")
+    winner_take_all_blocks(sums, (20, 12), "numba")
     out["gathers"] = round(time.perf_counter() - t, 3)
     from service.pipeline.matching_cost.census import Census
     from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
