@@ -114,9 +114,9 @@ def test_strip_states_and_sums_are_the_reference(form):
 @pytest.mark.parametrize("cost", ["census3", "census5", "census7", "bt"])
 @pytest.mark.parametrize("nodata", [False, True], ids=["whole", "nodata"])
 def test_window_cost_blocks_are_the_reference(cost, nodata):
-    """Census and BT blocks filled cell by cell by the kernel: the same costs and candidates as
-    the reference's disparity boxes, on ragged intervals (some empty), a strip that starts below
-    row 0 of the level and, with nodata, holes in both views."""
+    """Census codes and census and BT blocks filled cell by cell by the kernels: the same costs
+    and candidates as the reference's disparity boxes, on ragged intervals (some empty), strips
+    at the top and the bottom of the level and, with nodata, holes in both views."""
     from service.pipeline.matching_cost.census import Census
     from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
 
@@ -129,18 +129,18 @@ def test_window_cost_blocks_are_the_reference(cost, nodata):
         rv[rng.random((h, w)) < 0.03] = False
     lo = rng.integers(-6, 30, (h, w)).astype(np.int32)
     hi = lo + rng.integers(-1, 12, (h, w)).astype(np.int32)  # hi < lo: no interval
-    rows = slice(ROW_BLOCK + 3, h)
-    got = {}
-    for kernels in ("numpy", "numba"):
-        c = Census(int(cost[-1])) if cost.startswith("census") else BirchfieldTomasi()
-        c.kernels = kernels
-        c.prepare(left, right, lv, rv)
-        got[kernels] = c.blocks(rows, lo[rows], hi[rows])
-    assert len(got["numpy"]) == len(got["numba"])
-    for a, b in zip(got["numpy"], got["numba"]):
-        assert (a.r0, a.r1, a.offset) == (b.r0, b.r1, b.offset)
-        np.testing.assert_array_equal(a.cost, b.cost)
-    assert any((a.cost < 1e29).any() and (a.cost >= 1e29).any() for a in got["numpy"])
+    for rows in (slice(0, h - 5), slice(ROW_BLOCK + 3, h)):  # both borders of the level
+        got = {}
+        for kernels in ("numpy", "numba"):
+            c = Census(int(cost[-1])) if cost.startswith("census") else BirchfieldTomasi()
+            c.kernels = kernels
+            c.prepare(left, right, lv, rv)
+            got[kernels] = c.blocks(rows, lo[rows], hi[rows])
+        assert len(got["numpy"]) == len(got["numba"])
+        for a, b in zip(got["numpy"], got["numba"]):
+            assert (a.r0, a.r1, a.offset) == (b.r0, b.r1, b.offset)
+            np.testing.assert_array_equal(a.cost, b.cost)
+        assert any((a.cost < 1e29).any() and (a.cost >= 1e29).any() for a in got["numpy"])
 
 
 @pytest.mark.parametrize("band", [1, 2, 3, 8])
@@ -228,21 +228,34 @@ def test_the_fused_default_gives_the_same_maps_with_either_kernels(scene):
         assert np.array_equal(getattr(runs["numpy"], field), getattr(runs["numba"], field), equal_nan=True), field
 
 
-def test_no_match_compiles_after_the_warmup(scene):
-    """``warmup`` compiles every kernel signature the matches use: afterwards an NCC match with
-    nodata and the fused default add none (a request would pay seconds of compilation)."""
-    from service.inference import registry
-    from service.pipeline.kernels import fused, sgm, volume, warmup, window
+def test_no_match_compiles_after_the_warmup():
+    """``warmup`` compiles every kernel signature the matches use: afterwards, in a fresh process,
+    an NCC match with nodata and the fused default with nodata add none (a request would pay
+    seconds of compilation)."""
+    import subprocess
+    import sys
 
-    warmup()
-    kernels = [f for mod in (sgm, volume, fused, window) for f in vars(mod).values() if hasattr(f, "signatures")]
-    before = {f.__name__: len(f.signatures) for f in kernels}
-    holes = np.ones(scene.left.shape, bool)
-    holes[5:20, 10:30] = False
-    match(scene.left, scene.right, -16, 20, holes, holes, config=MatchConfig(kernels="numba"))
-    cfg = {"model": registry.default_model(), "similarity": "fused", "learned_levels": (0,)}
-    match(scene.left, scene.right, -16, 20, holes, holes, config=MatchConfig(kernels="numba", **cfg))
-    assert {f.__name__: len(f.signatures) for f in kernels} == before
+    code = """
+import numpy as np
+from service.inference import registry
+from service.pipeline.kernels import disparity, fused, sgm, volume, warmup, window
+from service.pipeline.matcher import MatchConfig, match
+from service.synthetic import random_dot_scene
+
+warmup()
+kernels = [f for m in (sgm, volume, fused, window, disparity) for f in vars(m).values() if hasattr(f, "signatures")]
+before = {f.__name__: len(f.signatures) for f in kernels}
+scene = random_dot_scene(64, seed=4)
+holes = np.ones(scene.left.shape, bool)
+holes[5:20, 10:30] = False
+match(scene.left, scene.right, -16, 20, holes, holes, config=MatchConfig(kernels="numba"))
+cfg = {"model": registry.default_model(), "similarity": "fused", "learned_levels": (0,)}
+match(scene.left, scene.right, -16, 20, holes, holes, config=MatchConfig(kernels="numba", **cfg))
+after = {f.__name__: len(f.signatures) for f in kernels}
+print({k: (before[k], v) for k, v in after.items() if v != before[k]})
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "{}", out.stdout + out.stderr
 
 
 def test_the_switch(monkeypatch):

@@ -148,9 +148,12 @@ def warmup() -> dict[str, float]:
     from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
 
     t = time.perf_counter()
+    holes = np.ones((20, 12), bool)
+    holes[3, 4] = False
     for window_cost in (Census(5), BirchfieldTomasi()):
         window_cost.kernels = "numba"
-        window_cost.prepare(grey, grey, np.ones((20, 12), bool), np.ones((20, 12), bool))
-        window_cost.blocks(slice(0, 20), lo, lo + 2)
+        for valid in (np.ones((20, 12), bool), holes):  # census: the valid-neighbour codes too
+            window_cost.prepare(grey, grey, valid, valid)
+            window_cost.blocks(slice(0, 20), lo, lo + 2)
     out["window costs"] = round(time.perf_counter() - t, 3)
     return out

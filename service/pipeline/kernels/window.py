@@ -115,3 +115,38 @@ def bt_block(
                     b = max(ir - max_l[s, x], min_l[s, x] - ir)
                     v = min(max(min(a, b), zero) / bt_scale, one)
                 out[x] = v
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _symmetric(i: int, n: int) -> int:  # pragma: no cover - compiled
+    """``ncc.symmetric_index`` of one index: d c b a | a b c d | d c b a."""
+    period = 2 * n
+    i = i % period
+    return period - 1 - i if i >= n else i
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def census_codes(
+    image: np.ndarray, r0: int, r1: int, window: int, mask: bool, out: np.ndarray
+) -> None:  # pragma: no cover - compiled
+    """out[s, x]: bit k set where the k-th neighbour (row-major over the window, centre left out)
+    of image pixel (r0 + s, x) is below it or, for a ``mask`` (``image`` then uint8), is non-zero;
+    the image's symmetric borders (``Census.codes`` and ``Census.valid_codes``)."""
+    h, w = image.shape
+    half = window // 2
+    for s in prange(r1 - r0):
+        y = r0 + s
+        for x in range(w):
+            centre = image[y, x]
+            code = np.uint64(0)
+            k = 0
+            for dy in range(window):
+                yy = _symmetric(y + dy - half, h)
+                for dx in range(window):
+                    if dy == half and dx == half:
+                        continue
+                    nb = image[yy, _symmetric(x + dx - half, w)]
+                    if (nb != 0) if mask else (nb < centre):
+                        code |= np.uint64(1) << np.uint64(k)
+                    k += 1
+            out[s, x] = code

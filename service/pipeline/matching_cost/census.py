@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.pipeline.kernels import compiled
 from service.pipeline.matching_cost.ncc import symmetric_index
 from service.pipeline.matching_cost.window import WindowCost
 
@@ -72,13 +73,25 @@ class Census(WindowCost):
 
     def codes(self, image: np.ndarray, r0: int, r1: int) -> np.ndarray:
         """(r1 - r0, W) uint64 census codes of image rows [r0, r1)."""
+        if compiled(self.kernels):
+            return self._kernel_codes(np.ascontiguousarray(image, np.float32), r0, r1, False)
         centre, neighbours = self._neighbours(np.asarray(image, np.float32), r0, r1)
         return self._pack(nb < centre for nb in neighbours)
 
     def valid_codes(self, valid: np.ndarray, r0: int, r1: int) -> np.ndarray:
         """(r1 - r0, W) uint64 codes with the bits set whose neighbour is valid, in the bit order
         of ``codes``."""
+        if compiled(self.kernels):
+            return self._kernel_codes(np.ascontiguousarray(valid, np.uint8), r0, r1, True)
         return self._pack(self._neighbours(np.asarray(valid, bool), r0, r1)[1])
+
+    def _kernel_codes(self, image: np.ndarray, r0: int, r1: int, mask: bool) -> np.ndarray:
+        """``codes`` (or, with ``mask``, ``valid_codes``) by the compiled kernel: the same bits."""
+        from service.pipeline.kernels.window import census_codes
+
+        out = np.empty((r1 - r0, image.shape[1]), np.uint64)
+        census_codes(image, r0, r1, self.window, mask, out)
+        return out
 
     def _strip(self, r0: int, r1: int) -> None:
         assert self.shape is not None, "prepare() first"
