@@ -49,8 +49,8 @@ NCC_NOISE_ADAPTIVE = {"from": 0.55, "to": 0.75, "max": 4.0}
 UNTUNED_LEARNED_PENALTIES = NCC_PENALTIES
 #: occlusion threshold of a learned similarity whose card records none
 UNCALIBRATED_OCCLUSION_SIMILARITY = 0.65
-#: the narrowest NCC level whose two views run in two threads: narrower, NumPy's many short
-#: calls hand the GIL back and forth and two threads are slower than one
+#: the narrowest NCC level whose two views run in two threads with the NumPy kernels: narrower,
+#: NumPy's many short calls hand the GIL back and forth and two threads are slower than one
 #: (``python -m benchmarks.view_threads``)
 THREADED_VIEWS_MIN_WIDTH = 640
 
@@ -733,9 +733,12 @@ def _match_level(
 
 def _views_in_threads(view: _View, config: MatchConfig) -> bool:
     """Whether a level's two views run in two threads (``MatchConfig.view_threads``): by default
-    where a network's work (onnxruntime holds no GIL) or long NumPy calls leave room for both."""
+    where a network's work (onnxruntime holds no GIL), the compiled kernels (one call per block,
+    without the GIL) or long NumPy calls leave room for both."""
     if config.view_threads is not None:
         return config.view_threads
+    if view.cost.kernels == "numba":
+        return True
     return view.cost.name != "ncc" or view.guide.shape[1] >= THREADED_VIEWS_MIN_WIDTH
 
 
