@@ -106,8 +106,13 @@ def block_spans(lo: np.ndarray, hi: np.ndarray, rows: int = ROW_BLOCK) -> list[t
     return spans
 
 
-def to_blocks(volume: BandedVolume, rows: int = ROW_BLOCK) -> list[RowBlock]:
-    """A banded volume as row blocks, each on the span of its pixels' candidate cells."""
+def to_blocks(volume: BandedVolume, rows: int = ROW_BLOCK, kernels: str | None = None) -> list[RowBlock]:
+    """A banded volume as row blocks, each on the span of its pixels' candidate cells.
+    ``kernels``: numpy (here, the reference) or numba (``kernels.volume``: the same blocks)."""
+    if compiled(kernels):
+        from service.pipeline.kernels import volume as kernel
+
+        return [RowBlock(*part) for part in kernel.to_blocks(volume.cost, volume.offset, rows)]
     n = volume.shape[0]
     return [_to_block(volume.cost, volume.offset, r0, min(n, r0 + rows)) for r0 in range(0, n, rows)]
 

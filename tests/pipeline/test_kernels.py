@@ -143,6 +143,22 @@ def test_window_cost_blocks_are_the_reference(cost, nodata):
         assert any((a.cost < 1e29).any() and (a.cost >= 1e29).any() for a in got["numpy"])
 
 
+def test_to_blocks_is_the_reference():
+    """A banded volume cut into row blocks: the same spans and cells, with NaN costs (copied, no
+    candidates), pixels without any candidate and a whole block without one."""
+    rng = np.random.default_rng(9)
+    vol = ragged(rng)
+    vol.cost[rng.random(vol.cost.shape) < 0.02] = np.nan
+    vol.cost[ROW_BLOCK : 2 * ROW_BLOCK] = INVALID  # a block without candidates
+    ref = to_blocks(vol, kernels="numpy")
+    got = to_blocks(vol, kernels="numba")
+    assert len(ref) == len(got)
+    for a, b in zip(ref, got):
+        assert (a.r0, a.r1, a.offset) == (b.r0, b.r1, b.offset)
+        np.testing.assert_array_equal(a.cost, b.cost)
+    assert ref[1].cost.shape[1] == 1 and ref[0].cost.shape[1] > 1
+
+
 @pytest.mark.parametrize("band", [1, 2, 3, 8])
 def test_winners_are_the_reference(band):
     """Winner-take-all and its parabola on SGM sums in row blocks: ties (the first wins), NaN (it

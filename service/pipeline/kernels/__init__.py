@@ -135,7 +135,7 @@ def warmup() -> dict[str, float]:
     from service.pipeline.matching_cost.fused import pixel_stats
 
     t = time.perf_counter()
-    blocks = to_blocks(BandedVolume(cost, np.zeros((20, 12), np.int32)))
+    blocks = to_blocks(BandedVolume(cost, np.zeros((20, 12), np.int32)), kernels="numba")
     lo = np.zeros((20, 12), np.int32)
     vol = BandedVolume.from_blocks(blocks, lo, lo + 2, "numba")
     pixel_stats([vol.cost, vol.cost], vol.offset, 3, "numba")

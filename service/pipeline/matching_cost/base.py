@@ -62,7 +62,7 @@ class MatchingCost(ABC):
     def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
         """The costs of ``volume`` as row blocks, each on one band (what SGM works on); costs
         that can fill blocks directly override this."""
-        return to_blocks(self.volume(rows, lo, hi))
+        return to_blocks(self.volume(rows, lo, hi), kernels=self.kernels)
 
     @abstractmethod
     def mirror(self) -> MatchingCost:
