@@ -22,11 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.pipeline.kernels import compiled
+from service.pipeline.kernels import INVALID, INVALID_THRESHOLD, compiled
 
-INVALID = np.float32(1e30)
-#: Any cost at or above this is a non-candidate (aggregation adds up to 8 INVALIDs).
-INVALID_THRESHOLD = np.float32(1e29)
 #: rows per row block
 ROW_BLOCK = 16
 

@@ -15,7 +15,14 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import lru_cache
 
+import numpy as np
+
 KERNELS = ("numpy", "numba")
+#: the cost of a cell that is no candidate, and the threshold at or above which a cost is none
+#: (aggregation adds up to 8 INVALIDs): ``volume.INVALID`` and ``volume.INVALID_THRESHOLD`` are
+#: these, defined here, below both the reference and the kernels that must agree on them
+INVALID = np.float32(1e30)
+INVALID_THRESHOLD = np.float32(1e29)
 
 
 class KernelsError(ValueError):
@@ -107,8 +114,6 @@ def warmup() -> dict[str, float]:
     passes, on a tiny volume: after it no match pays a compilation. Returns seconds per step;
     nothing where the kernels are NumPy (then numba is not even imported)."""
     import time
-
-    import numpy as np
 
     if expected() == "numpy" or numba_status() is not None:
         return {}

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-THRESHOLD = np.float32(1e29)
+from service.pipeline.kernels import INVALID_THRESHOLD as THRESHOLD
 
 
 @njit(cache=True, parallel=True, nogil=True)

@@ -18,8 +18,9 @@ from __future__ import annotations
 import numpy as np
 from numba import get_num_threads, njit, prange
 
-INV = np.float32(1e30)
-THRESHOLD = np.float32(1e29)
+from service.pipeline.kernels import INVALID as INV
+from service.pipeline.kernels import INVALID_THRESHOLD as THRESHOLD
+
 #: fewest columns per parallel task of a vertical row
 CHUNK = 64
 

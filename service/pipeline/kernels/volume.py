@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-INV = np.float32(1e30)
+from service.pipeline.kernels import INVALID as INV
+from service.pipeline.kernels import INVALID_THRESHOLD as THRESHOLD
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -43,9 +44,6 @@ def blocks_cells(parts: list[tuple[int, int, int, np.ndarray]], offset: np.ndarr
         gather_block(total, int(r0), np.ascontiguousarray(cells), off, int(o))
     total[~covered] = INV
     return total
-
-
-THRESHOLD = np.float32(1e29)
 
 
 @njit(cache=True, nogil=True)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-INV = np.float32(1e30)
+from service.pipeline.kernels import INVALID as INV
 
 
 @njit(cache=True, nogil=True, inline="always")
