@@ -128,7 +128,7 @@ def aggregate(
     (pixel (y, x) at disparity d sees other[y, x - d]), required with ``edges``; ``kernels``
     as ``aggregate_blocks`` takes it.
     """
-    blocks = to_blocks(volume)
+    blocks = to_blocks(volume, kernels=kernels)
     return sums_volume(aggregate_blocks(blocks, penalties, guide, directions, other, kernels=kernels), volume, kernels)
 
 
@@ -264,9 +264,9 @@ def vertical_states(
 
 def _compiled(kernels: str | None, guide: np.ndarray | None, other: np.ndarray | None) -> bool:
     """Whether the compiled scans run: numba chosen (``kernels.resolve``) and the images float32."""
-    from service.pipeline.kernels import resolve
+    from service.pipeline.kernels import compiled
 
-    if resolve(kernels) != "numba":
+    if not compiled(kernels):
         return False
     from service.pipeline.kernels.sgm import runs
 

@@ -56,14 +56,20 @@ def numba_status() -> str | None:
     return None
 
 
+def _chosen(name: str | None) -> str | None:
+    """``name``, else ``DEEPSIM_KERNELS``, checked; None where neither chooses."""
+    chosen = name or os.environ.get("DEEPSIM_KERNELS") or None
+    if chosen is not None and chosen not in KERNELS:
+        raise KernelsError(f"kernels must be one of {', '.join(KERNELS)}, not {chosen!r}")
+    return chosen
+
+
 def resolve(name: str | None = None) -> str:
     """The kernels to run: ``name``, else ``DEEPSIM_KERNELS``, else numba where it runs, else
     numpy. An explicit numba that cannot run raises ``KernelsError`` with the reason."""
-    chosen = name or os.environ.get("DEEPSIM_KERNELS") or None
+    chosen = _chosen(name)
     if chosen is None:
         return "numba" if numba_status() is None else "numpy"
-    if chosen not in KERNELS:
-        raise KernelsError(f"kernels must be one of {', '.join(KERNELS)}, not {chosen!r}")
     if chosen == "numba" and (why := numba_status()) is not None:
         raise KernelsError(why)
     return chosen
@@ -73,10 +79,8 @@ def expected(name: str | None = None) -> str:
     """The kernels ``resolve`` would choose, without starting numba where nothing has yet: a
     process that only plans (the API's estimates) loads no numba; a numba that imports but
     cannot start its threads is found by the workers, which then run NumPy."""
-    chosen = name or os.environ.get("DEEPSIM_KERNELS") or None
+    chosen = _chosen(name)
     if chosen is not None:
-        if chosen not in KERNELS:
-            raise KernelsError(f"kernels must be one of {', '.join(KERNELS)}, not {chosen!r}")
         return chosen
     if numba_status.cache_info().currsize:
         return resolve(None)
