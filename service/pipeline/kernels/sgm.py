@@ -324,6 +324,22 @@ def _segments(rb, row0: int, step: int, keep) -> tuple[np.ndarray, list[tuple[in
     return rows, [(a, z) for a, z in zip([0, *cuts], [*cuts, len(rows)]) if a < z]
 
 
+def _path_block(rb, cost, acc, row0, step, keep, shift, params, threads, state, state_offset, fresh, kept):
+    """One path (``shift``, (1,) int64) over one block: its L added into ``acc``; its state after
+    each kept row into ``kept[row]`` as (values, offset). Returns the state, its band offset and
+    False (the path no longer starts fresh)."""
+    rows, segments = _segments(rb, row0, step, keep)
+    for a, z in segments:
+        state = vertical(
+            cost, acc, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step, shift, params, threads
+        )
+        state_offset, fresh = rb.offset, False
+        last = row0 + rb.r0 + int(rows[z - 1])
+        if last in keep:
+            kept[last] = (state, rb.offset)
+    return state, state_offset, fresh
+
+
 def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, keep, kept_out) -> None:
     """One vertical scan (``step`` +1 down, -1 up) over the row blocks, entering with ``enter``
     (a ``PathState`` or None); the states after the image rows ``keep`` into ``kept_out[row]``
@@ -337,52 +353,49 @@ def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, ke
     parallel region per row (whose barrier stalls on a busy machine); a single path is cut into
     column chunks, one per thread."""
     sh = np.asarray(shifts, np.int64)
-    w = blocks[0].cost.shape[2]
     order = list(range(len(blocks))) if step > 0 else list(range(len(blocks) - 1, -1, -1))
     threads = get_num_threads()
-    none = np.empty((0, 0, 0), np.float32)
+    kept: list[dict[int, tuple[np.ndarray, int]]] = [{} for _ in sh]
     if threads == 1 or len(sh) == 1:
-        states, state_offset, fresh = _entry(enter, len(sh), w)
+        entry, entry_offset, entry_fresh = _entry(enter, len(sh), blocks[0].cost.shape[2])
+        paths = [(state, entry_offset, entry_fresh) for state in entry]
         for b in order:
             rb = blocks[b]
             cost = np.ascontiguousarray(rb.cost)
-            acc = np.zeros_like(cost) if sums is not None else none
-            rows, segments = _segments(rb, row0, step, keep)
-            for a, z in segments:
-                for q in range(len(sh)):
-                    states[q] = vertical(
-                        cost, acc, rows[a:z], row0 + rb.r0, rb.offset, states[q], state_offset, fresh, step,
-                        sh[q : q + 1], params, threads,
-                    )  # fmt: skip
-                state_offset, fresh = rb.offset, False
-                last = row0 + rb.r0 + int(rows[z - 1])
-                if last in keep:
-                    kept_out[last] = (np.concatenate(states), rb.offset)
+            acc = np.zeros_like(cost) if sums is not None else _NO_SUMS
+            for q in range(len(sh)):
+                paths[q] = _path_block(
+                    rb, cost, acc, row0, step, keep, sh[q : q + 1], params, threads, *paths[q], kept[q]
+                )
             if sums is not None:
                 sums[b] += acc
-        return
-    _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept_out, order, min(threads, len(sh)))
+    else:
+        _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept, order, min(threads, len(sh)))
+    for row in kept[0]:
+        kept_out[row] = (np.concatenate([k[row][0] for k in kept]), kept[0][row][1])
 
 
-def _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept_out, order, workers: int) -> None:
-    """``_scan_vertical``'s paths in ``workers`` threads, path q one block behind path q - 1."""
+#: the accumulator of a scan run for its states only (no sums)
+_NO_SUMS = np.empty((0, 0, 0), np.float32)
+
+
+def _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept, order, workers: int) -> None:
+    """``_scan_vertical``'s paths in ``workers`` threads, path q one block behind path q - 1;
+    path q's kept states into ``kept[q]``."""
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
     import numba
 
     npath = len(sh)
-    w = blocks[0].cost.shape[2]
-    entry, entry_offset, entry_fresh = _entry(enter, npath, w)
+    entry, entry_offset, entry_fresh = _entry(enter, npath, blocks[0].cost.shape[2])
     done = [[threading.Event() for _ in order] for _ in range(npath)]
     failed = threading.Event()
     accs: dict[int, np.ndarray] = {}
-    kept_parts: dict[int, list] = {}
-    none = np.empty((0, 0, 0), np.float32)
 
     def path(q: int) -> None:
         numba.set_num_threads(1)  # this thread's launches: one kernel thread, no barrier
-        state, state_offset, fresh = entry[q], entry_offset, entry_fresh
+        here = (entry[q], entry_offset, entry_fresh)
         try:
             for i, b in enumerate(order):
                 if q > 0:
@@ -392,18 +405,9 @@ def _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept_out, orde
                 rb = blocks[b]
                 cost = np.ascontiguousarray(rb.cost)
                 if q == 0:
-                    accs[b] = np.zeros_like(cost) if sums is not None else none
+                    accs[b] = np.zeros_like(cost) if sums is not None else _NO_SUMS
                 acc = accs[b]
-                rows, segments = _segments(rb, row0, step, keep)
-                for a, z in segments:
-                    state = vertical(
-                        cost, acc, rows[a:z], row0 + rb.r0, rb.offset, state, state_offset, fresh, step,
-                        sh[q : q + 1], params, 1,
-                    )  # fmt: skip
-                    state_offset, fresh = rb.offset, False
-                    last = row0 + rb.r0 + int(rows[z - 1])
-                    if last in keep:
-                        kept_parts.setdefault(last, [None] * npath)[q] = (state, rb.offset)
+                here = _path_block(rb, cost, acc, row0, step, keep, sh[q : q + 1], params, 1, *here, kept[q])
                 if q == npath - 1:
                     if sums is not None:
                         sums[b] += acc
@@ -418,8 +422,6 @@ def _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept_out, orde
     with ThreadPoolExecutor(workers, thread_name_prefix="deepsim-sgm") as pool:
         for job in [pool.submit(path, q) for q in range(npath)]:
             job.result()
-    for row, parts in kept_parts.items():
-        kept_out[row] = (np.concatenate([v for v, _ in parts]), parts[0][1])
 
 
 def aggregate_blocks(blocks, penalties, guide, other, row0, groups, enter, keep):
