@@ -161,8 +161,10 @@ def warmup() -> dict[str, float]:
     holes[3, 4] = False
     for window_cost in (Census(5), BirchfieldTomasi()):
         window_cost.kernels = "numba"
-        for valid in (np.ones((20, 12), bool), holes):  # census: the valid-neighbour codes too
-            window_cost.prepare(grey, grey, valid, valid)
-            window_cost.blocks(slice(0, 20), lo, lo + 2)
+        # census: the valid-neighbour codes too; a mirrored view's reversed images and masks
+        for valid in (np.ones((20, 12), bool), holes):
+            for img, ok in ((grey, valid), (grey[:, ::-1], valid[:, ::-1])):
+                window_cost.prepare(img, img, ok, ok)
+                window_cost.blocks(slice(0, 20), lo, lo + 2)
     out["window costs"] = round(time.perf_counter() - t, 3)
     return out

@@ -130,7 +130,7 @@ def census_codes(
     image: np.ndarray, r0: int, r1: int, window: int, mask: bool, out: np.ndarray
 ) -> None:  # pragma: no cover - compiled
     """out[s, x]: bit k set where the k-th neighbour (row-major over the window, centre left out)
-    of image pixel (r0 + s, x) is below it or, for a ``mask`` (``image`` then uint8), is non-zero;
+    of image pixel (r0 + s, x) is below it or, for a ``mask`` (``image`` then bool), is true;
     the image's symmetric borders (``Census.codes`` and ``Census.valid_codes``)."""
     h, w = image.shape
     half = window // 2

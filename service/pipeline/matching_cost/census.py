@@ -74,7 +74,7 @@ class Census(WindowCost):
     def codes(self, image: np.ndarray, r0: int, r1: int) -> np.ndarray:
         """(r1 - r0, W) uint64 census codes of image rows [r0, r1)."""
         if compiled(self.kernels):
-            return self._kernel_codes(np.ascontiguousarray(image, np.float32), r0, r1, False)
+            return self._kernel_codes(np.asarray(image, np.float32), r0, r1, False)
         centre, neighbours = self._neighbours(np.asarray(image, np.float32), r0, r1)
         return self._pack(nb < centre for nb in neighbours)
 
@@ -82,11 +82,12 @@ class Census(WindowCost):
         """(r1 - r0, W) uint64 codes with the bits set whose neighbour is valid, in the bit order
         of ``codes``."""
         if compiled(self.kernels):
-            return self._kernel_codes(np.ascontiguousarray(valid, np.uint8), r0, r1, True)
+            return self._kernel_codes(np.asarray(valid, bool), r0, r1, True)
         return self._pack(self._neighbours(np.asarray(valid, bool), r0, r1)[1])
 
     def _kernel_codes(self, image: np.ndarray, r0: int, r1: int, mask: bool) -> np.ndarray:
-        """``codes`` (or, with ``mask``, ``valid_codes``) by the compiled kernel: the same bits."""
+        """``codes`` (or, with ``mask``, ``valid_codes``) by the compiled kernel: the same bits. The
+        image in its own layout (a mirrored view's is reversed): no whole-level copy per strip."""
         from service.pipeline.kernels.window import census_codes
 
         out = np.empty((r1 - r0, image.shape[1]), np.uint64)

@@ -51,9 +51,8 @@ class BirchfieldTomasi(WindowCost):
 
     def _strip(self, r0: int, r1: int) -> None:
         assert self.shape is not None, "prepare() first"
-        # contiguous (a mirrored view's images are reversed views): the kernel takes one layout
-        self.grey_l = np.ascontiguousarray(self.left[r0:r1], np.float32)
-        self.grey_r = np.ascontiguousarray(self.right[r0:r1], np.float32)
+        self.grey_l = np.asarray(self.left[r0:r1], np.float32)
+        self.grey_r = np.asarray(self.right[r0:r1], np.float32)
         self.min_l, self.max_l = half_pixel_range(self.grey_l)
         self.min_r, self.max_r = half_pixel_range(self.grey_r)
 

@@ -34,7 +34,6 @@ class WindowCost(MatchingCost):
         self.right_valid = right_valid
         #: no nodata in either view: every window is whole
         self.all_valid = bool(left_valid.all() and right_valid.all())
-        self._contiguous_valid: tuple[np.ndarray, np.ndarray] | None = None
 
     @abstractmethod
     def _strip(self, r0: int, r1: int) -> None:
@@ -58,7 +57,7 @@ class WindowCost(MatchingCost):
     ) -> None:
         """Fill one block (``RowBlock.cost``, strip rows from ``b0``, band offset ``off``) of the
         strip starting at image row ``y0`` with the compiled kernel, every cell written; ``valid``:
-        both views' masks (whole level, contiguous)."""
+        both views' masks (whole level)."""
         raise NotImplementedError
 
     def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
@@ -68,12 +67,8 @@ class WindowCost(MatchingCost):
         n, w = lo.shape
         if self.compiled_blocks and compiled(self.kernels):
             lo_c, hi_c = np.ascontiguousarray(lo, np.int32), np.ascontiguousarray(hi, np.int32)
-            if self._contiguous_valid is None:  # once per level: a mirrored view's masks are reversed views
-                self._contiguous_valid = (
-                    np.ascontiguousarray(self.left_valid, bool),
-                    np.ascontiguousarray(self.right_valid, bool),
-                )
-            valid = self._contiguous_valid
+            # the masks in their own layout (a mirrored view's are reversed views): not copied
+            valid = (np.asarray(self.left_valid, bool), np.asarray(self.right_valid, bool))
             done = []
             for r0, r1, off, k in block_spans(lo, hi):
                 cells = np.empty((r1 - r0, k, w), np.float32)
