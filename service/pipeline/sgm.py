@@ -232,6 +232,42 @@ def aggregate_blocks(
     return [b for b, _ in pairs]
 
 
+def aggregate_banded(
+    volume: BandedVolume,
+    hi: np.ndarray,
+    penalties: Penalties,
+    guide: np.ndarray | None,
+    directions: tuple[tuple[int, int], ...] = DIRECTIONS_8,
+    row0: int = 0,
+    enter: dict[int, PathState] | None = None,
+    scale: float = 1.0,
+    kernels: str | None = None,
+) -> np.ndarray:
+    """``aggregate_blocks`` on a banded volume whose pixels' intervals end at ``hi`` (start at
+    its offsets), its sums on the same layout times ``scale``: (H, W, K) float32, ``INVALID *
+    scale`` where no candidate is. Rows are image rows ``row0 + r``; ``enter`` as
+    ``aggregate_blocks`` takes it. With the compiled kernels and constant or adaptive penalties,
+    the paths run on each pixel's interval (``kernels.banded``); else on row blocks. The same
+    sums either way (cells beyond a pixel's interval must be ``INVALID``)."""
+    if (penalties.adaptive or penalties.edges) and guide is None:
+        raise ValueError("adaptive or edge penalties need the guide image")
+    if banded_runs(penalties, guide, kernels):
+        from service.pipeline.kernels import banded
+
+        return banded.aggregate(volume, hi, penalties, guide, row0, _scan_groups(directions), enter, scale)
+    blocks = to_blocks(volume, kernels=kernels)
+    sums = aggregate_blocks(blocks, penalties, guide, directions, None, row0, enter, kernels=kernels)
+    out = sums_volume(sums, volume, kernels)
+    out *= np.float32(scale)
+    return out
+
+
+def banded_runs(penalties: Penalties, guide: np.ndarray | None, kernels: str | None = None) -> bool:
+    """Whether ``aggregate_banded`` runs each pixel's interval (compiled kernels, no edge
+    penalties, a float32 guide or none) rather than row blocks."""
+    return not penalties.edges and _compiled(kernels, guide, None)
+
+
 def vertical_states(
     blocks: list[RowBlock],
     penalties: Penalties,

@@ -7,7 +7,15 @@ import pytest
 
 from service.pipeline.kernels import KernelsError, numba_status, resolve
 from service.pipeline.matcher import ConfigError, MatchConfig, match
-from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
+from service.pipeline.sgm import (
+    DIRECTIONS_4,
+    DIRECTIONS_8,
+    Penalties,
+    aggregate_banded,
+    aggregate_blocks,
+    sums_volume,
+    vertical_states,
+)
 from service.pipeline.volume import INVALID, ROW_BLOCK, BandedVolume, to_blocks
 from service.synthetic import random_dot_scene
 
@@ -111,6 +119,49 @@ def test_strip_states_and_sums_are_the_reference(form):
         np.testing.assert_array_equal(x.sums, y.sums)
 
 
+def interval_ends(vol: BandedVolume) -> np.ndarray:
+    """Each pixel's last candidate disparity (its offset - 1 where it has none): every cell
+    beyond it is INVALID, as ``aggregate_banded`` requires."""
+    valid = vol.cost < 1e29
+    k = vol.band
+    last = np.where(valid.any(axis=2), k - 1 - np.argmax(valid[:, :, ::-1], axis=2), -1)
+    return vol.offset + last
+
+
+@pytest.mark.parametrize("form", ["constant", "adaptive"])
+@pytest.mark.parametrize("directions", [DIRECTIONS_8, DIRECTIONS_4], ids=["8", "4"])
+def test_banded_sums_are_the_row_blocks(form, directions):
+    """SGM on each pixel's own interval (``kernels.banded``): the row blocks' reference sums put
+    on the banded layout and scaled, bit for bit, on a ragged volume (empty intervals, scattered
+    non-candidates inside them, a hole), whole and as a strip entering with the states of the
+    rows around it."""
+    rng = np.random.default_rng(5)
+    vol = ragged(rng, h=4 * ROW_BLOCK + 3)
+    guide, _ = images(rng, vol.shape[:2])
+    pen = FORMS[form]
+    hi = interval_ends(vol)
+    assert (hi < vol.offset).any() and (hi < vol.offset + vol.band - 1).any()
+    scale = 1.0 / len(directions)
+    ref = sums_volume(aggregate_blocks(to_blocks(vol), pen, guide, directions, kernels="numpy"), vol)
+    ref *= np.float32(scale)
+    got = aggregate_banded(vol, hi, pen, guide, directions, scale=scale, kernels="numba")
+    np.testing.assert_array_equal(ref, got)
+    a, b = ROW_BLOCK, 3 * ROW_BLOCK
+    piece = BandedVolume(vol.cost[a:b], vol.offset[a:b])
+    above = to_blocks(BandedVolume(vol.cost[:a], vol.offset[:a]))
+    below = to_blocks(BandedVolume(vol.cost[b:], vol.offset[b:]))
+    enter = {
+        1: vertical_states(above, pen, guide, directions, None, 0, 1, None, {a - 1}, "numpy")[a - 1],
+        -1: vertical_states(below, pen, guide, directions, None, b, -1, None, {b}, "numpy")[b],
+    }
+    ref = sums_volume(
+        aggregate_blocks(to_blocks(piece), pen, guide, directions, None, a, enter, kernels="numpy"), piece
+    )
+    ref *= np.float32(scale)
+    got = aggregate_banded(piece, hi[a:b], pen, guide, directions, a, enter, scale, "numba")
+    np.testing.assert_array_equal(ref, got)
+
+
 @pytest.mark.parametrize("cost", ["census3", "census5", "census7", "bt"])
 @pytest.mark.parametrize("nodata", [False, True], ids=["whole", "nodata"])
 def test_window_cost_blocks_are_the_reference(cost, nodata):
@@ -130,12 +181,15 @@ def test_window_cost_blocks_are_the_reference(cost, nodata):
     lo = rng.integers(-6, 30, (h, w)).astype(np.int32)
     hi = lo + rng.integers(-1, 12, (h, w)).astype(np.int32)  # hi < lo: no interval
     for rows in (slice(0, h - 5), slice(ROW_BLOCK + 3, h)):  # both borders of the level
-        got = {}
+        got, banded = {}, {}
         for kernels in ("numpy", "numba"):
             c = Census(int(cost[-1])) if cost.startswith("census") else BirchfieldTomasi()
             c.kernels = kernels
             c.prepare(left, right, lv, rv)
             got[kernels] = c.blocks(rows, lo[rows], hi[rows])
+            banded[kernels] = c.volume(rows, lo[rows], hi[rows])  # numba: written on the banded layout
+        np.testing.assert_array_equal(banded["numpy"].offset, banded["numba"].offset)
+        np.testing.assert_array_equal(banded["numpy"].cost, banded["numba"].cost)
         assert len(got["numpy"]) == len(got["numba"])
         for a, b in zip(got["numpy"], got["numba"]):
             assert (a.r0, a.r1, a.offset) == (b.r0, b.r1, b.offset)
@@ -229,17 +283,25 @@ def test_ncc_maps_are_the_same_with_either_kernels(scene, budget):
         assert np.array_equal(getattr(runs["numpy"], name), getattr(runs["numba"], name), equal_nan=True), name
 
 
-def test_the_fused_default_gives_the_same_maps_with_either_kernels(scene):
-    """The shipped default (fused cost: its aggregated inputs and the level's SGM, edge penalties)."""
+@pytest.mark.parametrize("budget", [2048.0, 3.0], ids=["one-strip", "strips"])
+def test_the_fused_default_gives_the_same_maps_with_either_kernels(scene, budget):
+    """The shipped default (fused cost: its inputs written and aggregated on the banded layout,
+    the level's SGM, edge penalties), in one strip and, with nodata, in many."""
     from service.inference import registry
 
     name = registry.default_model()
     if name is None or registry.get(name).fusion is None:
         pytest.fail("the shipped models must include the fused default")
     cfg = {"model": name, "similarity": "fused", "learned_levels": (0,)}
+    lv = np.ones(scene.left.shape, bool)
+    if budget < 10:
+        lv[50:70, 30:60] = False
     runs = {
-        k: match(scene.left, scene.right, -16, 20, config=MatchConfig(kernels=k, **cfg)) for k in ("numpy", "numba")
+        k: match(scene.left, scene.right, -16, 20, lv, lv, MatchConfig(kernels=k, memory_budget_mb=budget, **cfg))
+        for k in ("numpy", "numba")
     }
+    if budget < 10:
+        assert max(lvl.strips for lvl in runs["numba"].levels) > 1, "the budget must cut a level into strips"
     for field in ("disparity", "similarity", "occlusion"):
         assert np.array_equal(getattr(runs["numpy"], field), getattr(runs["numba"], field), equal_nan=True), field
 
@@ -254,12 +316,13 @@ def test_no_match_compiles_after_the_warmup():
     code = """
 import numpy as np
 from service.inference import registry
-from service.pipeline.kernels import disparity, fused, sgm, volume, warmup, window
+from service.pipeline.kernels import banded, disparity, fused, sgm, volume, warmup, window
 from service.pipeline.matcher import MatchConfig, match
 from service.synthetic import random_dot_scene
 
 warmup()
-kernels = [f for m in (sgm, volume, fused, window, disparity) for f in vars(m).values() if hasattr(f, "signatures")]
+modules = (sgm, banded, volume, fused, window, disparity)
+kernels = [f for m in modules for f in vars(m).values() if hasattr(f, "signatures")]
 before = {f.__name__: len(f.signatures) for f in kernels}
 scene = random_dot_scene(64, seed=4)
 holes = np.ones(scene.left.shape, bool)

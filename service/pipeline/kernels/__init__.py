@@ -121,7 +121,14 @@ def warmup() -> dict[str, float]:
 
     if expected() == "numpy" or numba_status() is not None:
         return {}
-    from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
+    from service.pipeline.sgm import (
+        DIRECTIONS_4,
+        DIRECTIONS_8,
+        Penalties,
+        aggregate_banded,
+        aggregate_blocks,
+        vertical_states,
+    )
     from service.pipeline.volume import BandedVolume, to_blocks
 
     rng = np.random.default_rng(0)
@@ -140,6 +147,11 @@ def warmup() -> dict[str, float]:
             aggregate_blocks(blocks, pen, grey, directions, grey, 0, None, {1: {3}, -1: {17}}, kept, "numba")
             aggregate_blocks(blocks, pen, grey, directions, grey, 0, {1: kept[(1, 3)]}, None, None, "numba")
             vertical_states(blocks, pen, grey, directions, grey, 0, -1, None, {5}, "numba")
+            if not pen.edges:  # each pixel's interval (``kernels.banded``), fresh and entering
+                vol = BandedVolume(cost, np.zeros((20, 12), np.int32))
+                top = np.full((20, 12), 2)
+                aggregate_banded(vol, top, pen, grey, directions, 0, None, 0.5, "numba")
+                aggregate_banded(vol, top, pen, grey, directions, 0, {1: kept[(1, 3)]}, 0.5, "numba")
         out[name] = round(time.perf_counter() - t, 3)
     from service.pipeline.matching_cost.fused import pixel_stats
 
@@ -166,5 +178,6 @@ def warmup() -> dict[str, float]:
             for img, ok in ((grey, valid), (grey[:, ::-1], valid[:, ::-1])):
                 window_cost.prepare(img, img, ok, ok)
                 window_cost.blocks(slice(0, 20), lo, lo + 2)
+                window_cost.volume(slice(0, 20), lo, lo + 2)
     out["window costs"] = round(time.perf_counter() - t, 3)
     return out

@@ -4,7 +4,9 @@ same cells and float32 operations as ``matching_cost.census`` and ``matching_cos
 bit.
 
 Blocks are (rows, K_b, W) disparity-major (``volume.RowBlock``): cell (i, j, x) of a block at
-band offset ``off`` is disparity ``off + j`` (pixels) of strip row ``b0 + i``. A cell gets a cost
+band offset ``off`` is disparity ``off + j`` (pixels) of strip row ``b0 + i``; the ``_banded``
+kernels write the banded layout instead (``volume.BandedVolume``: (rows, W, K), each pixel's
+cells from its interval's start), the same costs cell by cell. A cell gets a cost
 when its disparity lies in the pixel's interval [lo, hi], its right pixel x - d is inside the
 image and both pixels are valid; every other cell is ``INV``.
 """
@@ -115,6 +117,82 @@ def bt_block(
                     b = max(ir - max_l[s, x], min_l[s, x] - ir)
                     v = min(max(min(a, b), zero) / bt_scale, one)
                 out[x] = v
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def census_banded(
+    cost: np.ndarray,
+    y0: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lvalid: np.ndarray,
+    rvalid: np.ndarray,
+    code_l: np.ndarray,
+    code_r: np.ndarray,
+    mask_l: np.ndarray,
+    mask_r: np.ndarray,
+    scale: np.float32,
+    min_bits: float,
+) -> None:  # pragma: no cover - compiled
+    """``census_block``'s costs on the banded layout: ``cost`` (rows, W, K), cell (s, x, j) for
+    disparity ``lo[s, x] + j``; every cell written."""
+    rows, w, k = cost.shape
+    masked = mask_l.shape[0] > 0
+    for s in prange(rows):
+        y = y0 + s
+        for x in range(w):
+            out = cost[s, x]
+            base = lo[s, x]
+            for j in range(k):
+                d = base + j
+                v = INV
+                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
+                    diff = code_l[s, x] ^ code_r[s, x - d]
+                    if masked:
+                        both = mask_l[s, x] & mask_r[s, x - d]
+                        count = np.float32(_popcount(both))
+                        if count >= min_bits:
+                            v = np.float32(_popcount(diff & both)) / max(count, np.float32(1.0))
+                    else:
+                        v = np.float32(_popcount(diff)) * scale
+                out[j] = v
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def bt_banded(
+    cost: np.ndarray,
+    y0: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lvalid: np.ndarray,
+    rvalid: np.ndarray,
+    grey_l: np.ndarray,
+    grey_r: np.ndarray,
+    min_l: np.ndarray,
+    max_l: np.ndarray,
+    min_r: np.ndarray,
+    max_r: np.ndarray,
+    bt_scale: np.float32,
+) -> None:  # pragma: no cover - compiled
+    """``bt_block``'s costs on the banded layout (``census_banded``'s); every cell written."""
+    rows, w, k = cost.shape
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    for s in prange(rows):
+        y = y0 + s
+        for x in range(w):
+            out = cost[s, x]
+            base = lo[s, x]
+            il = grey_l[s, x]
+            for j in range(k):
+                d = base + j
+                v = INV
+                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
+                    ir = grey_r[s, x - d]
+                    a = max(il - max_r[s, x - d], min_r[s, x - d] - il)
+                    b = max(ir - max_l[s, x], min_l[s, x] - ir)
+                    v = min(max(min(a, b), zero) / bt_scale, one)
+                out[j] = v
 
 
 @njit(cache=True, nogil=True, inline="always")

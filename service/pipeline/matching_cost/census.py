@@ -117,6 +117,17 @@ class Census(WindowCost):
             self.scale, self.bits / 3,
         )  # fmt: skip
 
+    def _kernel_banded(self, cost: np.ndarray, y0: int, lo: np.ndarray, hi: np.ndarray, valid) -> None:
+        from service.pipeline.kernels.window import census_banded
+
+        none = np.empty((0, 0), np.uint64)
+        census_banded(  # type: ignore[call-arg] # numba dispatchers are typed as taking few arguments
+            cost, y0, lo, hi, *valid,
+            self.code_l, self.code_r,
+            none if self.all_valid else self.valid_l, none if self.all_valid else self.valid_r,
+            self.scale, self.bits / 3,
+        )  # fmt: skip
+
     def _box(self, ra: int, rb: int, x0: int, x1: int, d: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Normalised Hamming distances of the box's codes; where a window reaches nodata, over
         the bits valid in both windows only."""

@@ -49,14 +49,21 @@ from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
 from service.pipeline.noise import check_ramp, grey_deviation, noise_ratio, noise_scale, pair_noise
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
-from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, Penalties, aggregate_blocks, vertical_states
+from service.pipeline.sgm import (
+    DIRECTIONS_4,
+    DIRECTIONS_8,
+    Penalties,
+    aggregate_banded,
+    aggregate_blocks,
+    banded_runs,
+    vertical_states,
+)
 from service.pipeline.volume import (
     INVALID_THRESHOLD,
     BandedVolume,
     RowBlock,
     banded_layout,
     blocks_cells,
-    to_blocks,
 )
 
 #: NCC windows fused with the learned cosine (odd, pixels)
@@ -638,26 +645,29 @@ class FusedCost(MatchingCost):
         agg: list[np.ndarray | None] = [None] * len(todo)
         vols = []
         offset, band = banded_layout(lo, hi)
+        banded = compiled(self.kernels)  # the kernels write and aggregate the banded layout
         for i, c in enumerate(self.raw_costs):
-            blocks = c.blocks(rows, lo, hi)
+            blocks = None if banded else c.blocks(rows, lo, hi)
+            vol = c.volume(rows, lo, hi) if blocks is None else BandedVolume.from_blocks(blocks, lo, hi, self.kernels)
             for j, (source, pen) in enumerate(todo):
                 if source == i:
-                    agg[j] = self._aggregate(j, blocks, offset, band, pen, rows)
-            vols.append(BandedVolume.from_blocks(blocks, lo, hi, self.kernels))
+                    agg[j] = self._aggregate(j, blocks, vol, hi, pen, rows)
+            vols.append(vol)
             del blocks
         cos = self.learned.volume(rows, lo, hi) if self.learned is not None else None
         for j, (source, pen) in enumerate(todo):
             if source is None:
                 assert cos is not None  # aggregate_cosine needs the cosine (FusionSpec)
-                agg[j] = self._aggregate(j, to_blocks(cos), offset, band, pen, rows)
+                agg[j] = self._aggregate(j, None, cos, hi, pen, rows)
         costs = [v.cost for v in vols] + [a for a in agg if a is not None] + ([cos.cost] if cos is not None else [])
         return costs, offset
 
     def _aggregate(
-        self, j: int, blocks: list[RowBlock], offset: np.ndarray, band: int, pen: Penalties, rows: slice
+        self, j: int, blocks: list[RowBlock] | None, vol: BandedVolume, hi: np.ndarray, pen: Penalties, rows: slice
     ) -> np.ndarray:
-        """The ``j``-th aggregated input of ``rows`` from its source's row blocks, on the banded
-        layout (``offset``, ``band``), divided by the number of paths."""
+        """The ``j``-th aggregated input of ``rows`` from its source's costs ``vol`` (intervals
+        from its offsets to ``hi``; ``blocks``: the same costs as row blocks, or None), on
+        ``vol``'s layout, divided by the number of paths."""
         n = self.guide.shape[0]
         enter = {}
         if self.states is not None:
@@ -667,12 +677,14 @@ class FusedCost(MatchingCost):
                     if state is None:
                         raise RuntimeError(f"rows {rows.start}..{rows.stop} were not planned (plan_rows)")
                     enter[step] = state
-        sums = aggregate_blocks(
-            blocks, pen, self.guide, self._directions(), None, rows.start, enter, kernels=self.kernels
-        )
-        a = blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], offset, band, self.kernels)
+        directions = self._directions()
+        scale = 1.0 / len(directions)
+        if blocks is None or banded_runs(pen, self.guide, self.kernels):
+            return aggregate_banded(vol, hi, pen, self.guide, directions, rows.start, enter, scale, self.kernels)
+        sums = aggregate_blocks(blocks, pen, self.guide, directions, None, rows.start, enter, kernels=self.kernels)
+        a = blocks_cells([(b.r0, b.r1, b.offset, b.sums) for b in sums], vol.offset, vol.band, self.kernels)
         del sums
-        a *= np.float32(1.0 / len(self._directions()))
+        a *= np.float32(scale)
         return a
 
     def inputs(self, rows: slice, lo: np.ndarray, hi: np.ndarray, core: slice | None = None):

@@ -68,6 +68,14 @@ class BirchfieldTomasi(WindowCost):
             self.min_l, self.max_l, self.min_r, self.max_r, BT_SCALE,
         )  # fmt: skip
 
+    def _kernel_banded(self, cost: np.ndarray, y0: int, lo: np.ndarray, hi: np.ndarray, valid) -> None:
+        from service.pipeline.kernels.window import bt_banded
+
+        bt_banded(  # type: ignore[call-arg] # numba dispatchers are typed as taking few arguments
+            cost, y0, lo, hi, *valid, self.grey_l, self.grey_r,
+            self.min_l, self.max_l, self.min_r, self.max_r, BT_SCALE,
+        )  # fmt: skip
+
     def _box(self, ra: int, rb: int, x0: int, x1: int, d: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """min(1, BT / BT_SCALE) of the box's cells, BT the smaller of both directions."""
         il = self.grey_l[ra:rb, x0:x1]

@@ -15,7 +15,7 @@ import numpy as np
 
 from service.pipeline.kernels import compiled
 from service.pipeline.matching_cost.base import MatchingCost
-from service.pipeline.volume import INVALID, BandedVolume, RowBlock, block_spans
+from service.pipeline.volume import INVALID, BandedVolume, RowBlock, banded_layout, block_spans
 
 
 class WindowCost(MatchingCost):
@@ -45,9 +45,17 @@ class WindowCost(MatchingCost):
         disparity ``d`` (x0 >= d); ``ok`` marks the cells wanted whose two pixels are valid."""
 
     def volume(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> BandedVolume:
-        """The row blocks' costs (``blocks``) on the banded layout: filling blocks, whose
-        disparities are slices, and moving them costs less than writing cells one by one."""
-        return BandedVolume.from_blocks(self.blocks(rows, lo, hi), lo, hi, self.kernels)
+        """The costs on the banded layout: written there cell by cell by the compiled kernel
+        (``_kernel_banded``), else the row blocks' (``blocks``) moved there: filling blocks,
+        whose disparities are slices, costs NumPy less than writing cells one by one."""
+        if not (self.compiled_blocks and compiled(self.kernels)):
+            return BandedVolume.from_blocks(self.blocks(rows, lo, hi), lo, hi, self.kernels)
+        self._strip(rows.start, rows.stop)
+        offset, band = banded_layout(lo, hi)
+        cost = np.empty((*lo.shape, band), np.float32)
+        valid = (np.asarray(self.left_valid, bool), np.asarray(self.right_valid, bool))
+        self._kernel_banded(cost, rows.start, offset, np.ascontiguousarray(hi, np.int32), valid)
+        return BandedVolume(cost, offset)
 
     #: a compiled kernel fills whole blocks (``_kernel_block``) when the numba kernels run
     compiled_blocks = False
@@ -58,6 +66,11 @@ class WindowCost(MatchingCost):
         """Fill one block (``RowBlock.cost``, strip rows from ``b0``, band offset ``off``) of the
         strip starting at image row ``y0`` with the compiled kernel, every cell written; ``valid``:
         both views' masks (whole level)."""
+        raise NotImplementedError
+
+    def _kernel_banded(self, cost: np.ndarray, y0: int, lo: np.ndarray, hi: np.ndarray, valid) -> None:
+        """``_kernel_block`` on the banded layout: ``cost`` (rows, W, K), cell (s, x, j) for
+        disparity ``lo[s, x] + j``."""
         raise NotImplementedError
 
     def blocks(self, rows: slice, lo: np.ndarray, hi: np.ndarray) -> list[RowBlock]:
