@@ -51,27 +51,21 @@ def _pixel(
     ``c[ci + j]`` and the previous pixel's padded L at ``prev[pi]`` (``np_`` cells, its interval
     starting ``delta`` cells below this one's, its minimum ``m``); the pads of ``out`` set.
     Returns this pixel's minimum. Flat arrays and indices: no view is made per pixel."""
-    # cells whose three neighbours all lie outside the previous pixel's interval (and its pads)
-    j0 = min(max(0, -1 - delta), n)
-    j1 = max(j0, min(n, np_ + 1 - delta))
-    far = min(INV, m + p2) - m
+    # a neighbour's index clamped into the previous pixel's padded cells: outside its interval,
+    # an INVALID pad
+    top = pi + PAD + np_ + 1
+    mp = m + p2
+    base = pi + PAD + delta
     o = oi + PAD
     mn = INV  # the pixel's minimum, in cell order (every L is at most INV)
-    for j in range(j0):
-        v = far + c[ci + j]
-        out[o + j] = v
-        mn = min(mn, v)
-    mp = m + p2
-    base = pi + PAD - 1 + delta
-    for j in range(j0, j1):
-        v = min(prev[base + j], prev[base + j + 2]) + p1
-        v = min(v, prev[base + j + 1])
+    for j in range(n):
+        r = base + j
+        a = prev[min(max(r - 1, pi), top)]
+        b = prev[min(max(r + 1, pi), top)]
+        v = min(a, b) + p1
+        v = min(v, prev[min(max(r, pi), top)])
         v = min(v, mp)
         v = (v - m) + c[ci + j]
-        out[o + j] = v
-        mn = min(mn, v)
-    for j in range(j1, n):
-        v = far + c[ci + j]
         out[o + j] = v
         mn = min(mn, v)
     _pads(out, oi, n)
@@ -131,22 +125,26 @@ def vertical(
     nrow, w, k = cost.shape
     npath = shifts.shape[0]
     ke = enter.shape[1]
-    kb = max(k, ke) + 2 * PAD
+    # a row's L of one path: each pixel's cells and pads one after the other (a compact row
+    # stays in cache where one on the whole band would not)
+    cap = w * (max(k, ke) + 2 * PAD)
     c = cost.reshape(nrow * w * k)
     s_ = sums.reshape(nrow * w * k)
-    prev = np.full(npath * w * kb, INV, np.float32)
-    cur = np.full(npath * w * kb, INV, np.float32)
+    prev = np.full(npath * cap, INV, np.float32)
+    cur = np.full(npath * cap, INV, np.float32)
     mprev = np.full((npath, w), INV, np.float32)
     mcur = np.empty((npath, w), np.float32)
     poff = np.full(w, enter_offset, np.int64)
     pwid = np.full(w, ke, np.int64)
+    pstart = np.arange(w) * (ke + 2 * PAD)
+    cstart = np.empty(w, np.int64)
     if not fresh:
         for q in range(npath):
             for x in range(w):
                 m = INV
                 for j in range(ke):
                     v = enter[q, j, x]
-                    prev[(q * w + x) * kb + PAD + j] = v
+                    prev[q * cap + pstart[x] + PAD + j] = v
                     m = min(m, v)
                 mprev[q, x] = m
     for s in range(nrow):
@@ -154,33 +152,35 @@ def vertical(
         i = row0 + y
         start = fresh and s == 0
         row = y * w * k
-        for q in range(npath):
-            t = shifts[q]
-            pq = q * w * kb
-            for x in range(w):
-                n = width[y, x]
-                xp = x - t
-                ci = row + x * k
-                oi = pq + x * kb
+        at = 0
+        for x in range(w):
+            cstart[x] = at
+            at += width[y, x] + 2 * PAD
+        for x in range(w):
+            n = width[y, x]
+            ci = row + x * k
+            for q in range(npath):
+                xp = x - shifts[q]
+                oi = q * cap + cstart[x]
                 if start or xp < 0 or xp >= w:
                     mcur[q, x] = _fresh(c, ci, n, cur, oi)
                 else:
                     jump = p2
                     if mode == 1:
                         jump = _jump(mode, p2, alpha, beta, gamma, p1, guide[i, x], guide[i - step, xp])
-                    mcur[q, x] = _pixel(
-                        c, ci, n, prev, pq + xp * kb, pwid[xp], offset[y, x] - poff[xp], mprev[q, xp], p1, jump, cur, oi
-                    )
-        for x in range(w):
-            n = width[y, x]
-            si = row + x * k
+                    pi = q * cap + pstart[xp]
+                    delta = offset[y, x] - poff[xp]
+                    mcur[q, x] = _pixel(c, ci, n, prev, pi, pwid[xp], delta, mprev[q, xp], p1, jump, cur, oi)
+            o = cstart[x] + PAD
             for j in range(n):
-                v = cur[x * kb + PAD + j]
+                v = cur[o + j]
                 for q in range(1, npath):
-                    v = v + cur[(q * w + x) * kb + PAD + j]
-                s_[si + j] = (np.float32(0.0) + v) if first else (s_[si + j] + v)
+                    v = v + cur[q * cap + o + j]
+                s_[ci + j] = (np.float32(0.0) + v) if first else (s_[ci + j] + v)
+        for x in range(w):
             poff[x] = offset[y, x]
-            pwid[x] = n
+            pwid[x] = width[y, x]
+            pstart[x] = cstart[x]
         prev, cur = cur, prev
         mprev, mcur = mcur, mprev
 

@@ -209,21 +209,28 @@ def census_codes(
 ) -> None:  # pragma: no cover - compiled
     """out[s, x]: bit k set where the k-th neighbour (row-major over the window, centre left out)
     of image pixel (r0 + s, x) is below it or, for a ``mask`` (``image`` then bool), is true;
-    the image's symmetric borders (``Census.codes`` and ``Census.valid_codes``)."""
+    the image's symmetric borders (``Census.codes`` and ``Census.valid_codes``). The border's
+    column indices are looked up, not computed per neighbour."""
     h, w = image.shape
     half = window // 2
+    cols = np.empty(w + 2 * half, np.int64)
+    for u in range(w + 2 * half):
+        cols[u] = _symmetric(u - half, w)
     for s in prange(r1 - r0):
         y = r0 + s
+        rows = np.empty(window, np.int64)
+        for dy in range(window):
+            rows[dy] = _symmetric(y + dy - half, h)
         for x in range(w):
             centre = image[y, x]
             code = np.uint64(0)
             k = 0
             for dy in range(window):
-                yy = _symmetric(y + dy - half, h)
+                yy = rows[dy]
                 for dx in range(window):
                     if dy == half and dx == half:
                         continue
-                    nb = image[yy, _symmetric(x + dx - half, w)]
+                    nb = image[yy, cols[x + dx]]
                     if (nb != 0) if mask else (nb < centre):
                         code |= np.uint64(1) << np.uint64(k)
                     k += 1
