@@ -253,11 +253,18 @@ def test_pixel_stats_are_the_reference(band):
     costs[2][4:9, 3:7] = INVALID  # pixels without a candidate
     costs[2][0, 0, :] = np.float32(0.5)  # ties: the first cell wins
     offset = rng.integers(-4, 5, (h, w)).astype(np.int32)
+    ends = offset + rng.integers(-1, band, (h, w))  # ragged intervals, some empty
+    cut = [c.copy() for c in costs]
+    for c in cut:
+        c[np.arange(band)[None, None, :] > (ends - offset)[:, :, None]] = INVALID
     ref = pixel_stats(costs, offset, 5, kernels="numpy")
     got = pixel_stats(costs, offset, 5, kernels="numba")
-    np.testing.assert_array_equal(ref.valid, got.valid)
-    for a, b in zip(ref.best + ref.margin + [ref.wmin, ref.wmax], got.best + got.margin + [got.wmin, got.wmax]):
-        np.testing.assert_array_equal(a, b)
+    ref_cut = pixel_stats(cut, offset, 5, kernels="numpy")
+    got_cut = pixel_stats(cut, offset, 5, kernels="numba", hi=ends)  # reads each pixel's interval only
+    for r, g in ((ref, got), (ref_cut, got_cut)):
+        np.testing.assert_array_equal(r.valid, g.valid)
+        for a, b in zip(r.best + r.margin + [r.wmin, r.wmax], g.best + g.margin + [g.wmin, g.wmax]):
+            np.testing.assert_array_equal(a, b)
     assert not ref.valid[4:9, 3:7].any() and ref.valid.any()
 
 

@@ -14,18 +14,23 @@ from service.pipeline.kernels import INVALID_THRESHOLD as THRESHOLD
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def and_candidates(cost: np.ndarray, valid: np.ndarray) -> None:  # pragma: no cover - compiled
-    """valid &= cost < INVALID_THRESHOLD, cell by cell."""
+def and_candidates(cost: np.ndarray, valid: np.ndarray, width: np.ndarray, first: bool) -> None:  # pragma: no cover
+    """valid &= cost < INVALID_THRESHOLD over each pixel's ``width`` first cells (``first``:
+    valid = that); the cells beyond them are no candidates."""
     n, w, k = cost.shape
     for y in prange(n):
         for x in range(w):
-            for j in range(k):
-                valid[y, x, j] = valid[y, x, j] and cost[y, x, j] < THRESHOLD
+            m = min(width[y, x], k)
+            for j in range(m):
+                valid[y, x, j] = (first or valid[y, x, j]) and cost[y, x, j] < THRESHOLD
+            if first:
+                for j in range(m, k):
+                    valid[y, x, j] = False
 
 
 @njit(cache=True, parallel=True, nogil=True)
 def best_and_margin(
-    cost: np.ndarray, valid: np.ndarray, best: np.ndarray, kbest: np.ndarray, margin: np.ndarray
+    cost: np.ndarray, valid: np.ndarray, width: np.ndarray, best: np.ndarray, kbest: np.ndarray, margin: np.ndarray
 ) -> None:  # pragma: no cover - compiled
     """Per pixel over its candidates: the best cost (0 where none), its first band index (0
     where none) and the margin to the best candidate at least two cells from it (1 where there
@@ -36,12 +41,13 @@ def best_and_margin(
         for x in range(w):
             bv = inf
             bi = 0
-            for j in range(k):
+            m = min(width[y, x], k)  # no candidate beyond a pixel's interval
+            for j in range(m):
                 if valid[y, x, j] and cost[y, x, j] < bv:
                     bv = cost[y, x, j]
                     bi = j
             second = inf
-            for j in range(k):
+            for j in range(m):
                 if valid[y, x, j] and (j < bi - 1 or j > bi + 1) and cost[y, x, j] < second:
                     second = cost[y, x, j]
             kbest[y, x] = bi
@@ -53,19 +59,20 @@ def best_and_margin(
                 margin[y, x] = np.float32(1.0)
 
 
-def pixel_candidates(costs: list[np.ndarray]) -> np.ndarray:
-    """The candidate mask (n, W, K) of volumes sharing one layout."""
-    valid = np.ones(costs[0].shape, bool)
-    for c in costs:
-        and_candidates(np.ascontiguousarray(c), valid)
+def pixel_candidates(costs: list[np.ndarray], width: np.ndarray) -> np.ndarray:
+    """The candidate mask (n, W, K) of volumes sharing one layout, whose pixels have no candidate
+    beyond their ``width`` first cells (n, W)."""
+    valid = np.empty(costs[0].shape, bool)
+    for i, c in enumerate(costs):
+        and_candidates(np.ascontiguousarray(c), valid, width, i == 0)
     return valid
 
 
-def best_margins(cost: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def best_margins(cost: np.ndarray, valid: np.ndarray, width: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(best, band index of the best, margin), (n, W) each, of one volume over ``valid``."""
     n, w, _ = cost.shape
     best = np.empty((n, w), np.float32)
     kbest = np.empty((n, w), np.int64)
     margin = np.empty((n, w), np.float32)
-    best_and_margin(np.ascontiguousarray(cost), valid, best, kbest, margin)
+    best_and_margin(np.ascontiguousarray(cost), valid, width, best, kbest, margin)
     return best, kbest, margin

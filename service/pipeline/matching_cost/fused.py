@@ -202,19 +202,27 @@ class PixelStats:
 
 
 def pixel_stats(
-    costs: list[np.ndarray], offset: np.ndarray, window: int = RANGE_WINDOW, kernels: str | None = None
+    costs: list[np.ndarray],
+    offset: np.ndarray,
+    window: int = RANGE_WINDOW,
+    kernels: str | None = None,
+    hi: np.ndarray | None = None,
 ) -> PixelStats:
     """``PixelStats`` of base cost volumes (n, W, K) sharing ``offset`` (n, W), the cosine last
     (without it, the last aggregated NCC); the winner range of the last cost over ``window`` x
     ``window`` pixels. ``kernels``: numpy (here, the reference) or numba (``kernels.fused``: the
-    same statistics)."""
+    same statistics, each pixel's cells read only up to its interval's end ``hi`` when given:
+    beyond it no cost may have a candidate)."""
     best, margin = [], []
     if compiled(kernels):
         from service.pipeline.kernels import fused as kernel
 
-        valid = kernel.pixel_candidates(costs)
+        k = costs[0].shape[2]
+        top = np.full(offset.shape, k, np.int64) if hi is None else hi.astype(np.int64) - offset + 1
+        width = np.ascontiguousarray(np.clip(top, 0, k), np.int32)
+        valid = kernel.pixel_candidates(costs, width)
         for c in costs:
-            b, kbest, m = kernel.best_margins(c, valid)
+            b, kbest, m = kernel.best_margins(c, valid, width)
             best.append(b)
             margin.append(m)
     else:
@@ -694,7 +702,7 @@ class FusedCost(MatchingCost):
         vols, offset = self.base_volumes(rows, lo, hi)
         n, w, k = vols[0].shape
         first, stop = (0, n) if core is None else (core.start, core.stop)
-        stats = pixel_stats(vols, offset, self.spec.range_window, self.kernels)
+        stats = pixel_stats(vols, offset, self.spec.range_window, self.kernels, hi)
         step = max(1, CELLS_PER_RUN // max(1, w * k))
         ctx, redge = self.context[rows], self.right_edge[rows]
         spec = self.spec
