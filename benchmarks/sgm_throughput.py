@@ -2,8 +2,10 @@
 same dense float32 volume, same process, runs alternating; then a banded volume against the
 dense volume of the same range.
 
-Ours is timed twice: on the row blocks the pipeline aggregates (``aggregate_blocks``: what a
-match runs) and as ``aggregate`` from and back to the (H, W, K) layout libsgm takes. "Bytes moved"
+Ours is timed three ways: on the row blocks the pipeline aggregates (``aggregate_blocks``: what a
+match's own SGM runs), as ``aggregate`` from and back to the (H, W, K) layout libsgm takes, and
+on each pixel's interval of that layout (``aggregate_banded``: what the fused cost's aggregated
+inputs run, ``kernels.banded``). "Bytes moved"
 counts one read of the costs and one read and write of the float32 sums per path, the least an
 8-path SGM touches.
 
@@ -18,7 +20,7 @@ import time
 import numpy as np
 
 from benchmarks.peers import libsgm_aggregate
-from service.pipeline.sgm import Penalties, aggregate, aggregate_blocks
+from service.pipeline.sgm import Penalties, aggregate, aggregate_banded, aggregate_blocks
 from service.pipeline.volume import BandedVolume, to_blocks
 
 
@@ -44,7 +46,9 @@ def main() -> None:
     dense = BandedVolume(cost, np.zeros((h, w), np.int32))
     blocks = to_blocks(dense)
     moved = 8 * 3 * cells * 4
+    top = np.full((h, w), k - 1, np.int32)
     aggregate_blocks(blocks[:1], pen, kernels="numba")  # compiled or loaded before timing
+    aggregate_banded(BandedVolume(cost[:2], dense.offset[:2]), top[:2], pen, None, kernels="numba")
     times: dict[str, list[float]] = {}
     ref = ours = None
     for _ in range(args.repeat):  # alternating, so that a busy machine slows every method alike
@@ -54,6 +58,7 @@ def main() -> None:
             ("numpy (blocks)", lambda: aggregate_blocks(blocks, pen, kernels="numpy")),
             ("numba (H, W, K)", lambda: aggregate(dense, pen, kernels="numba")),
             ("numpy (H, W, K)", lambda: aggregate(dense, pen, kernels="numpy")),
+            ("numba (intervals)", lambda: aggregate_banded(dense, top, pen, None, kernels="numba")),
         ):
             t = time.perf_counter()
             out = fn()
@@ -68,7 +73,7 @@ def main() -> None:
     for name, ts in times.items():
         t = min(ts)
         print(
-            f"  {name:16s} {t:7.3f} s  {cells / t / 1e6:7.1f} Mcells/s  {moved / t / 1e9:5.2f} GB/s moved"
+            f"  {name:17s} {t:7.3f} s  {cells / t / 1e6:7.1f} Mcells/s  {moved / t / 1e9:5.2f} GB/s moved"
             f"   libsgm's time / this: {t_lib / t:.2f}"
         )
     print(f"  max |numba - libsgm| = {diff:.2e}")
@@ -82,10 +87,17 @@ def main() -> None:
     t_band, _ = best_of(
         lambda: aggregate(BandedVolume(np.ascontiguousarray(banded), offset), pen, kernels="numba"), args.repeat
     )
+    vol = BandedVolume(np.ascontiguousarray(banded), offset)
+    t_own, _ = best_of(lambda: aggregate_banded(vol, offset + band - 1, pen, None, kernels="numba"), args.repeat)
     print(f"banded (numba), per-pixel offsets, band {band} in the same {k}-disparity range:")
     print(
         f"  memory {banded.nbytes / 2**20:.0f} MiB vs dense {cost.nbytes / 2**20:.0f} MiB "
         f"({banded.nbytes / cost.nbytes:.2f}x); time {t_band:.3f} s vs dense {t_our:.3f} s ({t_band / t_our:.2f}x)"
+    )
+    cells_blocks = sum(b.cost.size for b in to_blocks(vol))
+    print(
+        f"  on each pixel's interval (aggregate_banded): {t_own:.3f} s ({t_own / t_band:.2f}x the row blocks'); "
+        f"the row blocks hold {cells_blocks / (h * w):.1f} cells per pixel against its {band}"
     )
 
 
