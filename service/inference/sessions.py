@@ -22,7 +22,7 @@ def cpu_budget() -> int:
 
 
 @lru_cache(maxsize=8)
-def session(path: str, threads: int, mtime: float):
+def session(path: str, threads: int, mtime: float, replica: int = 0):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -45,9 +45,12 @@ def run_options():
     return ro
 
 
-def get_session(path, threads: int | None = None):
+def get_session(path, threads: int | None = None, replica: int = 0):
+    """The session of a graph file with ``threads`` intra-op threads (None: ``cpu_budget``);
+    each ``replica`` is a session of its own, so that callers running at once (a level's two
+    views) each have their own thread pool."""
     p = os.fspath(path)
-    return session(p, threads or cpu_budget(), os.stat(p).st_mtime)
+    return session(p, threads or cpu_budget(), os.stat(p).st_mtime, replica)
 
 
 def run(sess, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:

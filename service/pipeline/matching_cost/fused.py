@@ -491,7 +491,12 @@ class FusedCost(MatchingCost):
             self.bts = [c.mirror() for c in mirrored_of.bts]
             self.learned = mirrored_of.learned.mirror() if mirrored_of.learned is not None else None
         self.classifier = classifier
-        self.session = sessions.get_session(card.fusion, threads) if classifier else None
+        # a level's two views run in two threads (matcher._views_in_threads): each view's
+        # classifier gets its own session on half the thread budget, so both never run more
+        # threads than the budget
+        share = max(1, (threads or sessions.cpu_budget()) // 2)
+        replica = 0 if mirrored_of is None else 1
+        self.session = sessions.get_session(card.fusion, share, replica) if classifier else None
         self.name = f"{card.name}/fused" + ("/int8" if precision == "int8" else "")
         self.tuned_penalties = card.sgm_penalties("fused")
         self.occlusion_similarity = card.occlusion_similarity("fused")
