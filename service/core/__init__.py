@@ -1,1 +1,4 @@
-"""Facts shared by every layer of the service (pipeline, API, jobs, client), importing nothing above."""
+"""Facts shared by every layer of the service (pipeline, API, jobs, client).
+
+May import: ``service.errors`` only (nothing above it).
+"""

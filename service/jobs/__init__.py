@@ -5,4 +5,6 @@
   speaking the typed messages of ``protocol``
 - ``celery_backend``, ``celery_app``: Redis store (``redis_store``) and Celery workers
 - ``errors``: ``QueueFull`` and ``TaskFailed`` (its kind: ``service.core.failures.FailureKind``)
+
+May import: ``core``, ``errors``, ``inference``, ``io``, ``pipeline`` and ``service.run``; never the API.
 """

@@ -11,6 +11,8 @@
 - ``validation``: left-right check and occlusion
 - ``filters``: median filter
 - ``noise``: a pair's sensor noise against its texture, and the penalty factor it calls for
+- ``kernels``: the compiled numba kernels beside the NumPy reference, and the switch
+  (``DEEPSIM_KERNELS``); the steps call them, they import no step but in ``warmup``
 - ``matcher``: the multi-resolution driver (row strips bound the strip work) and ``MatchConfig``,
   which checks itself when built
 
