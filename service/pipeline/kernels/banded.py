@@ -26,7 +26,7 @@ from numba import njit, prange
 
 from service.pipeline.kernels import INVALID as INV
 from service.pipeline.kernels import INVALID_THRESHOLD as THRESHOLD
-from service.pipeline.kernels.sgm import _params
+from service.pipeline.kernels.sgm import _adaptive, _params
 
 #: ``INVALID`` cells on each side of a pixel's L in the scans' buffers
 PAD = 2
@@ -90,14 +90,6 @@ def _pads(out: np.ndarray, oi: int, n: int) -> None:  # pragma: no cover - compi
     out[oi + 1] = INV
     out[oi + PAD + n] = INV
     out[oi + PAD + n + 1] = INV
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _jump(mode: int, p2, alpha, beta, gamma, p1, g, gp) -> np.float32:  # pragma: no cover - compiled
-    """P2 of a step from a pixel of grey ``gp`` to one of grey ``g``."""
-    if mode == 1:
-        return max(alpha / (abs(g - gp) + beta) + gamma, p1)
-    return p2
 
 
 @njit(cache=True, nogil=True)
@@ -167,7 +159,7 @@ def vertical(
                 else:
                     jump = p2
                     if mode == 1:
-                        jump = _jump(mode, p2, alpha, beta, gamma, p1, guide[i, x], guide[i - step, xp])
+                        jump = _adaptive(alpha, beta, gamma, p1, guide[i, x], guide[i - step, xp])
                     pi = q * cap + pstart[xp]
                     delta = offset[y, x] - poff[xp]
                     mcur[q, x] = _pixel(c, ci, n, prev, pi, pwid[xp], delta, mprev[q, xp], p1, jump, cur, oi)
@@ -223,7 +215,7 @@ def horizontal(
                     xp = x - st
                     jump = p2
                     if mode == 1:
-                        jump = _jump(mode, p2, alpha, beta, gamma, p1, guide[i, x], guide[i, xp])
+                        jump = _adaptive(alpha, beta, gamma, p1, guide[i, x], guide[i, xp])
                     m = _pixel(
                         c, row + x * k, n, buf, a, width[y, xp], offset[y, x] - offset[y, xp], m, p1, jump, buf, b
                     )

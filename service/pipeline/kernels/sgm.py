@@ -42,6 +42,12 @@ def _step(a: np.ndarray, i: int, b: np.ndarray, j: int, tau: np.float32) -> int:
     return 1 if abs(a[i] - b[j]) >= tau else 0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _adaptive(alpha, beta, gamma, p1, g, gp) -> np.float32:  # pragma: no cover - compiled
+    """The adaptive P2 (mode 1) of a step from a pixel of grey ``gp`` to one of grey ``g``."""
+    return max(alpha / (abs(g - gp) + beta) + gamma, p1)
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def vertical(
     cost: np.ndarray,
@@ -116,8 +122,7 @@ def vertical(
                             g = np.float32(0.0)
                             if 0 <= x - t < w:
                                 g = guide[ip, x - t]
-                            v = alpha / (abs(guide[i, x] - g) + beta) + gamma
-                            pc[x - x0] = max(v, p1)
+                            pc[x - x0] = _adaptive(alpha, beta, gamma, p1, guide[i, x], g)
                     elif mode == 2:
                         vert = 3 if t == 0 else 0
                         for x in range(x0, x1):
@@ -262,7 +267,7 @@ def horizontal(
                 else:
                     jump = p2
                     if mode == 1:
-                        jump = max(alpha / (abs(g[x] - g[x - st]) + beta) + gamma, p1)
+                        jump = _adaptive(alpha, beta, gamma, p1, g[x], g[x - st])
                     mj = m + jump
                     for j in range(k):
                         v = min(prev[j], prev[j + 2]) + p1

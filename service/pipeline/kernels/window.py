@@ -35,6 +35,31 @@ def _wanted(lo, hi, lvalid, rvalid, s: int, y: int, x: int, d: int, w: int) -> b
     return lo[s, x] <= d and d <= hi[s, x] and xr >= 0 and xr < w and lvalid[y, x] and rvalid[y, xr]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _census_cell(
+    code_l, code_r, mask_l, mask_r, masked: bool, s: int, x: int, d: int, scale, min_bits
+):  # pragma: no cover
+    """One candidate's census cost (``census_block``'s), ``INV`` under ``min_bits`` valid bits."""
+    diff = code_l[s, x] ^ code_r[s, x - d]
+    if not masked:
+        return np.float32(_popcount(diff)) * scale
+    both = mask_l[s, x] & mask_r[s, x - d]
+    count = np.float32(_popcount(both))
+    if count >= min_bits:
+        return np.float32(_popcount(diff & both)) / max(count, np.float32(1.0))
+    return INV
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s: int, x: int, d: int, bt_scale):  # pragma: no cover
+    """One candidate's BT cost (``bt_block``'s)."""
+    il = grey_l[s, x]
+    ir = grey_r[s, x - d]
+    a = max(il - max_r[s, x - d], min_r[s, x - d] - il)
+    b = max(ir - max_l[s, x], min_l[s, x] - ir)
+    return min(max(min(a, b), np.float32(0.0)) / bt_scale, np.float32(1.0))
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def census_block(
     cost: np.ndarray,
@@ -68,14 +93,7 @@ def census_block(
             for x in range(w):
                 v = INV
                 if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
-                    diff = code_l[s, x] ^ code_r[s, x - d]
-                    if masked:
-                        both = mask_l[s, x] & mask_r[s, x - d]
-                        count = np.float32(_popcount(both))
-                        if count >= min_bits:
-                            v = np.float32(_popcount(diff & both)) / max(count, np.float32(1.0))
-                    else:
-                        v = np.float32(_popcount(diff)) * scale
+                    v = _census_cell(code_l, code_r, mask_l, mask_r, masked, s, x, d, scale, min_bits)
                 out[x] = v
 
 
@@ -100,8 +118,6 @@ def bt_block(
     """One block's BT costs: min(1, max(0, min(a, b)) / ``bt_scale``), a the left grey against
     the right's half-pixel range at x - d, b the right grey against the left's at x."""
     rows, kb, w = cost.shape
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
     for i in prange(rows):
         s = b0 + i
         y = y0 + s
@@ -111,11 +127,7 @@ def bt_block(
             for x in range(w):
                 v = INV
                 if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
-                    il = grey_l[s, x]
-                    ir = grey_r[s, x - d]
-                    a = max(il - max_r[s, x - d], min_r[s, x - d] - il)
-                    b = max(ir - max_l[s, x], min_l[s, x] - ir)
-                    v = min(max(min(a, b), zero) / bt_scale, one)
+                    v = _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s, x, d, bt_scale)
                 out[x] = v
 
 
@@ -147,14 +159,7 @@ def census_banded(
                 d = base + j
                 v = INV
                 if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
-                    diff = code_l[s, x] ^ code_r[s, x - d]
-                    if masked:
-                        both = mask_l[s, x] & mask_r[s, x - d]
-                        count = np.float32(_popcount(both))
-                        if count >= min_bits:
-                            v = np.float32(_popcount(diff & both)) / max(count, np.float32(1.0))
-                    else:
-                        v = np.float32(_popcount(diff)) * scale
+                    v = _census_cell(code_l, code_r, mask_l, mask_r, masked, s, x, d, scale, min_bits)
                 out[j] = v
 
 
@@ -176,22 +181,16 @@ def bt_banded(
 ) -> None:  # pragma: no cover - compiled
     """``bt_block``'s costs on the banded layout (``census_banded``'s); every cell written."""
     rows, w, k = cost.shape
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
     for s in prange(rows):
         y = y0 + s
         for x in range(w):
             out = cost[s, x]
             base = lo[s, x]
-            il = grey_l[s, x]
             for j in range(k):
                 d = base + j
                 v = INV
                 if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
-                    ir = grey_r[s, x - d]
-                    a = max(il - max_r[s, x - d], min_r[s, x - d] - il)
-                    b = max(ir - max_l[s, x], min_l[s, x] - ir)
-                    v = min(max(min(a, b), zero) / bt_scale, one)
+                    v = _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s, x, d, bt_scale)
                 out[j] = v
 
 
