@@ -26,11 +26,13 @@ $(SERVE_VENV)/.installed: pyproject.toml
 serve: $(SERVE_VENV)/.installed
 	$(SERVE_VENV)/bin/deepsim serve
 
-# ruff (lint and format check) and mypy, both configured in pyproject.toml
+# ruff (lint and format check) and mypy, both configured in pyproject.toml; then the docs check
+# (links, the README's commands, dated figures: tools/check_docs.py)
 lint: venv
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
+	$(PY) -m tools.check_docs
 
 format: venv
 	$(VENV)/bin/ruff check --fix .

@@ -17,7 +17,8 @@ from service.pipeline.matcher import MatchConfig
 from service.run import estimate_match, run_match
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
+    """The `deepsim` command line (its subcommands and options), without running anything."""
     p = argparse.ArgumentParser(prog="deepsim", description="DeepSim stereo matching")
     p.add_argument("--version", action="version", version=f"deepsim {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
@@ -58,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "serve",
         help="start the HTTP service",
-        description="Start the HTTP service. Every setting also reads DEEPSIM_<NAME> (see README).",
+        description="Start the HTTP service. Every setting also reads DEEPSIM_<NAME> (see docs/service.md).",
     )
     s.add_argument("--host", help="interface to listen on (DEEPSIM_HOST, default 127.0.0.1)")
     s.add_argument("--port", type=int, help="TCP port (DEEPSIM_PORT, default 8000)")
@@ -288,7 +289,7 @@ def _warmup() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     if args.command == "serve":
         return _serve(args)
     if args.command == "batch":

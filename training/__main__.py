@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         "--refit-fusion",
         action="store_true",
         help="fit the fusion classifier again on the adapted features and the labels instead of carrying "
-        "the base's over (better on the new imagery, worse on other imagery: see the README)",
+        "the base's over (better on the new imagery, worse on other imagery: see docs/history/status.md)",
     )
     ad.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training config value")
     q = sub.add_parser("quantize", help="static int8 (QDQ, per-channel) feature graph, calibrated on our data")

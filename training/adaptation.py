@@ -19,7 +19,7 @@ filtered classic stereo as labels:
    over, or with ``refit_fusion`` the classifier is fitted again on the adapted features
    (``training.fusion.fit``: the base's input spec and recipe, the pseudo-labelled pairs added
    to its scenes; it gains on the new sensor and loses on the held-out real pair:
-   ``python -m benchmarks.adaptation_shift --refit-fusion``, README); the int8 graph is
+   ``python -m benchmarks.adaptation_shift --refit-fusion``, docs/history/status.md); the int8 graph is
    quantised again when the base ships one; the card records the base and its SHA-256, every
    pair with its files' SHA-256, the label statistics, the steps and the wall time.
 

@@ -845,7 +845,7 @@ def fit(
             "file": path.name,
             **spec.as_card(),
             # paths of the matcher's SGM over the fused cost: 4 measured better than 8 (the aggregated
-            # inputs carry 8 paths already; README, "Learned cost fusion")
+            # inputs carry 8 paths already; docs/history/learned-cost-fusion.md)
             "sgm_directions": spec.sgm_directions or 4,
             "hidden": [members * hidden, members * hidden],
             "members": members,

@@ -9,7 +9,7 @@
 #                                    last.pt, metrics.jsonl, config.json and log under $OUT/run
 #
 # Back here: python -m training select <files_at>/run/last.pt --reference ncc msaff, then
-# python -m training export <files_at>/run/last.pt --out models (see README, "Training").
+# python -m training export <files_at>/run/last.pt --out models (see docs/training.md).
 # A run cut short resumes: put its last.pt back under runs/<name>/ and train with --out there.
 set -euo pipefail
 cd "$(dirname "$0")/.."

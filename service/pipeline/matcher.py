@@ -43,7 +43,7 @@ Progress = Callable[[float, str], None]
 NCC_PENALTIES = Penalties.edge_adaptive(p1=0.4, p2=1.0, beta=0.1, floor=0.3)
 #: an NCC full-resolution level's penalty factor against its pair's ``noise.noise_ratio``
 #: (``noise.noise_scale``): 1 on every clean pair at hand, up to ``max`` where noise drowns the
-#: texture (README, "Noise-adaptive aggregation")
+#: texture (docs/history/status.md, "Noise-adaptive aggregation")
 NCC_NOISE_ADAPTIVE = {"from": 0.55, "to": 0.75, "max": 4.0}
 #: learned levels' penalties for a model whose card records none (the NCC values)
 UNTUNED_LEARNED_PENALTIES = NCC_PENALTIES

@@ -59,9 +59,9 @@ LEARNED_INFERENCE_BYTES_PER_LEVEL_PIXEL = 2100.0
 TYPICAL_ROW_BAND = 96
 #: seconds per megapixel of the full-resolution image, per matcher of the finest level, on this
 #: project's 2-CPU machines (the slower, AVX2-only one): ``python -m benchmarks.learned_speed
-#: --methods ncc msaff/cosine:paper msaff/fused:0 msaff/fused:paper --repeats 2`` (README, "Three
-#: members"; fused: the shipped classifier, the mean of both level sets); ncc and mlp from older
-#: runs
+#: --methods ncc msaff/cosine:paper msaff/fused:0 msaff/fused:paper --repeats 2``
+#: (docs/history/learned-cost-fusion.md, "Three members"; fused: the shipped classifier, the
+#: mean of both level sets); ncc and mlp from older runs
 SECONDS_PER_MP = {"ncc": 13.0, "cosine": 35.0, "mlp": 90.0, "fused": 44.0}
 #: the share of a level's time its upward pass adds when it runs in several strips, beside the
 #: rows of the strips' margins (``python -m benchmarks.memory_large --sizes 2048``, before and

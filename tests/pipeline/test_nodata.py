@@ -296,7 +296,7 @@ def test_the_estimate_is_within_a_quarter_of_the_measured_peak(tmp_path):
 
 def test_the_default_pipelines_estimate_is_never_under_its_peak(tmp_path):
     """The default (the card's: fused at full resolution) is estimated on the safe side: the
-    fused cost's declared bytes per cell overcount what it holds (README, "Command line", the estimate), so the
+    fused cost's declared bytes per cell overcount what it holds (docs/pipeline.md, "Memory model"), so the
     estimate is above the peak, by less than twice it."""
     estimate, peak_mb, _ = _estimate_and_peak(tmp_path, 768, ["--memory-mb", "128"])
     assert peak_mb <= estimate["peak_memory_mb"] < 2 * peak_mb, (estimate, peak_mb)
