@@ -65,7 +65,7 @@ lock: venv
 
 eval: venv
 	$(PY) -m benchmarks.eval_middlebury --data $(SHARED)/data/middlebury-v2 --validation \
-	  --models ncc msaff/cosine:paper msaff/cosine:0 msaff/fused:paper msaff/fused:0
+	  --models ncc msaff/cosine:paper msaff/cosine:0 fusion:paper fusion:0
 
 bench: venv
 	$(PY) -m pip install --quiet -e '.[peers]'

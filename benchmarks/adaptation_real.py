@@ -81,7 +81,12 @@ def main() -> None:
     ap.add_argument("--limit", type=int, help="at most this many pairs of the group")
     ap.add_argument("--base", default="msaff")
     ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--similarity", default="fused", help="the similarity the previews show (learned level 0)")
+    ap.add_argument(
+        "--similarity",
+        default="cosine",
+        help="the similarity the previews show (learned level 0; the default's fusion reads no feature, so "
+        "adapting leaves it as it is)",
+    )
     ap.add_argument("--out", default="runs/adapt-real")
     ap.add_argument(
         "--data",

@@ -9,10 +9,11 @@ and of the adapted model on the 6, each with its cosine and its default similari
 them, and the adapted model on cones (held out from everything, checked only).
 
 The Middlebury training scenes (``--data``; never cones) take, unless ``--no-anchor``, a share
-of the fine-tuning batches; ``--refit-fusion`` fits the fusion classifier again on the adapted
-features (with ``--fusion-pseudo-pixels`` of each labelled pair) instead of carrying the base's
-over. A rerun on the same ``--out`` reuses the labels and the finished fine-tune. Rows: NCC, the
-default pipeline of each model (cosine, the paper's split), its cosine and its fusion at level 0
+of the fine-tuning batches; ``--refit-fusion`` fits the fusion classifier again (with
+``--fusion-pseudo-pixels`` of each labelled pair): the shipped one reads no feature, so it is
+refitted as the fusion model ``NAME-fusion``, and without the refit the adapted rows have no
+fusion of their own. A rerun on the same ``--out`` reuses the labels and the finished fine-tune.
+Rows: NCC, each model's cosine at the paper's split and at level 0 only, and the fusion at level 0
 only.
 
 Run: ``python -m benchmarks.adaptation_shift [--steps 300] [--out runs/adapt-shift]``.
@@ -108,10 +109,17 @@ def main() -> None:
     manifest = write_manifest(shifted_scenes(20, 901), out / "pairs")
     test = shifted_scenes(6, 902)
     base = registry.get(args.base)
-    specs = lambda name: ["ncc", name, f"{name}/cosine:0", f"{name}/fused:0"]  # noqa: E731
-    before = d1_table(test, specs(args.base))
-    print(f"shifted test set, D1 before: {before}", flush=True)
     name = f"{args.base}-shift"
+    # the fused cost: the base's fusion model (its classifier reads no feature, so adapting the
+    # features leaves it as it is), refitted as NAME-fusion with --refit-fusion
+    fused = base.moved.get("fused", f"{args.base}/fused")
+    specs = {
+        args.base: ["ncc", f"{args.base}/cosine:paper", f"{args.base}/cosine:0", f"{fused}:0"],
+        name: [f"{name}/cosine:paper", f"{name}/cosine:0"]
+        + ([f"{name}-fusion:0" if "fused" in base.moved else f"{name}/fused:0"] if args.refit_fusion else []),
+    }
+    before = d1_table(test, specs[args.base])
+    print(f"shifted test set, D1 before: {before}", flush=True)
     t = time.perf_counter()
     card = adapt(
         manifest,
@@ -128,15 +136,15 @@ def main() -> None:
     adapt_seconds = time.perf_counter() - t
     view = models_view(out / "models", registry.models_dir(), out / "adapted")
     os.environ["DEEPSIM_MODELS_DIR"] = str(view)
-    after = d1_table(test, specs(name)[1:])
+    after = d1_table(test, specs[name])
     print(f"shifted test set, D1 after: {after}", flush=True)
     cones = {}
-    for spec in [s for b in (args.base, name) for s in specs(b)[1:]]:
+    for spec in specs[args.base][1:] + specs[name]:
         cones[spec] = evaluate(args.data, ["cones"], parse_spec(spec), models=(spec,))[0][f"deepsim_{spec}"]["D1"]
     print(f"cones D1: {cones}")
     report = {
         "shift": dataclasses.asdict(SHIFTED),
-        "base": {"name": args.base, "sha256": base.sha256[base.features.name]},
+        "base": {"name": args.base, "sha256": base.features_sha256},
         "before": before,
         "after": after,
         "cones": cones,

@@ -7,7 +7,7 @@ warped photographs (seed 778), by the F1 of the occlusion mask against the truth
 non-occluded pixels is reported alongside. Cones and the held-out aerial set (seed 12345) stay
 out of the choice.
 
-Run: ``python -m benchmarks.calibrate_occlusion [--model msaff] [--similarity fused] [--write-card]``
+Run: ``python -m benchmarks.calibrate_occlusion [--model fusion] [--similarity fused] [--write-card]``
 (needs the training extra); ``--write-card`` records the best threshold in the model's card
 (``occlusion.<similarity>``), where the matcher takes it from unless a request sets its own.
 """
@@ -82,7 +82,7 @@ def main() -> None:
     best = max(results, key=lambda t: results[t]["f1"])
     print(f"best F1 at threshold {best:.2f}")
     if args.write_card:
-        path = card_schema.card_path(registry.models_dir(), args.model)
+        path = card_schema.card_path(registry.models_dir(), base.model)  # the model an old spelling runs
         card = card_schema.load(path)
         card.occlusion[args.similarity] = card_schema.OcclusionEntry.model_validate(
             {

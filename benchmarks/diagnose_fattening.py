@@ -56,7 +56,7 @@ def main() -> None:
     costs = {f"{args.model} cosine": dense_cost(card.name, left, right, disparities)}
     for win in (3, 5, 7, 9):
         costs[f"ncc {win}x{win}"] = dense_cost("ncc", left, right, disparities, win)
-    print(f"{args.scene}, model {card.name} ({card.sha256[card.features.name][:12]}), D1 % on non-occluded pixels")
+    print(f"{args.scene}, model {card.name} ({(card.features_sha256 or '')[:12]}), D1 % on non-occluded pixels")
     print(f"{'cost':<16} {'WTA':>6} {'SGM':>6} {'SGM disc':>9} {'SGM elsewhere':>14}")
     sgm_disp = {}
     for name, cost in costs.items():

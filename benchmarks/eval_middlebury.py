@@ -28,20 +28,26 @@ def errors(disp: np.ndarray, truth: np.ndarray, region: np.ndarray) -> dict[str,
 
 def parse_spec(spec: str, base: MatchConfig | None = None) -> MatchConfig:
     """The configuration of a method spec ``MODEL[/SIMILARITY][@PRECISION][:LEVELS]``: for example
-    ``ncc``, ``msaff`` (the card's defaults), ``msaff/cosine``, ``msaff/fused@int8``,
-    ``msaff/fused:0`` (learned at full resolution only; levels comma-separated, ``paper`` for the
-    paper's split 0,1,2), ``msaff/mlp+split`` (the MLP through its split graphs)."""
-    from service.inference import registry
+    ``ncc``, ``fusion`` (the default: the card's similarity and levels), ``fusion:0`` (learned at
+    full resolution only; levels comma-separated, ``paper`` for the paper's split 0,1,2),
+    ``msaff/cosine``, ``msaff/cosine@int8:paper``, ``msaff/mlp+split`` (the MLP through its split
+    graphs). The model is resolved as a request's is (``service.run.resolve``), so an old
+    spelling (``msaff/fused:0``) runs the model it moved to."""
+    from service.core.request import MatchParams
+    from service.run import resolve
 
     rest, _, levels = spec.partition(":")
     rest, _, precision = rest.partition("@")
     model, _, similarity = rest.partition("/")
     similarity, split, _ = similarity.partition("+split")
-    cfg = dataclasses.replace(base or MatchConfig(), model=model, precision=precision or "fp32", mlp_split=bool(split))
-    if model != "ncc":
-        card = registry.get(model)
+    params = MatchParams(model=model, similarity=similarity or None, precision=precision or "fp32")
+    resolved = resolve(params)
+    cfg = dataclasses.replace(
+        base or MatchConfig(), model=resolved.model, precision=params.precision, mlp_split=bool(split)
+    )
+    if resolved.card is not None:
         cfg = dataclasses.replace(
-            cfg, similarity=similarity or card.default_similarity, learned_levels=card.default_learned_levels
+            cfg, similarity=resolved.similarity, learned_levels=resolved.card.default_learned_levels
         )
     if levels:
         cfg = dataclasses.replace(
@@ -84,7 +90,7 @@ def main() -> None:
         nargs="*",
         default=["ncc"],
         help="our methods: MODEL[/SIMILARITY][@PRECISION][:LEVELS], "
-        "e.g. ncc msaff/cosine msaff/fused@int8 msaff/fused:0",
+        "e.g. ncc fusion fusion:paper msaff/cosine msaff/cosine@int8:paper",
     )
     ap.add_argument(
         "--validation",

@@ -6,7 +6,7 @@ A robustness check, not a tuning set: it reports how far each method falls from 
 on the unchanged pair. Cones is left out by default (it is the held-out pair; ``--scenes`` can
 name it, for looking only).
 
-Run: ``python -m benchmarks.eval_perturbed [--models ncc msaff/fused:0] [--scenes tsukuba venus teddy]``.
+Run: ``python -m benchmarks.eval_perturbed [--models ncc fusion:0] [--scenes tsukuba venus teddy]``.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", default="../shared/data/middlebury-v2", help="folder of the Middlebury scenes")
     ap.add_argument("--scenes", nargs="*", default=["tsukuba", "venus", "teddy"])
-    ap.add_argument("--models", nargs="*", default=["ncc", "msaff/fused:0"], help="method specs (make eval's)")
+    ap.add_argument("--models", nargs="*", default=["ncc", "fusion:0"], help="method specs (make eval's)")
     ap.add_argument("--changes", nargs="*", default=list(CHANGES), choices=list(CHANGES))
     args = ap.parse_args()
     width = max(len(m) for m in args.models) + 2

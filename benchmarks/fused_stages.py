@@ -59,14 +59,14 @@ def main() -> None:
     folder = Path(tempfile.mkdtemp())
     pair = aerial_pair(1024, folder) if args.pair == "aerial" else middlebury_pair(args.data, "teddy", folder)
     instrument()
-    ours_match("msaff/fused:0", pair, str(folder / "warm"))
+    ours_match("fusion:0", pair, str(folder / "warm"))
     for r in range(args.repeats):
         SECONDS.clear()
         CALLS.clear()
         t = time.perf_counter()
-        ours_match("msaff/fused:0", pair, str(folder / f"run{r}"))
+        ours_match("fusion:0", pair, str(folder / f"run{r}"))
         wall = time.perf_counter() - t
-    print(f"{pair.name}, default (msaff/fused:0): {wall:.2f} s wall; steps in seconds summed over both views")
+    print(f"{pair.name}, default (fusion:0): {wall:.2f} s wall; steps in seconds summed over both views")
     for name, s in sorted(SECONDS.items(), key=lambda kv: -kv[1]):
         print(f"  {name:28s} {s:7.2f} s  ({CALLS[name]} calls)")
 

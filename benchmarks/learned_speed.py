@@ -131,6 +131,7 @@ def main() -> None:
     methods = args.methods or (
         ["ncc", f"{args.model}/cosine:paper", f"{args.model}/cosine@int8:paper"]
         + ([f"{args.model}/fused:paper", f"{args.model}/fused:0"] if card.fusion else [])
+        + [f"{m}:{levels}" for m in card.moved.values() for levels in ("paper", "0")]
     )
     print(
         f"end to end, {args.size}x{args.size} random-dot pair, range {args.disp_min}..{args.disp_max} "

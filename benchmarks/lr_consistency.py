@@ -8,7 +8,7 @@ consistent when its right match ``x - d`` carries a disparity within 1 px of its
 same pair flags a gross failure on that imagery; a higher share is no proof of accuracy (a
 method can be consistently wrong).
 
-Run: ``python -m benchmarks.lr_consistency [--group aerial] [--pairs NAME ...] [--methods ncc msaff/fused:0]``.
+Run: ``python -m benchmarks.lr_consistency [--group aerial] [--pairs NAME ...] [--methods ncc fusion:0]``.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def main() -> None:
     ap.add_argument("--limit", type=int, help="the first N pairs of the group only")
     ap.add_argument("--pairs", nargs="+", help="these pairs of the group only (folder names)")
     ap.add_argument("--margin", type=int, default=8, help="px added on both sides of each pair's estimated range")
-    ap.add_argument("--methods", nargs="+", default=["ncc", "msaff/fused:0"], help="method specs (make eval's)")
+    ap.add_argument("--methods", nargs="+", default=["ncc", "fusion:0"], help="method specs (make eval's)")
     args = ap.parse_args()
     root = Path(args.data) / args.group
     if not root.is_dir():

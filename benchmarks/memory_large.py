@@ -6,7 +6,7 @@ along them and a nodata band in the right image, as satellite epipolar pairs hav
 own peak RSS (getrusage). Run:
 
     python -m benchmarks.memory_large [--sizes 4096 10000] [--nodata] [--model ncc] [--memory-mb MB]
-    python -m benchmarks.memory_large --sizes 1024 --model msaff --similarity fused --learned-levels 0
+    python -m benchmarks.memory_large --sizes 1024 --model fusion --learned-levels 0
     python -m benchmarks.memory_large --calibrate   # the sizes behind service.pipeline.memory's constants
 """
 

@@ -8,7 +8,7 @@ rising linearly to ``--max`` at ``--to``. The run prints, without reading cones:
 1. the ratio and the factor of every clean pair at hand: tsukuba, venus, teddy, the generated
    validation set and the unlabeled real pairs (``--unlabeled``); where the factor is 1 the
    pipeline's output is unchanged;
-2. D1 (non-occluded) of ``msaff/fused:0`` without and with the entry, on tsukuba, venus and
+2. D1 (non-occluded) of ``fusion:0`` without and with the entry, on tsukuba, venus and
    teddy with Gaussian noise of ``--levels`` grey levels (of 255) in both views, and on the
    validation set with ``--validation-level`` grey levels.
 
@@ -45,7 +45,7 @@ from service.pipeline.noise import noise_ratio, noise_scale, ramp
 
 #: the Middlebury scenes it reads (cones stays out: our held-out real pair)
 SCENES = ("tsukuba", "venus", "teddy")
-SPEC = "msaff/fused:0"
+SPEC = "fusion:0"
 
 
 @contextlib.contextmanager
@@ -131,7 +131,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, help="folder of the Middlebury scenes")
     ap.add_argument("--unlabeled", help="folder of unlabeled real pairs (GROUP/PAIR/left.png, right.png)")
-    ap.add_argument("--model", default="msaff")
+    ap.add_argument("--model", default="fusion", help="the fusion model whose card holds the entry")
     ap.add_argument("--from", dest="lo", type=float, default=0.55, help="ratio up to which the factor is 1")
     ap.add_argument("--to", dest="hi", type=float, default=0.75, help="ratio from which the factor is --max")
     ap.add_argument("--max", dest="top", type=float, default=3.0, help="the largest factor")

@@ -12,7 +12,7 @@ configured as CNES runs it in CARS: census 5 x 5, SGM P1 8 P2 32 through its lib
 vfit sub-pixel, 3 x 3 median, left view only. Needs the ``peers`` extra (pandora and
 pandora_plugin_libsgm) and the training extra's generator for the aerial pair.
 
-Run: ``python -m benchmarks.peers [--repeats 3] [--methods ncc msaff/fused:0]``.
+Run: ``python -m benchmarks.peers [--repeats 3] [--methods ncc fusion:0]``.
 """
 
 from __future__ import annotations
@@ -203,7 +203,7 @@ def main() -> None:
     ap.add_argument("--scene", default="teddy")
     ap.add_argument("--aerial-size", type=int, default=1024, help="0: no aerial pair")
     ap.add_argument(
-        "--methods", nargs="+", default=["ncc", "msaff/fused:0"], help="ours, as MODEL/SIMILARITY@PRECISION:LEVELS"
+        "--methods", nargs="+", default=["ncc", "fusion:0"], help="ours, as MODEL/SIMILARITY@PRECISION:LEVELS"
     )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", help="also write the rows here")

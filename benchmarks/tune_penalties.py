@@ -143,7 +143,8 @@ def main() -> None:
                 else f"--beta {' '.join(map(str, args.beta))} --floor {' '.join(map(str, args.floor))} --write-card"
             )
         )
-        write_card(args.model, args.similarity, best[1], best[2], args.scenes, samples is not None, command)
+        target = parse_spec(f"{args.model}/{args.similarity}")  # the model an old spelling runs
+        write_card(target.model, target.similarity, best[1], best[2], args.scenes, samples is not None, command)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ of several widths, runs alternating, medians, the ratio of the threaded time to 
 (under 1: the threads pay) and the default's (``MatchConfig.view_threads`` None: threads level
 by level where the rule says they pay). The evidence behind ``matcher.THREADED_VIEWS_MIN_WIDTH``.
 
-Run: ``python -m benchmarks.view_threads [--sizes 384 768 1024] [--methods ncc msaff/fused:0]``.
+Run: ``python -m benchmarks.view_threads [--sizes 384 768 1024] [--methods ncc fusion:0]``.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ from service.core.failures import FailureKind, describe
 from service.core.request import MatchParams, MatchRequest, cli_flag
 from service.errors import InputError
 from service.pipeline.matcher import MatchConfig
-from service.run import estimate_match, run_match
+from service.run import estimate_match, resolve, run_match
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -134,6 +134,11 @@ def _models(args) -> int:
             f"\n[bold]{m['name']}[/bold]{arch}{mark}: similarities {', '.join(m['similarities'])}; "
             f"precisions {', '.join(m['precisions'])}"
         )
+        for sim, runs in m["runs"].items():
+            networks = ", ".join(runs["networks"]) or "no network"
+            console.print(f"  {sim}: costs {', '.join(runs['costs'])}; runs {networks}")
+        for sim, model in m["moved"].items():
+            console.print(f"  {sim}: moved to model {model} (the old spelling still runs it, with a warning)")
         for f in m["files"]:
             status = "[green]ok[/green]" if f["ok"] else f"[red]FAILED: {f['problem']}[/red]"
             n = f["bytes"]
@@ -317,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
             ),
             label=cli_flag,
         )
+        if deprecated := resolve(req).deprecated:
+            print(f"deepsim: warning: {deprecated}", file=sys.stderr)
         budgets = {"memory_budget_mb": args.memory_mb, "cost_cache_mb": args.cache_disk_mb, "kernels": args.kernels}
         base = MatchConfig(**{k: v for k, v in budgets.items() if v is not None})
         if args.estimate:

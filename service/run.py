@@ -25,10 +25,12 @@ from service.pipeline.matcher import MatchConfig, MatchResult, Progress, match
 
 __all__ = [
     "MatchRequest",
+    "Resolved",
     "SIGN_CONVENTION",
     "config_for",
     "estimate_for",
     "estimate_match",
+    "resolve",
     "resolve_model",
     "resolve_range",
     "run_match",
@@ -48,15 +50,39 @@ def resolve_range(width: int, disp_min: int | None, disp_max: int | None, label:
     return int(disp_min), int(disp_max)
 
 
-def resolve_model(params: MatchParams) -> tuple[str, str, registry.ModelCard | None]:
-    """(model, similarity, card) of a request: unset fields take the defaults the cards name
-    (the default model, then its default similarity). Unknown or corrupt models raise ModelError;
-    a similarity or precision the model does not ship raises RequestError naming the field."""
+@dataclass(frozen=True)
+class Resolved:
+    """A request's model, similarity and card after the defaults the cards name; ``deprecated``
+    says what an old spelling now means (None for a current one)."""
+
+    model: str
+    similarity: str
+    card: registry.ModelCard | None
+    deprecated: str | None = None
+
+
+def resolve(params: MatchParams) -> Resolved:
+    """The request's model and similarity: unset fields take the defaults the cards name (the
+    default model, then its default similarity); a similarity the model's card says has moved to
+    a model of its own (``moved``: ``msaff`` with ``fused`` is now ``fusion``) runs that model,
+    saying so in ``deprecated``. Unknown or corrupt models raise ModelError; a similarity or
+    precision the model does not ship raises RequestError naming the field."""
     name = params.model or registry.default_model()
     if name == "ncc":
-        return name, params.similarity or "cosine", None
+        return Resolved(name, params.similarity or "cosine", None)
     card = registry.get(name)
     sim = params.similarity or card.default_similarity
+    deprecated = None
+    if sim in card.moved:
+        new = card.moved[sim]
+        spelt = f"model {name}" + (f" with similarity {sim}" if params.similarity else "")
+        deprecated = (
+            f"{spelt} is the old spelling of model {new} (hand-crafted costs fused by a classifier; "
+            f"no {card.architecture} network runs in it): name model {new}, or no model for the default"
+            + ("" if params.similarity else f"; model {name} alone will mean similarity cosine in a later release")
+        )
+        name, card = new, registry.get(new)
+        sim = card.default_similarity
     if sim not in card.similarities:
         raise RequestError.one(
             "similarity", f"model {name!r} does not ship the {sim} similarity; it offers {', '.join(card.similarities)}"
@@ -65,7 +91,13 @@ def resolve_model(params: MatchParams) -> tuple[str, str, registry.ModelCard | N
         card.check_precision(sim, params.precision)
     except registry.ModelError as exc:
         raise RequestError.one("precision", str(exc)) from None
-    return name, sim, card
+    return Resolved(name, sim, card, deprecated)
+
+
+def resolve_model(params: MatchParams) -> tuple[str, str, registry.ModelCard | None]:
+    """(model, similarity, card) of a request (``resolve``, without the deprecation note)."""
+    r = resolve(params)
+    return r.model, r.similarity, r.card
 
 
 def config_for(params: MatchParams, base: MatchConfig | None = None) -> MatchConfig:
@@ -76,10 +108,9 @@ def config_for(params: MatchParams, base: MatchConfig | None = None) -> MatchCon
     return _config_and_card(params, base)[0]
 
 
-def _config_and_card(
-    params: MatchParams, base: MatchConfig | None = None
-) -> tuple[MatchConfig, registry.ModelCard | None]:
-    model, similarity, card = resolve_model(params)
+def _config_and_card(params: MatchParams, base: MatchConfig | None = None) -> tuple[MatchConfig, Resolved]:
+    resolved = resolve(params)
+    model, similarity, card = resolved.model, resolved.similarity, resolved.card
     base = base or MatchConfig(cost_cache_mb=get_settings().cost_cache_mb)
     learned = params.learned_levels if params.learned_levels is not None else base.learned_levels
     if learned is None and card is not None:
@@ -90,7 +121,7 @@ def _config_and_card(
     if params.levels is not None:
         changes["levels"] = params.levels
     changes.update(params.penalty_overrides())
-    return dataclasses.replace(base, **changes), card
+    return dataclasses.replace(base, **changes), resolved
 
 
 def estimate_for(
@@ -168,7 +199,8 @@ def run_match(
     ``max_pixels`` refuses larger images from their header, before decoding; ``label`` spells
     field names in errors (``service.core.request.cli_flag`` for the command line).
     """
-    config, card = _config_and_card(req, config)
+    config, resolved = _config_and_card(req, config)
+    card = resolved.card
     allocator.return_large_blocks()  # the peak follows what the match holds (service.pipeline.memory)
     seams.remove_stale_folders()  # what a killed match left on disk (its kept costs: gigabytes)
     t0 = time.perf_counter()
@@ -183,6 +215,8 @@ def run_match(
     del pair
     result = match(grey.pop(0), grey.pop(0), disp_min, disp_max, lv, rv, config, progress)
     meta = metadata(req, config, result, left, disp_min, disp_max, card)
+    if resolved.deprecated:
+        meta["model"]["deprecated"] = resolved.deprecated
     meta["timings_s"]["read"] = round(t_read, 4)
     t = time.perf_counter()
     outputs.write_outputs(req.out_dir, result.disparity, result.similarity, result.occlusion, meta, left.geo_tags)
@@ -228,6 +262,8 @@ def metadata(
             "similarity": None if card is None else config.similarity,
             "precision": None if card is None else config.precision,
             "architecture": card.architecture if card else "zero-mean NCC",
+            # what ran at the learned levels (the coarser ones run NCC: ``levels``)
+            "runs": card.runs(config.similarity, config.precision) if card else {"costs": ["ncc"], "networks": []},
         },
         "disparity_range": {"min": disp_min, "max": disp_max},
         "sign_convention": SIGN_CONVENTION,

@@ -11,14 +11,14 @@ import pytest
 from service.core.request import MatchParams, MatchRequest, RequestError
 from service.pipeline.matcher import NCC_PENALTIES, MatchConfig, _penalties
 from service.pipeline.matching_cost import ZeroMeanNCC
-from service.run import config_for, resolve_model, run_match
+from service.run import config_for, resolve, resolve_model, run_match
 
 
 def _models_copy(folder: Path, edit: Callable[[dict], None]) -> Path:
-    """``folder`` holding the shipped msaff graphs and its card, changed by ``edit``."""
+    """``folder`` holding the shipped models (msaff and fusion), msaff's card changed by ``edit``."""
     from service.inference import registry
 
-    for f in registry.models_dir().glob("msaff*"):
+    for f in [*registry.models_dir().glob("msaff*"), *registry.models_dir().glob("fusion*")]:
         shutil.copy(f, folder / f.name)
     card_path = folder / "msaff.card.json"
     card = json.loads(card_path.read_text())
@@ -44,21 +44,32 @@ def test_learned_levels_default_to_the_card_and_yield_to_the_request():
 
 
 def test_unset_model_and_similarity_take_the_cards_defaults():
-    from service.inference import registry
-
     name, sim, card = resolve_model(MatchParams())
-    assert name == registry.default_model()
-    if card is not None:
-        assert sim == card.default_similarity
+    assert (name, sim) == ("fusion", "fused") and card is not None and card.default_learned_levels == (0,)
+    assert config_for(MatchParams()).learned_levels == (0,)
+    assert resolve(MatchParams()).deprecated is None
+
+
+@pytest.mark.parametrize("similarity", [None, "fused"])
+def test_the_old_spelling_of_the_default_runs_it_and_says_so(similarity):
+    """``msaff`` alone and ``msaff`` with ``fused`` named the fusion before it had a card of its
+    own: both run the fusion model, with a note that names the new spelling; ``msaff`` with
+    ``cosine`` is the network, with no note."""
+    old = resolve(MatchParams(model="msaff", similarity=similarity))
+    assert (old.model, old.similarity, old.card.name if old.card else None) == ("fusion", "fused", "fusion")
+    assert old.deprecated and "old spelling of model fusion" in old.deprecated and "no msaff network" in old.deprecated
+    assert ("will mean similarity cosine" in old.deprecated) == (similarity is None)
+    assert config_for(MatchParams(model="msaff", similarity=similarity)) == config_for(MatchParams())
+    net = resolve(MatchParams(model="msaff", similarity="cosine"))
+    assert (net.model, net.similarity, net.deprecated) == ("msaff", "cosine", None)
 
 
 def test_a_similarity_the_model_lacks_names_the_field(tmp_path, monkeypatch):
     from service.inference import registry
 
     def without_fusion(card: dict) -> None:
-        card.pop("fusion")
+        card.pop("moved")
         card.pop("default_similarity", None)  # a card may not name as its default what it lacks
-        del card["files"]["msaff-fusion.onnx"]
 
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(_models_copy(tmp_path, without_fusion)))
     assert "fused" not in registry.get("msaff").similarities
@@ -69,26 +80,26 @@ def test_a_similarity_the_model_lacks_names_the_field(tmp_path, monkeypatch):
 
 def test_int8_is_refused_where_the_fusion_runs_no_feature_graph(tmp_path, monkeypatch):
     """A fusion that reads no cosine runs no feature graph, so int8 would be a silent no-op: the
-    request is refused on its precision field; a fusion that reads the cosine accepts int8."""
+    request is refused on its precision field, spelt either way; a fusion that reads the cosine
+    (in its feature model's card) accepts int8."""
     from service.inference import registry
 
-    for reads in (False, True):
-
-        def reading(card: dict, reads: bool = reads) -> None:
-            card["fusion"]["cosine"] = reads
-
-        folder = tmp_path / f"cosine-{reads}"
-        folder.mkdir()
-        monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(_models_copy(folder, reading)))
-        assert registry.get("msaff").precisions_for("fused") == (["fp32", "int8"] if reads else ["fp32"])
-        assert resolve_model(MatchParams(model="msaff", similarity="cosine", precision="int8"))[1] == "cosine"
-        params = MatchParams(model="msaff", similarity="fused", precision="int8")
-        if reads:
-            assert resolve_model(params)[1] == "fused"
-            continue
+    for spelt in (MatchParams(model="fusion", precision="int8"), MatchParams(model="msaff", precision="int8")):
         with pytest.raises(RequestError) as info:
-            resolve_model(params)
+            resolve_model(spelt)
         assert info.value.field == "precision" and "runs no feature graph" in str(info.value)
+    assert registry.get("fusion").precisions_for("fused") == ["fp32"]
+
+    def reading(card: dict) -> None:  # the classifier as msaff's own, reading its cosine
+        fusion = json.loads((registry.models_dir() / "fusion.card.json").read_text())
+        card.pop("moved")
+        card["fusion"] = {**fusion["fusion"], "cosine": True}
+        card["files"]["fusion.onnx"] = fusion["files"]["fusion.onnx"]
+
+    monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(_models_copy(tmp_path, reading)))
+    assert registry.get("msaff").precisions_for("fused") == ["fp32", "int8"]
+    assert resolve_model(MatchParams(model="msaff", similarity="cosine", precision="int8"))[1] == "cosine"
+    assert resolve_model(MatchParams(model="msaff", similarity="fused", precision="int8"))[:2] == ("msaff", "fused")
 
 
 def test_penalty_overrides_reach_ncc_and_learned_levels():

@@ -87,7 +87,18 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument("checkpoint")
     sp.add_argument("--card", required=True, help="the model card to extend, e.g. models/msaff.card.json")
     fu = sub.add_parser("fuse", help="train a model's cost-fusion classifier (similarity fused) into its card")
-    fu.add_argument("--model", default="msaff", help="a model of DEEPSIM_MODELS_DIR (default models/)")
+    fu.add_argument(
+        "--model",
+        default="msaff",
+        help="the feature model of DEEPSIM_MODELS_DIR (default models/) whose cosine the classifier reads, "
+        "and into whose card it is written; with --without-cosine only the source of the recipe's card",
+    )
+    fu.add_argument(
+        "--name",
+        default=None,
+        help="with --without-cosine: the fusion model (card NAME.card.json, graph NAME.onnx) to write "
+        "(default fusion); its SGM penalties and occlusion threshold are kept when it exists",
+    )
     fu.add_argument(
         "--middlebury",
         default="../shared/data/middlebury-v2",
@@ -319,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             ap.error(f"--middlebury-scenes: {exc}")
 
+        if args.name is not None and not args.without_cosine:
+            ap.error("--name names a fusion model of its own, which only a classifier --without-cosine is")
         fuse(
             args.model,
             args.middlebury or None,
@@ -354,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
             members=args.members,
             noisy=args.noisy,
             noise_adaptive=tuple(args.noise_adaptive) if args.noise_adaptive else None,
+            name=args.name,
         )
     elif args.command == "split-mlp":
         from training.export import add_mlp_split

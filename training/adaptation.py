@@ -15,10 +15,12 @@ filtered classic stereo as labels:
    depth jumps, textureless areas, where the filters leave no label). Checkpoints under
    ``OUT/run``; a rerun resumes.
 3. Export: ``OUT/NEW.onnx`` and its MLP graphs through ``training.export``; the base's SGM
-   penalties, occlusion thresholds and fusion classifier (``similarity fused``) are carried
-   over, or with ``refit_fusion`` the classifier is fitted again on the adapted features
-   (``training.fusion.fit``: the base's input spec and recipe, the pseudo-labelled pairs added
-   to its scenes; it gains on the new sensor and loses on the held-out real pair:
+   penalties, occlusion thresholds and fusion classifier of its own (``similarity fused``) are
+   carried over, or with ``refit_fusion`` the classifier is fitted again (``training.fusion.fit``:
+   the base's input spec and recipe, the pseudo-labelled pairs added to its scenes): into the
+   adapted card when it reads the adapted cosine, else as the fusion model ``NEW-fusion`` (the
+   shipped one reads no feature, so adapting the features alone does not change it); it gains
+   on the new sensor and loses on the held-out real pair:
    ``python -m benchmarks.adaptation_shift --refit-fusion``, docs/history/status.md); the int8 graph is
    quantised again when the base ships one; the card records the base and its SHA-256, every
    pair with its files' SHA-256, the label statistics, the steps and the wall time.
@@ -218,6 +220,11 @@ def adapt(
     out = Path(out)
     rows = manifest_io.load(manifest)
     card = registry.get(base)
+    if card.features is None:
+        raise ValueError(
+            f"model {base!r} runs no feature network to adapt; adapt a feature model (msaff) and refit "
+            "its fusion with refit_fusion (--refit-fusion)"
+        )
     name = name or f"{base}-adapted"
     if name == base:
         raise ValueError("the adapted model needs a name of its own (--name)")
@@ -264,7 +271,9 @@ def adapt(
     path = card_schema.card_path(out, name)
     new = card_schema.load(path)
     _inherit(new, card, out)
-    refit = refit_fusion and new.fusion is not None
+    source = _fusion_source(card)
+    refit = refit_fusion and source is not None
+    fusion_name = f"{name}-fusion" if source is not None and source.is_fusion else name
     new.training["adaptation"] = {
         "base": {"name": base, "sha256": card.features_sha256},
         "manifest": str(manifest),
@@ -276,15 +285,15 @@ def adapt(
         "generated_share": generated_share,
         "middlebury_in_batches": list(MIDDLEBURY_TRAINING) if data.get("middlebury") else [],
         "middlebury_in_fusion": list(MIDDLEBURY_TRAINING) if middlebury and refit else [],
-        "fusion": "refitted on the adapted features" if refit else ("inherited" if new.fusion else None),
+        "fusion": (f"refitted as {fusion_name}" if refit else ("inherited" if new.fusion else None)),
         "steps": done_steps,
         "train_seconds": round(train_seconds, 1),
         "wall_seconds": round(time.perf_counter() - t0, 1),
         "date": dt.date.today().isoformat(),
     }
     card_schema.save(new, path)
-    if refit:
-        _refit_fusion(name, out, card, labelled, middlebury, fusion, log)
+    if refit and source is not None:
+        _refit_fusion(name, fusion_name, out, source, labelled, middlebury, fusion, log)
     if card.int8 is not None and int8:
         from training.quantize import quantize
 
@@ -294,12 +303,22 @@ def adapt(
     return path
 
 
+def _fusion_source(base: registry.ModelCard) -> registry.ModelCard | None:
+    """The fusion classifier a refit starts from: the base's own (one that reads its cosine), or
+    the fusion model its ``fused`` similarity moved to; None when it has neither."""
+    if base.fusion is not None:
+        return base
+    return registry.get(base.moved["fused"]) if "fused" in base.moved else None
+
+
 def _inherit(new: card_schema.CardDocument, base: registry.ModelCard, out: Path) -> None:
-    """Carry the base's fusion classifier, SGM penalties and occlusion thresholds over."""
+    """Carry the base's fusion classifier (one of its own), SGM penalties and occlusion
+    thresholds over. A similarity of the base that moved to a model of its own stays there: the
+    adapted model's default is then its cosine."""
     doc = card_schema.CardDocument.model_validate(base.card)
     new.sgm = dict(doc.sgm)
     new.occlusion = dict(doc.occlusion)
-    new.default_similarity = doc.default_similarity
+    new.default_similarity = None if doc.default_similarity in base.moved else doc.default_similarity
     new.default_learned_levels = doc.default_learned_levels
     if doc.fusion is not None and base.fusion is not None:
         target = out / base.fusion.name
@@ -314,6 +333,7 @@ def _inherit(new: card_schema.CardDocument, base: registry.ModelCard, out: Path)
 
 def _refit_fusion(
     name: str,
+    fusion_name: str,
     out: Path,
     base: registry.ModelCard,
     labelled: list[Path],
@@ -321,8 +341,11 @@ def _refit_fusion(
     recipe: FusionRecipe,
     log=print,
 ) -> None:
-    """Fit the adapted model's fusion classifier on its own features: the base's input spec,
-    its recipe's generated (and Middlebury) scenes, and the pseudo-labelled pairs."""
+    """Fit the fusion classifier again: ``base``'s input spec (the base model's own classifier,
+    or the fusion model its ``fused`` moved to), its recipe's generated (and Middlebury) scenes,
+    and the pseudo-labelled pairs. One that reads the cosine reads the adapted features and goes
+    into the adapted card ``name``; one that reads none becomes the fusion model ``fusion_name``
+    in ``out``, with the base fusion's SGM penalties and occlusion threshold."""
     from service.pipeline.matching_cost.fused import FusionSpec
     from training.fusion import fit
 
@@ -343,6 +366,7 @@ def _refit_fusion(
         extra=[pseudo.load(p) for p in labelled] if recipe.pseudo_pixels > 0 else [],
         extra_pixels=recipe.pseudo_pixels,
         command="python -m training adapt (training.adaptation.FusionRecipe)",
+        fusion_name=None if spec.cosine else fusion_name,
         log=log,
     )
     stale = out / base.fusion.name if base.fusion else None  # the copy _inherit made, now replaced
@@ -352,4 +376,12 @@ def _refit_fusion(
     doc.training["inherited_from_base"] = [k for k in doc.training.get("inherited_from_base", []) if k != "fusion"]
     doc.training["adaptation"]["fusion_recipe"] = asdict(recipe)
     card_schema.save(doc, card_schema.card_path(out, name))
+    if not spec.cosine:  # the fusion model of its own: the base fusion's penalties and threshold
+        path = card_schema.card_path(out, fusion_name)
+        fused = card_schema.load(path)
+        source = card_schema.CardDocument.model_validate(base.card)
+        fused.sgm = {k: v for k, v in source.sgm.items() if k == "fused"}
+        fused.occlusion = {k: v for k, v in source.occlusion.items() if k == "fused"}
+        fused.training["adaptation"] = {**doc.training["adaptation"], "refitted_from": base.name}
+        card_schema.save(fused, path)
     log(f"fusion classifier refitted ({entry['cells']} cells, {time.perf_counter() - t0:.0f} s)")

@@ -1,4 +1,4 @@
-"""Train the cost-fusion classifier of a model (``similarity fused``) and add it to its card.
+"""Train a cost-fusion classifier (``similarity fused``): a fusion model of its own, or a feature model's.
 
 Samples: for each training scene and pyramid level 0 and 1, the classifier's inputs (``FusionSpec``:
 NCC, SGM-aggregated NCC, the model's cosine) in the banded volumes the matcher would build: intervals
@@ -39,6 +39,9 @@ from service.pipeline.matching_cost.fused import (
 from service.pipeline.noise import ramp
 from service.pipeline.sgm import Penalties
 from training.data.sample import StereoSample
+
+#: the fusion model a classifier that reads no cosine is written as (``fit``'s ``fusion_name``)
+DEFAULT_FUSION_NAME = "fusion"
 
 #: seeds of the generated fusion scenes (the validation sets use 777/778, the held-out aerial
 #: evaluation 12345, the synthetic aerial test 2024)
@@ -579,14 +582,7 @@ def evaluate_wta(
             d = lo + np.argmin(v, axis=2)
             bad[j] += float((np.abs(d - truth) > 1)[ok].sum())
         total += int(ok.sum())
-    raw = [f"ncc{w}" for w in spec.windows] + [f"census{w}" for w in spec.census] + (["bt"] if spec.bt else [])
-    names = (
-        raw
-        + [f"sgm-{raw[i]}" for i in spec.aggregated]
-        + (["sgm-cosine"] if spec.aggregate_cosine else [])
-        + (["cosine"] if spec.cosine else [])
-        + ["fused"]
-    )
+    names = card_schema.fusion_experts(spec.as_card()) + ["fused"]
     return {n: round(100 * float(b) / max(1, total), 2) for n, b in zip(names, bad)}
 
 
@@ -625,12 +621,15 @@ def fuse(
     members: int = 1,
     noisy: int = 0,
     noise_adaptive: tuple[float, float, float] | None = None,
+    name: str | None = None,
     log=print,
 ) -> dict:
-    """Train the fusion classifier of ``model_name`` (a model of ``DEEPSIM_MODELS_DIR``), write
-    ``<name>-fusion.onnx`` beside its card and record it there (file, SHA-256, inputs, training
-    data, WTA check). ``pseudo``: pseudo-labelled pairs (``training.data.pseudo`` files, or
-    folders of them), ``pseudo_pixels`` pixels each (default ``pixels``)."""
+    """Train a fusion classifier on the cells of ``model_name`` (a model of
+    ``DEEPSIM_MODELS_DIR``) and record it (file, SHA-256, inputs, training data, WTA check): one
+    that reads the model's cosine as ``<model>-fusion.onnx`` in the model's card; one that reads
+    none (``cosine=False``) as a fusion model of its own, ``name`` (default ``fusion``:
+    ``fit``). ``pseudo``: pseudo-labelled pairs (``training.data.pseudo`` files, or folders of
+    them), ``pseudo_pixels`` pixels each (default ``pixels``)."""
     extra = pseudo_pairs(pseudo)
     spec = FusionSpec(
         windows=windows,
@@ -681,6 +680,7 @@ def fuse(
         + (f" --pseudo {' '.join(map(str, pseudo))}" if pseudo else "")
         + (f" --pseudo-pixels {pseudo_pixels}" if pseudo and pseudo_pixels is not None else "")
         + (f" --members {members}" if members != 1 else "")
+        + (f" --name {name}" if name is not None else "")
     )
     return fit(
         model_name,
@@ -706,6 +706,7 @@ def fuse(
         extra_pixels=pseudo_pixels,
         members=members,
         noisy=noisy,
+        fusion_name=name,
         log=log,
     )
 
@@ -757,15 +758,21 @@ def fit(
     steep: int = 0,
     members: int = 1,
     noisy: int = 0,
+    fusion_name: str | None = None,
     log=print,
 ) -> dict:
-    """Fit the classifier of the model ``model_name`` whose card is in ``root`` on its own
-    features (the base's recipe, ``spec``), adding ``extra`` pseudo-labelled pairs to the scenes
-    and, for each folder of ``weak_features`` (a card of the same model there, its feature graph
-    less trained), the same pixels again with that graph's cosine (``weak_cards``);
-    writes ``root/<name>-fusion.onnx``, records it in the card (replacing an earlier fusion
-    graph) and returns the card's ``fusion`` entry. The schedule, the step budget and the
-    Middlebury scenes are checked before any work."""
+    """Fit a classifier on the cells of the model ``model_name`` whose card is in ``root`` (its
+    own features where ``spec`` reads the cosine; the base's recipe), adding ``extra``
+    pseudo-labelled pairs to the scenes and, for each folder of ``weak_features`` (a card of the
+    same model there, its feature graph less trained), the same pixels again with that graph's
+    cosine (``weak_cards``). A classifier that reads the cosine is written as
+    ``root/<model>-fusion.onnx`` into the model's card (replacing an earlier fusion graph); one
+    that reads none as the fusion model ``fusion_name`` (default ``fusion``): its own card
+    (``FUSION_ARCHITECTURE``) and graph ``root/<fusion_name>.onnx``, keeping that card's other
+    entries (penalties, occlusion threshold, default) when it exists. Returns the ``fusion``
+    entry. The schedule, the step budget and the Middlebury scenes are checked before any work."""
+    if fusion_name is not None and spec.cosine:
+        raise ValueError("a classifier that reads the cosine belongs in its feature model's card, not a fusion model")
     check_schedule(schedule)
     check_middlebury_scenes(middlebury_scenes)
     check_steps(steps)
@@ -825,7 +832,8 @@ def fit(
     model = train_classifier(x, y, hidden, minutes, seed, schedule, log=log, steps=steps, members=members)
     check = evaluate_wta(card, model, spec, generated_scenes(check_scenes, SEED_CHECK, SEED_CHECK + 1, (256, 320)), rng)
     log(f"winner-take-all D1 on {check_scenes} generated check scenes: {check}")
-    path = Path(root) / f"{model_name}-fusion.onnx"
+    target = model_name if spec.cosine else (fusion_name or DEFAULT_FUSION_NAME)
+    path = Path(root) / (f"{model_name}-fusion.onnx" if spec.cosine else f"{target}.onnx")
     export_classifier(model, path, x.shape[1])
     # parity of the exported graph against the module
     from service.inference import sessions
@@ -835,12 +843,7 @@ def fit(
         ref = model(torch.from_numpy(probe)).numpy()
     got = sessions.run(sessions.get_session(path, 1), {"inputs": probe})[0]
     parity = float(np.abs(got - ref).max())
-    card_path = card_schema.card_path(root, model_name)
-    doc = card_schema.load(card_path)
-    if doc.fusion is not None and doc.fusion.file != path.name:  # an inherited graph, replaced
-        doc.files.pop(doc.fusion.file, None)
-    doc.record_file(path)
-    doc.fusion = card_schema.FusionEntry.model_validate(
+    entry = card_schema.FusionEntry.model_validate(
         {
             "file": path.name,
             **spec.as_card(),
@@ -864,6 +867,24 @@ def fit(
             "date": _dt.date.today().isoformat(),
         }
     )
+    card_path = card_schema.card_path(root, target)
+    if card_path.is_file():
+        doc = card_schema.load(card_path)
+        if doc.fusion is not None and doc.fusion.file != path.name:  # an inherited graph, replaced
+            doc.files.pop(doc.fusion.file, None)
+        doc.moved.pop("fused", None)  # a feature model's own classifier: its fused similarity is back
+        doc.record_file(path)
+        doc.fusion = entry
+    else:  # a fusion model of its own, new
+        doc = card_schema.CardDocument.model_validate(
+            {
+                "name": target,
+                "architecture": card_schema.FUSION_ARCHITECTURE,
+                "files": {path.name: card_schema.FileEntry.of(path)},
+                "default_similarity": "fused",
+                "fusion": entry,
+            }
+        )
     card_schema.save(doc, card_path)
     log(f"wrote {path} (parity {parity:.2e}) and recorded it in {card_path}")
-    return doc.fusion.model_dump(mode="json")
+    return entry.model_dump(mode="json")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from pathlib import Path
 from typing import Annotated
 
@@ -17,7 +18,7 @@ from service.core import request
 from service.core.request import MatchParams, MatchRequest, RequestError
 from service.errors import InputError, with_field_names
 from service.io import gdal, images
-from service.run import resolve_model
+from service.run import resolve
 
 IMAGE_FIELDS = ("left", "right", "left_mask", "right_mask")
 _MAGIC = (
@@ -32,6 +33,8 @@ _MAGIC = (
 )
 #: read through GDAL, so only with the geo extra
 _GDAL_MAGIC = ((b"NITF", ".ntf"), (b"NSIF", ".ntf"))
+log = logging.getLogger(__name__)
+
 _CHUNK = 1 << 20
 
 
@@ -47,10 +50,12 @@ def match_params(form: Annotated[FormParams, Form()]) -> MatchParams:
     left out takes the cards' defaults. The range is checked again once the image width is known."""
     params = MatchParams.model_validate(form.model_dump())
     try:
-        model, similarity, _ = resolve_model(params)
+        resolved = resolve(params)
     except InputError as exc:
         raise Problem(422, str(exc), field=getattr(exc, "field", None)) from None
-    return params.model_copy(update={"model": model, "similarity": similarity})
+    if resolved.deprecated:
+        log.warning("deprecated spelling: %s", resolved.deprecated)
+    return params.model_copy(update={"model": resolved.model, "similarity": resolved.similarity})
 
 
 def check_range(params: MatchParams, width: int) -> None:

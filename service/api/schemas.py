@@ -51,6 +51,10 @@ class ModelInfo(BaseModel):
     precisions: list[str] = ["fp32"]
     sha256: dict[str, str] = {}
     metadata: dict = {}
+    #: per similarity, what a match runs: ``costs`` and ``networks`` (ONNX graphs, with their role)
+    runs: dict[str, dict[str, list[str]]] = {}
+    #: similarities now spelt as models of their own (similarity -> model); the old spelling still runs
+    moved: dict[str, str] = {}
 
 
 class ModelList(BaseModel):

@@ -62,18 +62,18 @@ class MatchParams(BaseModel):
     model: str | None = Field(
         None,
         max_length=128,
-        description="ncc or a shipped model (GET /v1/models); default: the model whose card says default, else ncc",
+        description="ncc, fusion (hand-crafted costs fused by a classifier) or another shipped model "
+        "(GET /v1/models, deepsim models); default: the model whose card says default, else ncc",
     )
     similarity: Similarity | None = Field(
         None,
-        description="learned similarity: cosine, mlp, or fused (hand-crafted costs, and the "
-        "cosine where the card says so, fused by the model's classifier); default: "
-        "the one the model's card names",
+        description="learned similarity: cosine or mlp (a feature network's), or fused (a fusion "
+        "model's classifier over hand-crafted costs); default: the one the model's card names",
     )
     precision: Precision = Field(
         "fp32",
         description="learned feature graph: fp32, or int8 (statically quantised; faster); refused "
-        "for a fused similarity whose classifier reads no cosine, which runs no feature graph",
+        "for a model that runs no feature graph (fusion)",
     )
     levels: int | None = Field(None, ge=1, le=16, description="pyramid levels (default: from the range and size)")
     learned_levels: tuple[int, ...] | None = Field(

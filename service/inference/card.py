@@ -13,7 +13,22 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+#: the architecture of a card that holds a fusion classifier and no feature network
+FUSION_ARCHITECTURE = "fusion"
+
+
+def fusion_experts(fusion: dict[str, Any]) -> list[str]:
+    """The costs a fusion entry of a card fuses, in the classifier's input order: zero-mean NCC
+    windows (``ncc3``), census windows (``census5``), Birchfield-Tomasi (``bt``), the SGM
+    aggregations of some of them (``sgm-ncc3``), and the feature network's cosine."""
+    raw = [f"ncc{w}" for w in fusion.get("windows", [3])] + [f"census{w}" for w in fusion.get("census", [])]
+    raw += ["bt"] if fusion.get("bt") else []
+    out = raw + [f"sgm-{raw[i]}" for i in fusion.get("aggregated", [0])]
+    cosine = bool(fusion.get("cosine", True))
+    out += ["sgm-cosine"] if fusion.get("aggregate_cosine") and cosine else []
+    return out + (["cosine"] if cosine else [])
 
 
 class _Entry(BaseModel):
@@ -90,6 +105,9 @@ class CardDocument(BaseModel):
     int8: str | None = None
     mlp_split: SplitEntry | None = None
     fusion: FusionEntry | None = None
+    #: similarities of this model that are now models of their own (similarity -> model name):
+    #: the old spelling ``--model NAME --similarity SIM`` runs that model, with a deprecation
+    moved: dict[str, str] = Field(default_factory=dict)
     sgm: dict[str, SgmEntry] = Field(default_factory=dict)
     occlusion: dict[str, OcclusionEntry] = Field(default_factory=dict)
     metadata: dict[str, Any] = Field(default_factory=dict)
@@ -103,6 +121,20 @@ class CardDocument(BaseModel):
         if v is not None and any(k < 0 for k in v):
             raise ValueError("levels are 0 (full resolution) or more")
         return v
+
+    @model_validator(mode="after")
+    def _fusion_card(self) -> CardDocument:
+        if self.architecture == FUSION_ARCHITECTURE:
+            if self.fusion is None:
+                raise ValueError("a fusion card (architecture fusion) needs its fusion entry")
+            if bool(getattr(self.fusion, "cosine", True)):
+                raise ValueError(
+                    "a fusion card runs no feature network, so its classifier cannot read a cosine "
+                    "(fusion.cosine false); a fusion that reads one belongs in its feature model's card"
+                )
+            if set(self.files) != {self.fusion.file}:
+                raise ValueError(f"a fusion card lists its classifier {self.fusion.file} and no other graph")
+        return self
 
     def record_file(self, path: Path, **extra: Any) -> FileEntry:
         """Add (or refresh) ``path``'s entry: its SHA-256 and size, and ``extra`` fields."""

@@ -33,7 +33,8 @@ class ModelError(InputError):
 class ModelCard:
     name: str
     architecture: str
-    features: Path
+    #: the feature network's graph; None for a fusion card (architecture ``fusion``)
+    features: Path | None
     mlp: Path | None
     sha256: dict[str, str]
     metadata: dict = field(default_factory=dict)
@@ -45,20 +46,44 @@ class ModelCard:
     mlp_head: Path | None = None
     #: the cost-fusion classifier (``similarity fused``), when shipped
     fusion: Path | None = None
+    #: similarities that are now models of their own (the card's ``moved``: similarity -> model)
+    moved: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def is_fusion(self) -> bool:
+        """A fusion card: hand-crafted costs fused by a classifier, no feature network."""
+        return self.architecture == card_schema.FUSION_ARCHITECTURE
 
     @property
     def features_sha256(self) -> str | None:
-        """The SHA-256 (hex) the card records for its feature graph."""
-        return self.sha256.get(self.features.name)
+        """The SHA-256 (hex) the card records for its feature graph (None without one)."""
+        return self.sha256.get(self.features.name) if self.features else None
 
     def graphs(self) -> list[Path]:
         """Every ONNX graph of the model."""
-        return [self.features] + [p for p in (self.mlp, self.int8, self.mlp_embed, self.mlp_head, self.fusion) if p]
+        return [p for p in (self.features, self.mlp, self.int8, self.mlp_embed, self.mlp_head, self.fusion) if p]
 
     @property
     def similarities(self) -> list[str]:
-        """The similarities this model offers: cosine, and mlp and fused when shipped."""
+        """The similarities this model offers: fused for a fusion card; else cosine, and mlp and
+        fused when shipped."""
+        if self.is_fusion:
+            return ["fused"]
         return ["cosine"] + (["mlp"] if self.mlp else []) + (["fused"] if self.fusion else [])
+
+    def runs(self, similarity: str, precision: str = "fp32") -> dict[str, list[str]]:
+        """What a match with ``similarity`` runs at the learned levels: ``costs`` (the fused
+        experts, the cosine or the MLP) and ``networks`` (the ONNX graphs, with their role)."""
+        if similarity == "fused":
+            entry = self.card.get("fusion") or {}
+            graphs = [f"{self.fusion.name if self.fusion else '?'} (classifier, {entry.get('members', 1)} member(s))"]
+            if self.fusion_reads_features:
+                graphs.insert(0, f"{self.features_for(precision).name} (features)")
+            return {"costs": card_schema.fusion_experts(entry), "networks": graphs}
+        feats = [f"{self.features_for(precision).name} (features)"] if self.features is not None else []
+        if similarity == "mlp":
+            return {"costs": ["mlp"], "networks": feats + [f"{self.mlp.name if self.mlp else '?'} (decision MLP)"]}
+        return {"costs": ["cosine"], "networks": feats}
 
     @property
     def precisions(self) -> list[str]:
@@ -69,7 +94,7 @@ class ModelCard:
     def fusion_reads_features(self) -> bool:
         """Whether the fusion classifier reads the feature network's cosine (the card's
         ``fusion.cosine``, true when unset); without it ``fused`` runs no feature graph."""
-        return bool((self.card.get("fusion") or {}).get("cosine", True))
+        return not self.is_fusion and bool((self.card.get("fusion") or {}).get("cosine", True))
 
     def precisions_for(self, similarity: str) -> list[str]:
         """The feature-graph precisions that change ``similarity``: fp32 only for a fusion that
@@ -81,6 +106,10 @@ class ModelCard:
     def check_precision(self, similarity: str, precision: str) -> None:
         """ModelError unless ``precision`` is shipped (``features_for``) and changes ``similarity``
         (``precisions_for``)."""
+        if similarity == "fused" and not self.fusion_reads_features:
+            if precision != "fp32":
+                raise no_feature_graph(self.name, precision)
+            return
         self.features_for(precision)
         if precision not in self.precisions_for(similarity):
             raise no_feature_graph(self.name, precision)
@@ -99,6 +128,8 @@ class ModelCard:
 
     def features_for(self, precision: str) -> Path:
         """The feature graph for ``precision`` fp32 or int8; ModelError if not shipped."""
+        if self.features is None:
+            raise ModelError(f"model {self.name!r} runs no feature network; use precision fp32")
         if precision == "fp32":
             return self.features
         if precision == "int8":
@@ -180,12 +211,13 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
         others = (doc.int8, fusion, *((split.embed, split.head) if split else ()))
         feats = [f for f in files if not f.endswith("-mlp.onnx") and f not in others]
         mlps = [f for f in files if f.endswith("-mlp.onnx")]
-        if not feats:
+        is_fusion = doc.architecture == card_schema.FUSION_ARCHITECTURE
+        if not feats and not is_fusion:
             raise ModelError(f"model card {path.name}: it lists no feature graph")
         loaded = ModelCard(
             name=doc.name,
             architecture=doc.architecture or doc.name,
-            features=root / feats[0],
+            features=root / feats[0] if feats and not is_fusion else None,
             mlp=root / mlps[0] if mlps else None,
             sha256={f: v.sha256 for f, v in files.items()},
             metadata=doc.metadata,
@@ -194,12 +226,16 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
             mlp_embed=root / split.embed if split else None,
             mlp_head=root / split.head if split else None,
             fusion=root / fusion if fusion else None,
+            moved=dict(doc.moved),
         )
-        if doc.default_similarity is not None and doc.default_similarity not in loaded.similarities:
+        offered = [*loaded.similarities, *loaded.moved]
+        if doc.default_similarity is not None and doc.default_similarity not in offered:
             raise ModelError(
                 f"model card {path.name}: default_similarity {doc.default_similarity!r} is not a similarity "
                 f"it ships ({', '.join(loaded.similarities)})"
             )
+        if clash := sorted(set(loaded.moved) & set(loaded.similarities)):
+            raise ModelError(f"model card {path.name}: similarity {clash[0]} is both shipped and moved")
         out[doc.name] = loaded
     return out
 
@@ -245,7 +281,8 @@ def _default_of(cards: dict[str, ModelCard]) -> str:
 def report(directory: str | Path | None = None) -> dict:
     """Every model of the folder with each graph's SHA-256 recomputed against its card:
     ``{"folder", "default", "models": [{"name", "default", "architecture", "similarities",
-    "precisions", "ok", "files": [{"file", "sha256", "bytes", "ok", "problem"}]}]}``."""
+    "precisions", "runs", "moved", "ok", "files": [{"file", "sha256", "bytes", "ok", "problem"}]}]}``;
+    ``runs`` gives, per similarity, the costs and networks a match runs (``ModelCard.runs``)."""
     root = Path(directory) if directory else models_dir()
     cards = discover(directory)
     default = _default_of(cards)
@@ -275,6 +312,8 @@ def report(directory: str | Path | None = None) -> dict:
                 "architecture": card.architecture,
                 "similarities": card.similarities,
                 "precisions": card.precisions,
+                "runs": {sim: card.runs(sim) for sim in card.similarities},
+                "moved": card.moved,
                 "ok": all(f["ok"] for f in files),
                 "files": files,
             }

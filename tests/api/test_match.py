@@ -81,11 +81,13 @@ def test_sync_match_takes_the_sgm_overrides(server, small_pair):
 
 def test_sync_match_learned_model(server, small_pair):
     with server.client() as c:
-        r = c.post("/v1/match", files=_files(small_pair, "left", "right"), data={**FORM, "model": "msaff"})
+        form = {**FORM, "model": "msaff", "similarity": "cosine"}
+        r = c.post("/v1/match", files=_files(small_pair, "left", "right"), data=form)
     assert r.status_code == 200, r.text
     bundle = zipfile.ZipFile(io.BytesIO(r.content))
     meta = json.loads(bundle.read("metadata.json"))
     assert meta["model"]["name"] == "msaff" and len(meta["model"]["sha256"]["msaff.onnx"]) == 64
+    assert meta["model"]["runs"]["networks"] == ["msaff.onnx (features)"]
     # the pair's known disparities are found (small_pair is random_dot_scene(96, seed=2))
     from service.synthetic import random_dot_scene
 
@@ -101,9 +103,13 @@ def test_health_models_metrics(server, small_pair):
         ready = c.get("/readyz").json()
         assert ready["ready"] and ready["workers"]["ready"] == 1 and "msaff" in ready["models"]
         models = c.get("/v1/models").json()
-        assert {m["name"] for m in models["models"]} >= {"ncc", "msaff"}
+        assert {m["name"] for m in models["models"]} >= {"ncc", "msaff", "fusion"} and models["default"] == "fusion"
         msaff = next(m for m in models["models"] if m["name"] == "msaff")
-        assert set(msaff["similarities"]) == {"cosine", "mlp", "fused"} and len(msaff["sha256"]["msaff.onnx"]) == 64
+        assert set(msaff["similarities"]) == {"cosine", "mlp"} and len(msaff["sha256"]["msaff.onnx"]) == 64
+        assert msaff["moved"] == {"fused": "fusion"} and not msaff["default"]
+        fusion = next(m for m in models["models"] if m["name"] == "fusion")
+        assert fusion["default"] and fusion["similarities"] == ["fused"] and list(fusion["sha256"]) == ["fusion.onnx"]
+        assert fusion["runs"]["fused"]["networks"] == ["fusion.onnx (classifier, 3 member(s))"]
         c.post("/v1/match", files=_files(small_pair, "left", "right"), data=FORM).raise_for_status()
         text = c.get("/metrics").text
         assert 'deepsim_http_requests_total{method="POST",route="/v1/match",status="200"}' in text

@@ -106,7 +106,7 @@ def test_manifest_takes_every_field_of_the_request_schema(tmp_path):
 
 def test_batch_runs_resumes_and_forces(tmp_path, capsys, batch_server):
     rows = _write_pairs(tmp_path, 6)
-    rows[1]["model"] = "msaff"
+    rows[1].update(model="msaff", similarity="cosine")
     m = _jsonl(tmp_path / "m.jsonl", rows)
     out = tmp_path / "out"
     before = _total(batch_server)

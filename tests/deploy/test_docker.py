@@ -129,9 +129,9 @@ def test_image_dependency_set_in_a_clean_venv(tmp_path, small_pair):
     listed = subprocess.run([deepsim, "models", "--json"], cwd=outside, env=env, capture_output=True, text=True)
     assert listed.returncode == 0, listed.stderr
     rep = json.loads(listed.stdout)
-    assert str(env_dir) in rep["folder"] and [m["name"] for m in rep["models"]] == ["msaff"]
+    assert str(env_dir) in rep["folder"] and [m["name"] for m in rep["models"]] == ["fusion", "msaff"]
     assert all(m["ok"] for m in rep["models"])
-    cmd = [deepsim, "match", str(small_pair["left"]), str(small_pair["right"]), "--out", "O", "--model", "msaff"]
+    cmd = [deepsim, "match", str(small_pair["left"]), str(small_pair["right"]), "--out", "O", "--model", "fusion"]
     matched = subprocess.run(
         [*cmd, "--disp-min", "-12", "--disp-max", "16"],
         cwd=outside,
@@ -141,7 +141,7 @@ def test_image_dependency_set_in_a_clean_venv(tmp_path, small_pair):
         timeout=300,
     )
     assert matched.returncode == 0, matched.stderr
-    assert json.loads((outside / "O" / "metadata.json").read_text())["model"]["name"] == "msaff"
+    assert json.loads((outside / "O" / "metadata.json").read_text())["model"]["name"] == "fusion"
     assert (outside / "O" / "preview.png").is_file()
     srv = Server(tmp_path / "data")
     srv.env.pop("DEEPSIM_MODELS_DIR", None)
@@ -153,7 +153,11 @@ def test_image_dependency_set_in_a_clean_venv(tmp_path, small_pair):
     try:
         with srv.client() as c:
             files = {n: (small_pair[n].name, small_pair[n].read_bytes()) for n in ("left", "right")}
-            r = c.post("/v1/match", files=files, data={"disp_min": "-12", "disp_max": "16", "model": "msaff"})
+            r = c.post(
+                "/v1/match",
+                files=files,
+                data={"disp_min": "-12", "disp_max": "16", "model": "msaff", "similarity": "cosine"},
+            )
             assert r.status_code == 200, r.text
     finally:
         srv.stop()

@@ -34,13 +34,13 @@ def test_pip_install_dot_matches_with_msaff_outside_the_source_tree(tmp_path, sm
     work.mkdir()
     env = {"PATH": f"{env_dir / 'bin'}:/usr/bin:/bin", "HOME": str(tmp_path)}
     deepsim = str(env_dir / "bin" / "deepsim")
-    cmd = [deepsim, "match", str(small_pair["left"]), str(small_pair["right"]), "--out", "O", "--model", "msaff"]
+    cmd = [deepsim, "match", str(small_pair["left"]), str(small_pair["right"]), "--out", "O", "--model", "fusion"]
     res = subprocess.run(
         [*cmd, "--disp-min", "-12", "--disp-max", "16"], cwd=work, env=env, capture_output=True, text=True, timeout=300
     )
     assert res.returncode == 0, res.stderr
     meta = json.loads((work / "O" / "metadata.json").read_text())
-    assert meta["model"]["name"] == "msaff" and (work / "O" / "preview.png").is_file()
+    assert meta["model"]["name"] == "fusion" and (work / "O" / "preview.png").is_file()
     site = subprocess.run(
         [
             str(env_dir / "bin" / "python"),

@@ -35,10 +35,16 @@ def test_shipped_model_loads_and_verifies(card):
         card.int8.name,
         card.mlp_embed.name,
         card.mlp_head.name,
-        card.fusion.name,
     }
     assert card.metadata["architecture"] == card.architecture
     assert card.features_for("int8") == card.int8 and card.features_for("fp32") == card.features
+    # its fused similarity moved to a model of its own, which ships the classifier and no network
+    assert card.fusion is None and card.moved == {"fused": "fusion"} and card.similarities == ["cosine", "mlp"]
+    fusion = registry.get("fusion")
+    assert fusion.features is None and set(fusion.sha256) == {fusion.fusion.name} == {"fusion.onnx"}
+    assert fusion.similarities == ["fused"] and fusion.precisions == ["fp32"]
+    with pytest.raises(ModelError, match="runs no feature network"):
+        fusion.features_for("fp32")
 
 
 def test_int8_features_agree_with_fp32(card, middlebury_root):
@@ -102,10 +108,11 @@ def test_int8_pipeline_matches_like_fp32(tmp_path):
     assert d1(out["fp32"]) < 3.0 and d1(out["int8"]) < 3.0, (d1(out["int8"]), d1(out["fp32"]))  # both match
 
 
-@pytest.mark.parametrize("graph", ["features", "int8", "fusion"])
-def test_checksum_mismatch_is_refused(card, tmp_path, graph):
+@pytest.mark.parametrize("model, graph", [("msaff", "features"), ("msaff", "int8"), ("fusion", "fusion")])
+def test_checksum_mismatch_is_refused(tmp_path, model, graph):
+    card = registry.get(model)
     name = getattr(card, graph).name
-    bad = corrupted_models(card.features.parent, tmp_path / "models", name)
+    bad = corrupted_models(registry.models_dir(), tmp_path / "models", name)
     with pytest.raises(ModelError, match=f"{name} does not match the SHA-256"):
         registry.get(card.name, bad)
 
@@ -115,8 +122,11 @@ def test_a_default_similarity_the_card_does_not_ship_is_refused_on_loading(card,
     among its similarities is refused when the models are read, naming the card."""
     import shutil
 
-    assert card.default_similarity in card.similarities
-    assert registry.default_model() == card.name and card.default_learned_levels == (0,)
+    fusion = registry.get("fusion")
+    assert fusion.default_similarity in fusion.similarities
+    assert registry.default_model() == fusion.name and fusion.default_learned_levels == (0,)
+    # msaff's default similarity is the one that moved: its old spelling still names the default
+    assert card.default_similarity in card.moved and card.default_learned_levels == (0,)
     dest = tmp_path / "models"
     shutil.copytree(card.features.parent, dest)
     doc = json.loads((dest / "msaff.card.json").read_text())
@@ -277,6 +287,8 @@ def test_cli_learned_model(card, tmp_path, capsys):
             "8",
             "--model",
             card.name,
+            "--similarity",
+            "cosine",
             "--quiet",
         ]
     )
@@ -285,6 +297,7 @@ def test_cli_learned_model(card, tmp_path, capsys):
 
     meta = json.loads((tmp_path / "o" / "metadata.json").read_text())
     assert meta["model"]["sha256"] == card.sha256
+    assert meta["model"]["runs"] == {"costs": ["cosine"], "networks": ["msaff.onnx (features)"]}
     import tifffile
 
     # right = left shifted 4 px to the left: left x matches right x - 4, so d = 4 (the rolled-in
@@ -362,6 +375,8 @@ def test_learned_levels_are_configurable(tmp_path):
         str(tmp_path / "r.png"),
         "--model",
         "msaff",
+        "--similarity",
+        "cosine",
         "--levels",
         "3",
         "--disp-min",

@@ -264,6 +264,15 @@ def _texture(h, w, seed=0):
 
 @pytest.fixture(scope="module")
 def card():
+    """The shipped fusion model's card (its classifier, penalties and spec)."""
+    from service.inference import registry
+
+    return registry.get("fusion")
+
+
+@pytest.fixture(scope="module")
+def msaff():
+    """The shipped feature model's card (its cosine, for the specs that read one)."""
     from service.inference import registry
 
     return registry.get("msaff")
@@ -272,12 +281,12 @@ def card():
 def test_card_offers_the_fused_similarity(card):
     from service.pipeline.matching_cost.fused import FusionSpec
 
-    assert "fused" in card.similarities and card.fusion is not None
+    assert card.similarities == ["fused"] and card.fusion is not None and card.features is None
     spec = FusionSpec.from_card(card)
     assert card.card["fusion"]["inputs"] == spec.inputs == input_count(spec.costs, spec.cross_check, spec.noise_input)
 
 
-def test_right_winners_are_the_right_views_cosine_winner_take_all(card):
+def test_right_winners_are_the_right_views_cosine_winner_take_all(msaff):
     """Per right pixel, the disparity whose left pixel x' + d has the highest cosine, over the
     whole range, against a loop over the range; missing where no valid left pixel is in reach."""
     from service.pipeline.matching_cost.learned import LearnedCost
@@ -287,7 +296,7 @@ def test_right_winners_are_the_right_views_cosine_winner_take_all(card):
     right = np.roll(left, -3, axis=1)
     ok_l, ok_r = np.ones((h, w), bool), np.ones((h, w), bool)
     ok_l[:, 60:64] = False  # nodata on the left: never a winner
-    cost = LearnedCost(card, "cosine", threads=1)
+    cost = LearnedCost(msaff, "cosine", threads=1)
     cost.prepare(left, right, ok_l, ok_r)
     rows = slice(2, 19)
     got = cost.right_winners(rows, -2, 70)
@@ -330,7 +339,7 @@ def test_fused_cost_recovers_a_known_shift(card):
     assert sim[inner].mean() > 0.5
 
 
-def test_cross_check_input_reads_the_right_views_winners(card):
+def test_cross_check_input_reads_the_right_views_winners(msaff):
     """With ``cross_check`` the inputs have one more row: 0 at the true shift's cells, where
     the right view agrees, and the signed gap to the right winner elsewhere."""
     from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
@@ -340,7 +349,7 @@ def test_cross_check_input_reads_the_right_views_winners(card):
     ok = np.ones(left.shape, bool)
     lo, hi = np.full(left.shape, -4, np.int32), np.full(left.shape, 12, np.int32)
     spec = FusionSpec(aggregated=(0,), cross_check=True)
-    cost = FusedCost(card, spec=spec, classifier=False)
+    cost = FusedCost(msaff, spec=spec, classifier=False)
     cost.prepare(left, right, ok, ok)
     blocks = list(cost.inputs(slice(0, 48), lo, hi))
     x = np.concatenate([b[2] for b in blocks], axis=1)
@@ -385,8 +394,8 @@ def _pair(tmp_path, shift=4):
     return str(tmp_path / "l.png"), str(tmp_path / "r.png")
 
 
-def _models_with(tmp_path, **card_fields):
-    """A copy of models/ whose msaff card has ``card_fields`` set."""
+def _models_with(tmp_path, model="msaff", **card_fields):
+    """A copy of models/ whose card of ``model`` has ``card_fields`` set."""
     import json
     import shutil
 
@@ -394,7 +403,7 @@ def _models_with(tmp_path, **card_fields):
 
     dest = tmp_path / "models"
     shutil.copytree(registry.models_dir(), dest)
-    path = dest / "msaff.card.json"
+    path = dest / f"{model}.card.json"
     doc = json.loads(path.read_text())
     doc.update(card_fields)
     path.write_text(json.dumps(doc))
@@ -413,16 +422,16 @@ def test_the_card_default_decides_the_cli_model_and_similarity(tmp_path, monkeyp
 
     monkeypatch.setenv(
         "DEEPSIM_MODELS_DIR",
-        str(_models_with(tmp_path, default=default, default_similarity="fused", default_learned_levels=[0])),
+        str(_models_with(tmp_path, "fusion", default=default, default_similarity="fused", default_learned_levels=[0])),
     )
     left, right = _pair(tmp_path)
     out = tmp_path / "o"
     assert main(["match", left, right, "--out", str(out), "--disp-min", "-8", "--disp-max", "8", "--quiet"]) == 0
     meta = json.loads((out / "metadata.json").read_text())
     if default:
-        assert meta["model"]["name"] == "msaff" and meta["model"]["similarity"] == "fused"
+        assert meta["model"]["name"] == "fusion" and meta["model"]["similarity"] == "fused"
         assert meta["parameters"]["learned_levels"] == [0]
-        assert [lv["matcher"] for lv in meta["levels"]][-1] == "msaff"
+        assert [lv["matcher"] for lv in meta["levels"]][-1] == "fusion"
     else:
         assert meta["model"]["name"] == "ncc"
     disp = tifffile.imread(out / "disparity.tif")
@@ -436,7 +445,7 @@ def test_a_similarity_the_model_does_not_ship_is_refused(tmp_path, monkeypatch, 
 
     models = _models_with(tmp_path)
     doc = json.loads((models / "msaff.card.json").read_text())
-    del doc["fusion"]
+    del doc["moved"]  # no fusion of its own and none it moved to
     doc.pop("default_similarity", None)  # a card may not name as its default what it lacks
     (models / "msaff.card.json").write_text(json.dumps(doc))
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
@@ -448,8 +457,10 @@ def test_a_similarity_the_model_does_not_ship_is_refused(tmp_path, monkeypatch, 
 
 
 def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, monkeypatch):
-    """``python -m training fuse`` on two small generated scenes: the graph is written beside the
-    card with its SHA-256, verifies, and runs in the matcher (exported parity recorded)."""
+    """``python -m training fuse`` on two small generated scenes, a classifier that reads msaff's
+    cosine: the graph is written beside msaff's card with its SHA-256 (its fused similarity is
+    its own again, no longer the fusion model's), verifies, and runs in the matcher (exported
+    parity recorded)."""
     import json
 
     from service.inference import registry
@@ -457,7 +468,7 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
     from training.__main__ import main as training_main
 
     models = _models_with(tmp_path)
-    old = registry.sha256_file(models / "msaff-fusion.onnx")
+    old = registry.sha256_file(models / "fusion.onnx")
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
     assert (
         training_main(
@@ -470,7 +481,8 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
     assert card.fusion == models / "msaff-fusion.onnx" and card.sha256["msaff-fusion.onnx"] == registry.sha256_file(
         card.fusion
     )
-    assert card.sha256["msaff-fusion.onnx"] != old  # a new classifier replaced the shipped one
+    assert card.moved == {} and "fused" in card.similarities and card.fusion_reads_features
+    assert registry.sha256_file(models / "fusion.onnx") == old  # the fusion model is left as it was
     assert entry["parity_max_abs"] < 1e-4 and entry["cells"] > 0 and entry["inputs"] == input_count(3)
     left = _texture(48, 80)
     r = match(
@@ -503,7 +515,7 @@ def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
         np.roll(left, -2, axis=1),
         -4,
         6,
-        config=MatchConfig(model="msaff", similarity="fused", levels=2, learned_levels=(0,)),
+        config=MatchConfig(model="fusion", similarity="fused", levels=2, learned_levels=(0,)),
     )
     assert card.card["fusion"]["sgm_directions"] == 4
     # level 1 (NCC): 8 paths, both views; level 0 (fused): the card's 4, both views
@@ -518,12 +530,12 @@ def test_range_window_is_odd_and_read_from_the_card():
         FusionSpec(range_window=8)
     spec = FusionSpec(aggregated=(0,), range_window=25)
     assert spec.as_card()["range_window"] == 25 and spec.inputs == FusionSpec(aggregated=(0,)).inputs
-    shipped = registry.get("msaff")
+    shipped = registry.get("fusion")
     # a card written before the window was recorded reads as the 9 px it was trained with
     assert FusionSpec.from_card(shipped).range_window == shipped.card["fusion"].get("range_window", RANGE_WINDOW) == 9
 
 
-def test_a_spec_without_the_cosine_fuses_ncc_alone(card):
+def test_a_spec_without_the_cosine_fuses_ncc_alone(msaff):
     """``cosine=False``: the inputs are those of the NCC costs (the same values as with the
     cosine, its rows gone), the winner ranges come from the aggregated NCC, and the feature
     network is never built; options that read the cosine are refused."""
@@ -536,7 +548,7 @@ def test_a_spec_without_the_cosine_fuses_ncc_alone(card):
     xs = {}
     for cosine in (True, False):
         spec = FusionSpec(aggregated=(0,), cosine=cosine)
-        cost = FusedCost(card, spec=spec, classifier=False)
+        cost = FusedCost(msaff, spec=spec, classifier=False)
         assert (cost.learned is None) == (not cosine)
         cost.prepare(left, right, ok, ok)
         blocks = list(cost.inputs(slice(0, 40), lo, hi))
@@ -559,8 +571,9 @@ def test_a_spec_without_the_cosine_fuses_ncc_alone(card):
 
 
 def test_a_classifier_trained_without_the_cosine_runs_without_features(tmp_path, monkeypatch):
-    """``training fuse --without-cosine`` records the spec in the card, and the matcher's fused
-    levels then never run the feature network."""
+    """``training fuse --without-cosine`` writes the fusion model (its own card, no feature graph,
+    the penalties and threshold it had kept), whose fused levels never run the feature network;
+    ``--name`` writes a new fusion model beside it; msaff's card is left alone."""
     import json
 
     from service.inference import registry
@@ -569,21 +582,37 @@ def test_a_classifier_trained_without_the_cosine_runs_without_features(tmp_path,
     from training.__main__ import main as training_main
 
     models = _models_with(tmp_path)
+    before = {name: json.loads((models / f"{name}.card.json").read_text()) for name in ("msaff", "fusion")}
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
     args = ["fuse", "--middlebury", "", "--scenes", "2", "--minutes", "0.05", "--pixels", "500", "--check-scenes", "2"]
     assert training_main([*args, "--aggregated", "0", "--without-cosine"]) == 0
-    entry = json.loads((models / "msaff.card.json").read_text())["fusion"]
+    doc = json.loads((models / "fusion.card.json").read_text())
+    entry = doc["fusion"]
     assert entry["cosine"] is False and entry["inputs"] == input_count(2) and "--without-cosine" in entry["command"]
+    assert (
+        doc["sgm"] == before["fusion"]["sgm"] and doc["occlusion"] == before["fusion"]["occlusion"] and doc["default"]
+    )
+    assert doc["files"]["fusion.onnx"] != before["fusion"]["files"]["fusion.onnx"]  # a new classifier
+    assert json.loads((models / "msaff.card.json").read_text()) == before["msaff"]
 
     def refuse(*_args, **_kw):
         raise AssertionError("the feature network ran")
 
     monkeypatch.setattr(LearnedCost, "prepare", refuse)
     left = _texture(48, 80)
-    config = MatchConfig(model="msaff", similarity="fused", learned_levels=(0,))
+    config = MatchConfig(model="fusion", similarity="fused", learned_levels=(0,))
     r = match(left, np.roll(left, -2, axis=1), -4, 6, config=config)
     assert np.isfinite(r.disparity).all()
-    assert registry.get("msaff", models).fusion is not None
+    fusion = registry.get("fusion", models)
+    assert fusion.fusion == models / "fusion.onnx" and fusion.features is None
+    # a fusion model of its own name: a new card, not the default, without penalties of its own
+    assert training_main([*args, "--aggregated", "0", "--without-cosine", "--name", "mine"]) == 0
+    mine = registry.get("mine", models)
+    assert mine.is_fusion and mine.fusion == models / "mine.onnx" and set(mine.sha256) == {"mine.onnx"}
+    assert not mine.card.get("default") and mine.sgm_penalties("fused") is None and mine.similarities == ["fused"]
+    assert "--name mine" in mine.card["fusion"]["command"] and registry.default_model(models) == "fusion"
+    with pytest.raises(SystemExit):  # a classifier that reads the cosine belongs in msaff's card
+        training_main([*args, "--name", "mine"])
 
 
 def test_weak_features_add_the_same_cells_with_their_cosine(tmp_path, monkeypatch):

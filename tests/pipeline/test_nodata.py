@@ -175,7 +175,7 @@ def test_strips_do_not_change_the_fused_similarity(budget, share, on_disk, tmp_p
     monkeypatch.setattr(np, "save", lambda path, a: (written.append(path), real_save(path, a)))
     s, left, right, lv, rv = satellite_like(size=128, isolated=True)
     gl, gr = _grey(left, lv, right, rv)
-    cfg = {"model": "msaff", "similarity": "fused", "learned_levels": (0,)}
+    cfg = {"model": "fusion", "similarity": "fused", "learned_levels": (0,)}
     whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024, **cfg))
     # the cost blocks on disk, or those beyond the share computed again; 4 MB keeps the shipped
     # classifier's two aggregated volumes' seams in memory, in more than two strips
@@ -199,7 +199,7 @@ def test_strips_do_not_change_a_wide_winner_range(monkeypatch):
     )
     s, left, right, lv, rv = satellite_like(size=128, isolated=True)
     gl, gr = _grey(left, lv, right, rv)
-    cfg = {"model": "msaff", "similarity": "fused", "learned_levels": (0,)}
+    cfg = {"model": "fusion", "similarity": "fused", "learned_levels": (0,)}
     whole = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=1024, **cfg))
     parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=3.0, cost_cache_mb=0, **cfg))
     assert _strips(whole) == 1 and parts.levels[-1].strips > 2

@@ -49,11 +49,19 @@ def test_adapting_writes_a_model_the_cli_uses_and_a_rerun_resumes(manifest, tmp_
     for st in ad["pseudo_labels"]:
         assert 0 < st["kept"] <= st["agreeing"] <= st["consistent"] <= st["pixels"] == 160 * 224
     assert ad["steps"] == 2 and doc["training"]["initialised_from"]["sha256"] == shipped.sha256["msaff.onnx"]
-    # the fusion classifier was fitted again on the adapted features, the pseudo-labels among its data
-    assert "fused" in card.similarities and card.fusion is not None and card.fusion.name == "mine-fusion.onnx"
-    assert "msaff-fusion.onnx" not in doc["files"] and "fusion" not in doc["training"]["inherited_from_base"]
-    assert {"pseudo/p0", "pseudo/p1"} <= set(doc["fusion"]["trained_on"]) and doc["fusion"]["steps"] > 0
-    assert doc["fusion"]["windows"] == shipped.card["fusion"]["windows"]
+    # msaff's fused similarity is the fusion model, whose classifier reads no feature: it was
+    # refitted as a fusion model of its own, the pseudo-labels among its data, with the shipped
+    # fusion's spec, penalties and occlusion threshold; the adapted card is a feature model
+    assert card.similarities == ["cosine", "mlp"] and card.fusion is None and card.default_similarity == "cosine"
+    assert "fusion" not in doc and ad["fusion"] == "refitted as mine-fusion"
+    refit, base_fusion = registry.get("mine-fusion", out), registry.get("fusion")
+    entry = refit.card["fusion"]
+    assert refit.is_fusion and refit.fusion == out / "mine-fusion.onnx" and set(refit.sha256) == {"mine-fusion.onnx"}
+    assert {"pseudo/p0", "pseudo/p1"} <= set(entry["trained_on"]) and entry["steps"] > 0
+    assert entry["windows"] == base_fusion.card["fusion"]["windows"] and entry["cosine"] is False
+    assert refit.sgm_penalties("fused") == base_fusion.sgm_penalties("fused")
+    assert refit.occlusion_similarity("fused") == base_fusion.occlusion_similarity("fused")
+    assert refit.card["training"]["adaptation"]["refitted_from"] == "fusion"
     # the command line matches with it
     from service.cli import main
 
@@ -72,9 +80,9 @@ def test_adapting_writes_a_model_the_cli_uses_and_a_rerun_resumes(manifest, tmp_
     assert any("resumed" in line and "step 2" in line for line in lines)
     again = json.loads((out / "mine.card.json").read_text())
     assert again["training"]["adaptation"]["steps"] == 3
-    # by default the base's fusion classifier comes along unchanged
-    assert again["fusion"]["file"] == "msaff-fusion.onnx" and "fusion" in again["training"]["inherited_from_base"]
-    assert registry.get("mine", out).fusion.read_bytes() == shipped.fusion.read_bytes()
+    # without the refit nothing of the fusion comes along: the fusion model is the shipped one
+    assert "fusion" not in again and again["training"]["adaptation"]["fusion"] is None
+    assert "fusion" not in again["training"]["inherited_from_base"]
 
 
 def test_adapting_refuses_a_name_it_would_overwrite_and_an_unknown_base(manifest, tmp_path):
@@ -82,3 +90,5 @@ def test_adapting_refuses_a_name_it_would_overwrite_and_an_unknown_base(manifest
         adapt(manifest, "msaff", tmp_path, "msaff", steps=1)
     with pytest.raises(registry.ModelError):
         adapt(manifest, "nope", tmp_path, "x", steps=1)
+    with pytest.raises(ValueError, match="runs no feature network to adapt"):
+        adapt(manifest, "fusion", tmp_path, "x", steps=1)

@@ -20,6 +20,7 @@ def list_models() -> ModelList:
             architecture="zero-mean NCC (hand-crafted baseline)",
             default=default == "ncc",
             similarities=["cosine"],
+            runs={"cosine": {"costs": ["ncc"], "networks": []}},
         )
     ]
     for name, card in cards.items():
@@ -33,6 +34,8 @@ def list_models() -> ModelList:
                 precisions=card.precisions,
                 sha256=card.sha256,
                 metadata=card.metadata,
+                runs={sim: card.runs(sim) for sim in card.similarities},
+                moved=card.moved,
             )
         )
     return ModelList(models=models, default=default)

@@ -65,7 +65,9 @@ function fillSimilarities() {
   const sims = m ? m.similarities : ["cosine"];
   const precs = m && m.precisions ? m.precisions : ["fp32"];
   const sim = $("similarity");
-  sim.replaceChildren(new Option(`model default (${m ? m.default_similarity : "cosine"})`, ""),
+  const def = m ? m.default_similarity : "cosine";
+  const moved = m && m.moved ? m.moved[def] : undefined;  // an old spelling: it runs another model
+  sim.replaceChildren(new Option(`model default (${moved ? `runs model ${moved}` : def})`, ""),
     ...sims.map((s) => new Option(s, s)));
   sim.disabled = m && m.name === "ncc";
   $("precision").replaceChildren(...precs.map((p) => new Option(p, p)));
