@@ -6,7 +6,9 @@ web page's static files ride along as package data of ``service.api``."""
 from setuptools import find_packages, setup
 
 setup(
-    packages=[*find_packages(include=["service*", "training*"]), "deepsim_models"],
+    # the web page's folder is data, named as a package so that setuptools ships it without
+    # warning about an importable folder it was not told of
+    packages=[*find_packages(include=["service*", "training*"]), "service.api.ui", "deepsim_models"],
     package_dir={"deepsim_models": "models"},
-    package_data={"deepsim_models": ["*.onnx", "*.card.json"], "service.api": ["ui/*.html", "ui/*.js", "ui/*.css"]},
+    package_data={"deepsim_models": ["*.onnx", "*.card.json"], "service.api.ui": ["*.html", "*.js", "*.css"]},
 )

@@ -36,6 +36,9 @@ __all__ = [
     "run_match",
 ]
 
+#: the request's input files, as the metadata lists them
+INPUT_FIELDS = ("left", "right", "left_mask", "right_mask")
+
 SIGN_CONVENTION = (
     "left pixel (x, y) matches right pixel (x - d, y), as Middlebury and OpenCV; "
     "Pandora's disparity and MicMac's Px are -d"
@@ -69,6 +72,12 @@ def resolve(params: MatchParams) -> Resolved:
     precision the model does not ship raises RequestError naming the field."""
     name = params.model or registry.default_model()
     if name == "ncc":
+        if params.precision != "fp32":
+            raise RequestError.one(
+                "precision",
+                f"model ncc runs no feature graph, so precision {params.precision} would change nothing; "
+                "use precision fp32 (or a model with an int8 graph: msaff)",
+            )
         return Resolved(name, params.similarity or "cosine", None)
     card = registry.get(name)
     sim = params.similarity or card.default_similarity
@@ -244,15 +253,15 @@ def metadata(
     card: registry.ModelCard | None = None,
 ) -> dict:
     valid = np.isfinite(result.disparity)
+    # a served request shows its inputs as the client named them, and no server path or host
+    shown = req.shown if req.shown is not None else {}
+    files = {f: shown.get(f) if req.shown is not None else getattr(req, f) for f in INPUT_FIELDS}
     return {
         "deepsim_version": __version__,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "host": platform.node(),
+        **({} if req.shown is not None else {"host": platform.node()}),
         "inputs": {
-            "left": req.left,
-            "right": req.right,
-            "left_mask": req.left_mask,
-            "right_mask": req.right_mask,
+            **files,
             "size": {"width": left.shape[1], "height": left.shape[0]},
             "dtype": str(left.dtype),
         },

@@ -68,5 +68,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(ui.router)
     for r in (models.router, match.router, jobs.router, ops.router):
         app.include_router(r, dependencies=guarded)
-    app.add_middleware(RequestMiddleware, max_body=settings.max_upload_bytes, metrics=metrics)
+    app.add_middleware(
+        RequestMiddleware,
+        max_body=settings.max_upload_bytes,
+        metrics=metrics,
+        body_idle_timeout_s=settings.body_idle_timeout_s,
+    )
     return app

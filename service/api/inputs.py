@@ -7,10 +7,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import Form, UploadFile
+from fastapi import Form, Request, UploadFile
 from pydantic import ConfigDict
 
 from service.api.problems import Problem
@@ -44,10 +45,32 @@ class FormParams(MatchParams):
     model_config = ConfigDict(extra="ignore", frozen=True)
 
 
-def match_params(form: Annotated[FormParams, Form()]) -> MatchParams:
+#: the form fields a match or a job takes besides the request schema's
+FORM_FIELDS = (*IMAGE_FIELDS, *(f"{f}_path" for f in IMAGE_FIELDS), "format")
+#: the fields that may be given more than once (their values are merged: ``0,1`` and ``2``)
+REPEATABLE = ("learned_levels",)
+
+
+def check_form_fields(fields: Iterable[str], known: Iterable[str]) -> None:
+    """422 for a field the form does not take (``dispmin`` for ``disp_min``) and for one given
+    twice (which value would be meant?): both used to be passed over in silence."""
+    names = list(fields)
+    known = set(known)
+    for name in names:
+        if name not in known:
+            raise Problem(422, f"unknown field {name!r}; the fields are {', '.join(sorted(known))}", field=name)
+    for name in dict.fromkeys(names):
+        if names.count(name) > 1 and name not in REPEATABLE:
+            raise Problem(422, f"field {name!r} is given {names.count(name)} times; give it once", field=name)
+
+
+async def match_params(request: Request, form: Annotated[FormParams, Form()]) -> MatchParams:
     """The form's match parameters (checked by the request schema; a bad field answers 422 through
     the validation handler), resolved against the model cards: a model, similarity or precision
-    left out takes the cards' defaults. The range is checked again once the image width is known."""
+    left out takes the cards' defaults. The range is checked again once the image width is known.
+    A field the form does not take, or one given twice, is refused (``check_form_fields``)."""
+    raw = await request.form()  # parsed already for ``form``; starlette keeps it
+    check_form_fields([k for k, _ in raw.multi_items()], (*MatchParams.model_fields, *FORM_FIELDS))
     params = MatchParams.model_validate(form.model_dump())
     try:
         resolved = resolve(params)
@@ -55,7 +78,9 @@ def match_params(form: Annotated[FormParams, Form()]) -> MatchParams:
         raise Problem(422, str(exc), field=getattr(exc, "field", None)) from None
     if resolved.deprecated:
         log.warning("deprecated spelling: %s", resolved.deprecated)
-    return params.model_copy(update={"model": resolved.model, "similarity": resolved.similarity})
+    # what runs: ncc has no learned similarity, so its jobs record none
+    similarity = resolved.similarity if resolved.card is not None else None
+    return params.model_copy(update={"model": resolved.model, "similarity": similarity})
 
 
 def check_range(params: MatchParams, width: int) -> None:
@@ -71,7 +96,10 @@ def check_fits(params: MatchParams, shape: tuple[int, int], worker_memory_mb: fl
     cannot fit a worker's memory (``DEEPSIM_WORKER_MEMORY_MB``)."""
     from service.run import estimate_for
 
-    est = estimate_for(params, shape)
+    try:
+        est = estimate_for(params, shape)
+    except RequestError as exc:  # the plan refused it (learned levels the pyramid has not)
+        raise Problem(422, str(exc), field=exc.field) from None
     if est["peak_memory_mb"] > worker_memory_mb:
         raise Problem(
             413,
@@ -179,10 +207,24 @@ def check_images(paths: dict[str, Path], max_pixels: int, too_big_hint: str = ""
     return h, w
 
 
-def match_request(paths: dict[str, Path], params: MatchParams, out_dir: Path) -> dict:
-    """The worker's MatchRequest, as the JSON the job store and the workers keep."""
+def shown_inputs(uploads: dict[str, UploadFile | None], given: dict[str, str | None]) -> dict[str, str]:
+    """How the client named each input: ``upload:<its file name>``, or the path it gave."""
+    out = {}
+    for f in IMAGE_FIELDS:
+        upload = uploads.get(f)
+        if given.get(f):
+            out[f] = str(given[f])
+        elif upload is not None:
+            out[f] = f"upload:{Path(upload.filename or '').name}"
+    return out
+
+
+def match_request(paths: dict[str, Path], params: MatchParams, out_dir: Path, shown: dict[str, str]) -> dict:
+    """The worker's MatchRequest, as the JSON the job store and the workers keep; ``shown``: the
+    inputs as the client named them (``shown_inputs``), which the metadata gives instead of the
+    server's paths."""
     files = {f: str(paths[f]) for f in IMAGE_FIELDS if f in paths}
-    return MatchRequest.of(params, out_dir=str(out_dir), **files).model_dump(mode="json")
+    return MatchRequest.of(params, out_dir=str(out_dir), shown=shown, **files).model_dump(mode="json")
 
 
 def fingerprint(params: MatchParams, content_sha: str, path_inputs: dict[str, str]) -> str:

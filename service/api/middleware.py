@@ -1,9 +1,11 @@
 """One pure ASGI middleware for every request: request id, upload size limit counted while
-streaming, JSON access log and HTTP metrics. (Pure ASGI, not BaseHTTPMiddleware, so streaming
-bodies and context variables pass through untouched.)"""
+streaming, a body that stops arriving answered 408, JSON access log and HTTP metrics. (Pure
+ASGI, not BaseHTTPMiddleware, so streaming bodies and context variables pass through
+untouched.)"""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import re
@@ -21,9 +23,14 @@ class BodyTooLarge(Exception):
     pass
 
 
+class BodyStalled(Exception):
+    pass
+
+
 class RequestMiddleware:
-    def __init__(self, app, max_body: int, metrics: Metrics):
+    def __init__(self, app, max_body: int, metrics: Metrics, body_idle_timeout_s: float = 20.0):
         self.app, self.max_body, self.metrics = app, max_body, metrics
+        self.body_idle_timeout_s = body_idle_timeout_s
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -33,24 +40,40 @@ class RequestMiddleware:
         rid = rid if _RID.match(rid) else uuid.uuid4().hex
         token = logs.request_id.set(rid)
         t0 = time.perf_counter()
-        state = {"status": 500, "too_large": False, "started": False}
-        limit = self.max_body
+        state = {"status": 500, "too_large": False, "stalled": False, "started": False, "body_done": False}
+        limit, idle = self.max_body, self.body_idle_timeout_s
 
         async def send_413():
+            await send_problem(
+                413,
+                "content-too-large",
+                "Content too large",
+                f"request body over the limit of {limit} bytes (DEEPSIM_MAX_UPLOAD_BYTES)",
+            )
+
+        async def send_408():
+            await send_problem(
+                408,
+                "request-timeout",
+                "Request timeout",
+                f"the request body stopped arriving for {idle:g} s (DEEPSIM_BODY_IDLE_TIMEOUT_S)",
+            )
+
+        async def send_problem(status: int, slug: str, title: str, detail: str):
             body = json.dumps(
                 {
-                    "type": "tag:deepsim,2026:problem:content-too-large",
-                    "title": "Content too large",
-                    "status": 413,
-                    "detail": f"request body over the limit of {limit} bytes (DEEPSIM_MAX_UPLOAD_BYTES)",
+                    "type": f"tag:deepsim,2026:problem:{slug}",
+                    "title": title,
+                    "status": status,
+                    "detail": detail,
                     "field": "body",
                 }
             ).encode()
-            state["status"] = 413
+            state["status"] = status
             await send(
                 {
                     "type": "http.response.start",
-                    "status": 413,
+                    "status": status,
                     "headers": [
                         (b"content-type", b"application/problem+json"),
                         (b"content-length", str(len(body)).encode()),
@@ -70,24 +93,31 @@ class RequestMiddleware:
 
             async def counting_receive():
                 nonlocal received
-                message = await receive()
+                if state["body_done"]:  # after the body, a receive waits for the disconnect
+                    return await receive()
+                try:
+                    message = await asyncio.wait_for(receive(), idle)
+                except TimeoutError:
+                    state["stalled"] = True
+                    raise BodyStalled() from None
                 if message["type"] == "http.request":
                     received += len(message.get("body", b""))
                     if received > limit:
                         state["too_large"] = True
                         raise BodyTooLarge()
+                    state["body_done"] = not message.get("more_body", False)
                 return message
 
             async def tracking_send(message):
                 if message["type"] == "http.response.start":
-                    if state["too_large"]:
+                    if state["too_large"] or state["stalled"]:
                         state["started"] = True
-                        await send_413()
+                        await (send_413() if state["too_large"] else send_408())
                         return
                     state["status"] = message["status"]
                     message.setdefault("headers", [])
                     message["headers"] = list(message["headers"]) + [(b"x-request-id", rid.encode())]
-                elif state["too_large"]:
+                elif state["too_large"] or state["stalled"]:
                     return
                 await send(message)
 
@@ -96,6 +126,9 @@ class RequestMiddleware:
             except BodyTooLarge:
                 if not state["started"]:
                     await send_413()
+            except BodyStalled:
+                if not state["started"]:
+                    await send_408()
         finally:
             dt = time.perf_counter() - t0
             route = scope.get("route")

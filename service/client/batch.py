@@ -16,8 +16,9 @@ from service.client.ledger import Entry, Ledger
 from service.client.manifest import Row
 from service.client.outcome import Outcome, Summary
 from service.client.report import Reporter
+from service.core import strict_json
 
-RESULTS = ("disparity.tif", "similarity.tif", "occlusion.tif", "metadata.json")
+RESULTS = ("disparity.tif", "similarity.tif", "occlusion.tif", "metadata.json", "preview.png")
 SIDECAR = "job.json"
 
 
@@ -172,12 +173,16 @@ class BatchRunner:
             "job": job,
             "url": f"{self.o.url.rstrip('/')}/v1/jobs/{job}",
             "model": meta.get("model", {}),
-            "parameters": {**row.form(), "disparity_range": meta.get("disparity_range")},
+            # typed as the request schema holds them (numbers as numbers), not as the form's strings
+            "parameters": {
+                **row.params.model_dump(mode="json", exclude_none=True, exclude_defaults=True),
+                "disparity_range": meta.get("disparity_range"),
+            },
             "inputs": {k: str(v) for k, v in row.files().items()},
             "deepsim_version": meta.get("deepsim_version"),
         }
         tmp = out / f".{SIDECAR}.part"
-        tmp.write_text(json.dumps(sidecar, indent=2) + "\n")
+        tmp.write_text(strict_json.dumps(sidecar, indent=2) + "\n")
         os.replace(tmp, out / SIDECAR)
 
 

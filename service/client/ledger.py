@@ -11,6 +11,8 @@ import threading
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from service.core import strict_json
+
 NAME = ".deepsim-batch.jsonl"
 
 
@@ -47,7 +49,7 @@ class Ledger:
         entry.time = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         with self._lock:
             self.entries[entry.row] = entry
-            self._fh.write(json.dumps(asdict(entry)) + "\n")
+            self._fh.write(strict_json.dumps(asdict(entry)) + "\n")
             self._fh.flush()
             os.fsync(self._fh.fileno())
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import sys
 import threading
 import time
 from typing import TYPE_CHECKING
 
 from service.client.outcome import Outcome, Summary
+from service.core import strict_json
 
 if TYPE_CHECKING:
     from rich.progress import TaskID
@@ -55,7 +55,7 @@ class JsonReporter(Reporter):
 
     def _emit(self, **obj) -> None:
         obj["time"] = round(time.time(), 3)
-        self._line(json.dumps(obj))
+        self._line(strict_json.dumps(obj))
 
     def start(self, total: int) -> None:
         self._emit(event="start", rows=total)

@@ -84,12 +84,14 @@ class MatchParams(BaseModel):
     p1: float | None = Field(
         None,
         gt=0,
+        allow_inf_nan=False,
         description="SGM penalty P1 (cost units) at every level; default: the "
         "NCC values, and at learned levels those tuned in the card",
     )
     p2: float | None = Field(
         None,
         gt=0,
+        allow_inf_nan=False,
         description="SGM penalty P2 (cost units) at every level; adaptive: its "
         "alpha and gamma scale with it (the edge shape is kept)",
     )
@@ -175,10 +177,13 @@ class MatchRequest(MatchParams):
     right_mask: str | None = None
     #: also draw preview.png (left image, disparity, similarity, occlusion) beside the rasters
     preview: bool = True
+    #: the inputs as the client named them (``upload:<file name>``, or a path as given), set by
+    #: the service: the metadata shows these instead of the server's own paths, and no host name
+    shown: dict[str, str] | None = None
 
     @classmethod
-    def of(cls, params: MatchParams, **files: str | None) -> MatchRequest:
-        return cls.model_validate({**params.model_dump(), **files})
+    def of(cls, params: MatchParams, shown: dict[str, str] | None = None, **files: str | None) -> MatchRequest:
+        return cls.model_validate({**params.model_dump(), **files, "shown": shown})
 
     @property
     def params(self) -> MatchParams:

@@ -55,6 +55,15 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(2 * 1024**3, ge=1)
     #: a synchronous match taking longer is cancelled (503, retry as a job)
     sync_timeout_s: float = Field(300.0, gt=0)
+    #: a request whose body stops arriving for this long is answered 408 and closed (a slow or
+    #: stalled client must not hold a connection)
+    body_idle_timeout_s: float = Field(20.0, gt=0)
+    #: seconds an idle keep-alive connection stays open (uvicorn's ``timeout_keep_alive``)
+    keep_alive_s: float = Field(5.0, gt=0)
+    #: connections served at once; more are answered 503 by uvicorn (None: no limit)
+    max_connections: int | None = Field(None, ge=1)
+    #: largest request head (request line and headers), bytes (uvicorn's h11 limit)
+    max_header_bytes: int = Field(16 * 1024, ge=1024)
     #: runs of a job interrupted by a crash or restart before it is marked failed
     max_attempts: int = Field(2, ge=1)
     #: when set, every route except /healthz and /readyz needs the header X-API-Key

@@ -261,8 +261,8 @@ def get(name: str, directory: str | Path | None = None) -> ModelCard:
     cards = discover(directory)
     if name not in cards:
         known = ", ".join(["ncc", *sorted(cards)])
-        root = Path(directory) if directory else models_dir()
-        raise ModelError(f"unknown model {name!r}; available: {known} (model cards in {root})")
+        # no folder named: the message reaches HTTP clients (deepsim models says where it looked)
+        raise ModelError(f"unknown model {name!r}; available: {known}")
     card = cards[name]
     verify(card)
     return card

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
+from service.core import strict_json
+
 FILES = ("disparity.tif", "similarity.tif", "occlusion.tif", "metadata.json")
 PREVIEW = "preview.png"
 
@@ -51,6 +53,6 @@ def npz_bytes(out_dir: str | Path) -> bytes:
         disparity=tifffile.imread(out / "disparity.tif"),
         similarity=tifffile.imread(out / "similarity.tif"),
         occlusion=tifffile.imread(out / "occlusion.tif"),
-        metadata=np.array(json.dumps(meta)),
+        metadata=np.array(strict_json.dumps(meta)),
     )
     return buf.getvalue()

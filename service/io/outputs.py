@@ -10,12 +10,12 @@ temporary name and renamed, so a crash never leaves a half-written output.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
+from service.core import strict_json
 from service.io.cog import tags_from_tifffile, write_cog
 
 
@@ -35,20 +35,12 @@ def write_tiff(
 
 
 def write_json(path: str | Path, obj: dict) -> None:
+    """Write ``obj`` atomically as strict JSON (RFC 8259): a float that is not finite is written
+    as null, never as the ``NaN`` or ``Infinity`` that strict parsers refuse."""
     path = Path(path)
     tmp = _atomic_path(path)
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+    tmp.write_text(strict_json.dumps(obj, indent=2) + "\n")
     os.replace(tmp, path)
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def write_outputs(

@@ -6,6 +6,7 @@ same path: inputs and results are files there; Redis holds the queue and the job
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 import time
@@ -85,6 +86,9 @@ class CeleryBackend(JobBackend):
         result = self.app.send_task("deepsim.match_sync", args=[request, max_pixels], queue=self.queue)
         try:
             answer = await run_in_threadpool(result.get, timeout=timeout_s, propagate=False)
+        except asyncio.CancelledError:  # the caller gave up (its client went): stop the match
+            self.app.control.revoke(result.id, terminate=True, signal="SIGKILL")
+            raise
         except Exception as exc:
             self.app.control.revoke(result.id, terminate=True, signal="SIGKILL")
             if isinstance(exc, (CeleryTimeoutError, TimeoutError)):
@@ -127,6 +131,7 @@ class CeleryBackend(JobBackend):
             "busy": busy,
             "pending": pending,
             "queue_size": self.settings.queue_size,
+            "queue_full": pending >= self.settings.queue_size,
             "names": self._workers,
         }
 

@@ -146,7 +146,9 @@ class LocalBackend(JobBackend):
             self.pool.cancel(task.id)
             raise TimeoutError from None
         except (asyncio.CancelledError, cf.CancelledError):
-            if not task.future.cancelled():
+            me = asyncio.current_task()
+            if me is not None and me.cancelling():  # the caller gave up (its client went): stop the match
+                self.pool.cancel(task.id)
                 raise
             raise TaskFailed(FailureKind.STOPPED, "the server is stopping") from None
 

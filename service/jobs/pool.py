@@ -11,7 +11,9 @@ from __future__ import annotations
 import collections
 import concurrent.futures as cf
 import logging
+import math
 import multiprocessing as mp
+import statistics
 import threading
 import time
 from collections.abc import Callable
@@ -26,6 +28,17 @@ from service.jobs.protocol import Broken, Done, Failed, Progress, Ready, TaskMes
 
 log = logging.getLogger("deepsim.pool")
 _ctx = mp.get_context("spawn")
+
+
+#: the task time assumed before any task has finished, seconds
+FIRST_TASK_S = 5.0
+
+
+def retry_after(durations: list[float], workers: int) -> int:
+    """Seconds until a slot of a full queue frees: the median recent task time over the workers
+    that run in parallel (``FIRST_TASK_S`` before any has finished), at least 1."""
+    typical = statistics.median(durations) if durations else FIRST_TASK_S
+    return max(1, math.ceil(typical / max(1, workers)))
 
 
 @dataclass
@@ -126,8 +139,10 @@ class WorkerPool:
         return False
 
     def retry_after(self) -> int:
-        mean = sum(self._durations) / len(self._durations) if self._durations else 5.0
-        return max(1, int(round(mean * (len(self._pending) + 1) / max(1, self.size))))
+        """Seconds until a full queue has room again: one task's time over the workers (the
+        median of the recent tasks, robust to a first slow one), not the time to drain it all,
+        which overestimated about 7x."""
+        return retry_after(list(self._durations), self.size)
 
     def stats(self) -> dict:
         with self._lock:
@@ -139,6 +154,7 @@ class WorkerPool:
                 "busy": sum(w.task is not None for w in self._workers),
                 "pending": len(self._pending),
                 "queue_size": self.queue_size,
+                "queue_full": len(self._pending) >= self.queue_size,
                 "threads_per_worker": self.threads,
             }
 

@@ -14,6 +14,7 @@ import uuid
 
 import redis
 
+from service.core import strict_json
 from service.jobs.store import STATUSES, IdempotencyConflict, Job, now
 
 _CREATE = """
@@ -141,7 +142,7 @@ class RedisJobStore:
             "progress": 0,
             "created": job.created,
             "attempts": 0,
-            "params": json.dumps(params),
+            "params": strict_json.dumps(params),
             "idempotency_key": _enc(idempotency_key),
             "fingerprint": _enc(fingerprint),
         }
@@ -192,7 +193,7 @@ class RedisJobStore:
             "stage": "done" if status == "successful" else "failed",
             "finished": now(),
             "error": error,
-            "result": json.dumps(result or {}),
+            "result": strict_json.dumps(result or {}),
         }
         if status == "successful":
             fields["progress"] = 100

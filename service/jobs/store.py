@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+from service.core import strict_json
+
 STATUSES = ("accepted", "running", "successful", "failed", "dismissed")
 FINAL = ("successful", "failed", "dismissed")
 
@@ -145,7 +147,7 @@ class JobStore:
         try:
             self._exec(
                 "INSERT INTO jobs (id, status, created, params, idempotency_key, fingerprint) VALUES (?,?,?,?,?,?)",
-                (job.id, job.status, job.created, json.dumps(params), idempotency_key, fingerprint),
+                (job.id, job.status, job.created, strict_json.dumps(params), idempotency_key, fingerprint),
             )
             return job, True
         except sqlite3.IntegrityError:
@@ -211,7 +213,7 @@ class JobStore:
                     "done" if status == "successful" else "failed",
                     now(),
                     error,
-                    json.dumps(result or {}),
+                    strict_json.dumps(result or {}),
                     job_id,
                 ),
             )

@@ -268,7 +268,14 @@ def match(
     learned = learned_level_set(config)
     matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
     plan = pyramid.plan_levels(
-        shape, disp_min, disp_max, matchers, config.levels, config.max_coarse_range, config.min_coarse_size
+        shape,
+        disp_min,
+        disp_max,
+        matchers,
+        config.levels,
+        config.max_coarse_range,
+        config.min_coarse_size,
+        asked_learned_levels(config),
     )
     timings: dict[str, float] = defaultdict(float)
     t0 = time.perf_counter()
@@ -322,7 +329,7 @@ def match(
 
         def level_progress(f: float, stage: str, _i=i, _done=done, _index=lvl.index) -> None:
             if progress:
-                progress(_done + weights[_i] * f, f"level {_index} {stage}")
+                progress(_done + weights[_i] * f, f"level {_index}: {stage}")
 
         noise_factor = 1.0
         if lvl.matcher == "ncc" and lvl.index == 0 and config.ncc_noise_adaptive:
@@ -355,6 +362,12 @@ def match(
     if progress:
         progress(1.0, "done")
     return MatchResult(disp, sim, occ.view(np.uint8), mism, plan, dict(timings), kernels)
+
+
+def asked_learned_levels(config: MatchConfig) -> tuple[int, ...] | None:
+    """The learned levels the configuration names (None for NCC, or for the paper's split,
+    which applies to whatever levels the pyramid has): each must be a level of the plan."""
+    return config.learned_levels if config.model != "ncc" else None
 
 
 def learned_level_set(config: MatchConfig) -> set[int]:
@@ -808,7 +821,7 @@ def _match_strips(
             for key, v in part.items():
                 timings[key] += v
             part.clear()
-        progress((r0 + 0.9 * (r1 - r0)) / h, "both views")
+        progress((r0 + 0.9 * (r1 - r0)) / h, f"rows {r0}-{r1} of {h}: both views matched")
         t = time.perf_counter()
         dr, has_r = dm[:, ::-1], has_m[:, ::-1]
         ok, ok_r = left.valid[ext], right.valid[ext][:, ::-1]
@@ -834,7 +847,7 @@ def _match_strips(
         occ[r0:r1] = o[core] & ok[core]
         mism[r0:r1] = m[core] & ok[core]
         timings["validation"] += time.perf_counter() - t
-        progress(r1 / h, "level")
+        progress(r1 / h, f"rows {r0}-{r1} of {h}: checked and filled")
     t = time.perf_counter()
     fill_missing(disp, left.valid, left.prior)
     if disp_r is not None:

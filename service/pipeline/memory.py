@@ -109,6 +109,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     """The estimate for a pair of ``shape`` (H, W) and range [disp_min, disp_max] under
     ``config`` (a ``MatchConfig``; its model, similarity and learned levels resolved)."""
     from service.pipeline.matcher import (
+        asked_learned_levels,
         learned_level_set,
         plan_strips,
         seam_bytes,
@@ -120,7 +121,14 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     learned = learned_level_set(config)
     matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
     plan = pyramid.plan_levels(
-        shape, disp_min, disp_max, matchers, config.levels, config.max_coarse_range, config.min_coarse_size
+        shape,
+        disp_min,
+        disp_max,
+        matchers,
+        config.levels,
+        config.max_coarse_range,
+        config.min_coarse_size,
+        asked_learned_levels(config),
     )
     h0, w0 = shape
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20

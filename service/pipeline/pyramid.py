@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
+from service.core.request import RequestError
 from service.errors import InputError
 
 #: The smallest level an NCC window (7 x 7) and SGM can work on, in pixels per side.
@@ -74,11 +76,14 @@ def plan_levels(
     levels: int | None = None,
     max_coarse_range: int = 32,
     min_coarse_size: int = 64,
+    learned: Collection[int] | None = None,
 ) -> list[Level]:
     """Levels from coarsest to finest (index K .. 0).
 
     ``matchers`` maps a level index to a matcher name, or names one matcher for all.
     ``levels`` forces the number of levels (K + 1); by default it follows ``coarsest_level``.
+    ``learned``: the levels a request asks the learned model for; one that the plan does not
+    have is refused (RequestError on ``learned_levels``) rather than run as NCC unsaid.
     """
     if levels is None:
         top = coarsest_level(shape, disp_min, disp_max, max_coarse_range, min_coarse_size)
@@ -91,6 +96,14 @@ def plan_levels(
         raise InputError(
             f"image {shape[1]}x{shape[0]} is too small for {top + 1} pyramid level(s): "
             f"the coarsest would be {coarse[1]}x{coarse[0]}, under {MIN_LEVEL_SIZE} px"
+        )
+    beyond = sorted(k for k in (learned or ()) if k > top)
+    if beyond:
+        raise RequestError.one(
+            "learned_levels",
+            f"learned level {beyond[0]} is not a level of this pair's pyramid, which has "
+            + ("one level, 0 (full resolution)" if top == 0 else f"levels 0 (full resolution) to {top}")
+            + "; give learned levels within them",
         )
     plan = []
     for k in range(top, -1, -1):

@@ -54,7 +54,9 @@ def blobs(small_pair):
 @pytest.fixture(scope="module")
 def strict(tmp_path_factory):
     root = tmp_path_factory.mktemp("strict")
-    srv = Server(root / "data", api_key=KEY, max_upload_bytes=300_000, sync_max_pixels=20_000).start()
+    srv = Server(
+        root / "data", api_key=KEY, max_upload_bytes=300_000, sync_max_pixels=20_000, body_idle_timeout_s=1
+    ).start()
     yield srv
     srv.stop()
 
@@ -147,13 +149,35 @@ def test_mask_wrong_size(server, blobs):
         ({**FORM, "model": "msaff", "precision": "int4"}, "precision", "unknown precision"),
         ({**FORM, "precision": "fp16"}, "precision", "unknown precision"),
         ({**FORM, "p1": "-1"}, "p1", "must be greater than 0"),
+        ({**FORM, "p1": "inf"}, "p1", "is not a finite number"),
+        ({**FORM, "p2": "nan"}, "p2", "is not a finite number"),
         ({**FORM, "p2_mode": "steep"}, "p2_mode", "choose one of adaptive, constant"),
         ({**FORM, "learned_levels": "0,x"}, "learned_levels", "level numbers"),
         ({**FORM, "levels": "0"}, "levels", "at least 1"),
+        # passed over in silence before 2026-12-25 (200 with the default range, or NCC everywhere)
+        ({**FORM, "dispmin": "0"}, "dispmin", "unknown field 'dispmin'"),
+        ({**FORM, "disp_maxx": "5"}, "disp_maxx", "unknown field"),
+        ({**FORM, "disp_min": ["-12", "-4"]}, "disp_min", "given 2 times"),
+        ({**FORM, "model": "ncc", "precision": "int8"}, "precision", "model ncc runs no feature graph"),
+        ({**FORM, "model": "msaff", "similarity": "cosine", "learned_levels": "0,9"}, "learned_levels", "level 9"),
     ],
 )
 def test_bad_parameters(server, blobs, data, field, fragment):
     problem(post_match(server, {"left": blobs["left"], "right": blobs["right"]}, data), 422, field, fragment)
+
+
+def test_a_job_with_an_infinite_penalty_is_refused_and_never_created(server, blobs):
+    """Before 2026-12-25 ``p2=inf`` created and ran the job, then answered 500 while writing its
+    202 (Infinity is not JSON): the client never learnt the job's id."""
+    with server.client() as c:
+        before = c.get("/v1/jobs").json()["total"]
+        files = {"left": ("l.png", blobs["left"]), "right": ("r.png", blobs["right"])}
+        for field in ("p1", "p2"):
+            r = c.post(
+                "/v1/jobs", files=files, data={**FORM, field: "inf"}, headers={"Idempotency-Key": f"inf-{field}"}
+            )
+            problem(r, 422, field, "is not a finite number")
+        assert c.get("/v1/jobs").json()["total"] == before
 
 
 def test_not_multipart(server):
@@ -201,6 +225,27 @@ def test_oversized_upload_streamed(strict):
     except (httpx.RemoteProtocolError, httpx.WriteError):
         pytest.fail("the server dropped the connection instead of answering 413")
     problem(r, 413, "body")
+
+
+def test_a_stalled_body_is_answered_408_and_closed(strict):
+    """A client that declares 100 000 bytes and sends 6 was held 25 s and more with no answer
+    before 2026-12-25; now the body's silence (DEEPSIM_BODY_IDLE_TIMEOUT_S, 1 s here) ends it
+    with 408 problem+json and a closed connection."""
+    import socket
+
+    head = (
+        "POST /v1/match HTTP/1.1\r\nHost: test\r\n"
+        f"X-API-Key: {KEY}\r\nContent-Type: multipart/form-data; boundary=b\r\n"
+        "Content-Length: 100000\r\n\r\n"
+    )
+    with socket.create_connection(("127.0.0.1", strict.port), timeout=60) as sock:
+        sock.sendall(head.encode() + b"--b\r\n")
+        answer = b""
+        while chunk := sock.recv(65536):  # the server closes: recv ends with b""
+            answer += chunk
+    status, _, rest = answer.partition(b"\r\n")
+    assert status.startswith(b"HTTP/1.1 408"), answer[:300]
+    assert b"application/problem+json" in rest and b"DEEPSIM_BODY_IDLE_TIMEOUT_S" in rest
 
 
 def test_sync_pixel_limit_points_to_jobs(strict):

@@ -53,6 +53,15 @@ def test_job_lifecycle_to_success(server, small_pair):
         rest = c.get(f"/v1/jobs/{jid}/results/bundle.zip", headers={"Range": f"bytes={half}-"})
         assert first.status_code == rest.status_code == 206
         assert first.content + rest.content == full.content
+        # ranges that cannot be served are problem+json too (before 2026-12-25: an empty 416 and
+        # a plain-text 400)
+        url = f"/v1/jobs/{jid}/results/bundle.zip"
+        past = c.get(url, headers={"Range": "bytes=999999999-"})
+        assert past.status_code == 416 and past.headers["content-type"] == "application/problem+json"
+        assert past.headers["content-range"] == f"bytes */{len(full.content)}" and past.json()["field"] == "Range"
+        bad = c.get(url, headers={"Range": "bytes=5-2,abc"})
+        assert bad.status_code == 400 and bad.headers["content-type"] == "application/problem+json"
+        assert bad.json()["field"] == "Range" and "bad Range header" in bad.json()["detail"]
         zf = zipfile.ZipFile(io.BytesIO(full.content))
         np.testing.assert_array_equal(tifffile.imread(io.BytesIO(zf.read("disparity.tif"))), disp)
         png = c.get(f"/v1/jobs/{jid}/results/preview.png")
@@ -71,6 +80,36 @@ def test_job_from_paths_under_data_root(server, small_pair):
         assert body["parameters"]["inputs"] == {"left": "p-left.png", "right": "p-right.png"}
 
 
+def test_no_answer_and_no_result_names_a_server_path_or_host(server, small_pair):
+    """A job's metadata, its record and an error show the inputs as the client named them (an
+    upload's file name, a path as given), never the server's folders or its host name; before
+    2026-12-25 metadata.json gave the job's absolute input paths and the host."""
+    import platform
+
+    shutil.copy(small_pair["right"], server.input_root / "q-right.png")
+    host = platform.node()
+    secrets = [str(server.data_dir.resolve()), str(server.input_root.resolve())] + ([host] if len(host) >= 6 else [])
+    with server.client() as c:
+        files = {"left": ("mine/l.png", small_pair["left"].read_bytes())}  # a client-side folder, dropped
+        r = c.post("/v1/jobs", files=files, data={**FORM, "right_path": "q-right.png"})
+        assert r.status_code == 202, r.text
+        body = wait_for(c, r.json()["id"])
+        assert body["status"] == "successful", body
+        assert body["parameters"]["inputs"] == {"left": "upload:l.png", "right": "q-right.png"}
+        text = c.get(f"/v1/jobs/{body['id']}/results/metadata.json").text
+        meta = json.loads(text)
+        assert {k: meta["inputs"][k] for k in ("left", "right", "left_mask")} == {
+            "left": "upload:l.png",
+            "right": "q-right.png",
+            "left_mask": None,
+        }
+        assert "host" not in meta
+        bad = c.post("/v1/jobs", files=files, data={**FORM, "right_path": "q-right.png", "model": "../../etc/passwd"})
+        assert bad.status_code == 422 and "unknown model" in bad.text
+        for answer in (text, r.text, json.dumps(body), bad.text):
+            assert not [s for s in secrets if s in answer], answer
+
+
 def test_cancel_running_job_removes_files(server, slow_pair, small_pair):
     with server.client() as c:
         r = c.post("/v1/jobs", files=_files(slow_pair, "left", "right"), data={"disp_min": "-40", "disp_max": "48"})
@@ -82,7 +121,8 @@ def test_cancel_running_job_removes_files(server, slow_pair, small_pair):
         assert d.status_code == 200 and d.json()["status"] == "dismissed"
         assert not job_dir.exists()
         assert c.get(f"/v1/jobs/{jid}").json()["status"] == "dismissed"
-        assert c.get(f"/v1/jobs/{jid}/results/bundle.zip").status_code == 409
+        gone = c.get(f"/v1/jobs/{jid}/results/bundle.zip")  # 410 since 2026-12-25 (409 before)
+        assert gone.status_code == 410 and gone.json()["job_status"] == "dismissed"
         # the killed worker is replaced: the next job runs
         r2 = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM)
         assert wait_for(c, r2.json()["id"])["status"] == "successful"

@@ -115,7 +115,9 @@ def test_health_models_metrics(server, small_pair):
         assert 'deepsim_http_requests_total{method="POST",route="/v1/match",status="200"}' in text
         assert "deepsim_megapixels_total" in text and "deepsim_queue_depth" in text
         assert 'deepsim_stage_duration_seconds_count{stage="sgm"}' in text
-        assert c.get("/docs").status_code == 200
+        page = c.get("/docs")  # a reference that reads offline: nothing loads from elsewhere
+        assert page.status_code == 200 and "<code>POST /v1/jobs</code>" in page.text and "disp_min" in page.text
+        assert "src=" not in page.text and "https://" not in page.text and "http://" not in page.text
         assert "/v1/jobs" in c.get("/openapi.json").json()["paths"]
         r = c.get("/healthz", headers={"X-Request-ID": "abc-123"})
         assert r.headers["x-request-id"] == "abc-123"
@@ -137,3 +139,31 @@ def test_json_logs_carry_request_and_job_ids(server, small_pair):
         rec.get("job_id") == jid and rec["logger"] == "deepsim.worker" and rec["message"] == "match done"
         for rec in lines
     )
+
+
+def test_a_sync_client_that_goes_away_stops_its_match(server, slow_pair):
+    """A client that gives up on /v1/match (here after 3 s of a match that takes much longer)
+    frees its worker within 2 s: the match is stopped as a cancelled job's is, and counted as
+    cancelled. Before 2026-12-25 the worker went on for minutes for nobody."""
+    import httpx
+    import pytest
+
+    with server.client() as c:
+        before = c.get("/metrics").text.count('outcome="cancelled"')
+    files = _files(slow_pair, "left", "right")
+    with server.client(timeout=httpx.Timeout(60.0, read=3.0)) as c:
+        with pytest.raises(httpx.ReadTimeout):
+            c.post("/v1/match", files=files, data={"disp_min": "-40", "disp_max": "48"})
+    gone = time.monotonic()
+    with server.client() as c:
+        while c.get("/readyz").json()["workers"]["busy"]:
+            assert time.monotonic() - gone < 30, "the worker is still busy for a client that left"
+            time.sleep(0.05)
+        freed = time.monotonic() - gone
+        assert freed < 2.0, freed
+        metrics = c.get("/metrics").text
+        assert 'deepsim_tasks_total{kind="sync",outcome="cancelled"}' in metrics
+        assert metrics.count('outcome="cancelled"') > before
+        # the replaced worker serves the next request
+        r = c.post("/v1/match", files=_files(slow_pair, "left", "right"), data={"disp_min": "-4", "disp_max": "4"})
+        assert r.status_code == 200, r.text

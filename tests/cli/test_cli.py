@@ -144,6 +144,24 @@ def test_range_wider_than_image(pair, tmp_path, capsys):
     )
 
 
+@pytest.mark.parametrize("option, value", [("--p2", "inf"), ("--p1", "nan"), ("--p2", "1e400")])
+def test_a_penalty_that_is_not_finite_is_refused(pair, tmp_path, capsys, option, value):
+    """Before 2026-12-25 ``--p2 inf`` matched and wrote ``Infinity`` into metadata.json."""
+    expect_error(capsys, match_args(pair, tmp_path / "o", option, value), f"{option} '{value}' is not a finite number")
+    assert not (tmp_path / "o").exists()
+
+
+def test_options_that_would_change_nothing_are_refused(pair, tmp_path, capsys):
+    """Before 2026-12-25 ``--learned-levels 9`` ran NCC everywhere while the metadata named the
+    model, and ``--model ncc --precision int8`` ran as fp32."""
+    learned = ("--model", "msaff", "--similarity", "cosine", "--learned-levels", "0,9")
+    expect_error(capsys, match_args(pair, tmp_path / "o", *learned), "learned level 9 is not a level")
+    expect_error(capsys, ["match", str(pair / "left.png"), str(pair / "right.png"), *learned, "--estimate"], "level 9")
+    int8 = ("--model", "ncc", "--precision", "int8")
+    expect_error(capsys, match_args(pair, tmp_path / "o", *int8), "model ncc runs no feature graph")
+    assert not (tmp_path / "o").exists()
+
+
 def test_half_range(pair, tmp_path, capsys):
     expect_error(capsys, match_args(pair, tmp_path / "o", "--disp-min", "-3"), "both --disp-min and --disp-max")
 

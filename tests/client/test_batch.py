@@ -102,6 +102,10 @@ def test_manifest_takes_every_field_of_the_request_schema(tmp_path):
     rows[1]["p2_mode"] = "steep"
     with pytest.raises(manifest.ManifestError, match=r"m.csv:3: unknown p2_mode 'steep'"):
         manifest.load(_csv(tmp_path / "m.csv", rows, ("id", "left", "right", "disp_min", "disp_max", *extra)))
+    # a row that would have been retried for ever (the service answered 500) is refused up front
+    rows[1]["p2_mode"], rows[1]["p2"] = "constant", "inf"
+    with pytest.raises(manifest.ManifestError, match=r"m.csv:3: p2 'inf' is not a finite number"):
+        manifest.load(_csv(tmp_path / "m.csv", rows, ("id", "left", "right", "disp_min", "disp_max", *extra)))
 
 
 def test_batch_runs_resumes_and_forces(tmp_path, capsys, batch_server):
@@ -123,12 +127,15 @@ def test_batch_runs_resumes_and_forces(tmp_path, capsys, batch_server):
             "job.json",
             "metadata.json",
             "occlusion.tif",
+            "preview.png",
             "similarity.tif",
         ]
         side = json.loads((d / "job.json").read_text())
         assert side["job"] and side["row"] == r["id"]
     side = json.loads((out / "pair-1" / "job.json").read_text())
     assert side["model"]["name"] == "msaff" and len(side["model"]["sha256"]["msaff.onnx"]) == 64
+    # the row's parameters as the schema types them: numbers, not the form's strings
+    assert isinstance(side["parameters"]["disp_min"], int) and side["parameters"]["similarity"] == "cosine"
     assert _total(batch_server) == before + 6
 
     t0 = time.monotonic()

@@ -94,7 +94,19 @@ def test_the_waiting_queue_is_bounded(pool, slow_pair, small_pair, tmp_path):
     with pytest.raises(QueueFull) as info:
         pool.submit(_task(small_pair, tmp_path / "c"))
     assert info.value.retry_after >= 1
+    assert pool.stats()["queue_full"]
     assert pool.cancel(running.id)
     with pytest.raises(TaskFailed):
         first.result(timeout=30)
     assert waiting.result(timeout=120)["inputs"]["size"] == {"width": 96, "height": 96}
+
+
+def test_retry_after_is_the_time_one_slot_takes_to_free():
+    """With 40 one-second jobs queued on one worker, a full queue has room again in about a
+    second, not when it has drained (the former estimate, 7x too long, made the batch client
+    wait minutes); the median keeps one slow first task from inflating it."""
+    from service.jobs.pool import FIRST_TASK_S, retry_after
+
+    assert retry_after([1.1] * 40, 1) == 2 and retry_after([9.0] + [1.0] * 10, 1) == 1
+    assert retry_after([4.0] * 5, 2) == 2 and retry_after([0.2], 4) == 1
+    assert retry_after([], 1) == int(FIRST_TASK_S)

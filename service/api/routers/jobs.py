@@ -8,6 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, File, Form, Header, Query, Request, UploadFile
 from fastapi.responses import FileResponse, JSONResponse
 from starlette.concurrency import run_in_threadpool
+from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
 
 from service.api import deps, inputs
 from service.api.problems import Problem
@@ -128,19 +129,13 @@ async def submit_job(
         height, width = await run_in_threadpool(inputs.check_images, paths, backend.max_pixels)
         inputs.check_range(params, width)
         estimate = inputs.check_fits(params, (height, width), settings.worker_memory_mb)
-        request = inputs.match_request(paths, params, backend.results_dir(job_id))
+        shown = inputs.shown_inputs(uploads, path_fields)
+        request = inputs.match_request(paths, params, backend.results_dir(job_id), shown)
         stored = {
             "request": request,
             "uploads": {f: str(p) for f, p in saved.items()},
             "estimate": estimate,
-            "parameters": {
-                **params.model_dump(mode="json"),
-                "inputs": {
-                    f: path_fields[f] or f"upload:{getattr(uploads[f], 'filename', '')}"
-                    for f in inputs.IMAGE_FIELDS
-                    if path_fields[f] or uploads[f] is not None
-                },
-            },
+            "parameters": {**params.model_dump(mode="json"), "inputs": shown},
         }
         fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
         try:
@@ -202,12 +197,16 @@ def get_job(job_id: str, backend: JobBackend = Depends(deps.backend)) -> JobStat
         **PROBLEM_RESPONSES,
     },
 )
-def get_result(job_id: str, name: str, backend: JobBackend = Depends(deps.backend)):
+def get_result(job_id: str, name: str, request: Request, backend: JobBackend = Depends(deps.backend)):
     if name not in RESULT_FILES:
         raise Problem(
             404, f"no result {name!r}; results are {', '.join(RESULT_FILES)}", field="name", slug="unknown-result"
         )
     job = _get(backend, job_id)
+    if job.status == "dismissed":
+        raise Problem(
+            410, f"job {job_id} was cancelled and its files removed", slug="results-gone", job_status=job.status
+        )
     if job.status != "successful":
         raise Problem(
             409,
@@ -218,10 +217,34 @@ def get_result(job_id: str, name: str, backend: JobBackend = Depends(deps.backen
     path = backend.results_dir(job_id) / name
     if not path.is_file():
         raise Problem(404, f"result {name} of job {job_id} is missing on disk", field="name", slug="missing-result")
+    _check_range(request, path.stat().st_size)
     inline = "inline" if path.suffix == ".png" else "attachment"
     return FileResponse(
         path, media_type=_MEDIA[path.suffix], filename=f"{job_id}-{name}", content_disposition_type=inline
     )
+
+
+def _check_range(request: Request, size: int) -> None:
+    """A Range header the file response would refuse, refused here as problem+json: 416 (with
+    ``Content-Range: bytes */SIZE``) for a range past the end, 400 for one that does not parse
+    (starlette answers both with a plain-text or empty body). With If-Range the file response
+    decides (a stale If-Range gets the whole file)."""
+    header = request.headers.get("range")
+    if header is None or "if-range" in request.headers:
+        return
+    try:
+        FileResponse._parse_range_header(header, size)
+    except MalformedRangeHeader as exc:
+        why = getattr(exc, "content", "") or "it does not parse"
+        raise Problem(400, f"bad Range header {header!r}: {why}", field="Range", slug="bad-range") from None
+    except RangeNotSatisfiable:
+        raise Problem(
+            416,
+            f"Range {header!r} starts at or past the end of the file ({size} bytes)",
+            field="Range",
+            slug="range-not-satisfiable",
+            headers={"Content-Range": f"bytes */{size}"},
+        ) from None
 
 
 @router.delete(

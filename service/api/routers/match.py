@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import logging
 import shutil
-from typing import Literal
+from collections.abc import Coroutine
+from typing import Any, Literal, TypeVar
 
-from fastapi import APIRouter, Depends, File, Form, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
@@ -19,7 +23,36 @@ from service.io import bundle
 from service.jobs.backend import JobBackend
 from service.jobs.errors import QueueFull, TaskFailed
 
+T = TypeVar("T")
+
 router = APIRouter(tags=["match"])
+log = logging.getLogger(__name__)
+
+#: how often a waiting synchronous match looks whether its client is still there, seconds
+DISCONNECT_POLL_S = 0.25
+
+
+class ClientGone(Exception):
+    """The client of a synchronous match disconnected before its answer."""
+
+
+async def _unless_gone(http: Request, work: Coroutine[Any, Any, T]) -> T:
+    """Await ``work`` while the client stays connected; if it goes, cancel ``work`` (the backend
+    stops the match: its worker is killed as for a cancelled job) and raise ClientGone."""
+    task = asyncio.ensure_future(work)
+    try:
+        while True:
+            done, _ = await asyncio.wait({task}, timeout=DISCONNECT_POLL_S)
+            if done:
+                return task.result()
+            if await http.is_disconnected():
+                task.cancel()
+                with contextlib.suppress(BaseException):
+                    await task
+                raise ClientGone
+    finally:
+        if not task.done():
+            task.cancel()
 
 
 @router.post(
@@ -35,6 +68,7 @@ router = APIRouter(tags=["match"])
     },
 )
 async def match_now(
+    http: Request,
     left: UploadFile = File(..., description="left image (TIFF, PNG or JPEG; 8 or 16 bit)"),
     right: UploadFile = File(..., description="right image, same size"),
     left_mask: UploadFile | None = File(None, description="left validity mask, non-zero = valid"),
@@ -49,11 +83,17 @@ async def match_now(
         uploads = {"left": left, "right": right, "left_mask": left_mask, "right_mask": right_mask}
         paths, _ = await run_in_threadpool(inputs.save_uploads, uploads, work / "inputs")
         hint = "; send it to POST /v1/jobs instead"
-        _, width = await run_in_threadpool(inputs.check_images, paths, settings.sync_max_pixels, hint)
+        height, width = await run_in_threadpool(inputs.check_images, paths, settings.sync_max_pixels, hint)
         inputs.check_range(params, width)
-        request = inputs.match_request(paths, params, work / "results")
+        inputs.check_fits(params, (height, width), settings.worker_memory_mb)
+        request = inputs.match_request(paths, params, work / "results", inputs.shown_inputs(uploads, {}))
         try:
-            meta = await backend.run_sync(request, settings.sync_max_pixels, settings.sync_timeout_s)
+            running = backend.run_sync(request, settings.sync_max_pixels, settings.sync_timeout_s)
+            meta = await _unless_gone(http, running)
+        except ClientGone:
+            backend.metrics.task_done("sync", "cancelled", None)
+            log.warning("the client of a synchronous match went away; its match was stopped")
+            return Response(status_code=499)  # nobody reads it; the access log says so
         except QueueFull as exc:
             raise Problem(
                 429,
