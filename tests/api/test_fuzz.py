@@ -47,7 +47,11 @@ def _field(name: str):
 def fuzz_server(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz")
     (root / "inputs").mkdir()
-    srv = Server(root / "data", input_root=root / "inputs", queue_size=4, sync_max_pixels=10_000).start()
+    # no deadline is the subject here: the sync time limit and the client's wait are far above
+    # any match of these 40 x 48 pairs, so that a loaded machine reads as slow, not as a 503
+    srv = Server(
+        root / "data", input_root=root / "inputs", queue_size=4, sync_max_pixels=10_000, sync_timeout_s=3600
+    ).start()
     with srv.client() as c:
         schema = c.get("/openapi.json").json()
     srv.operations = _operations(schema)
@@ -115,7 +119,7 @@ def _request(op: dict):
 def test_fuzz_openapi_no_5xx(fuzz_server):
     ops = fuzz_server.operations
     assert {op["path"] for op in ops} >= {"/v1/match", "/v1/jobs", "/v1/jobs/{job_id}", "/v1/models", "/healthz"}
-    client = fuzz_server.client(timeout=60)
+    client = fuzz_server.client(timeout=3600)
     seen = {"statuses": set()}
 
     @settings(max_examples=400, deadline=None, suppress_health_check=list(HealthCheck), database=None)

@@ -94,12 +94,14 @@ def test_sigterm_stops_cleanly(tmp_path, small_pair):
 
 
 def test_sigterm_drains_a_running_job(tmp_path, slow_pair):
-    """SIGTERM (docker stop) lets a running match finish within the grace period."""
-    srv = Server(tmp_path / "data", shutdown_grace_s=60).start()
+    """SIGTERM (docker stop) lets a running match finish within the grace period. The grace is
+    far above the match's time on any machine (no deadline is the subject): the server exits when
+    the match has finished, which is the event the test waits on."""
+    srv = Server(tmp_path / "data", shutdown_grace_s=1800).start()
     with srv.client() as c:
         jid = _post(c, slow_pair, {"disp_min": "-24", "disp_max": "32"})
-        wait_for(c, jid, statuses=("running",), timeout=60)
-    srv.stop(wait_s=90)  # SIGTERM, then waits past the grace period (not SIGKILL before it ends)
+        wait_for(c, jid, statuses=("running",), timeout=600)
+    srv.stop(wait_s=1900)  # SIGTERM, then waits past the grace period (not SIGKILL before it ends)
     assert srv.proc.returncode in (0, -15)
     srv2 = Server(tmp_path / "data").start()
     try:
