@@ -4,6 +4,7 @@ excepted)."""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 import os
@@ -20,6 +21,19 @@ from service.core.settings import Settings
 from service.jobs.backend import create_backend
 
 log = logging.getLogger("deepsim.api")
+
+
+async def _sweep_forever(backend, settings: Settings) -> None:
+    """Every ``retention_sweep_s``, remove the jobs that ended over ``retention_hours`` ago."""
+    assert settings.retention_hours is not None
+    while True:
+        try:
+            gone = await asyncio.to_thread(backend.sweep, settings.retention_hours * 3600.0)
+            if gone:
+                log.info("retention: removed finished jobs", extra={"jobs": len(gone)})
+        except Exception:  # a sweep that fails is retried at the next period, never fatal
+            log.exception("retention sweep failed")
+        await asyncio.sleep(settings.retention_sweep_s)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -44,9 +58,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "version": __version__,
             },
         )
+        sweeper = asyncio.create_task(_sweep_forever(backend, settings)) if settings.retention_hours else None
         try:
             yield
         finally:
+            if sweeper is not None:
+                sweeper.cancel()
             log.info("service stopping", extra={"grace_s": settings.shutdown_grace_s})
             backend.close(settings.shutdown_grace_s)
 

@@ -8,7 +8,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -64,6 +64,11 @@ class Settings(BaseSettings):
     max_connections: int | None = Field(None, ge=1)
     #: largest request head (request line and headers), bytes (uvicorn's h11 limit)
     max_header_bytes: int = Field(16 * 1024, ge=1024)
+    #: finished jobs (their files and records) are removed this many hours after they ended;
+    #: None keeps them for ever
+    retention_hours: float | None = Field(168.0, gt=0)
+    #: how often the service looks for jobs past their retention, seconds
+    retention_sweep_s: float = Field(600.0, gt=0)
     #: runs of a job interrupted by a crash or restart before it is marked failed
     max_attempts: int = Field(2, ge=1)
     #: when set, every route except /healthz and /readyz needs the header X-API-Key
@@ -87,6 +92,12 @@ class Settings(BaseSettings):
     visibility_timeout_s: float | None = Field(None, gt=0)
     #: a Celery worker process is replaced once its resident memory passes this (MiB)
     worker_max_memory_mb: int = Field(6144, ge=64)
+
+    @field_validator("retention_hours", mode="before")
+    @classmethod
+    def _forever(cls, v: object) -> object:
+        """An empty value, ``off`` or ``none``: keep finished jobs for ever."""
+        return None if isinstance(v, str) and v.strip().lower() in ("", "off", "none") else v
 
     @model_validator(mode="after")
     def _derived(self) -> Settings:

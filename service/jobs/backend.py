@@ -14,6 +14,7 @@ On disk, under the (shared) data directory::
 
 from __future__ import annotations
 
+import datetime as _dt
 import shutil
 import time
 import uuid
@@ -22,6 +23,9 @@ from pathlib import Path
 
 from service.core.metrics import Metrics
 from service.jobs.store import Job, Store
+
+#: the states a job ends in; only such jobs are swept (``JobBackend.sweep``)
+FINISHED = ("successful", "failed", "dismissed")
 
 
 def job_max_pixels(settings) -> int:
@@ -75,6 +79,25 @@ class JobBackend(ABC):
 
     def remove_files(self, job_id: str) -> None:
         shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+
+    def sweep(self, max_age_s: float, now: _dt.datetime | None = None) -> list[str]:
+        """Remove the jobs that finished (successful, failed or dismissed) more than
+        ``max_age_s`` seconds ago: their files and their record (their id then answers 404).
+        Running and queued jobs are never touched. Returns the ids removed."""
+        cutoff = (now or _dt.datetime.now(_dt.UTC)) - _dt.timedelta(seconds=max_age_s)
+        old: list[str] = []
+        for status in FINISHED:
+            offset = 0
+            while True:
+                page, total = self.store.list(limit=200, offset=offset, status=status)
+                old += [j.id for j in page if j.finished and _dt.datetime.fromisoformat(j.finished) < cutoff]
+                offset += len(page)
+                if not page or offset >= total:
+                    break
+        for job_id in old:
+            self.remove_files(job_id)
+            self.store.delete(job_id)
+        return old
 
     # -- lifecycle ----------------------------------------------------------
     @abstractmethod

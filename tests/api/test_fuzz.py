@@ -1,5 +1,11 @@
 """A bounded fuzz run over the OpenAPI schema: random values of the right and wrong types for
-every parameter and form field of every operation; the server must never answer 5xx."""
+every parameter and form field of every operation (non-finite penalties among them); the server
+must never answer 5xx, errors are problem+json, and every JSON it answers (and the metadata.json
+of a match's ZIP) parses with a strict parser: no NaN or Infinity."""
+
+import io
+import json
+import zipfile
 
 import imagecodecs
 import numpy as np
@@ -26,14 +32,23 @@ _VALID = {
     "precision": st.sampled_from(["fp32", "int8"]),
     "levels": st.integers(1, 2),
     "learned_levels": st.sampled_from(["0", "0,1", "1"]),
-    "p1": st.floats(0.05, 2.0),
-    "p2": st.floats(0.1, 4.0),
+    "p1": st.one_of(st.floats(0.05, 2.0), st.sampled_from(["inf", "nan", "-inf", "1e400"])),
+    "p2": st.one_of(st.floats(0.1, 4.0), st.sampled_from(["inf", "nan", "1e400"])),
     "p2_mode": st.sampled_from(["adaptive", "constant"]),
     "format": st.sampled_from(["zip", "npz"]),
     "limit": st.integers(1, 50),
     "offset": st.integers(0, 50),
     "status": st.sampled_from(["accepted", "running", "successful", "failed", "dismissed"]),
 }
+
+
+def strict_loads(text: str):
+    """``json.loads`` that refuses NaN and Infinity, as strict parsers do."""
+
+    def refuse(name: str):
+        raise ValueError(f"{name} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
 
 
 def _field(name: str):
@@ -142,6 +157,12 @@ def test_fuzz_openapi_no_5xx(fuzz_server):
         assert r.status_code < 500, (op["method"], url, query, data, list(files), r.status_code, r.text[:500])
         if r.status_code >= 400:
             assert r.headers["content-type"].startswith("application/problem+json"), r.text[:200]
+        # every JSON the service writes parses strictly: no NaN or Infinity
+        if "json" in r.headers.get("content-type", ""):
+            strict_loads(r.text)
+        elif r.headers.get("content-type") == "application/zip":
+            strict_loads(zipfile.ZipFile(io.BytesIO(r.content)).read("metadata.json").decode())
+            seen["zips"] = seen.get("zips", 0) + 1
 
     # one well-formed match and one job among the random ones, so the checks below never depend on luck
     valid = {
@@ -158,4 +179,5 @@ def test_fuzz_openapi_no_5xx(fuzz_server):
     client.close()
     print(seen["by_op"])
     assert {200, 422} <= seen["by_op"]["POST /v1/match"] and 202 in seen["by_op"]["POST /v1/jobs"]
+    assert seen.get("zips", 0) >= 1  # a metadata.json was parsed strictly
     assert any(s >= 400 for s in seen["statuses"]) and any(s < 300 for s in seen["statuses"])
