@@ -75,6 +75,9 @@ async def match_params(request: Request, form: Annotated[FormParams, Form()]) ->
     try:
         resolved = resolve(params)
     except InputError as exc:
+        if getattr(exc, "server_side", False):  # the models folder or a card is broken: ours, not the client's
+            log.error("the models cannot be read: %s", exc)
+            raise Problem(500, "the service's models cannot be read; it is logged", slug="models-broken") from None
         raise Problem(422, str(exc), field=getattr(exc, "field", None)) from None
     if resolved.deprecated:
         log.warning("deprecated spelling: %s", resolved.deprecated)

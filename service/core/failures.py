@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from service.errors import InputError
@@ -17,8 +18,11 @@ class FailureKind(enum.StrEnum):
     MEMORY = "memory"
     #: it ran past the job time limit
     TIMEOUT = "timeout"
-    #: a fault of ours (a bug, a broken model file)
+    #: a fault of ours (a bug)
     INTERNAL = "internal"
+    #: the installation: its models folder, a card or a graph missing or damaged (HTTP 500: the
+    #: server's fault, never the client's 422; CLI exit 2, naming what to fix)
+    CONFIG = "config"
     #: the worker process was lost while matching (killed, crashed); the job may run again
     DIED = "died"
     #: the server stopped while the match ran; the job runs again at the next start
@@ -28,23 +32,33 @@ class FailureKind(enum.StrEnum):
 
 
 #: CLI exit status per kind (anything not listed: 1)
-EXIT_CODES = {FailureKind.INPUT: 2, FailureKind.MEMORY: 3}
+EXIT_CODES = {FailureKind.INPUT: 2, FailureKind.CONFIG: 2, FailureKind.MEMORY: 3}
 
 
 @dataclass(frozen=True)
 class Failure:
     kind: FailureKind
     message: str
+    #: the request field at fault (an input failure that names one), carried as is across the
+    #: worker boundary so that nothing parses it back out of the message
+    field: str | None = None
 
     @property
     def exit_code(self) -> int:
         return EXIT_CODES.get(self.kind, 1)
 
 
-def describe(exc: BaseException) -> Failure:
-    """The kind and the one-line message of an exception raised by a match."""
+def describe(exc: BaseException, inputs: Mapping[str, str | None] | None = None) -> Failure:
+    """The kind, the one-line message and the field at fault of an exception raised by a match.
+    ``inputs``: the request's files (field -> path); an input error about one of them (its
+    message starts with the path, as the image readers write it) names that field."""
     if isinstance(exc, InputError):
-        return Failure(FailureKind.INPUT, str(exc))
+        if getattr(exc, "server_side", False):  # the installation, not the request (ModelsBroken)
+            return Failure(FailureKind.CONFIG, str(exc))
+        message, field = str(exc), getattr(exc, "field", None)
+        if field is None and inputs:
+            field = next((f for f, p in inputs.items() if p and message.startswith(f"{p}:")), None)
+        return Failure(FailureKind.INPUT, message, field)
     if isinstance(exc, MemoryError):
         return Failure(
             FailureKind.MEMORY,

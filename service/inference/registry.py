@@ -27,6 +27,15 @@ class ModelError(InputError):
 
     #: the request field at fault
     field = "model"
+    #: a fault of the installation (folder, card, graph), not of the request that named it
+    server_side = False
+
+
+class ModelsBroken(ModelError):
+    """The models folder, a card or a graph is missing or damaged: the server's configuration is
+    at fault (HTTP 500, never the client's 422; the command line still exits 2 and names it)."""
+
+    server_side = True
 
 
 @dataclass
@@ -195,7 +204,7 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
     does not exist."""
     root = Path(directory) if directory else models_dir()
     if not root.is_dir():
-        raise ModelError(
+        raise ModelsBroken(
             f"no models folder at {_where(root) if directory is None else root}; set DEEPSIM_MODELS_DIR "
             "to a folder of model cards, or use --model ncc"
         )
@@ -204,7 +213,7 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
         try:
             doc = card_schema.load(path)
         except card_schema.CardError as exc:
-            raise ModelError(f"model card {exc}") from None
+            raise ModelsBroken(f"model card {exc}") from None
         files = doc.files
         split = doc.mlp_split
         fusion = doc.fusion.file if doc.fusion else None
@@ -213,7 +222,7 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
         mlps = [f for f in files if f.endswith("-mlp.onnx")]
         is_fusion = doc.architecture == card_schema.FUSION_ARCHITECTURE
         if not feats and not is_fusion:
-            raise ModelError(f"model card {path.name}: it lists no feature graph")
+            raise ModelsBroken(f"model card {path.name}: it lists no feature graph")
         loaded = ModelCard(
             name=doc.name,
             architecture=doc.architecture or doc.name,
@@ -230,12 +239,12 @@ def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
         )
         offered = [*loaded.similarities, *loaded.moved]
         if doc.default_similarity is not None and doc.default_similarity not in offered:
-            raise ModelError(
+            raise ModelsBroken(
                 f"model card {path.name}: default_similarity {doc.default_similarity!r} is not a similarity "
                 f"it ships ({', '.join(loaded.similarities)})"
             )
         if clash := sorted(set(loaded.moved) & set(loaded.similarities)):
-            raise ModelError(f"model card {path.name}: similarity {clash[0]} is both shipped and moved")
+            raise ModelsBroken(f"model card {path.name}: similarity {clash[0]} is both shipped and moved")
         out[doc.name] = loaded
     return out
 
@@ -249,10 +258,10 @@ def verify(card: ModelCard) -> None:
     """Check every graph of the card against its SHA-256; raise ModelError on any mismatch."""
     for path in card.graphs():
         if not path.is_file():
-            raise ModelError(f"model {card.name!r}: file {path.name} is missing")
+            raise ModelsBroken(f"model {card.name!r}: file {path.name} is missing")
         st = path.stat()
         if not _verified(str(path), st.st_size, st.st_mtime, card.sha256[path.name]):
-            raise ModelError(
+            raise ModelsBroken(
                 f"model {card.name!r}: {path.name} does not match the SHA-256 of its card; refusing to load it"
             )
 

@@ -188,7 +188,7 @@ def match_sync(request: dict, max_pixels: int) -> dict:
     try:
         return {"ok": True, "meta": run_match(MatchRequest.model_validate(request), max_pixels=max_pixels)}
     except Exception as exc:
-        failure = describe(exc)
+        failure = describe(exc, {f: request.get(f) for f in ("left", "right", "left_mask", "right_mask")})
         if failure.kind == FailureKind.INTERNAL:
             log.exception("synchronous match failed")
-        return {"ok": False, "kind": failure.kind.value, "message": failure.message}
+        return {"ok": False, "kind": failure.kind.value, "message": failure.message, "field": failure.field}

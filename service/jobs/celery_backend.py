@@ -99,7 +99,9 @@ class CeleryBackend(JobBackend):
         if not isinstance(answer, dict):
             raise TaskFailed(FailureKind.DIED, f"the worker answered {answer!r}")
         if not answer.get("ok"):
-            raise TaskFailed(answer.get("kind", FailureKind.INTERNAL), answer.get("message", "failed"))
+            raise TaskFailed(
+                answer.get("kind", FailureKind.INTERNAL), answer.get("message", "failed"), answer.get("field")
+            )
         return answer["meta"]
 
     # -- health -------------------------------------------------------------

@@ -61,6 +61,8 @@ class Failed:
     task: str
     kind: FailureKind
     message: str
+    #: the request field at fault, for an input failure that names one
+    field: str | None = None
 
 
 WorkerMessage = Ready | Broken | Progress | Done | Failed

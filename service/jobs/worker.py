@@ -99,9 +99,10 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
             log.info("match done", extra={"task": tid, "seconds": meta["timings_s"].get("total")})
             conn.send(Done(tid, meta))
         except Exception as exc:
-            failure = describe(exc)
+            files = {f: task.request.get(f) for f in ("left", "right", "left_mask", "right_mask")}
+            failure = describe(exc, files)
             if failure.kind == "internal":
                 log.exception("task failed")
-            conn.send(Failed(tid, failure.kind, failure.message))
+            conn.send(Failed(tid, failure.kind, failure.message, failure.field))
         finally:
             logs.job_id.reset(token)

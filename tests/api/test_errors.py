@@ -315,3 +315,24 @@ def test_results_before_success(server, slow_pair, blobs):
         assert body["job_status"] in ("accepted", "running")
         problem(c.get(f"/v1/jobs/{jid}/results/passwd"), 404, "name")
         c.delete(f"/v1/jobs/{jid}")
+
+
+def test_a_model_damaged_after_start_is_the_servers_fault(tmp_path, blobs):
+    """A graph that no longer matches its card is a fault of the installation: 500 problem+json
+    without Retry-After, never the client's 422 (before 2026-12-25: 422 on the model field)."""
+    import shutil
+
+    from service.inference import registry
+
+    models = tmp_path / "models"
+    shutil.copytree(registry.models_dir(), models, ignore=shutil.ignore_patterns("__pycache__", "*.py"))
+    srv = Server(tmp_path / "data", models_dir=models).start()
+    try:
+        graph = models / "msaff.onnx"
+        graph.write_bytes(graph.read_bytes()[:-1] + b"\0")
+        form = {**FORM, "model": "msaff", "similarity": "cosine"}
+        r = post_match(srv, {"left": blobs["left"], "right": blobs["right"]}, form)
+        body = problem(r, 500)
+        assert "retry-after" not in r.headers and str(models) not in r.text and body.get("field") is None
+    finally:
+        srv.stop()

@@ -110,3 +110,29 @@ def test_retry_after_is_the_time_one_slot_takes_to_free():
     assert retry_after([1.1] * 40, 1) == 2 and retry_after([9.0] + [1.0] * 10, 1) == 1
     assert retry_after([4.0] * 5, 2) == 2 and retry_after([0.2], 4) == 1
     assert retry_after([], 1) == int(FIRST_TASK_S)
+
+
+def test_an_input_failure_crosses_the_worker_boundary_with_its_field(pool, small_pair, tmp_path):
+    """The worker sends the faulty field with the failure (before 2026-12-25 the API parsed it
+    back out of the message text); an input failure is ``input``, never ``internal``."""
+    task = _task(small_pair, tmp_path / "o", disp_min=-12, disp_max=16)
+    task.request.update(model="msaff", similarity="cosine", learned_levels=[0, 9])
+    with pytest.raises(TaskFailed) as info:
+        pool.submit(task).result(timeout=120)
+    assert info.value.kind == FailureKind.INPUT and info.value.field == "learned_levels", str(info.value)
+    assert "learned level 9" in str(info.value)
+    _ready(pool)
+
+
+def test_a_broken_installation_is_a_config_failure_not_the_clients():
+    """A models folder, card or graph that is missing or damaged is the server's fault: kind
+    ``config`` (HTTP 500, CLI exit 2), not the client's ``input`` (422)."""
+    from service.core.failures import describe
+    from service.core.request import RequestError
+    from service.inference.registry import ModelError, ModelsBroken
+
+    broken = describe(ModelsBroken("model 'msaff': msaff.onnx does not match the SHA-256 of its card"))
+    assert broken.kind == FailureKind.CONFIG and broken.exit_code == 2 and broken.field is None
+    unknown = describe(ModelError("unknown model 'nope'; available: ncc"))
+    assert (unknown.kind, unknown.field) == (FailureKind.INPUT, "model")
+    assert describe(RequestError.one("p2", "p2 'inf' is not a finite number")).field == "p2"

@@ -16,6 +16,7 @@ from starlette.concurrency import run_in_threadpool
 from service.api import deps, inputs
 from service.api.problems import Problem
 from service.api.schemas import PROBLEM_RESPONSES
+from service.core.failures import FailureKind
 from service.core.request import MatchParams
 from service.core.settings import Settings
 from service.errors import with_field_names
@@ -111,9 +112,14 @@ async def match_now(
         except TaskFailed as exc:
             backend.metrics.task_done("sync", "failed", None)
             message = with_field_names(str(exc), paths)
-            if exc.kind == "input":
-                field = next((f for f in paths if message.startswith(f + ":")), None)
-                raise Problem(422, message, field=field, slug="invalid-input") from None
+            if exc.kind == FailureKind.INPUT:  # the worker names the field: nothing is parsed
+                raise Problem(422, message, field=exc.field, slug="invalid-input") from None
+            if exc.kind in (FailureKind.INTERNAL, FailureKind.CONFIG):  # deterministic: a retry will not help
+                log.error("synchronous match failed: %s", message)
+                raise Problem(
+                    500, "the match failed on a fault of the service; it is logged", slug=str(exc.kind)
+                ) from None
+            # the worker died, the server is stopping, or it ran out of memory: may pass on retry
             raise Problem(
                 503, f"the match could not run: {message}", slug="worker-failure", headers={"Retry-After": "5"}
             ) from None
