@@ -579,8 +579,18 @@ def _wta(
     return vol, d, has, kept
 
 
+#: the share of a level cut into strips that its progress gives the upward pass, which computes
+#: the costs the strips then read back (kept on disk), and within that pass the share of the
+#: fused cost's planning scans: roughly their times on the 1024^2 aerial pair
+UPWARD_SHARE, PLAN_SHARE = 0.6, 0.3
+
+
 def _upward_states(
-    view: _View, strips: list[tuple[int, int, int, int]], config: MatchConfig, timings: dict[str, float]
+    view: _View,
+    strips: list[tuple[int, int, int, int]],
+    config: MatchConfig,
+    timings: dict[str, float],
+    report: Progress | None = None,
 ) -> tuple[SeamStore, SeamStore]:
     """The upward paths' state at the row below each strip (``e1``), from one upward scan over
     the level's strip cores, bottom first, as far up as the highest such row: what each strip's
@@ -589,14 +599,18 @@ def _upward_states(
     budget in memory (half for each view), the rest waits on disk. The cost blocks computed
     here are kept for the strips that read them (``_cost_cache``); those that do not fit are
     computed again there. The view's cost is told the rows it will be asked for first
-    (``plan_rows``: the cores here, then the strips with their margins). Returns (the
-    states, the cost blocks)."""
+    (``plan_rows``: the cores here, then the strips with their margins). ``report`` (fraction
+    of this pass, stage) hears of its progress, the planning's and each strip's steps. Returns
+    (the states, the cost blocks)."""
     want = {e1 for *_, e1 in strips if e1 < view.guide.shape[0]}
     other = view.other if view.penalties.edges else None
     budget = config.memory_budget_mb * 2**20 / 2
     t = time.perf_counter()
     cores = [slice(r0, r1) for r0, r1, _, _ in strips]
     requests = cores + [slice(e0, e1) for *_, e0, e1 in strips]
+    if report is not None:
+        report(0.0, "planning the strips")
+        view.cost.on_step = lambda f, stage: report(PLAN_SHARE * f, f"planning the strips: {stage}")
     view.cost.plan_rows(view.lo, view.hi, requests, cores, budget, _cache_disk_bytes(config))
     timings["cost"] += time.perf_counter() - t
     states = SeamStore(budget)
@@ -604,8 +618,16 @@ def _upward_states(
     reads = Counter(r for *_, e0, e1 in strips for r in range(e0, e1, ROW_BLOCK))
     state = None
     highest = min(want, default=view.guide.shape[0])
-    for r0, r1, _, _ in strips[::-1]:
+    for done, (r0, r1, _, _) in enumerate(strips[::-1]):
         rows = slice(r0, r1)
+        if report is not None:
+
+            def step(f: float, stage: str, done: int = done, r0: int = r0, r1: int = r1) -> None:
+                share = PLAN_SHARE + (1 - PLAN_SHARE) * (done + f) / len(strips)
+                report(share, f"rows {r0}-{r1}: {stage}")
+
+            view.cost.on_step = step
+            step(0.0, "costs")
         blocks = _cost_blocks(view, rows, timings)
         t = time.perf_counter()
         mine = {r for r in want if r0 <= r < r1}
@@ -629,6 +651,7 @@ def _upward_states(
         t = time.perf_counter()
         keep_blocks(costs, blocks, r0, reads=reads.__getitem__)
         timings["cost"] += time.perf_counter() - t
+    view.cost.on_step = None
     return states, costs
 
 
@@ -726,16 +749,24 @@ def _match_level(
     t_left: dict[str, float] = defaultdict(float)
     t_right: dict[str, float] = defaultdict(float)
     up = ((SeamStore(0), SeamStore(0)), (SeamStore(0), SeamStore(0)))
+    strips_progress = progress
     if len(strips) > 1:  # SGM's paths cross the strips as one pass over the level would
+
+        def up_step(f: float, stage: str) -> None:
+            progress(UPWARD_SHARE * f, f"upward pass, {stage}")
+
         up = _both(
             threads,
-            partial(_upward_states, left, strips, config, t_left),
+            partial(_upward_states, left, strips, config, t_left, up_step),  # one view reports
             partial(_upward_states, right, strips, config, t_right),
             config.kernels,
         )
-        progress(0.0, "upward paths")
+
+        def strips_progress(f: float, stage: str) -> None:
+            progress(UPWARD_SHARE + (1 - UPWARD_SHARE) * f, stage)
+
     try:
-        return _match_strips(views, strips, up, config, timings, t_left, t_right, progress, last, threads)
+        return _match_strips(views, strips, up, config, timings, t_left, t_right, strips_progress, last, threads)
     finally:
         for stores in up:
             for store in stores:
@@ -810,6 +841,11 @@ def _match_strips(
             state = up[side][0].pop(e1)
             if state is not None:
                 enter[side][-1] = state
+
+        def step(f: float, stage: str, r0: int = r0, r1: int = r1) -> None:
+            progress((r0 + 0.9 * (r1 - r0) * f) / h, f"rows {r0}-{r1} of {h}: {stage}")
+
+        left.cost.on_step = step  # one view reports: the other runs the same steps beside it
         (vol, d, has, kept_l), (vol_r, dm, has_m, kept_r) = _both(
             threads,
             partial(_wta, left, ext, config, t_left, enter[0], keep, up[0][1]),
@@ -821,6 +857,7 @@ def _match_strips(
             for key, v in part.items():
                 timings[key] += v
             part.clear()
+        left.cost.on_step = None
         progress((r0 + 0.9 * (r1 - r0)) / h, f"rows {r0}-{r1} of {h}: both views matched")
         t = time.perf_counter()
         dr, has_r = dm[:, ::-1], has_m[:, ::-1]

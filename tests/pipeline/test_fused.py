@@ -691,3 +691,25 @@ def test_a_strip_of_the_fused_cost_holds_what_its_memory_model_counts(card, monk
     model = cells * per_cell + pixels * (per_pixel + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel)
     assert sum(b.cost.size for b in blocks) == cells
     assert 0.6 * model < peak <= model, (peak, model, peak / cells)
+
+
+def test_progress_moves_inside_the_fused_cost_and_the_upward_pass():
+    """A fused level cut into strips reports its planning, the upward pass and the fused cost's
+    steps (volumes, aggregations, statistics, classifier runs), in order and never backwards;
+    before 2026-12-25 the progress of a 1024^2 default match sat still for most of its level."""
+    from service.pipeline.matcher import MatchConfig, match
+
+    left = _texture(96, 160, seed=7)
+    right = np.roll(left, -3, axis=1)
+    seen: list[tuple[float, str]] = []
+    config = MatchConfig(model="fusion", similarity="fused", learned_levels=(0,), levels=1, memory_budget_mb=0.5)
+    r = match(left, right, -6, 10, config=config, progress=lambda f, stage: seen.append((f, stage)))
+    assert r.levels[0].strips > 1
+    fractions = [f for f, _ in seen]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    stages = [s for _, s in seen]
+    assert any("upward pass, planning the strips" in s for s in stages)
+    assert any("upward pass, rows" in s and "fused cost: classifier" in s for s in stages)
+    assert any("fused cost: sgm-census5 aggregation" in s for s in stages)
+    assert any("both views matched" in s for s in stages) and stages[-1] == "done"
+    assert len(set(fractions)) > 10

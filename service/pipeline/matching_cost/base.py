@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 import numpy as np
 
@@ -24,6 +25,14 @@ class MatchingCost(ABC):
     #: the kernels of any SGM the cost runs itself (``service.pipeline.kernels``; None: the
     #: default there); the matcher sets the run's
     kernels: str | None = None
+    #: told (fraction 0..1 of the rows asked for, step name) as a long ``volume`` goes, so that
+    #: progress moves inside it; the matcher sets it for one view while a strip runs
+    on_step: Callable[[float, str], None] | None = None
+
+    def step(self, fraction: float, name: str) -> None:
+        """Report a step of the current ``volume`` to ``on_step``, when set."""
+        if self.on_step is not None:
+            self.on_step(min(1.0, max(0.0, fraction)), name)
 
     @property
     def feature_seconds(self) -> float:

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
 
+from service.inference import card as card_schema
 from service.inference import sessions
 from service.inference.registry import ModelCard, ModelError, no_feature_graph
 from service.pipeline.kernels import compiled
@@ -91,6 +92,10 @@ NLL_SCALE = np.float32(0.1)
 NLL_CLIP = np.float32(6.0)
 #: candidate cells per classifier call
 CELLS_PER_RUN = 1 << 18
+#: the shares of a strip's fused cost that its progress gives the base volumes and their
+#: aggregations (up to BASE_SHARE), the per-pixel statistics (up to STATS_SHARE) and the
+#: classifier's runs (the rest): roughly their times (``python -m benchmarks.fused_stages``)
+BASE_SHARE, STATS_SHARE = 0.55, 0.65
 #: bytes per cell one view's fused cost holds besides its base volumes, at the peak of its work:
 #: an aggregated input's source blocks, sums and horizontal copies, or the candidate mask, a
 #: masked copy of a cost and the fused volume (``strip_bytes_of``; ``python -m
@@ -659,12 +664,18 @@ class FusedCost(MatchingCost):
         vols = []
         offset, band = banded_layout(lo, hi)
         banded = compiled(self.kernels)  # the kernels write and aggregate the banded layout
+        names = card_schema.fusion_experts(self.spec.as_card())
+        steps, done = len(self.raw_costs) + len(todo), 0
         for i, c in enumerate(self.raw_costs):
+            self.step(BASE_SHARE * done / steps, f"fused cost: {names[i]} volume")
             blocks = None if banded else c.blocks(rows, lo, hi)
             vol = c.volume(rows, lo, hi) if blocks is None else BandedVolume.from_blocks(blocks, lo, hi, self.kernels)
+            done += 1
             for j, (source, pen) in enumerate(todo):
                 if source == i:
+                    self.step(BASE_SHARE * done / steps, f"fused cost: {names[len(self.raw_costs) + j]} aggregation")
                     agg[j] = self._aggregate(j, blocks, vol, hi, pen, rows)
+                    done += 1
             vols.append(vol)
             del blocks
         cos = self.learned.volume(rows, lo, hi) if self.learned is not None else None
@@ -707,6 +718,7 @@ class FusedCost(MatchingCost):
         vols, offset = self.base_volumes(rows, lo, hi)
         n, w, k = vols[0].shape
         first, stop = (0, n) if core is None else (core.start, core.stop)
+        self.step(BASE_SHARE, "fused cost: per-pixel statistics")
         stats = pixel_stats(vols, offset, self.spec.range_window, self.kernels, hi)
         step = max(1, CELLS_PER_RUN // max(1, w * k))
         ctx, redge = self.context[rows], self.right_edge[rows]
@@ -714,6 +726,7 @@ class FusedCost(MatchingCost):
         seen = self._right_winners(rows, lo, hi) if spec.cross_check else None
         for a in range(first, stop, step):
             b = min(stop, a + step)
+            self.step(STATS_SHARE + (1 - STATS_SHARE) * (a - first) / max(1, stop - first), "fused cost: classifier")
             part = slice(a, b)
             x, valid, kept = cell_inputs(vols, stats, ctx, offset, redge, part, spec.prune_costs, spec.prune, seen)
             yield a - first, b - first, x, valid, kept
