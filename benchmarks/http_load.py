@@ -1,7 +1,7 @@
 """HTTP service throughput and latency for small pairs at 1, 4 and 16 concurrent clients,
 the overhead of HTTP against the command line on the same pair, and peak memory.
 
-Run: ``python -m benchmarks.http_load [--size 256] [--workers N]``. It starts a real
+Run: ``python -m benchmarks.http_load [--size 256] [--workers N] [--clients 1 4 16]``. It starts a real
 ``deepsim serve`` (shipped defaults unless --workers is given) on a loopback port.
 Clients that get 429 wait for Retry-After (at most 1 s) and retry: those count as retries.
 """
@@ -38,6 +38,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, help="worker processes (default: the service's default)")
     ap.add_argument("--requests", type=int, default=48, help="requests per concurrency level")
     ap.add_argument("--model", default="ncc")
+    ap.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16], help="concurrency levels (default 1 4 16)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="deepsim-http-"))
     left, right = random_dot_scene(args.size, seed=7).as_uint(8)
@@ -112,7 +113,7 @@ def main() -> None:
             f"command: {statistics.median(cli) * 1000:.0f} ms (includes interpreter start)"
         )
         print(f"{'clients':>7} {'req/s':>7} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'429s':>5}")
-        for clients in (1, 4, 16):
+        for clients in args.clients:
             lat: list[float] = []
             retries = [0]
             lock = threading.Lock()
