@@ -16,7 +16,15 @@ import numpy as np
 
 from service import __version__
 from service.core import allocator
-from service.core.request import Label, MatchParams, MatchRequest, RequestError, check_range, default_range
+from service.core.request import (
+    FILE_FIELDS,
+    Label,
+    MatchParams,
+    MatchRequest,
+    RequestError,
+    check_range,
+    default_range,
+)
 from service.core.settings import get_settings
 from service.inference import registry
 from service.io import images, outputs, preview
@@ -35,9 +43,6 @@ __all__ = [
     "resolve_range",
     "run_match",
 ]
-
-#: the request's input files, as the metadata lists them
-INPUT_FIELDS = ("left", "right", "left_mask", "right_mask")
 
 SIGN_CONVENTION = (
     "left pixel (x, y) matches right pixel (x - d, y), as Middlebury and OpenCV; "
@@ -255,7 +260,7 @@ def metadata(
     valid = np.isfinite(result.disparity)
     # a served request shows its inputs as the client named them, and no server path or host
     shown = req.shown if req.shown is not None else {}
-    files = {f: shown.get(f) if req.shown is not None else getattr(req, f) for f in INPUT_FIELDS}
+    files = {f: shown.get(f) if req.shown is not None else getattr(req, f) for f in FILE_FIELDS}
     return {
         "deepsim_version": __version__,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

@@ -16,12 +16,13 @@ from pydantic import ConfigDict
 
 from service.api.problems import Problem
 from service.core import request
+from service.core.failures import FailureKind, describe
 from service.core.request import MatchParams, MatchRequest, RequestError
 from service.errors import InputError, with_field_names
 from service.io import gdal, images
 from service.run import resolve
 
-IMAGE_FIELDS = ("left", "right", "left_mask", "right_mask")
+IMAGE_FIELDS = request.FILE_FIELDS
 _MAGIC = (
     (b"II*\x00", ".tif"),
     (b"MM\x00*", ".tif"),
@@ -75,10 +76,11 @@ async def match_params(request: Request, form: Annotated[FormParams, Form()]) ->
     try:
         resolved = resolve(params)
     except InputError as exc:
-        if getattr(exc, "server_side", False):  # the models folder or a card is broken: ours, not the client's
+        failure = describe(exc)
+        if failure.kind == FailureKind.CONFIG:  # the models folder or a card is broken: ours, not the client's
             log.error("the models cannot be read: %s", exc)
             raise Problem(500, "the service's models cannot be read; it is logged", slug="models-broken") from None
-        raise Problem(422, str(exc), field=getattr(exc, "field", None)) from None
+        raise Problem(422, failure.message, field=failure.field) from None
     if resolved.deprecated:
         log.warning("deprecated spelling: %s", resolved.deprecated)
     # what runs: ncc has no learned similarity, so its jobs record none

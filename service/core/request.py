@@ -166,6 +166,10 @@ class MatchParams(BaseModel):
         return out
 
 
+#: a request's image files: the pair and its optional masks (form fields, manifest columns)
+FILE_FIELDS = ("left", "right", "left_mask", "right_mask")
+
+
 class MatchRequest(MatchParams):
     """A pair of image files, its optional validity masks (non-zero = valid), the output folder
     and the match parameters."""

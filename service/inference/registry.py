@@ -80,6 +80,11 @@ class ModelCard:
             return ["fused"]
         return ["cosine"] + (["mlp"] if self.mlp else []) + (["fused"] if self.fusion else [])
 
+    @property
+    def runs_by_similarity(self) -> dict[str, dict[str, list[str]]]:
+        """``runs`` (at fp32) of every similarity the model offers."""
+        return {sim: self.runs(sim) for sim in self.similarities}
+
     def runs(self, similarity: str, precision: str = "fp32") -> dict[str, list[str]]:
         """What a match with ``similarity`` runs at the learned levels: ``costs`` (the fused
         experts, the cosine or the MLP) and ``networks`` (the ONNX graphs, with their role)."""
@@ -321,7 +326,7 @@ def report(directory: str | Path | None = None) -> dict:
                 "architecture": card.architecture,
                 "similarities": card.similarities,
                 "precisions": card.precisions,
-                "runs": {sim: card.runs(sim) for sim in card.similarities},
+                "runs": card.runs_by_similarity,
                 "moved": card.moved,
                 "ok": all(f["ok"] for f in files),
                 "files": files,

@@ -182,13 +182,13 @@ def run_job(self, job_id: str) -> None:
 def match_sync(request: dict, max_pixels: int) -> dict:
     """A synchronous match for POST /v1/match; the answer goes back through the result backend."""
     from service.core.failures import FailureKind, describe
-    from service.core.request import MatchRequest
+    from service.core.request import FILE_FIELDS, MatchRequest
     from service.run import run_match
 
     try:
         return {"ok": True, "meta": run_match(MatchRequest.model_validate(request), max_pixels=max_pixels)}
     except Exception as exc:
-        failure = describe(exc, {f: request.get(f) for f in ("left", "right", "left_mask", "right_mask")})
+        failure = describe(exc, {f: request.get(f) for f in FILE_FIELDS})
         if failure.kind == FailureKind.INTERNAL:
             log.exception("synchronous match failed")
         return {"ok": False, "kind": failure.kind.value, "message": failure.message, "field": failure.field}

@@ -46,7 +46,7 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
     logs.configure(log_level)
     log = logging.getLogger("deepsim.worker")
     from service.core.failures import describe
-    from service.core.request import MatchRequest
+    from service.core.request import FILE_FIELDS, MatchRequest
     from service.inference import registry, sessions
     from service.io.bundle import write_zip
     from service.jobs.protocol import Broken, Done, Failed, Progress, Ready, TaskMessage
@@ -99,8 +99,7 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
             log.info("match done", extra={"task": tid, "seconds": meta["timings_s"].get("total")})
             conn.send(Done(tid, meta))
         except Exception as exc:
-            files = {f: task.request.get(f) for f in ("left", "right", "left_mask", "right_mask")}
-            failure = describe(exc, files)
+            failure = describe(exc, {f: task.request.get(f) for f in FILE_FIELDS})
             if failure.kind == "internal":
                 log.exception("task failed")
             conn.send(Failed(tid, failure.kind, failure.message, failure.field))

@@ -265,18 +265,7 @@ def match(
         raise InputError("the left image has no valid pixel (all nodata)")
     if not rv.any():
         raise InputError("the right image has no valid pixel (all nodata)")
-    learned = learned_level_set(config)
-    matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
-    plan = pyramid.plan_levels(
-        shape,
-        disp_min,
-        disp_max,
-        matchers,
-        config.levels,
-        config.max_coarse_range,
-        config.min_coarse_size,
-        asked_learned_levels(config),
-    )
+    plan = level_plan(config, shape, disp_min, disp_max)
     timings: dict[str, float] = defaultdict(float)
     t0 = time.perf_counter()
     top = plan[0].index
@@ -364,10 +353,23 @@ def match(
     return MatchResult(disp, sim, occ.view(np.uint8), mism, plan, dict(timings), kernels)
 
 
-def asked_learned_levels(config: MatchConfig) -> tuple[int, ...] | None:
-    """The learned levels the configuration names (None for NCC, or for the paper's split,
-    which applies to whatever levels the pyramid has): each must be a level of the plan."""
-    return config.learned_levels if config.model != "ncc" else None
+def level_plan(config: MatchConfig, shape: tuple[int, int], disp_min: int, disp_max: int) -> list[pyramid.Level]:
+    """The pyramid levels of a match (coarsest first), each with its matcher: the model at the
+    learned levels, NCC elsewhere. Learned levels the configuration names (not the paper's
+    split, which applies to whatever levels there are) must be levels of the plan
+    (RequestError). What ``match`` runs and ``memory.estimate`` counts."""
+    learned = learned_level_set(config)
+    matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
+    return pyramid.plan_levels(
+        shape,
+        disp_min,
+        disp_max,
+        matchers,
+        config.levels,
+        config.max_coarse_range,
+        config.min_coarse_size,
+        config.learned_levels if config.model != "ncc" else None,
+    )
 
 
 def learned_level_set(config: MatchConfig) -> set[int]:

@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.pipeline import pyramid
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 
 #: interpreter, NumPy, SciPy, onnxruntime and the image libraries, loaded (MiB)
@@ -109,8 +108,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     """The estimate for a pair of ``shape`` (H, W) and range [disp_min, disp_max] under
     ``config`` (a ``MatchConfig``; its model, similarity and learned levels resolved)."""
     from service.pipeline.matcher import (
-        asked_learned_levels,
-        learned_level_set,
+        level_plan,
         plan_strips,
         seam_bytes,
         strip_bytes,
@@ -118,18 +116,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     )
     from service.pipeline.seams import SEAM_SHARE
 
-    learned = learned_level_set(config)
-    matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
-    plan = pyramid.plan_levels(
-        shape,
-        disp_min,
-        disp_max,
-        matchers,
-        config.levels,
-        config.max_coarse_range,
-        config.min_coarse_size,
-        asked_learned_levels(config),
-    )
+    plan = level_plan(config, shape, disp_min, disp_max)
     h0, w0 = shape
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
     fusion = _fusion_spec(config)

@@ -34,7 +34,7 @@ def list_models() -> ModelList:
                 precisions=card.precisions,
                 sha256=card.sha256,
                 metadata=card.metadata,
-                runs={sim: card.runs(sim) for sim in card.similarities},
+                runs=card.runs_by_similarity,
                 moved=card.moved,
             )
         )
