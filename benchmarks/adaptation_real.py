@@ -21,7 +21,8 @@ from benchmarks.adaptation_shift import models_view
 from service.core.request import MatchParams
 from service.inference import registry
 from service.pipeline.matcher import match
-from service.run import config_for, read_pair
+from service.plan import config_for
+from service.run import read_pair
 
 #: disparity ranges: the aerial ones from the data's README (estimated there), ETH3D's guessed
 #: generously from the image widths (the README gives none)

@@ -31,10 +31,10 @@ def parse_spec(spec: str, base: MatchConfig | None = None) -> MatchConfig:
     ``ncc``, ``fusion`` (the default: the card's similarity and levels), ``fusion:0`` (learned at
     full resolution only; levels comma-separated, ``paper`` for the paper's split 0,1,2),
     ``msaff/cosine``, ``msaff/cosine@int8:paper``, ``msaff/mlp+split`` (the MLP through its split
-    graphs). The model is resolved as a request's is (``service.run.resolve``), so an old
+    graphs). The model is resolved as a request's is (``service.plan.resolve``), so an old
     spelling (``msaff/fused:0``) runs the model it moved to."""
     from service.core.request import MatchParams
-    from service.run import resolve
+    from service.plan import resolve
 
     rest, _, levels = spec.partition(":")
     rest, _, precision = rest.partition("@")

@@ -11,10 +11,9 @@ from contextlib import contextmanager
 from service import __version__
 from service.client.manifest import COLUMNS
 from service.core.failures import FailureKind, describe
-from service.core.request import MatchParams, MatchRequest, cli_flag
+from service.core.request import FILE_FIELDS, MatchParams, MatchRequest, cli_flag
 from service.errors import InputError
 from service.pipeline.matcher import MatchConfig
-from service.run import estimate_match, resolve, run_match
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -325,17 +324,24 @@ def main(argv: list[str] | None = None) -> int:
             ),
             label=cli_flag,
         )
-        if deprecated := resolve(req).deprecated:
-            print(f"deepsim: warning: {deprecated}", file=sys.stderr)
         budgets = {"memory_budget_mb": args.memory_mb, "cost_cache_mb": args.cache_disk_mb, "kernels": args.kernels}
         base = MatchConfig(**{k: v for k, v in budgets.items() if v is not None})
+        from service.plan import plan_files
+
+        plan = plan_files(req, {f: getattr(req, f) for f in FILE_FIELDS}, base=base, label=cli_flag)
+        if plan.deprecated:
+            print(f"deepsim: warning: {plan.deprecated}", file=sys.stderr)
+        for name, why in plan.ignored.items():
+            print(f"deepsim: warning: {cli_flag(name)} is ignored: {why}", file=sys.stderr)
         if args.estimate:
             import json
 
-            print(json.dumps(estimate_match(req, base, label=cli_flag)))
+            print(json.dumps(plan.estimate))
             return 0
+        from service.run import run_match
+
         with _progress_bar(args.quiet) as show:
-            meta = run_match(req, base, show, label=cli_flag)
+            meta = run_match(req, base, show, label=cli_flag, plan=plan)
         if not args.quiet:
             t = meta["timings_s"]["total"]
             print(f"wrote {args.out} ({meta['inputs']['size']['width']}x{meta['inputs']['size']['height']}, {t:.2f} s)")

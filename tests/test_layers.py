@@ -17,11 +17,12 @@ ALLOWED = {
     "inference": {"errors", "core"},
     "pipeline": {"errors", "core", "inference", "io"},
     "synthetic": {"errors", "core"},
-    "run": {"errors", "core", "inference", "io", "pipeline", "__init__"},
-    "jobs": {"errors", "core", "inference", "io", "pipeline", "run"},
-    "api": {"errors", "core", "inference", "io", "pipeline", "run", "jobs", "__init__"},
+    "plan": {"errors", "core", "inference", "io", "pipeline"},
+    "run": {"errors", "core", "inference", "io", "pipeline", "plan", "__init__"},
+    "jobs": {"errors", "core", "inference", "io", "pipeline", "plan", "run"},
+    "api": {"errors", "core", "inference", "io", "pipeline", "plan", "run", "jobs", "__init__"},
     "client": {"errors", "core"},
-    "cli": {"errors", "core", "inference", "io", "pipeline", "run", "jobs", "api", "client", "__init__"},
+    "cli": {"errors", "core", "inference", "io", "pipeline", "plan", "run", "jobs", "api", "client", "__init__"},
     "__init__": set(),
 }
 

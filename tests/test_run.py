@@ -1,4 +1,5 @@
-"""service.run: the request resolved against the cards into a MatchConfig, and applied as given."""
+"""service.plan and service.run: the request resolved against the cards into a MatchConfig, and
+applied as given."""
 
 import dataclasses
 import json
@@ -11,7 +12,13 @@ import pytest
 from service.core.request import MatchParams, MatchRequest, RequestError
 from service.pipeline.matcher import NCC_PENALTIES, MatchConfig, _penalties
 from service.pipeline.matching_cost import ZeroMeanNCC
-from service.run import config_for, resolve, resolve_model, run_match
+from service.plan import config_for, resolve
+from service.run import run_match
+
+
+def resolve_model(params: MatchParams):
+    r = resolve(params)
+    return r.model, r.similarity, r.card
 
 
 def _models_copy(folder: Path, edit: Callable[[dict], None]) -> Path:

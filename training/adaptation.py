@@ -46,7 +46,8 @@ from service.client import manifest as manifest_io
 from service.inference import card as card_schema
 from service.inference import registry
 from service.pipeline.matcher import match
-from service.run import config_for, read_pair, resolve_range
+from service.plan import config_for, disparity_range
+from service.run import read_pair
 from training.data import pseudo
 from training.data.sample import StereoSample
 
@@ -126,7 +127,7 @@ def pseudo_labels(
     """The pair of ``row`` with its pseudo-labels (NaN where no label) and their statistics."""
     t0 = time.perf_counter()
     pair = read_pair(row.left, row.right, row.left_mask, row.right_mask)
-    lo, hi = resolve_range(pair.left.shape[1], row.params.disp_min, row.params.disp_max)
+    lo, hi = disparity_range(pair.left.shape[1], row.params.disp_min, row.params.disp_max)
     learned = config_for(row.params.model_copy(update={"model": base, "similarity": similarity}))
     ncc = config_for(row.params.model_copy(update={"model": "ncc"}))
     a = match(pair.left_grey, pair.right_grey, lo, hi, pair.left_valid, pair.right_valid, learned)

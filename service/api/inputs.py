@@ -1,6 +1,6 @@
 """Request inputs shared by /v1/match and /v1/jobs: form parameters, uploads saved to disk while
-hashing them, path inputs confined to the data root, and the header-only checks made before
-any work is queued."""
+hashing them, path inputs confined to the data root, and the plan step made before any work is
+queued."""
 
 from __future__ import annotations
 
@@ -17,10 +17,12 @@ from pydantic import ConfigDict
 from service.api.problems import Problem
 from service.core import request
 from service.core.failures import FailureKind, describe
-from service.core.request import MatchParams, MatchRequest, RequestError
+from service.core.refusals import Refused
+from service.core.request import MatchParams, MatchRequest
+from service.core.settings import Settings
 from service.errors import InputError, with_field_names
-from service.io import gdal, images
-from service.run import resolve
+from service.io import gdal
+from service.plan import Limits, MatchPlan, plan_files
 
 IMAGE_FIELDS = request.FILE_FIELDS
 _MAGIC = (
@@ -66,54 +68,39 @@ def check_form_fields(fields: Iterable[str], known: Iterable[str]) -> None:
 
 
 async def match_params(request: Request, form: Annotated[FormParams, Form()]) -> MatchParams:
-    """The form's match parameters (checked by the request schema; a bad field answers 422 through
-    the validation handler), resolved against the model cards: a model, similarity or precision
-    left out takes the cards' defaults. The range is checked again once the image width is known.
-    A field the form does not take, or one given twice, is refused (``check_form_fields``)."""
+    """The form's match parameters, read by the request schema (a bad field answers 422 through
+    the validation handler). A field the form does not take, or one given twice, is refused
+    (``check_form_fields``); the rest is the plan step's (``plan_match``)."""
     raw = await request.form()  # parsed already for ``form``; starlette keeps it
     check_form_fields([k for k, _ in raw.multi_items()], (*MatchParams.model_fields, *FORM_FIELDS))
-    params = MatchParams.model_validate(form.model_dump())
+    return MatchParams.model_validate(form.model_dump())
+
+
+def plan_match(params: MatchParams, paths: dict[str, Path], settings: Settings, limits: Limits) -> MatchPlan:
+    """The plan step (``service.plan``) on the saved inputs: a refusal answers its status
+    (422, 413) as problem+json with its code as the slug, and names no server path; a broken
+    models folder is the server's fault (500), never the client's 422."""
     try:
-        resolved = resolve(params)
+        plan = plan_files(params, paths, settings=settings, limits=limits)
+    except Refused as exc:
+        raise Problem(
+            exc.status, with_field_names(str(exc), paths), field=exc.field, slug=exc.code, **exc.extra
+        ) from None
     except InputError as exc:
         failure = describe(exc)
-        if failure.kind == FailureKind.CONFIG:  # the models folder or a card is broken: ours, not the client's
+        if failure.kind == FailureKind.CONFIG:
             log.error("the models cannot be read: %s", exc)
             raise Problem(500, "the service's models cannot be read; it is logged", slug="models-broken") from None
-        raise Problem(422, failure.message, field=failure.field) from None
-    if resolved.deprecated:
-        log.warning("deprecated spelling: %s", resolved.deprecated)
-    # what runs: ncc has no learned similarity, so its jobs record none
-    similarity = resolved.similarity if resolved.card is not None else None
-    return params.model_copy(update={"model": resolved.model, "similarity": similarity})
+        raise
+    if plan.deprecated:
+        log.warning("deprecated spelling: %s", plan.deprecated)
+    return plan
 
 
-def check_range(params: MatchParams, width: int) -> None:
-    if params.disp_min is not None and params.disp_max is not None:
-        try:
-            request.check_range(width, params.disp_min, params.disp_max)
-        except RequestError as exc:
-            raise Problem(422, str(exc), field=exc.field) from None
-
-
-def check_fits(params: MatchParams, shape: tuple[int, int], worker_memory_mb: float) -> dict:
-    """The job's pre-flight estimate (``service.pipeline.memory``); 413 with the estimate when it
-    cannot fit a worker's memory (``DEEPSIM_WORKER_MEMORY_MB``)."""
-    from service.run import estimate_for
-
-    try:
-        est = estimate_for(params, shape)
-    except RequestError as exc:  # the plan refused it (learned levels the pyramid has not)
-        raise Problem(422, str(exc), field=exc.field) from None
-    if est["peak_memory_mb"] > worker_memory_mb:
-        raise Problem(
-            413,
-            f"this match needs about {est['peak_memory_mb']:.0f} MiB, more than a worker may use "
-            f"({worker_memory_mb} MiB, DEEPSIM_WORKER_MEMORY_MB); narrow the disparity range or split the image",
-            slug="too-much-memory",
-            estimate=est,
-        )
-    return est
+def ran(params: MatchParams, plan: MatchPlan) -> MatchParams:
+    """``params`` with the model and similarity the plan runs (ncc: no similarity), as the job
+    and its workers keep them."""
+    return params.model_copy(update={"model": plan.model, "similarity": plan.similarity})
 
 
 def save_upload(upload: UploadFile, dest_stem: Path, field: str, hasher: hashlib._Hash) -> Path:
@@ -181,35 +168,6 @@ def resolve_path(root: Path | None, given: str, field: str) -> Path:
     if not p.is_file():
         raise Problem(422, f"{field}: {given!r} does not exist under the data root", field=field)
     return p
-
-
-def check_images(paths: dict[str, Path], max_pixels: int, too_big_hint: str = "") -> tuple[int, int]:
-    """Header-only checks: readable images, pixel limit, equal sizes. Returns (height, width)."""
-    shapes = {}
-    for field, path in paths.items():
-        try:
-            shapes[field] = images.probe(path, None)
-        except InputError as exc:
-            raise Problem(422, with_field_names(str(exc), {field: path}), field=field, slug="not-an-image") from None
-    h, w = shapes["left"]
-    for field in ("left", "right"):
-        fh, fw = shapes[field]
-        if fh * fw > max_pixels:
-            raise Problem(
-                413,
-                f"{field} is {fw}x{fh} ({fh * fw / 1e6:.1f} MP), over the limit of "
-                f"{max_pixels / 1e6:.1f} MP{too_big_hint}",
-                field=field,
-                slug="image-too-large",
-            )
-    if shapes["right"] != (h, w):
-        rh, rw = shapes["right"]
-        raise Problem(422, f"right is {rw}x{rh} but left is {w}x{h}; the pair must have one size", field="right")
-    for field in ("left_mask", "right_mask"):
-        if field in shapes and shapes[field] != (h, w):
-            mh, mw = shapes[field]
-            raise Problem(422, f"{field} is {mw}x{mh} but the images are {w}x{h}", field=field)
-    return h, w
 
 
 def shown_inputs(uploads: dict[str, UploadFile | None], given: dict[str, str | None]) -> dict[str, str]:

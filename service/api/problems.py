@@ -87,16 +87,17 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
-        errors = []
+        errors, codes = [], []
         for e in exc.errors():
             fe = field_error(e)
             errors.append({"field": fe.field or _field_name(tuple(e.get("loc", ()))), "reason": fe.message})
+            codes.append(fe.code)
         detail = "; ".join(e["reason"] for e in errors)
         return problem_response(
             422,
             detail,
             errors[0]["field"] if errors else None,
-            "invalid-field",
+            (codes[0] if codes else None) or "invalid-field",
             instance=request.url.path,
             errors=errors,
         )

@@ -29,6 +29,9 @@ class JobStatus(BaseModel):
     estimate: dict | None = Field(
         None, description="pre-flight estimate: peak_memory_mb, seconds (this service's CPUs), levels"
     )
+    ignored: dict[str, str] = Field(
+        default_factory=dict, description="request fields that change nothing for the chosen model, with why"
+    )
     links: list[Link] = []
 
 

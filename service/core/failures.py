@@ -42,6 +42,8 @@ class Failure:
     #: the request field at fault (an input failure that names one), carried as is across the
     #: worker boundary so that nothing parses it back out of the message
     field: str | None = None
+    #: the refusal's code (``service.core.refusals.REFUSALS``) of an input failure that is one
+    code: str | None = None
 
     @property
     def exit_code(self) -> int:
@@ -58,7 +60,7 @@ def describe(exc: BaseException, inputs: Mapping[str, str | None] | None = None)
         message, field = str(exc), getattr(exc, "field", None)
         if field is None and inputs:
             field = next((f for f, p in inputs.items() if p and message.startswith(f"{p}:")), None)
-        return Failure(FailureKind.INPUT, message, field)
+        return Failure(FailureKind.INPUT, message, field, getattr(exc, "code", None))
     if isinstance(exc, MemoryError):
         return Failure(
             FailureKind.MEMORY,

@@ -33,6 +33,8 @@ def cli_flag(field: str) -> str:
 class FieldError:
     field: str | None
     message: str
+    #: the refusal's code where one entry of ``service.core.refusals.REFUSALS`` made it
+    code: str | None = None
 
 
 class RequestError(InputError):
@@ -42,6 +44,7 @@ class RequestError(InputError):
         super().__init__("; ".join(e.message for e in errors))
         self.errors = errors
         self.field = errors[0].field if errors else None
+        self.code = errors[0].code if errors else None
 
     @classmethod
     def one(cls, field: str | None, message: str) -> RequestError:
@@ -216,11 +219,11 @@ def field_error(err: Mapping[str, Any], label: Label = str) -> FieldError:
     field = str(loc[0]) if loc and isinstance(loc[0], str) else ctx.get("field")
     kind, value = err.get("type", ""), err.get("input")
     name = label(field) if field else "request"
-    if kind in ("range_pair", "range_order"):
+    if kind in ("range_pair", "range_order"):  # refusals range-pair and range-order
         text = err.get("msg", "")
         for f in ("disp_min", "disp_max"):
             text = text.replace(f, label(f))
-        return FieldError(field, text)
+        return FieldError(field, text, kind.replace("_", "-"))
     if kind == "level_list":
         return FieldError(field, f"{name} {value!r}: {err.get('msg')}")
     if kind == "literal_error":
@@ -245,26 +248,6 @@ def _choices(field: str | None, ctx: Mapping[str, Any]) -> str:
     if field in options:
         return ", ".join(options[field])
     return str(ctx.get("expected", "?")).replace("'", "")
-
-
-def check_range(width: int, disp_min: int, disp_max: int, label: Label = str) -> None:
-    """Refuse an inverted range or one that no pixel of an image ``width`` px wide can use."""
-    if disp_min > disp_max:
-        raise RequestError.one(
-            "disp_min",
-            f"inverted disparity range: {label('disp_min')} {disp_min} is greater than {label('disp_max')} {disp_max}",
-        )
-    for field, d in (("disp_min", disp_min), ("disp_max", disp_max)):
-        if abs(d) >= width:
-            raise RequestError.one(
-                field, f"{label(field)} {d} is not inside the image: |d| must be under the width {width} px"
-            )
-    if disp_max - disp_min >= width:
-        raise RequestError.one(
-            "disp_max",
-            f"disparity range [{disp_min}, {disp_max}] is wider than the image "
-            f"({width} px): no right pixel could match most of it",
-        )
 
 
 def default_range(width: int) -> tuple[int, int]:

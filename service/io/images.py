@@ -115,12 +115,10 @@ def _check_file(p: Path) -> None:
         raise InputError(f"{p}: empty file")
 
 
-def probe(path: str | Path, max_pixels: int | None = None) -> tuple[int, int]:
-    """(height, width) read from the file's header only, nothing decoded.
-
-    Refuses files that are not images and, with ``max_pixels``, headers claiming more pixels
-    (decompression bombs) before any decoding is attempted.
-    """
+def probe(path: str | Path) -> tuple[int, int]:
+    """(height, width) read from the file's header only, nothing decoded: what the plan step
+    checks against its pixel limit before anything is decoded (decompression bombs). Refuses
+    files that are not images."""
     p = Path(path)
     _check_file(p)
     try:
@@ -140,24 +138,17 @@ def probe(path: str | Path, max_pixels: int | None = None) -> tuple[int, int]:
     except InputError:
         raise
     except Exception as exc:
-        raise InputError(f"{p}: not a readable image ({type(exc).__name__}){_hint(p)}") from None
+        raise InputError(f"{p}: cannot be read as an image ({type(exc).__name__}){_hint(p)}") from None
     if h <= 0 or w <= 0:
         raise InputError(f"{p}: image has no pixels")
-    if max_pixels is not None and h * w > max_pixels:
-        raise InputError(f"{p}: {w}x{h} is {h * w / 1e6:.1f} MP, over the limit of {max_pixels / 1e6:.1f} MP")
     return h, w
 
 
-def read_image(path: str | Path, max_pixels: int | None = None) -> Image:
-    """Read an image as grey in its native type; raises InputError with a one-line reason.
-
-    With ``max_pixels`` the header is checked first, so a decompression bomb is refused
-    before it is decoded.
-    """
+def read_image(path: str | Path) -> Image:
+    """Read an image as grey in its native type; raises InputError with a one-line reason. Its
+    pixel limit is checked on the header first, by the plan step (``service.plan.pair_shape``)."""
     p = Path(path)
     _check_file(p)
-    if max_pixels is not None:
-        probe(p, max_pixels)
     tags: list[tuple] = []
     nodata = None
     try:

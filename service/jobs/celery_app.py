@@ -191,4 +191,10 @@ def match_sync(request: dict, max_pixels: int) -> dict:
         failure = describe(exc, {f: request.get(f) for f in FILE_FIELDS})
         if failure.kind == FailureKind.INTERNAL:
             log.exception("synchronous match failed")
-        return {"ok": False, "kind": failure.kind.value, "message": failure.message, "field": failure.field}
+        return {
+            "ok": False,
+            "kind": failure.kind.value,
+            "message": failure.message,
+            "field": failure.field,
+            "code": failure.code,
+        }

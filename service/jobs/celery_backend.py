@@ -100,7 +100,10 @@ class CeleryBackend(JobBackend):
             raise TaskFailed(FailureKind.DIED, f"the worker answered {answer!r}")
         if not answer.get("ok"):
             raise TaskFailed(
-                answer.get("kind", FailureKind.INTERNAL), answer.get("message", "failed"), answer.get("field")
+                answer.get("kind", FailureKind.INTERNAL),
+                answer.get("message", "failed"),
+                answer.get("field"),
+                answer.get("code"),
             )
         return answer["meta"]
 

@@ -16,8 +16,10 @@ class QueueFull(Exception):
 class TaskFailed(Exception):
     """The match ended without a result; ``kind`` says why."""
 
-    def __init__(self, kind: FailureKind | str, message: str, field: str | None = None):
+    def __init__(self, kind: FailureKind | str, message: str, field: str | None = None, code: str | None = None):
         super().__init__(message)
         self.kind = FailureKind(kind)
         #: the request field at fault (``Failure.field``), as the worker sent it
         self.field = field
+        #: the refusal's code (``Failure.code``), as the worker sent it
+        self.code = code

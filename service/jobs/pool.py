@@ -263,7 +263,7 @@ class WorkerPool:
         if isinstance(msg, Done):
             _settle(task.future, result=msg.metadata)
         elif isinstance(msg, Failed):
-            _settle(task.future, exc=TaskFailed(msg.kind, msg.message, msg.field))
+            _settle(task.future, exc=TaskFailed(msg.kind, msg.message, msg.field, msg.code))
 
     def _reap(self) -> None:
         """Replace workers that died, were killed (cancel) or retired after ``max_tasks``."""

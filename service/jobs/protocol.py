@@ -63,6 +63,8 @@ class Failed:
     message: str
     #: the request field at fault, for an input failure that names one
     field: str | None = None
+    #: the refusal's code (``service.core.refusals``), for an input failure that is one
+    code: str | None = None
 
 
 WorkerMessage = Ready | Broken | Progress | Done | Failed

@@ -102,6 +102,6 @@ def main(conn, threads: int, models_dir: str | None, log_level: str, max_tasks: 
             failure = describe(exc, {f: task.request.get(f) for f in FILE_FIELDS})
             if failure.kind == "internal":
                 log.exception("task failed")
-            conn.send(Failed(tid, failure.kind, failure.message, failure.field))
+            conn.send(Failed(tid, failure.kind, failure.message, failure.field, failure.code))
         finally:
             logs.job_id.reset(token)

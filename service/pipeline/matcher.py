@@ -23,9 +23,7 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
-from service.core.choices import P2_MODES, PRECISIONS, SIMILARITIES
-from service.core.request import FieldError, RequestError, check_range
-from service.errors import InputError
+from service.core.request import FieldError, MatchParams, RequestError
 from service.pipeline import matching_cost, pyramid
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.filters import median, weighted_median
@@ -57,6 +55,10 @@ THREADED_VIEWS_MIN_WIDTH = 640
 
 class ConfigError(RequestError):
     """A MatchConfig field out of its range; ``field`` names it."""
+
+
+#: the fields a request sets (``MatchParams``), checked by its schema
+REQUEST_FIELDS = ("similarity", "precision", "levels", "learned_levels", "p1", "p2", "p2_mode")
 
 
 @dataclass(frozen=True)
@@ -160,28 +162,14 @@ class MatchConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1 or v % 2 == 0:
                 problems.append((name, f"{name} must be an odd number of pixels (1, 3, 5, ...), not {v!r}"))
-        if self.levels is not None and not 1 <= self.levels <= 16:
-            problems.append(("levels", f"levels must be 1 to 16, not {self.levels}"))
-        if self.learned_levels is not None and any(k < 0 for k in self.learned_levels):
-            problems.append(("learned_levels", "learned levels are 0 (full resolution) or more"))
-        for name in ("p1", "p2", "memory_budget_mb"):
-            v = getattr(self, name)
-            if v is not None and not v > 0:
-                problems.append((name, f"{name} must be greater than 0, not {v}"))
-        if self.p2_mode is not None and self.p2_mode not in P2_MODES:
-            problems.append(("p2_mode", f"p2_mode must be adaptive or constant, not {self.p2_mode!r}"))
+        if self.memory_budget_mb is not None and not self.memory_budget_mb > 0:
+            problems.append(
+                ("memory_budget_mb", f"memory_budget_mb must be greater than 0, not {self.memory_budget_mb}")
+            )
         for pen_name in ("penalties", "learned_penalties"):
             pen = getattr(self, pen_name)
             if pen is not None and not (pen.p1 >= 0 and pen.p2 >= 0):
                 problems.append((pen_name, f"{pen_name}: P1 and P2 must be 0 or more"))
-        if self.similarity not in SIMILARITIES:
-            problems.append(
-                ("similarity", f"unknown similarity {self.similarity!r}; choose one of {', '.join(SIMILARITIES)}")
-            )
-        if self.precision not in PRECISIONS:
-            problems.append(
-                ("precision", f"unknown precision {self.precision!r}; choose one of {', '.join(PRECISIONS)}")
-            )
         if self.view_threads not in (None, True, False):
             problems.append(("view_threads", f"view_threads must be true, false or unset, not {self.view_threads!r}"))
         if self.max_band < 1:
@@ -210,8 +198,13 @@ class MatchConfig:
                 check_ramp(self.ncc_noise_adaptive)
             except ValueError as e:
                 problems.append(("ncc_noise_adaptive", f"ncc_noise_adaptive: {e}"))
-        if problems:
-            raise ConfigError([FieldError(f, m) for f, m in problems])
+        errors = [FieldError(f, m) for f, m in problems]
+        try:  # the fields a request may set are checked by the request schema, its messages too
+            MatchParams.parse({name: getattr(self, name) for name in REQUEST_FIELDS})
+        except RequestError as exc:
+            errors += exc.errors
+        if errors:
+            raise ConfigError(errors)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -242,30 +235,32 @@ def match(
     config: MatchConfig | None = None,
     progress: Progress | None = None,
     trace: list[dict] | None = None,
+    levels: list[pyramid.Level] | None = None,
 ) -> MatchResult:
-    """Match an epipolar pair of float32 grey images (about 0..1) of the same shape.
+    """Match an epipolar pair of float32 grey images (about 0..1) of the same shape, over the
+    range [disp_min, disp_max] that ``service.plan`` has checked.
 
-    ``trace``, when given, receives one dict per level (index, lo, hi, valid, disparity) for
-    inspection and tests.
+    ``levels``: the plan's pyramid levels (``MatchPlan.pyramid_levels``; default: planned
+    here by ``level_plan``). ``trace``, when given, receives one dict per level (index, lo, hi,
+    valid, disparity) for inspection and tests.
     """
     config = config or MatchConfig()
     try:
         kernels = resolve(config.kernels)
     except KernelsError as e:
         raise ConfigError([FieldError("kernels", str(e))]) from None
-    if left.shape != right.shape:
-        raise InputError(
-            f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
-        )
     shape = left.shape
-    check_range(shape[1], disp_min, disp_max)
+    # the request was checked by the plan step (service.plan) and the pair by its data step
+    assert right.shape == shape, (shape, right.shape)
     lv = np.ones(shape, bool) if left_valid is None else np.asarray(left_valid, bool)
     rv = np.ones(shape, bool) if right_valid is None else np.asarray(right_valid, bool)
-    if not lv.any():
-        raise InputError("the left image has no valid pixel (all nodata)")
-    if not rv.any():
-        raise InputError("the right image has no valid pixel (all nodata)")
-    plan = level_plan(config, shape, disp_min, disp_max)
+    assert lv.any() and rv.any(), "a view without a valid pixel"
+    if levels is None:
+        plan = level_plan(config, shape, disp_min, disp_max)
+    else:
+        plan = list(levels)
+        assert (plan[-1].index, plan[-1].shape) == (0, shape), (plan[-1], shape)
+    assert abs(disp_min) < shape[1] and abs(disp_max) < shape[1] and disp_min <= disp_max, (disp_min, disp_max)
     timings: dict[str, float] = defaultdict(float)
     t0 = time.perf_counter()
     top = plan[0].index
@@ -357,7 +352,7 @@ def level_plan(config: MatchConfig, shape: tuple[int, int], disp_min: int, disp_
     """The pyramid levels of a match (coarsest first), each with its matcher: the model at the
     learned levels, NCC elsewhere. Learned levels the configuration names (not the paper's
     split, which applies to whatever levels there are) must be levels of the plan
-    (RequestError). What ``match`` runs and ``memory.estimate`` counts."""
+    (learned-level-outside). What ``match`` runs and ``memory.estimate`` counts."""
     learned = learned_level_set(config)
     matchers = {k: ("ncc" if config.model == "ncc" or k not in learned else config.model) for k in range(32)}
     return pyramid.plan_levels(

@@ -104,9 +104,10 @@ class Estimate:
         }
 
 
-def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Estimate:
+def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config, plan=None) -> Estimate:
     """The estimate for a pair of ``shape`` (H, W) and range [disp_min, disp_max] under
-    ``config`` (a ``MatchConfig``; its model, similarity and learned levels resolved)."""
+    ``config`` (a ``MatchConfig``; its model, similarity and learned levels resolved); ``plan``:
+    its levels (``matcher.level_plan``), when the caller has planned them already."""
     from service.pipeline.matcher import (
         level_plan,
         plan_strips,
@@ -116,7 +117,8 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config) -> Es
     )
     from service.pipeline.seams import SEAM_SHARE
 
-    plan = level_plan(config, shape, disp_min, disp_max)
+    if plan is None:
+        plan = level_plan(config, shape, disp_min, disp_max)
     h0, w0 = shape
     whole = WHOLE_BYTES_PER_PIXEL * h0 * w0 / 2**20
     fusion = _fusion_spec(config)

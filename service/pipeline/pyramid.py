@@ -9,8 +9,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 
-from service.core.request import RequestError
-from service.errors import InputError
+from service.core.refusals import Refused
 
 #: The smallest level an NCC window (7 x 7) and SGM can work on, in pixels per side.
 MIN_LEVEL_SIZE = 8
@@ -83,23 +82,30 @@ def plan_levels(
     ``matchers`` maps a level index to a matcher name, or names one matcher for all.
     ``levels`` forces the number of levels (K + 1); by default it follows ``coarsest_level``.
     ``learned``: the levels a request asks the learned model for; one that the plan does not
-    have is refused (RequestError on ``learned_levels``) rather than run as NCC unsaid.
+    have is refused (learned-level-outside) rather than run as NCC unsaid; a pyramid whose
+    coarsest level would be under ``MIN_LEVEL_SIZE`` too (too-many-levels).
     """
+    if min(shape) < MIN_LEVEL_SIZE:
+        raise Refused(
+            "image-too-small", "left", f"image {shape[1]}x{shape[0]} is too small: each side needs {MIN_LEVEL_SIZE} px"
+        )
     if levels is None:
         top = coarsest_level(shape, disp_min, disp_max, max_coarse_range, min_coarse_size)
     else:
-        if levels < 1:
-            raise InputError(f"levels must be at least 1, got {levels}")
+        assert levels >= 1, levels  # the request schema's range
         top = levels - 1
     coarse = level_shape(shape, top)
     if min(coarse) < MIN_LEVEL_SIZE:
-        raise InputError(
+        raise Refused(
+            "too-many-levels",
+            "levels",
             f"image {shape[1]}x{shape[0]} is too small for {top + 1} pyramid level(s): "
-            f"the coarsest would be {coarse[1]}x{coarse[0]}, under {MIN_LEVEL_SIZE} px"
+            f"the coarsest would be {coarse[1]}x{coarse[0]}, under {MIN_LEVEL_SIZE} px",
         )
     beyond = sorted(k for k in (learned or ()) if k > top)
     if beyond:
-        raise RequestError.one(
+        raise Refused(
+            "learned-level-outside",
             "learned_levels",
             f"learned level {beyond[0]} is not a level of this pair's pyramid, which has "
             + ("one level, 0 (full resolution)" if top == 0 else f"levels 0 (full resolution) to {top}")

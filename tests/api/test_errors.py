@@ -336,3 +336,43 @@ def test_a_model_damaged_after_start_is_the_servers_fault(tmp_path, blobs):
         assert "retry-after" not in r.headers and str(models) not in r.text and body.get("field") is None
     finally:
         srv.stop()
+
+
+def test_a_refusal_answers_its_code_status_and_field_from_the_plan_table(server, blobs):
+    """Each step's refusal is the problem's type slug: the schema's (range-order), the plan's
+    (range-too-wide), the headers' (size-mismatch) in the API, and the data step's in the
+    worker (no-valid-pixel: the code crosses the worker boundary typed)."""
+    from service.core.refusals import REFUSALS
+
+    zero = imagecodecs.png_encode(np.zeros((96, 96), np.uint8))
+    cases = [
+        (
+            {"left": blobs["left"], "right": blobs["right"]},
+            {"disp_min": "5", "disp_max": "-5"},
+            "range-order",
+            "disp_min",
+        ),
+        (
+            {"left": blobs["left"], "right": blobs["right"]},
+            {"disp_min": "-90", "disp_max": "90"},
+            "range-too-wide",
+            "disp_max",
+        ),
+        ({"left": blobs["left"], "right": blobs["small_png"]}, FORM, "size-mismatch", "right"),
+        ({"left": blobs["left"], "right": blobs["right"], "left_mask": zero}, FORM, "no-valid-pixel", "left"),
+    ]
+    for files, data, code, field in cases:
+        body = problem(post_match(server, files, data), REFUSALS[code].status, field)
+        assert body["type"].endswith(f":problem:{code}"), body
+
+
+def test_a_job_says_which_fields_change_nothing(server, blobs):
+    """``similarity`` with model ncc runs nothing: the job is made, and says it ignored it."""
+    with server.client() as c:
+        files = {"left": ("l.png", blobs["left"]), "right": ("r.png", blobs["right"])}
+        r = c.post("/v1/jobs", files=files, data={**FORM, "model": "ncc", "similarity": "mlp"})
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert job["ignored"] == {"similarity": "model ncc runs no learned similarity"}
+        assert job["parameters"]["model"] == "ncc" and job["parameters"]["similarity"] is None
+        c.delete(f"/v1/jobs/{job['id']}")

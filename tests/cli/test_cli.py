@@ -237,3 +237,30 @@ def test_cache_disk_mb(pair, tmp_path, capsys, monkeypatch):
     np.testing.assert_array_equal(maps[0], maps[1])
     assert not list(tmp_path.glob("deepsim-seams-*"))  # the kept costs went with the match
     expect_error(capsys, match_args(pair, tmp_path / "o", "--cache-disk-mb", "-1"), "cost_cache_mb")
+
+
+def test_the_plan_is_what_ran_and_what_the_estimate_said(pair, tmp_path, capsys):
+    """metadata.json carries the plan as planned (strict JSON): the levels and their cost ids, no
+    feature graph for ncc, and the estimate ``--estimate`` printed; an option that changes
+    nothing for the model is run without, with a warning naming it and the plan saying so."""
+    import json
+
+    def strict(text):
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in strict JSON"))
+
+    args = ("--model", "ncc", "--similarity", "mlp", "--disp-min", "-8", "--disp-max", "8", "--levels", "2")
+    assert main(["match", str(pair / "left.png"), str(pair / "right.png"), *args, "--estimate"]) == 0
+    printed = capsys.readouterr()
+    assert "--similarity is ignored: model ncc runs no learned similarity" in printed.err, printed.err
+    estimate = strict(printed.out)
+    rc, err = run(match_args(pair, tmp_path / "o", *args), capsys)
+    assert rc == 0 and "--similarity is ignored" in err, err
+    meta = strict((tmp_path / "o" / "metadata.json").read_text())
+    planned = meta["plan"]
+    assert [lv["cost"] for lv in planned["levels"]] == ["ncc:3x3", "ncc:3x3"]
+    assert [lv["index"] for lv in meta["levels"]] == [lv["index"] for lv in planned["levels"]] == [1, 0]
+    assert planned["feature_graph"] is False and planned["similarity"] is None and meta["model"]["similarity"] is None
+    assert planned["ignored"] == {"similarity": "model ncc runs no learned similarity"}
+    assert (planned["disp_min"], planned["disp_max"], planned["range_given"]) == (-8, 8, True)
+    assert planned["config"] == meta["parameters"] and planned["estimate"] == estimate
+    assert estimate["levels"][-1]["shape"] == [96, 96]

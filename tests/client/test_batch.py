@@ -63,11 +63,23 @@ def test_manifest_errors_are_all_reported_before_sending(tmp_path, capsys, batch
         {"id": "inv", "left": "l0.png", "right": "r0.png", "disp_min": 5, "disp_max": -5},
         {"id": "half", "left": "l0.png", "right": "r0.png", "disp_min": 5},
         {"id": "txt", "left": "l0.png", "right": "r0.png", "disp_min": "a", "disp_max": 3},
+        # before 2026-12-25 sent, answered 500, and retried every 30 s for ever
+        {"id": "inf", "left": "l0.png", "right": "r0.png", "p2": "inf"},
     ]
     before = _total(batch_server)
-    rc, _, err = _batch([_csv(tmp_path / "m.csv", bad), "--url", batch_server.url, "--out", tmp_path / "o"], capsys)
+    columns = ("id", "left", "right", "disp_min", "disp_max", "model", "p2")
+    manifest_path = _csv(tmp_path / "m.csv", bad, columns)
+    rc, _, err = _batch([manifest_path, "--url", batch_server.url, "--out", tmp_path / "o"], capsys)
     assert rc == 2
-    for fragment in ("already used on line 2", "'x y'", "'nope.png' not found", "greater than", "both", "'a' is not"):
+    for fragment in (
+        "already used on line 2",
+        "'x y'",
+        "'nope.png' not found",
+        "greater than",
+        "both",
+        "'a' is not",
+        "p2 'inf' is not a finite number",
+    ):
         assert fragment in err, err
     assert _total(batch_server) == before
     with pytest.raises(manifest.ManifestError, match="unknown column"):

@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from service.core.request import MatchParams, MatchRequest, RequestError, check_range, cli_flag, default_range
+from service.core.request import MatchParams, MatchRequest, RequestError, cli_flag, default_range
 from service.pipeline.matcher import ConfigError, MatchConfig
 
 
@@ -90,23 +90,7 @@ def test_request_carries_files_and_parameters():
     assert info.value.field == "right" and "required" in str(info.value)
 
 
-@pytest.mark.parametrize(
-    "width, lo, hi, field, fragment",
-    [
-        (100, 5, -5, "disp_min", "inverted"),
-        (100, -100, 0, "disp_min", "not inside the image"),
-        (100, 0, 100, "disp_max", "not inside the image"),
-        (100, -60, 60, "disp_max", "wider than the image"),
-    ],
-)
-def test_range_against_the_width(width, lo, hi, field, fragment):
-    with pytest.raises(RequestError) as info:
-        check_range(width, lo, hi)
-    assert info.value.field == field and fragment in str(info.value)
-
-
-def test_ranges_inside_the_width_pass():
-    check_range(100, -49, 50)
+def test_the_default_range_is_an_eighth_of_the_width():
     assert default_range(100) == (-12, 12) and default_range(4) == (-1, 1)
 
 

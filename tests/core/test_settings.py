@@ -44,7 +44,7 @@ def test_cost_cache_setting_reaches_the_matcher(monkeypatch):
     negative value is refused."""
     from service.core.request import MatchParams
     from service.core.settings import get_settings
-    from service.run import config_for
+    from service.plan import config_for
 
     monkeypatch.setenv("DEEPSIM_COST_CACHE_MB", "0")
     get_settings.cache_clear()

@@ -19,6 +19,7 @@ from service.io.bundle import FILES, PREVIEW
 from service.jobs.backend import JobBackend
 from service.jobs.errors import QueueFull, TaskFailed
 from service.jobs.store import IdempotencyConflict, Job
+from service.plan import Limits
 
 router = APIRouter(tags=["jobs"])
 RESULT_FILES = (*FILES, PREVIEW, "bundle.zip")
@@ -45,6 +46,7 @@ def _status(job: Job) -> JobStatus:
         attempts=job.attempts,
         parameters=dict(job.params.get("parameters", {})),
         estimate=job.params.get("estimate"),
+        ignored=job.params.get("ignored") or {},
         links=links,
     )
 
@@ -126,16 +128,17 @@ async def submit_job(
             inputs.save_uploads, {f: u for f, u in uploads.items() if u is not None}, job_dir / "inputs"
         )
         paths.update(saved)
-        height, width = await run_in_threadpool(inputs.check_images, paths, backend.max_pixels)
-        inputs.check_range(params, width)
-        estimate = inputs.check_fits(params, (height, width), settings.worker_memory_mb)
+        limits = Limits(backend.max_pixels, settings.worker_memory_mb)
+        plan = await run_in_threadpool(inputs.plan_match, params, paths, settings, limits)
         shown = inputs.shown_inputs(uploads, path_fields)
-        request = inputs.match_request(paths, params, backend.results_dir(job_id), shown)
+        runs = inputs.ran(params, plan)
+        request = inputs.match_request(paths, runs, backend.results_dir(job_id), shown)
         stored = {
             "request": request,
             "uploads": {f: str(p) for f, p in saved.items()},
-            "estimate": estimate,
-            "parameters": {**params.model_dump(mode="json"), "inputs": shown},
+            "estimate": plan.estimate,
+            "parameters": {**runs.model_dump(mode="json"), "inputs": shown},
+            "ignored": plan.ignored,
         }
         fp = inputs.fingerprint(params, content, {f: p for f, p in path_fields.items() if p})
         try:

@@ -23,6 +23,7 @@ from service.errors import with_field_names
 from service.io import bundle
 from service.jobs.backend import JobBackend
 from service.jobs.errors import QueueFull, TaskFailed
+from service.plan import Limits
 
 T = TypeVar("T")
 
@@ -83,11 +84,10 @@ async def match_now(
     try:
         uploads = {"left": left, "right": right, "left_mask": left_mask, "right_mask": right_mask}
         paths, _ = await run_in_threadpool(inputs.save_uploads, uploads, work / "inputs")
-        hint = "; send it to POST /v1/jobs instead"
-        height, width = await run_in_threadpool(inputs.check_images, paths, settings.sync_max_pixels, hint)
-        inputs.check_range(params, width)
-        inputs.check_fits(params, (height, width), settings.worker_memory_mb)
-        request = inputs.match_request(paths, params, work / "results", inputs.shown_inputs(uploads, {}))
+        limits = Limits(settings.sync_max_pixels, settings.worker_memory_mb, "; send it to POST /v1/jobs instead")
+        plan = await run_in_threadpool(inputs.plan_match, params, paths, settings, limits)
+        shown = inputs.shown_inputs(uploads, {})
+        request = inputs.match_request(paths, inputs.ran(params, plan), work / "results", shown)
         try:
             running = backend.run_sync(request, settings.sync_max_pixels, settings.sync_timeout_s)
             meta = await _unless_gone(http, running)
@@ -113,7 +113,7 @@ async def match_now(
             backend.metrics.task_done("sync", "failed", None)
             message = with_field_names(str(exc), paths)
             if exc.kind == FailureKind.INPUT:  # the worker names the field: nothing is parsed
-                raise Problem(422, message, field=exc.field, slug="invalid-input") from None
+                raise Problem(422, message, field=exc.field, slug=exc.code or "invalid-input") from None
             if exc.kind in (FailureKind.INTERNAL, FailureKind.CONFIG):  # deterministic: a retry will not help
                 log.error("synchronous match failed: %s", message)
                 raise Problem(
