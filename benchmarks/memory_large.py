@@ -13,6 +13,7 @@ own peak RSS (getrusage). Run:
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 import sys
@@ -101,6 +102,9 @@ def run(
         ok = (tifffile.imread(folder / "occ.tif") == 0) & np.isfinite(disp)
         d1 = 100.0 * float((np.abs(disp - truth)[ok] > 1).mean())
         meta = json.loads((folder / "out" / "metadata.json").read_text())
+        maps = hashlib.sha256()  # the three maps, bit for bit: what a refactoring must not change
+        for name in ("disparity", "similarity", "occlusion"):
+            maps.update(np.ascontiguousarray(tifffile.imread(folder / "out" / f"{name}.tif")).tobytes())
     return {
         "size": size,
         "model": model if similarity is None else f"{model}/{similarity}",
@@ -115,6 +119,7 @@ def run(
         "estimated_seconds": estimate["seconds"],
         "d1": round(d1, 2),
         "levels": [(lv["index"], lv["widest_band"], lv["capped_pixels"], lv.get("strips")) for lv in meta["levels"]],
+        "maps_sha256": maps.hexdigest()[:16],
     }
 
 
