@@ -22,7 +22,8 @@ import sys
 
 import numpy as np
 
-from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.config import MatchConfig
+from service.pipeline.matcher import match
 from training.data.validation import validation_set
 
 THRESHOLDS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8)

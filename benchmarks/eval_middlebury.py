@@ -16,7 +16,8 @@ import numpy as np
 from benchmarks.peers import sgbm
 from service.io import middlebury
 from service.io.images import normalise, to_grey
-from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.config import MatchConfig
+from service.pipeline.matcher import match
 
 
 def errors(disp: np.ndarray, truth: np.ndarray, region: np.ndarray) -> dict[str, float]:

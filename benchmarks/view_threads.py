@@ -1,7 +1,7 @@
 """A level's two views in two threads or one after the other: whole matches of random-dot pairs
 of several widths, runs alternating, medians, the ratio of the threaded time to the serial one
 (under 1: the threads pay) and the default's (``MatchConfig.view_threads`` None: threads level
-by level where the rule says they pay). The evidence behind ``matcher.THREADED_VIEWS_MIN_WIDTH``.
+by level where the rule says they pay). The evidence behind ``level.THREADED_VIEWS_MIN_WIDTH``.
 
 Run: ``python -m benchmarks.view_threads [--sizes 384 768 1024] [--methods ncc fusion:0]``.
 """

@@ -13,7 +13,7 @@ from service.client.manifest import COLUMNS
 from service.core.failures import FailureKind, describe
 from service.core.request import FILE_FIELDS, MatchParams, MatchRequest, cli_flag
 from service.errors import InputError
-from service.pipeline.matcher import MatchConfig
+from service.pipeline.config import MatchConfig
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -27,7 +27,8 @@ from service.errors import InputError
 from service.inference import registry
 from service.io import images
 from service.pipeline import memory, pyramid
-from service.pipeline.matcher import MatchConfig, level_plan
+from service.pipeline.config import MatchConfig
+from service.pipeline.matcher import level_plan
 
 __all__ = ["Limits", "MatchPlan", "PlannedLevel", "Resolved", "check_pair", "config_for", "plan", "plan_files"]
 

@@ -17,7 +17,8 @@ from service.core import allocator
 from service.core.request import FILE_FIELDS, Label, MatchRequest
 from service.io import images, outputs, preview
 from service.pipeline import seams
-from service.pipeline.matcher import MatchConfig, MatchResult, Progress, match
+from service.pipeline.config import MatchConfig
+from service.pipeline.matcher import MatchResult, Progress, match
 from service.plan import Limits, MatchPlan, check_pair, plan_files
 
 __all__ = ["MatchRequest", "Pair", "SIGN_CONVENTION", "read_pair", "run_match"]

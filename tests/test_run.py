@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 
 from service.core.request import MatchParams, MatchRequest, RequestError
-from service.pipeline.matcher import NCC_PENALTIES, MatchConfig, _penalties
+from service.pipeline.config import NCC_PENALTIES, MatchConfig
 from service.pipeline.matching_cost import ZeroMeanNCC
+from service.pipeline.penalties import level_penalties
 from service.plan import config_for, resolve
 from service.run import run_match
 
@@ -111,14 +112,14 @@ def test_int8_is_refused_where_the_fusion_runs_no_feature_graph(tmp_path, monkey
 
 def test_penalty_overrides_reach_ncc_and_learned_levels():
     cfg = MatchConfig(p1=0.25, p2=2.0, p2_mode="constant")
-    ncc = _penalties(cfg, "ncc", ZeroMeanNCC(3))
+    ncc = level_penalties(cfg, "ncc", ZeroMeanNCC(3))
     assert (ncc.p1, ncc.p2, ncc.adaptive) == (0.25, 2.0, False)
     assert ncc.alpha == pytest.approx(NCC_PENALTIES.alpha * 2.0 / NCC_PENALTIES.p2)  # edge shape kept
 
     class Learned(ZeroMeanNCC):
         tuned_penalties = {"p1": 0.05, "p2": 0.5, "adaptive": True, "alpha": 0.05, "beta": 0.1, "gamma": 0.1}
 
-    learned = _penalties(dataclasses.replace(cfg, p2=None), "msaff", Learned(3))
+    learned = level_penalties(dataclasses.replace(cfg, p2=None), "msaff", Learned(3))
     assert (learned.p1, learned.p2, learned.adaptive, learned.gamma) == (0.25, 0.5, False, 0.1)
 
 

@@ -161,7 +161,7 @@ def select(
     log=print,
 ) -> dict:
     """Score each checkpoint and reference; returns the report (the pick under ``best``)."""
-    from service.pipeline.matcher import MatchConfig
+    from service.pipeline.config import MatchConfig
     from training.evaluation import load_checkpoint
 
     penalties = card_penalties(models_dir)

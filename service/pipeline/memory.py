@@ -3,7 +3,7 @@
 The model follows the matcher: a fixed part (interpreter, NumPy, SciPy, onnxruntime, the
 models' sessions), a whole-image part (inputs, pyramid, per-level images, intervals, the cost's
 prepared arrays, learned features, output maps) that grows with the pixels, and the strip part
-that ``memory_budget_mb`` bounds (``matcher.plan_strips``, ``STRIP_BYTES_PER_CELL``). The
+that ``memory_budget_mb`` bounds (``strips.plan_strips``, ``STRIP_BYTES_PER_CELL``). The
 constants are fitted to peak RSS measured on this project's CPU machines; refit them with
 ``python -m benchmarks.memory_large --calibrate``, which prints the estimate beside the measured
 peak for each run.
@@ -108,14 +108,9 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config, plan=
     """The estimate for a pair of ``shape`` (H, W) and range [disp_min, disp_max] under
     ``config`` (a ``MatchConfig``; its model, similarity and learned levels resolved); ``plan``:
     its levels (``matcher.level_plan``), when the caller has planned them already."""
-    from service.pipeline.matcher import (
-        level_plan,
-        plan_strips,
-        seam_bytes,
-        strip_bytes,
-        strip_margin,
-    )
+    from service.pipeline.matcher import level_plan
     from service.pipeline.seams import SEAM_SHARE
+    from service.pipeline.strips import plan_strips, seam_bytes, strip_bytes, strip_margin
 
     if plan is None:
         plan = level_plan(config, shape, disp_min, disp_max)
@@ -156,7 +151,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config, plan=
     finest = plan[-1].matcher
     kind = "ncc" if finest == "ncc" else config.similarity
     # a level cut into strips computes its margins' rows too, and its costs and upward paths
-    # once more (``_upward_states``)
+    # once more (``level.upward_states``)
     seconds = SECONDS_PER_MP.get(kind, SECONDS_PER_MP["ncc"]) * h0 * w0 / 1e6
     seconds *= work / sum(lv.shape[0] * lv.shape[1] for lv in plan)
     return Estimate(peak, seconds, levels)
@@ -165,7 +160,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config, plan=
 def max_pixels_for(memory_mb: float) -> int:
     """The pixels per image whose whole-image part fits ``memory_mb`` beside the fixed part of a
     learned model and the default strip budget (each job's own estimate is checked too)."""
-    from service.pipeline.matcher import MatchConfig
+    from service.pipeline.config import MatchConfig
 
     free = memory_mb - base_mb(None) - LEARNED_FIXED_MB - MatchConfig().memory_budget_mb
     return max(1_000_000, int(free * 2**20 / WHOLE_BYTES_PER_PIXEL))

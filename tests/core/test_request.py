@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 
 from service.core.request import MatchParams, MatchRequest, RequestError, cli_flag, default_range
-from service.pipeline.matcher import ConfigError, MatchConfig
+from service.pipeline.config import ConfigError, MatchConfig
 
 
 def errors_of(data, label=str):

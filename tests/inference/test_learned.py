@@ -9,7 +9,8 @@ from service.cli import main
 from service.inference import registry
 from service.inference.features import TiledFeatures
 from service.inference.registry import ModelError
-from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.config import MatchConfig
+from service.pipeline.matcher import match
 from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.volume import INVALID_THRESHOLD
 from tests.helpers import corrupted_models
@@ -400,7 +401,7 @@ def test_learned_levels_use_the_penalties_tuned_in_the_card(tmp_path, monkeypatc
     import dataclasses
     import shutil
 
-    from service.pipeline.matcher import UNTUNED_LEARNED_PENALTIES
+    from service.pipeline.config import UNTUNED_LEARNED_PENALTIES
     from service.pipeline.sgm import Penalties
     from service.synthetic import random_dot_scene
 

@@ -464,7 +464,8 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
     import json
 
     from service.inference import registry
-    from service.pipeline.matcher import MatchConfig, match
+    from service.pipeline.config import MatchConfig
+    from service.pipeline.matcher import match
     from training.__main__ import main as training_main
 
     models = _models_with(tmp_path)
@@ -498,17 +499,18 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
 def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
     """The card's fusion.sgm_directions sets the paths of the SGM over the fused cost; NCC levels
     keep MatchConfig.directions."""
-    from service.pipeline import matcher
-    from service.pipeline.matcher import MatchConfig, match
+    from service.pipeline import level
+    from service.pipeline.config import MatchConfig
+    from service.pipeline.matcher import match
 
     used = []
-    real = matcher.aggregate_blocks
+    real = level.aggregate_blocks
 
     def spy(blocks, penalties, guide, directions, *args):
         used.append(len(directions))
         return real(blocks, penalties, guide, directions, *args)
 
-    monkeypatch.setattr(matcher, "aggregate_blocks", spy)
+    monkeypatch.setattr(level, "aggregate_blocks", spy)
     left = _texture(48, 80)
     match(
         left,
@@ -577,7 +579,8 @@ def test_a_classifier_trained_without_the_cosine_runs_without_features(tmp_path,
     import json
 
     from service.inference import registry
-    from service.pipeline.matcher import MatchConfig, match
+    from service.pipeline.config import MatchConfig
+    from service.pipeline.matcher import match
     from service.pipeline.matching_cost.learned import LearnedCost
     from training.__main__ import main as training_main
 
@@ -697,7 +700,8 @@ def test_progress_moves_inside_the_fused_cost_and_the_upward_pass():
     """A fused level cut into strips reports its planning, the upward pass and the fused cost's
     steps (volumes, aggregations, statistics, classifier runs), in order and never backwards;
     before 2026-12-25 the progress of a 1024^2 default match sat still for most of its level."""
-    from service.pipeline.matcher import MatchConfig, match
+    from service.pipeline.config import MatchConfig
+    from service.pipeline.matcher import match
 
     left = _texture(96, 160, seed=7)
     right = np.roll(left, -3, axis=1)

@@ -5,8 +5,9 @@ the whole matcher; and the switch that chooses them."""
 import numpy as np
 import pytest
 
+from service.pipeline.config import ConfigError, MatchConfig
 from service.pipeline.kernels import KernelsError, numba_status, resolve
-from service.pipeline.matcher import ConfigError, MatchConfig, match
+from service.pipeline.matcher import match
 from service.pipeline.sgm import (
     DIRECTIONS_4,
     DIRECTIONS_8,
@@ -324,7 +325,8 @@ def test_no_match_compiles_after_the_warmup():
 import numpy as np
 from service.inference import registry
 from service.pipeline.kernels import banded, disparity, fused, sgm, volume, warmup, window
-from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.matcher import match
+from service.pipeline.config import MatchConfig
 from service.synthetic import random_dot_scene
 
 warmup()

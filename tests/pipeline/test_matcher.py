@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
+from service.pipeline.config import MatchConfig
 from service.pipeline.intervals import interval_dtype, propagate, upsample_disparity
-from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.matcher import match
 from service.pipeline.pyramid import coarsest_level, plan_levels
 from service.synthetic import Plane, random_dot_scene, render
 
@@ -78,7 +79,7 @@ def test_views_in_threads_or_in_turn_give_the_same_maps(scene, result):
 
 
 def test_view_threads_is_checked():
-    from service.pipeline.matcher import ConfigError
+    from service.pipeline.config import ConfigError
 
     with pytest.raises(ConfigError, match="view_threads"):
         MatchConfig(view_threads="yes")  # type: ignore[arg-type]
@@ -93,7 +94,7 @@ def test_a_noisy_pair_raises_the_full_resolution_ncc_penalties_only(scene, resul
 
     from scipy.ndimage import gaussian_filter
 
-    from service.pipeline.matcher import NCC_NOISE_ADAPTIVE, NCC_PENALTIES, ConfigError
+    from service.pipeline.config import NCC_NOISE_ADAPTIVE, NCC_PENALTIES, ConfigError
     from service.pipeline.noise import noise_ratio, noise_scale
 
     def factors(r):

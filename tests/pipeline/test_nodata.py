@@ -11,7 +11,8 @@ import tifffile
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.pipeline.matcher import MatchConfig, match
+from service.pipeline.config import MatchConfig
+from service.pipeline.matcher import match
 from service.synthetic import random_dot_scene
 
 GDAL_NODATA = 42113
@@ -128,7 +129,7 @@ def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypa
     the strips read the cost blocks that pass computed, or compute those it could not keep."""
     import tempfile
 
-    from service.pipeline import matcher, seams
+    from service.pipeline import level, seams
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     monkeypatch.setattr(seams, "SEAM_SHARE", share)  # every state on disk, or all in memory
@@ -142,10 +143,10 @@ def test_strips_do_not_change_results(budget, share, on_disk, tmp_path, monkeypa
     # blocks computed again (no disk for them)
     cache = 8192 if on_disk else 0
     computed = []
-    real_cost_blocks = matcher._cost_blocks
+    real_cost_blocks = level.cost_blocks
     monkeypatch.setattr(
-        matcher,
-        "_cost_blocks",
+        level,
+        "cost_blocks",
         lambda view, rows, t: (computed.append(rows.stop - rows.start), real_cost_blocks(view, rows, t))[1],
     )
     parts = match(gl, gr, -20, 30, lv, rv, MatchConfig(memory_budget_mb=budget, cost_cache_mb=cache))
@@ -312,7 +313,7 @@ def test_the_estimate_counts_the_inference_of_whole_level_features(tmp_path):
 
 @pytest.mark.parametrize("budget", [0, -1])
 def test_a_budget_must_be_positive(budget):
-    from service.pipeline.matcher import ConfigError
+    from service.pipeline.config import ConfigError
 
     with pytest.raises(ConfigError, match="memory_budget_mb"):
         MatchConfig(memory_budget_mb=budget)

@@ -121,7 +121,7 @@ def test_two_image_edge_penalties_match_reference(banded):
 
 
 def test_edge_adaptive_penalties_have_the_documented_shape():
-    from service.pipeline.matcher import NCC_PENALTIES
+    from service.pipeline.config import NCC_PENALTIES
 
     pen = Penalties.edge_adaptive(p1=0.4, p2=2.0, beta=0.05, floor=0.2)
     flat = pen.alpha / (0.0 + pen.beta) + pen.gamma

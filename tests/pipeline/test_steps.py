@@ -158,7 +158,7 @@ def test_ncc_strips_give_the_rows_of_the_whole_level(rows):
 
 
 def test_strips_cover_every_row_once_and_keep_to_the_budget():
-    from service.pipeline.matcher import MIN_STRIP_ROWS, plan_strips, strip_bytes
+    from service.pipeline.strips import MIN_STRIP_ROWS, plan_strips, strip_bytes
 
     rng = np.random.default_rng(0)
     row_band = rng.integers(5, 40, 300)

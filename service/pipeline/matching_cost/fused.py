@@ -102,7 +102,7 @@ BASE_SHARE, STATS_SHARE = 0.55, 0.65
 #: benchmarks.memory_large --sizes 1024 --model msaff --similarity fused --learned-levels 0``)
 FUSED_WORK_CELL_BYTES = 8
 #: the SGM work per cell and view that the matcher counts in every strip (half of
-#: ``matcher.STRIP_BYTES_PER_CELL``, both views): a view's cost work comes before its SGM
+#: ``strips.STRIP_BYTES_PER_CELL``, both views): a view's cost work comes before its SGM
 SGM_CELL_BYTES_PER_VIEW = 16
 #: bytes per pixel of ``pixel_stats`` besides each cost's best and margin: winners, winner
 #: ranges, the candidate flag and the band index of the winner
@@ -496,7 +496,7 @@ class FusedCost(MatchingCost):
             self.bts = [c.mirror() for c in mirrored_of.bts]
             self.learned = mirrored_of.learned.mirror() if mirrored_of.learned is not None else None
         self.classifier = classifier
-        # a level's two views run in two threads (matcher._views_in_threads): each view's
+        # a level's two views run in two threads (level.views_in_threads): each view's
         # classifier gets its own session on half the thread budget, so both never run more
         # threads than the budget
         share = max(1, (threads or sessions.cpu_budget()) // 2)
