@@ -21,7 +21,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 from benchmarks.peers import aerial_pair, middlebury_pair, ours_match
-from service.pipeline.matching_cost import fused
+from service.pipeline.matching_cost.fusion import cost as fused
 
 SECONDS: dict[str, float] = defaultdict(float)
 CALLS: Counter[str] = Counter()

@@ -312,7 +312,8 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else (first_dir / "selection.json" if first_dir else None)
         select(checkpoints, args.middlebury or None, args.reference, models_dir(), out)
     elif args.command == "fuse":
-        from service.pipeline.matching_cost.fused import FUSION_WINDOWS, RANGE_WINDOW
+        from service.pipeline.matching_cost.fusion.inputs import RANGE_WINDOW
+        from service.pipeline.matching_cost.fusion.spec import FUSION_WINDOWS
         from training.fusion import MIDDLEBURY_TRAINING, check_middlebury_scenes, fuse
 
         scenes = tuple(args.middlebury_scenes) if args.middlebury_scenes is not None else MIDDLEBURY_TRAINING

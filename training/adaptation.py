@@ -347,7 +347,7 @@ def _refit_fusion(
     and the pseudo-labelled pairs. One that reads the cosine reads the adapted features and goes
     into the adapted card ``name``; one that reads none becomes the fusion model ``fusion_name``
     in ``out``, with the base fusion's SGM penalties and occlusion threshold."""
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
     from training.fusion import fit
 
     spec = FusionSpec.from_card(base)

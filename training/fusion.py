@@ -29,13 +29,9 @@ from scipy.ndimage import maximum_filter, minimum_filter
 from service.inference import card as card_schema
 from service.inference import registry
 from service.pipeline import pyramid
-from service.pipeline.matching_cost.fused import (
-    AGGREGATION_PENALTIES,
-    FUSION_WINDOWS,
-    RANGE_WINDOW,
-    FusedCost,
-    FusionSpec,
-)
+from service.pipeline.matching_cost.fusion.cost import FusedCost
+from service.pipeline.matching_cost.fusion.inputs import RANGE_WINDOW
+from service.pipeline.matching_cost.fusion.spec import AGGREGATION_PENALTIES, FUSION_WINDOWS, FusionSpec
 from service.pipeline.noise import ramp
 from service.pipeline.sgm import Penalties
 from training.data.sample import StereoSample

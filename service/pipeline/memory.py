@@ -15,7 +15,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from service.pipeline.matching_cost.census import Census
+from service.pipeline.matching_cost.learned import LearnedCost
 from service.pipeline.matching_cost.ncc import ZeroMeanNCC
+from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
 
 #: interpreter, NumPy, SciPy, onnxruntime and the image libraries, loaded (MiB)
 BASE_MB = 105.0
@@ -136,9 +139,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config, plan=
         # the upward paths' states at the strips' edges, in memory up to SEAM_SHARE of the budget
         seams = min(seam_bytes(len(strips), w, band, config.directions), SEAM_SHARE * config.memory_budget_mb * 2**20)
         if is_learned and fusion is not None and len(strips) > 1:  # its aggregated inputs keep theirs too
-            from service.pipeline.matching_cost.fused import seam_bytes_of
-
-            seams += min(seam_bytes_of(fusion, len(strips), w, band), SEAM_SHARE * config.memory_budget_mb * 2**20)
+            seams += min(fusion_seam_bytes(fusion, len(strips), w, band), SEAM_SHARE * config.memory_budget_mb * 2**20)
         level_mb = (strip_mb + seams) / 2**20
         computed = sum(e1 - e0 for _, _, e0, e1 in strips) / h
         work += h * w * computed * (1 + UPWARD_PASS_SHARE if len(strips) > 1 else 1)
@@ -171,7 +172,7 @@ def _fusion_spec(config):
     if config.model == "ncc" or config.similarity != "fused":
         return None
     from service.inference import registry
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     return FusionSpec.from_card(registry.get(config.model))
 
@@ -180,10 +181,55 @@ def _cost_bytes(spec) -> tuple[int, int]:
     """(bytes per cell, bytes per pixel) the cost of a learned level adds to a strip, as the
     cost classes declare them (``MatchingCost.bytes_per_cell``, ``bytes_per_pixel``): the fused
     cost's for ``spec``, else the cosine's or the MLP's."""
-    from service.pipeline.matching_cost.learned import LearnedCost
-
     if spec is not None:
-        from service.pipeline.matching_cost.fused import strip_bytes_of
-
-        return strip_bytes_of(spec)
+        return fusion_strip_bytes(spec)
     return 0, LearnedCost.bytes_per_pixel
+
+
+#: bytes per cell one view's fused cost holds besides its base volumes, at the peak of its work:
+#: an aggregated input's source blocks, sums and horizontal copies, or the candidate mask, a
+#: masked copy of a cost and the fused volume (``fusion_strip_bytes``; ``python -m
+#: benchmarks.memory_large --sizes 1024 --model msaff --similarity fused --learned-levels 0``)
+FUSED_WORK_CELL_BYTES = 8
+#: the SGM work per cell and view that the matcher counts in every strip (half of
+#: ``strips.STRIP_BYTES_PER_CELL``, both views): a view's cost work comes before its SGM
+SGM_CELL_BYTES_PER_VIEW = 16
+#: bytes per pixel of ``pixel_stats`` besides each cost's best and margin: winners, winner
+#: ranges, the candidate flag and the band index of the winner
+PIXEL_STATS_BYTES = 24
+
+
+def fusion_strip_bytes(spec) -> tuple[int, int]:
+    """(bytes per cell, bytes per pixel) a fused cost of ``spec`` adds to a strip, both views.
+
+    Per cell: while one view's cost is computed it holds ``fusion_view_bytes`` (``base_volumes``,
+    ``volume``); the two views may do so at once, and that replaces, rather than adds to, the
+    SGM work the matcher counts per view (``SGM_CELL_BYTES_PER_VIEW``), which comes after a
+    view's cost. Per pixel: the learned features, each NCC window's strip arrays and each
+    view's ``fusion_view_bytes``."""
+    view_cell, view_pixel = fusion_view_bytes(spec)
+    per_cell = max(0, 2 * (view_cell - SGM_CELL_BYTES_PER_VIEW))
+    learned = LearnedCost.bytes_per_pixel if spec.cosine else 0
+    windows = (
+        len(spec.windows) * ZeroMeanNCC.bytes_per_pixel
+        + len(spec.census) * Census.bytes_per_pixel
+        + spec.bt * BirchfieldTomasi.bytes_per_pixel
+    )
+    per_pixel = learned + windows + 4 * spec.cross_check + 2 * view_pixel
+    return per_cell, per_pixel
+
+
+def fusion_view_bytes(spec) -> tuple[int, int]:
+    """(bytes per cell, bytes per pixel) one view's fused cost of ``spec`` holds at the peak of
+    a strip's work: its base volumes and ``FUSED_WORK_CELL_BYTES`` per cell, each cost's best
+    and margin and ``PIXEL_STATS_BYTES`` per pixel (``pixel_stats``)."""
+    return 4 * spec.costs + FUSED_WORK_CELL_BYTES, 8 * spec.costs + PIXEL_STATS_BYTES
+
+
+def fusion_seam_bytes(spec, strips: int, width: int, band: int) -> int:
+    """Memory of the aggregated inputs' path states a level of ``strips`` row strips keeps
+    (``FusedCost.plan_rows``, both views): each strip's core and margin requests enter with the
+    downward and the upward paths' state, (paths, K, W) float32 each."""
+    aggregated = len(spec.aggregated) + int(spec.aggregate_cosine)
+    paths = 3 if spec.directions == 8 else 1
+    return 2 * 4 * max(0, strips - 1) * aggregated * paths * band * width * 4

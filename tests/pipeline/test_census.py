@@ -116,7 +116,7 @@ def test_census_near_nodata_ignores_the_values_under_it():
 
 
 def test_bad_census_windows_are_refused():
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     for w in (1, 4, 9):
         with pytest.raises(ValueError, match="census window"):
@@ -129,7 +129,9 @@ def test_fused_census_inputs_come_after_the_ncc_ones():
     """A census window adds one cost (its three inputs after NCC's), recorded in the card's entry
     and read back; the cosine stays last and pruning ignores the census."""
     from service.inference import registry
-    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec, input_count
+    from service.pipeline.matching_cost.fusion.cost import FusedCost
+    from service.pipeline.matching_cost.fusion.inputs import input_count
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     card = registry.get("msaff")
     left = _texture(40, 80, seed=3)
@@ -167,7 +169,8 @@ def test_an_aggregated_census_in_strips_gives_the_whole_levels_volumes():
     """``aggregated`` indexes the raw costs, census after NCC: its SGM-aggregated census is an
     input, and in row strips (``plan_rows``) every volume's rows are those of one pass."""
     from service.inference import registry
-    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+    from service.pipeline.matching_cost.fusion.cost import FusedCost
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     with pytest.raises(ValueError, match="must index"):
         FusionSpec(aggregated=(2,), census=(5,))

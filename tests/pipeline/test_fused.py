@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from service.pipeline.matching_cost.fused import (
+from service.pipeline.matching_cost.fusion.inputs import (
     CONTEXT_CHANNELS,
     CROSS_SCALE,
     RANGE_SCALE,
@@ -175,7 +175,7 @@ def test_the_noise_channel_is_the_share_of_grey_deviation_noise_explains():
 
 
 def test_a_spec_with_the_noise_input_counts_it_and_round_trips_through_a_card(card):
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     plain = FusionSpec(census=(5,), aggregated=(0, 1), cosine=False)
     noisy = FusionSpec(census=(5,), aggregated=(0, 1), cosine=False, noise_input=True)
@@ -189,7 +189,7 @@ def test_a_spec_with_the_noise_input_counts_it_and_round_trips_through_a_card(ca
 def test_the_noise_ratio_follows_noise_against_texture_and_sets_the_factor():
     """``noise_ratio`` is the noise over the weaker texture: low on a clean textured pair, rising
     with added noise, higher on faint texture; ``noise_scale`` is 1, then a ramp, then its max."""
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
     from service.pipeline.noise import noise_ratio, noise_scale, ramp
 
     rng = np.random.default_rng(8)
@@ -219,7 +219,8 @@ def test_a_noisy_pair_smooths_the_aggregated_inputs_more_and_its_mirror_too(card
     """With ``noise_adaptive`` a clean pair keeps the card's aggregation penalties exactly (the
     same volume as without the entry); a noisy faint pair gets them times the max, and so does
     its mirrored view; the entry round-trips through the card."""
-    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+    from service.pipeline.matching_cost.fusion.cost import FusedCost
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
     from service.pipeline.noise import noise_ratio
     from service.pipeline.sgm import Penalties
 
@@ -279,7 +280,7 @@ def msaff():
 
 
 def test_card_offers_the_fused_similarity(card):
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     assert card.similarities == ["fused"] and card.fusion is not None and card.features is None
     spec = FusionSpec.from_card(card)
@@ -320,7 +321,7 @@ def test_right_winners_are_the_right_views_cosine_winner_take_all(msaff):
 def test_fused_cost_recovers_a_known_shift(card):
     """A textured pair shifted by 5 px: the fused cost's winner-take-all finds it at every
     pixel whose right match is inside the image, and its cost is the clipped, scaled NLL."""
-    from service.pipeline.matching_cost.fused import NLL_CLIP, NLL_SCALE, FusedCost
+    from service.pipeline.matching_cost.fusion.cost import NLL_CLIP, NLL_SCALE, FusedCost
 
     left = _texture(64, 96)
     right = np.roll(left, -5, axis=1)
@@ -342,7 +343,8 @@ def test_fused_cost_recovers_a_known_shift(card):
 def test_cross_check_input_reads_the_right_views_winners(msaff):
     """With ``cross_check`` the inputs have one more row: 0 at the true shift's cells, where
     the right view agrees, and the signed gap to the right winner elsewhere."""
-    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+    from service.pipeline.matching_cost.fusion.cost import FusedCost
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     left = _texture(48, 96, seed=2)
     right = np.roll(left, -5, axis=1)
@@ -366,7 +368,7 @@ def test_cross_check_input_reads_the_right_views_winners(msaff):
 def test_fused_blocks_do_not_change_the_result(card, monkeypatch):
     """The classifier runs on blocks of rows whose inputs reach RANGE_WINDOW // 2 rows beyond the
     block: blocks of two rows give exactly the volume of one block."""
-    from service.pipeline.matching_cost import fused
+    from service.pipeline.matching_cost.fusion import cost as fused
 
     left = _texture(40, 96, seed=3)
     right = np.roll(left, -3, axis=1)
@@ -526,7 +528,7 @@ def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
 
 def test_range_window_is_odd_and_read_from_the_card():
     from service.inference import registry
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     with pytest.raises(ValueError, match="odd"):
         FusionSpec(range_window=8)
@@ -541,7 +543,8 @@ def test_a_spec_without_the_cosine_fuses_ncc_alone(msaff):
     """``cosine=False``: the inputs are those of the NCC costs (the same values as with the
     cosine, its rows gone), the winner ranges come from the aggregated NCC, and the feature
     network is never built; options that read the cosine are refused."""
-    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec
+    from service.pipeline.matching_cost.fusion.cost import FusedCost
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     left = _texture(40, 80, seed=3)
     right = np.roll(left, -4, axis=1)
@@ -669,7 +672,8 @@ def test_a_strip_of_the_fused_cost_holds_what_its_memory_model_counts(card, monk
     cosine's per-chunk temporaries (64 columns) a small share of the strip's cells."""
     import tracemalloc
 
-    from service.pipeline.matching_cost import fused
+    from service.pipeline import memory
+    from service.pipeline.matching_cost.fusion import cost as fused
     from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 
     monkeypatch.setattr(fused, "CELLS_PER_RUN", 4096)
@@ -690,7 +694,7 @@ def test_a_strip_of_the_fused_cost_holds_what_its_memory_model_counts(card, monk
         tracemalloc.stop()
     spec = cost.spec
     cells, pixels = h * w * (hi - lo + 1).max(), h * w
-    per_cell, per_pixel = fused.view_work_bytes(spec)
+    per_cell, per_pixel = memory.fusion_view_bytes(spec)
     model = cells * per_cell + pixels * (per_pixel + len(spec.windows) * ZeroMeanNCC.bytes_per_pixel)
     assert sum(b.cost.size for b in blocks) == cells
     assert 0.6 * model < peak <= model, (peak, model, peak / cells)

@@ -244,7 +244,7 @@ def test_winners_are_the_reference(band):
 def test_pixel_stats_are_the_reference(band):
     """The fused cost's per-pixel statistics: candidates (where every cost has one, NaN none),
     best, margin (bands too narrow for a second candidate included) and the winner range."""
-    from service.pipeline.matching_cost.fused import pixel_stats
+    from service.pipeline.matching_cost.fusion.inputs import pixel_stats
 
     rng = np.random.default_rng(3)
     h, w = 2 * ROW_BLOCK + 3, 19

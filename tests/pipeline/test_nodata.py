@@ -192,7 +192,7 @@ def test_strips_do_not_change_a_wide_winner_range(monkeypatch):
     12 rows beyond it: still the outputs of one strip."""
     import dataclasses
 
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     real = FusionSpec.from_card.__func__
     monkeypatch.setattr(

@@ -65,7 +65,9 @@ def test_fused_bt_inputs_come_after_the_census_ones():
     import dataclasses
 
     from service.inference import registry
-    from service.pipeline.matching_cost.fused import FusedCost, FusionSpec, input_count
+    from service.pipeline.matching_cost.fusion.cost import FusedCost
+    from service.pipeline.matching_cost.fusion.inputs import input_count
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     card = registry.get("msaff")
     left = _smooth(40, 80, seed=3)

@@ -61,7 +61,7 @@ def test_saturation_clips_both_views_through_one_curve():
 
 
 def test_saturated_scenes_hold_flat_regions():
-    from service.pipeline.matching_cost.fused import context_features
+    from service.pipeline.matching_cost.fusion.inputs import context_features
     from training.fusion import saturated_scenes
 
     scenes = saturated_scenes(2, size=(96, 128))
@@ -119,7 +119,7 @@ def test_fuse_command_refuses_cones_before_any_work():
 def test_fit_checks_its_recipe_before_any_work(tmp_path):
     """An unknown schedule or a held-out scene is refused before the card is even read (the
     folder here holds none), not after minutes of sample collection."""
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
     from training.fusion import fit
 
     args = ("msaff", tmp_path, FusionSpec(aggregated=(0,)), None, 2, 0.01, 4, 100)
@@ -223,7 +223,7 @@ def test_members_ship_as_one_mlp_whose_logit_is_their_mean():
 
 
 def test_aggregation_scale_multiplies_the_aggregated_inputs_penalties_and_keeps_their_edge_shape():
-    from service.pipeline.matching_cost.fused import AGGREGATION_PENALTIES
+    from service.pipeline.matching_cost.fusion.spec import AGGREGATION_PENALTIES
     from service.pipeline.sgm import Penalties
     from training.fusion import aggregation_penalties
 
@@ -254,7 +254,7 @@ def test_noisy_scenes_carry_their_noise_and_the_recipe_records_them_only_when_us
     class _Card:
         features_sha256 = "ab"
 
-    from service.pipeline.matching_cost.fused import FusionSpec
+    from service.pipeline.matching_cost.fusion.spec import FusionSpec
 
     spec = FusionSpec(census=(5,), aggregated=(0, 1), cosine=False)
     plain = sample_recipe(_Card(), spec, None, 2, 10)  # type: ignore[arg-type]

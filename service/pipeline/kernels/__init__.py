@@ -153,7 +153,7 @@ def warmup() -> dict[str, float]:
                 aggregate_banded(vol, top, pen, grey, directions, 0, None, 0.5, "numba")
                 aggregate_banded(vol, top, pen, grey, directions, 0, {1: kept[(1, 3)]}, 0.5, "numba")
         out[name] = round(time.perf_counter() - t, 3)
-    from service.pipeline.matching_cost.fused import pixel_stats
+    from service.pipeline.matching_cost.fusion.inputs import pixel_stats
 
     t = time.perf_counter()
     blocks = to_blocks(BandedVolume(cost, np.zeros((20, 12), np.int32)), kernels="numba")

@@ -1,5 +1,5 @@
 """The fused cost's per-pixel statistics compiled with numba: the same cells, comparisons and
-float32 subtractions as ``service.pipeline.matching_cost.fused.pixel_stats`` (the reference).
+float32 subtractions as ``service.pipeline.matching_cost.fusion.inputs.pixel_stats`` (the reference).
 
 Volumes are (n, W, K) float32 on one banded layout; a cell is a candidate where every cost is
 below ``INVALID_THRESHOLD``.
@@ -34,7 +34,7 @@ def best_and_margin(
 ) -> None:  # pragma: no cover - compiled
     """Per pixel over its candidates: the best cost (0 where none), its first band index (0
     where none) and the margin to the best candidate at least two cells from it (1 where there
-    is none): ``fused._best_and_margin`` on the masked volume."""
+    is none): ``inputs._best_and_margin`` on the masked volume."""
     n, w, k = cost.shape
     inf = np.float32(np.inf)
     for y in prange(n):

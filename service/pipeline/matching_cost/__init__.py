@@ -28,7 +28,7 @@ def create(
     from service.pipeline.matching_cost.learned import LearnedCost
 
     if similarity == "fused":
-        from service.pipeline.matching_cost.fused import FusedCost
+        from service.pipeline.matching_cost.fusion.cost import FusedCost
 
         return FusedCost(registry.get(name), threads=threads, precision=precision)
     return LearnedCost(registry.get(name), similarity, threads=threads, precision=precision, mlp_split=mlp_split)
