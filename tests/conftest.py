@@ -56,3 +56,37 @@ def server(tmp_path_factory):
     srv.input_root = root / "inputs"
     yield srv
     srv.stop()
+
+
+#: set by .ci/run (and by CI=true): a test skipped there fails the run, so that an environment
+#: without an extra (torch, rasterio, selenium, numba, Chromium) cannot pass while testing less
+REQUIRE_ALL = "DEEPSIM_REQUIRE_ALL_TESTS"
+_SKIPPED: list[str] = []
+
+
+def _require_all() -> bool:
+    import os
+
+    return bool(os.environ.get(REQUIRE_ALL) or os.environ.get("CI"))
+
+
+def pytest_collectreport(report):
+    if report.skipped:
+        _SKIPPED.append(f"{report.nodeid}: {report.longrepr}")
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped and not hasattr(report, "wasxfail"):
+        _SKIPPED.append(f"{report.nodeid}: {report.longrepr}")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _SKIPPED and _require_all() and exitstatus == 0:
+        session.exitstatus = 1
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if _SKIPPED and _require_all():
+        terminalreporter.section(f"{len(_SKIPPED)} test(s) skipped where every test must run ({REQUIRE_ALL})")
+        for line in _SKIPPED:
+            terminalreporter.write_line(line)
