@@ -38,7 +38,7 @@ class ModelsBroken(ModelError):
     server_side = True
 
 
-@dataclass
+@dataclass(frozen=True)
 class ModelCard:
     name: str
     architecture: str
@@ -204,17 +204,46 @@ def _where(root: Path) -> str:
     return f"{root} (from {how})"
 
 
+#: the cards read per models folder, with the folder's state they were read at (``_state``)
+_READ: dict[Path, tuple[tuple, dict[str, ModelCard]]] = {}
+
+
+def _state(paths: list[Path]) -> tuple:
+    """What the cards of a folder were read from: each card file's name, size and mtime."""
+    out = []
+    for p in paths:
+        st = p.stat()
+        out.append((p.name, st.st_size, st.st_mtime_ns))
+    return tuple(out)
+
+
 def discover(directory: str | Path | None = None) -> dict[str, ModelCard]:
     """All model cards in ``directory`` (default: ``models_dir()``); ModelError when the folder
-    does not exist."""
+    does not exist. The cards are read once per folder and read again when a card file is
+    added, removed or changed (a match asks for its model at every level)."""
     root = Path(directory) if directory else models_dir()
     if not root.is_dir():
         raise ModelsBroken(
             f"no models folder at {_where(root) if directory is None else root}; set DEEPSIM_MODELS_DIR "
             "to a folder of model cards, or use --model ncc"
         )
+    paths = sorted(root.glob("*.card.json"))
+    try:
+        state = _state(paths)
+    except OSError:  # a card removed while listing: read what is there now
+        state = None
+    held = _READ.get(root.resolve())
+    if state is not None and held is not None and held[0] == state:
+        return dict(held[1])
+    cards = _read_cards(root, paths)
+    if state is not None:
+        _READ[root.resolve()] = (state, cards)
+    return dict(cards)
+
+
+def _read_cards(root: Path, paths: list[Path]) -> dict[str, ModelCard]:
     out: dict[str, ModelCard] = {}
-    for path in sorted(root.glob("*.card.json")):
+    for path in paths:
         try:
             doc = card_schema.load(path)
         except card_schema.CardError as exc:
