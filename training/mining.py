@@ -98,11 +98,6 @@ class RightColumns:
         return g0 * (1 - t) + g1 * t
 
 
-def gather_columns(fr: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Right features (B, F, H, Wr) at fractional columns x (B, H, W) -> (B, F, H, W)."""
-    return RightColumns(fr).at(x).permute(0, 3, 1, 2)
-
-
 @dataclass
 class Samples:
     """Cosine similarities and features of the mined pairs, with their masks (B, H, W)."""

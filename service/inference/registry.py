@@ -156,10 +156,6 @@ class ModelCard:
     def multiple(self) -> int:
         return int(self.metadata.get("multiple", 8))
 
-    @property
-    def receptive_field(self) -> int:
-        return int(self.metadata.get("receptive_field_px", 170))
-
     def occlusion_similarity(self, similarity: str) -> float | None:
         """The occlusion threshold calibrated for ``similarity`` (the card's ``occlusion`` entry),
         or None when the card has none."""

@@ -20,8 +20,9 @@ from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.kernels import thread_share
 from service.pipeline.refine import fill_missing, finish, similarity_at
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
-from service.pipeline.sgm import DIRECTIONS_4, DIRECTIONS_8, PathState, Penalties, aggregate_blocks, vertical_states
-from service.pipeline.strips import cache_disk_bytes, cost_cache, plan_strips, strip_margin
+from service.pipeline.sgm import PathState, Penalties, aggregate_blocks, vertical_states
+from service.pipeline.sgm import paths as sgm_paths
+from service.pipeline.strips import cache_disk_bytes, cost_cache, margin_rows, plan_strips
 from service.pipeline.validation import left_right_check
 from service.pipeline.volume import ROW_BLOCK, RowBlock, block_spans
 
@@ -96,8 +97,9 @@ class View:
 
 
 def directions(view: View, config: MatchConfig) -> tuple[tuple[int, int], ...]:
-    paths = getattr(view.cost, "sgm_directions", None) or config.directions
-    return DIRECTIONS_8 if paths == 8 else DIRECTIONS_4
+    """A view's SGM paths: its cost's own (``sgm_directions``: the fused cost's card), else the
+    configuration's."""
+    return sgm_paths(getattr(view.cost, "sgm_directions", None) or config.directions)
 
 
 def cost_blocks(view: View, rows: slice, timings: dict[str, float]) -> list[RowBlock]:
@@ -237,7 +239,7 @@ def match_level(
     w = left.guide.shape[1]
     row_band = np.maximum(left.row_span, right.row_span)
     strips = plan_strips(
-        row_band, w, config.memory_budget_mb, strip_margin(config), left.cost.bytes_per_pixel, left.cost.bytes_per_cell
+        row_band, w, config.memory_budget_mb, margin_rows(config), left.cost.bytes_per_pixel, left.cost.bytes_per_cell
     )
     threads = views_in_threads(left, config)
     t_left: dict[str, float] = defaultdict(float)

@@ -113,7 +113,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config, plan=
     its levels (``matcher.level_plan``), when the caller has planned them already."""
     from service.pipeline.matcher import level_plan
     from service.pipeline.seams import SEAM_SHARE
-    from service.pipeline.strips import plan_strips, seam_bytes, strip_bytes, strip_margin
+    from service.pipeline.strips import margin_rows, plan_strips, seam_bytes, strip_bytes
 
     if plan is None:
         plan = level_plan(config, shape, disp_min, disp_max)
@@ -134,7 +134,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config, plan=
         band = min(lvl.disp_max - lvl.disp_min + 1 if i == 0 else TYPICAL_ROW_BAND, config.max_band)
         is_learned = lvl.matcher != "ncc"
         cell, pixel = (per_cell, per_pixel) if is_learned else (0, ZeroMeanNCC.bytes_per_pixel)
-        strips = plan_strips(np.full(h, band), w, config.memory_budget_mb, strip_margin(config), pixel, cell)
+        strips = plan_strips(np.full(h, band), w, config.memory_budget_mb, margin_rows(config), pixel, cell)
         strip_mb = max(strip_bytes(e1 - e0, w, band, pixel, cell) for _, _, e0, e1 in strips)
         # the upward paths' states at the strips' edges, in memory up to SEAM_SHARE of the budget
         seams = min(seam_bytes(len(strips), w, band, config.directions), SEAM_SHARE * config.memory_budget_mb * 2**20)

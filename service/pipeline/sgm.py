@@ -48,6 +48,12 @@ DIRECTIONS_8 = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1,
 DIRECTIONS_4 = ((0, 1), (0, -1), (1, 0), (-1, 0))
 
 
+def paths(count: int) -> tuple[tuple[int, int], ...]:
+    """The path directions of an SGM over ``count`` paths (8 or 4)."""
+    assert count in (4, 8), count
+    return DIRECTIONS_8 if count == 8 else DIRECTIONS_4
+
+
 @dataclass(frozen=True)
 class Penalties:
     """SGM penalties, in cost units.

@@ -28,8 +28,9 @@ def strip_bytes(rows: int, width: int, band: int, extra_per_pixel: int = 0, extr
     return rows * width * (band * (STRIP_BYTES_PER_CELL + extra_per_cell) + STRIP_BYTES_PER_PIXEL + extra_per_pixel)
 
 
-def strip_margin(config: MatchConfig) -> int:
-    """Rows computed above and below a strip's own: at least the final filter's radius."""
+def margin_rows(config: MatchConfig) -> int:
+    """Rows computed above and below a strip's own (``MatchConfig.strip_margin``): at least the
+    final filter's radius."""
     return max(config.strip_margin, config.wm_radius if config.weighted_median else config.median_size // 2)
 
 

@@ -22,14 +22,13 @@ from service.pipeline.memory import fusion_strip_bytes
 from service.pipeline.noise import noise_ratio, noise_scale, pair_noise
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import (
-    DIRECTIONS_4,
-    DIRECTIONS_8,
     Penalties,
     aggregate_banded,
     aggregate_blocks,
     banded_runs,
     vertical_states,
 )
+from service.pipeline.sgm import paths as sgm_paths
 from service.pipeline.volume import BandedVolume, RowBlock, banded_layout, blocks_cells
 
 #: cost of a cell: NLL_SCALE * min(-log p, NLL_CLIP), the negative log-likelihood of the match
@@ -156,7 +155,7 @@ class FusedCost(MatchingCost):
         return todo
 
     def _directions(self) -> tuple[tuple[int, int], ...]:
-        return DIRECTIONS_8 if self.spec.directions == 8 else DIRECTIONS_4
+        return sgm_paths(self.spec.directions)
 
     def plan_rows(
         self,
