@@ -20,7 +20,7 @@ from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.kernels import thread_share
 from service.pipeline.refine import fill_missing, finish, similarity_at
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
-from service.pipeline.sgm import PathState, Penalties, aggregate_blocks, vertical_states
+from service.pipeline.sgm import PathState, Penalties, VerticalScan, aggregate_blocks
 from service.pipeline.sgm import paths as sgm_paths
 from service.pipeline.strips import cache_disk_bytes, cost_cache, margin_rows, plan_strips
 from service.pipeline.validation import left_right_check
@@ -189,7 +189,7 @@ def upward_states(
     states = SeamStore(budget)
     costs = cost_cache(config)
     reads = Counter(r for *_, e0, e1 in strips for r in range(e0, e1, ROW_BLOCK))
-    state = None
+    upward = VerticalScan(view.penalties, view.guide, directions(view, config), -1, other, view.cost.kernels)
     highest = min(want, default=view.guide.shape[0])
     for done, (r0, r1, _, _) in enumerate(strips[::-1]):
         rows = slice(r0, r1)
@@ -203,23 +203,9 @@ def upward_states(
             step(0.0, "costs")
         blocks = cost_blocks(view, rows, timings)
         t = time.perf_counter()
-        mine = {r for r in want if r0 <= r < r1}
         if r1 > highest:  # above the highest row whose state is read, the scan has no use
-            got = vertical_states(
-                blocks,
-                view.penalties,
-                view.guide,
-                directions(view, config),
-                other,
-                r0,
-                -1,
-                state,
-                mine | {r0},
-                view.cost.kernels,
-            )
-            state = got.get(r0)
-            for r in mine:
-                states.put(r, got[r])
+            for r, state in upward.advance(blocks, rows, want).items():
+                states.put(r, state)
         timings["sgm"] += time.perf_counter() - t
         t = time.perf_counter()
         keep_blocks(costs, blocks, r0, reads=reads.__getitem__)

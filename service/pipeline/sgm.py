@@ -287,6 +287,44 @@ def vertical_states(
     return scan(slabs, guide, step, shifts, penalties, edges, enter, keep)
 
 
+@dataclass
+class VerticalScan:
+    """One vertical pass of SGM's paths over consecutive chunks of rows, ``step`` 1 (downward:
+    the chunks top first) or -1 (upward: bottom first), the way a level cut into strips learns
+    the state its strips' paths enter with: each chunk's paths enter with the state the chunk
+    before left at its edge row, and ``advance`` gives the states at the rows asked for. The
+    matcher's upward pass (``level.upward_states``) and the fused cost's aggregated inputs
+    (``FusedCost.plan_rows``) both run it."""
+
+    penalties: Penalties
+    guide: np.ndarray | None
+    directions: tuple[tuple[int, int], ...]
+    step: int
+    other: np.ndarray | None = None
+    kernels: str | None = None
+    state: PathState | None = None
+
+    def advance(self, blocks: list[RowBlock], rows: slice, want: set[int]) -> dict[int, PathState]:
+        """Scan the chunk ``rows`` (image rows; ``blocks``: its costs, block rows from 0); the
+        states at the rows of ``want`` inside it, by row."""
+        edge = rows.stop - 1 if self.step > 0 else rows.start
+        mine = {r for r in want if rows.start <= r < rows.stop}
+        got = vertical_states(
+            blocks,
+            self.penalties,
+            self.guide,
+            self.directions,
+            self.other,
+            rows.start,
+            self.step,
+            self.state,
+            mine | {edge},
+            self.kernels,
+        )
+        self.state = got.get(edge)
+        return {r: got[r] for r in mine}
+
+
 def _compiled(kernels: str | None, guide: np.ndarray | None, other: np.ndarray | None) -> bool:
     """Whether the compiled scans run: numba chosen (``kernels.resolve``) and the images float32."""
     from service.pipeline.kernels import compiled

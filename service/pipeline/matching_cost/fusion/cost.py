@@ -23,10 +23,10 @@ from service.pipeline.noise import noise_ratio, noise_scale, pair_noise
 from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import (
     Penalties,
+    VerticalScan,
     aggregate_banded,
     aggregate_blocks,
     banded_runs,
-    vertical_states,
 )
 from service.pipeline.sgm import paths as sgm_paths
 from service.pipeline.volume import BandedVolume, RowBlock, banded_layout, blocks_cells
@@ -187,7 +187,7 @@ class FusedCost(MatchingCost):
         try:
             for j, (source, pen) in enumerate(self._aggregated()):
                 for step, want, order in ((1, down, chunks), (-1, up, chunks[::-1])):
-                    state = None
+                    scan = VerticalScan(pen, self.guide, self._directions(), step, kernels=self.kernels)
                     for c in order:
                         if (step > 0 and c.start > last_down) or (step < 0 and c.stop <= last_up):
                             break
@@ -196,23 +196,8 @@ class FusedCost(MatchingCost):
                             blocks = self._source_blocks(source, c, lo[c], hi[c])
                             if step > 0 and c.stop > last_up:
                                 keep_blocks(blocks_kept, blocks, c.start, j)
-                        edge = c.stop - 1 if step > 0 else c.start
-                        mine = {r for r in want if c.start <= r < c.stop}
-                        got = vertical_states(
-                            blocks,
-                            pen,
-                            self.guide,
-                            self._directions(),
-                            None,
-                            c.start,
-                            step,
-                            state,
-                            mine | {edge},
-                            kernels=self.kernels,
-                        )
-                        state = got.get(edge)
-                        for r in mine:
-                            self.states.put((j, step, r), got[r], want[r])
+                        for r, state in scan.advance(blocks, c, set(want)).items():
+                            self.states.put((j, step, r), state, want[r])
         finally:
             blocks_kept.close()
 
