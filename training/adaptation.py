@@ -87,10 +87,12 @@ class FusionRecipe:
     """How ``adapt`` fits the fusion classifier again: the shipped classifier's recipe
     (``python -m training fuse --scenes 12 --minutes 2.5 --pixels 10000 --middlebury-pixels
     80000 --check-scenes 2``, in its card), with the pseudo-labelled pairs at ``pseudo_pixels``
-    each (0: the classifier learns the adapted features on the base's scenes only)."""
+    each (0: the classifier learns the adapted features on the base's scenes only). ``steps``: a
+    fixed number of optimiser steps instead of ``minutes`` (the same classifier on every machine)."""
 
     scenes: int = 12
     minutes: float = 2.5
+    steps: int | None = None
     pixels: int = 10000
     middlebury_pixels: int = 80000
     check_scenes: int = 2
@@ -368,6 +370,7 @@ def _refit_fusion(
         extra_pixels=recipe.pseudo_pixels,
         command="python -m training adapt (training.adaptation.FusionRecipe)",
         fusion_name=None if spec.cosine else fusion_name,
+        steps=recipe.steps,
         log=log,
     )
     stale = out / base.fusion.name if base.fusion else None  # the copy _inherit made, now replaced

@@ -247,13 +247,21 @@ def test_a_noisy_pair_smooths_the_aggregated_inputs_more_and_its_mirror_too(card
     noisy = FusedCost(card, spec=spec)
     noisy.prepare(faint, faint_r, ok, ok)
     assert noisy.aggregation_scale == 3.0
-    expected = Penalties(**spec.penalties).scaled(3.0)
-    assert [p for _, p in noisy._aggregated()] == [expected] * len(spec.aggregated)
-    assert expected.p1 == pytest.approx(3 * spec.penalties["p1"])
-    assert expected.p2 == pytest.approx(3 * spec.penalties["p2"])
+    # the spec's penalties times 3, written out: P1, P2, and alpha and gamma with P2 (beta kept)
+    base = spec.penalties
+    expected = {k: 3 * base[k] for k in ("p1", "p2", "alpha", "gamma")} | {"beta": base["beta"], "adaptive": True}
+    for _, p in noisy._aggregated():
+        assert {k: getattr(p, k) for k in expected} == pytest.approx(expected)
+    assert len(noisy._aggregated()) == len(spec.aggregated)
     mirror = noisy.mirror()
     mirror.prepare(faint_r[:, ::-1], faint[:, ::-1], ok, ok)
     assert mirror.aggregation_scale == 3.0
+
+
+def _share_at(disparity: np.ndarray, d: float) -> float:
+    """The share of the pixels away from the borders whose disparity is within 1 px of ``d``."""
+    inner = disparity[4:-4, 8:-8]
+    return float((np.abs(inner - d) <= 1).mean())
 
 
 def _texture(h, w, seed=0):
@@ -475,7 +483,7 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
     assert (
         training_main(
-            ["fuse", "--middlebury", "", "--scenes", "2", "--minutes", "0.05", "--pixels", "500", "--check-scenes", "2"]
+            ["fuse", "--middlebury", "", "--scenes", "2", "--steps", "150", "--pixels", "500", "--check-scenes", "2"]
         )
         == 0
     )
@@ -487,6 +495,10 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
     assert card.moved == {} and "fused" in card.similarities and card.fusion_reads_features
     assert registry.sha256_file(models / "fusion.onnx") == old  # the fusion model is left as it was
     assert entry["parity_max_abs"] < 1e-4 and entry["cells"] > 0 and entry["inputs"] == input_count(3)
+    # a fixed step budget: the same classifier on every machine, and one that learned something
+    # (winner-take-all on the check scenes better than its raw NCC input; untrained: worse)
+    wta = entry["wta_D1_check_scenes"]
+    assert wta["fused"] < wta["ncc3"], wta
     left = _texture(48, 80)
     r = match(
         left,
@@ -495,7 +507,8 @@ def test_training_a_fusion_classifier_writes_a_graph_its_card_checks(tmp_path, m
         6,
         config=MatchConfig(model="msaff", similarity="fused", learned_levels=(0,)),
     )
-    assert np.isfinite(r.disparity).all()
+    # and it runs in the matcher, which finds the shift
+    assert _share_at(r.disparity, 2) > 0.9, _share_at(r.disparity, 2)
 
 
 def test_the_fused_levels_use_the_sgm_paths_of_the_card(card, monkeypatch):
@@ -590,11 +603,13 @@ def test_a_classifier_trained_without_the_cosine_runs_without_features(tmp_path,
     models = _models_with(tmp_path)
     before = {name: json.loads((models / f"{name}.card.json").read_text()) for name in ("msaff", "fusion")}
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
-    args = ["fuse", "--middlebury", "", "--scenes", "2", "--minutes", "0.05", "--pixels", "500", "--check-scenes", "2"]
+    args = ["fuse", "--middlebury", "", "--scenes", "2", "--steps", "150", "--pixels", "500", "--check-scenes", "2"]
     assert training_main([*args, "--aggregated", "0", "--without-cosine"]) == 0
     doc = json.loads((models / "fusion.card.json").read_text())
     entry = doc["fusion"]
     assert entry["cosine"] is False and entry["inputs"] == input_count(2) and "--without-cosine" in entry["command"]
+    wta = entry["wta_D1_check_scenes"]  # trained (a fixed step budget): better than its raw NCC input
+    assert wta["fused"] < wta["ncc3"], wta
     assert (
         doc["sgm"] == before["fusion"]["sgm"] and doc["occlusion"] == before["fusion"]["occlusion"] and doc["default"]
     )
@@ -608,7 +623,7 @@ def test_a_classifier_trained_without_the_cosine_runs_without_features(tmp_path,
     left = _texture(48, 80)
     config = MatchConfig(model="fusion", similarity="fused", learned_levels=(0,))
     r = match(left, np.roll(left, -2, axis=1), -4, 6, config=config)
-    assert np.isfinite(r.disparity).all()
+    assert _share_at(r.disparity, 2) > 0.9, _share_at(r.disparity, 2)
     fusion = registry.get("fusion", models)
     assert fusion.fusion == models / "fusion.onnx" and fusion.features is None
     # a fusion model of its own name: a new card, not the default, without penalties of its own
@@ -648,7 +663,7 @@ def test_weak_features_add_the_same_cells_with_their_cosine(tmp_path, monkeypatc
     doc.record_file(weak / "msaff.onnx")
     card_schema.save(doc, weak / "msaff.card.json")
     monkeypatch.setenv("DEEPSIM_MODELS_DIR", str(models))
-    args = ["fuse", "--middlebury", "", "--scenes", "1", "--minutes", "0.02", "--pixels", "300", "--check-scenes", "1"]
+    args = ["fuse", "--middlebury", "", "--scenes", "1", "--steps", "50", "--pixels", "300", "--check-scenes", "1"]
     args += ["--prune", "inf"]
     cells = {}
     for extra in ([], ["--weak-features", str(weak)]):

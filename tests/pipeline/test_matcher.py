@@ -64,11 +64,14 @@ def test_nodata_never_matches_and_gets_nan(scene):
 
 
 def test_row_strips_agree_with_one_strip(scene):
+    """Strips change no bit (SGM's paths cross them with their state); before 2026-12-25 this
+    accepted 99.5% of the pixels within 0.5 px."""
     whole = match(scene.left, scene.right, -16, 20)
     cfg = MatchConfig(memory_budget_mb=0.5)
     strips = match(scene.left, scene.right, -16, 20, config=cfg)
-    same = np.abs(whole.disparity - strips.disparity) <= 0.5
-    assert same.mean() > 0.995
+    assert max(lvl.strips or 0 for lvl in strips.levels) > 2 and all(lvl.strips == 1 for lvl in whole.levels)
+    for name in ("disparity", "similarity", "occlusion", "mismatch"):
+        assert np.array_equal(getattr(whole, name), getattr(strips, name), equal_nan=True), name
 
 
 def test_views_in_threads_or_in_turn_give_the_same_maps(scene, result):
@@ -95,15 +98,16 @@ def test_a_noisy_pair_raises_the_full_resolution_ncc_penalties_only(scene, resul
     from scipy.ndimage import gaussian_filter
 
     from service.pipeline.config import NCC_NOISE_ADAPTIVE, NCC_PENALTIES, ConfigError
-    from service.pipeline.noise import noise_ratio, noise_scale
+    from service.pipeline.noise import noise_ratio
 
     def factors(r):
         assert r.levels[-1].index == 0 and len(r.levels) >= 2
         assert all(lvl.penalties == asdict(NCC_PENALTIES) for lvl in r.levels[:-1])
         return r.levels[-1].penalties["p1"] / NCC_PENALTIES.p1
 
-    dots = noise_scale(noise_ratio(scene.left, scene.right), NCC_NOISE_ADAPTIVE)
-    assert dots > 1 and factors(result) == pytest.approx(dots)
+    # the ramp's inside (its formula: tests of service.pipeline.noise), not recomputed here
+    dots = factors(result)
+    assert 1 < dots < NCC_NOISE_ADAPTIVE["max"]
     assert result.levels[-1].penalties == asdict(NCC_PENALTIES.scaled(dots))
     smooth_l, smooth_r = (gaussian_filter(v, 1.5) for v in (scene.left, scene.right))
     assert noise_ratio(smooth_l, smooth_r) < NCC_NOISE_ADAPTIVE["from"]

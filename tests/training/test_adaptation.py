@@ -36,7 +36,7 @@ def test_adapting_writes_a_model_the_cli_uses_and_a_rerun_resumes(manifest, tmp_
     out = tmp_path / "adapted"
     lines: list[str] = []
     quick = {"batch": 2}
-    recipe = FusionRecipe(scenes=2, minutes=0.05, pixels=1500, middlebury_pixels=0, check_scenes=1, pseudo_pixels=1500)
+    recipe = FusionRecipe(scenes=2, steps=40, pixels=1500, middlebury_pixels=0, check_scenes=1, pseudo_pixels=1500)
     kw = {"generated_share": 0.2, "int8": False, "overrides": quick, "fusion": recipe, "log": lines.append}
     adapt(manifest, "msaff", out, "mine", steps=2, refit_fusion=True, **kw)
     card = registry.get("mine", out)  # every file's SHA-256 checks
@@ -57,7 +57,7 @@ def test_adapting_writes_a_model_the_cli_uses_and_a_rerun_resumes(manifest, tmp_
     refit, base_fusion = registry.get("mine-fusion", out), registry.get("fusion")
     entry = refit.card["fusion"]
     assert refit.is_fusion and refit.fusion == out / "mine-fusion.onnx" and set(refit.sha256) == {"mine-fusion.onnx"}
-    assert {"pseudo/p0", "pseudo/p1"} <= set(entry["trained_on"]) and entry["steps"] > 0
+    assert {"pseudo/p0", "pseudo/p1"} <= set(entry["trained_on"]) and entry["steps"] == 40
     assert entry["windows"] == base_fusion.card["fusion"]["windows"] and entry["cosine"] is False
     assert refit.sgm_penalties("fused") == base_fusion.sgm_penalties("fused")
     assert refit.occlusion_similarity("fused") == base_fusion.occlusion_similarity("fused")

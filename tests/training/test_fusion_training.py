@@ -1,8 +1,6 @@
 """The fusion classifier's training (``training.fusion.train_classifier``): both learning-rate
 schedules learn, an unknown one is refused before anything trains."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -227,11 +225,13 @@ def test_aggregation_scale_multiplies_the_aggregated_inputs_penalties_and_keeps_
     from service.pipeline.sgm import Penalties
     from training.fusion import aggregation_penalties
 
-    assert aggregation_penalties() == AGGREGATION_PENALTIES  # the shipped cards' and caches' value
-    base, scaled = Penalties(**AGGREGATION_PENALTIES), Penalties(**aggregation_penalties(3.0))
-    assert scaled.p1 == pytest.approx(3 * base.p1) and scaled.p2 == pytest.approx(3 * base.p2)
-    assert scaled == dataclasses.replace(base.with_p2(scaled.p2), p1=scaled.p1)  # alpha, gamma follow P2
-    assert scaled.adaptive and scaled.beta == base.beta
+    # the shipped cards' and caches' value, written out (not built with the code under test)
+    shipped = {"p1": 0.4, "p2": 1.0, "adaptive": True, "alpha": 0.1, "beta": 0.1, "gamma": 0.3}
+    assert aggregation_penalties() == AGGREGATION_PENALTIES == shipped
+    # times 3: P1 and P2, and the adaptive form's alpha and gamma with P2; beta (its shape) kept
+    tripled = {"p1": 1.2, "p2": 3.0, "adaptive": True, "alpha": 0.3, "beta": 0.1, "gamma": 0.9}
+    assert aggregation_penalties(3.0) == pytest.approx(tripled)
+    assert Penalties(**aggregation_penalties(3.0)).adaptive
 
 
 def test_noisy_scenes_carry_their_noise_and_the_recipe_records_them_only_when_used():
