@@ -16,6 +16,18 @@ def wait_for(c, jid, statuses=("successful", "failed", "dismissed"), timeout=120
     raise AssertionError(f"job {jid} still {body['status']} after {timeout} s")
 
 
+def until(predicate, timeout: float = 60.0, what: str = "the condition"):
+    """Poll ``predicate`` until it returns something true (returned); AssertionError after
+    ``timeout`` s. A test waits on a state this way, never on a fixed sleep."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = predicate()
+        if got:
+            return got
+        time.sleep(0.05)
+    raise AssertionError(f"{what} did not happen within {timeout} s")
+
+
 def corrupted_models(source: Path, dest: Path, filename: str) -> Path:
     """A copy of the models folder ``source`` in ``dest`` with one byte of ``filename`` flipped."""
     import shutil

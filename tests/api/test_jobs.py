@@ -3,7 +3,6 @@
 import io
 import json
 import shutil
-import time
 import uuid
 import zipfile
 
@@ -126,8 +125,8 @@ def test_cancel_running_job_removes_files(server, slow_pair, small_pair):
         # the killed worker is replaced: the next job runs
         r2 = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM)
         assert wait_for(c, r2.json()["id"])["status"] == "successful"
-        time.sleep(0.5)
-        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "dismissed"  # no late overwrite
+        # a job run after it has finished: the killed one wrote nothing late
+        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "dismissed"
 
 
 def test_cancel_queued_job(server, slow_pair, small_pair):
@@ -138,7 +137,9 @@ def test_cancel_queued_job(server, slow_pair, small_pair):
         assert c.get(f"/v1/jobs/{qid}").json()["status"] == "accepted"
         assert c.delete(f"/v1/jobs/{qid}").json()["status"] == "dismissed"
         c.delete(f"/v1/jobs/{busy.json()['id']}")
-        time.sleep(1.0)
+        # a job queued after it has run to its end: the pool passed the dismissed one over
+        later = c.post("/v1/jobs", files=_files(small_pair, "left", "right"), data=FORM).json()["id"]
+        assert wait_for(c, later)["status"] == "successful"
         body = c.get(f"/v1/jobs/{qid}").json()
         assert body["status"] == "dismissed" and body["started"] is None
 

@@ -3,14 +3,13 @@ killed in the middle of a job, an API replica started afterwards."""
 
 import io
 import os
-import time
 import zipfile
 
 import psutil
 import pytest
 
 from benchmarks.server_process import CeleryCluster, RedisProcess
-from tests.helpers import wait_for
+from tests.helpers import until, wait_for
 
 FORM = {"disp_min": "-12", "disp_max": "16"}
 VISIBILITY_S = 10
@@ -86,10 +85,10 @@ def test_sync_match_and_cancel_through_celery(cluster, small_pair, slow_pair):
         wait_for(c, jid, statuses=("running",), timeout=60)
         assert c.delete(f"/v1/jobs/{jid}").json()["status"] == "dismissed"
         assert not (cluster.data / "jobs" / jid).exists()
-        time.sleep(1.0)
-        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "dismissed"
         after = _post(c, small_pair)  # the workers still serve
         assert wait_for(c, after, timeout=60)["status"] == "successful"
+        # a job run after it has finished: the cancelled one wrote nothing late
+        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "dismissed"
 
 
 def test_killed_worker_loses_no_job_and_a_new_replica_sees_all(cluster, tmp_path):
@@ -105,8 +104,10 @@ def test_killed_worker_loses_no_job_and_a_new_replica_sees_all(cluster, tmp_path
     with api.client() as c:
         jid = _post(c, pair, {"disp_min": "-24", "disp_max": "32"})
         wait_for(c, jid, statuses=("running",), timeout=60)
-        time.sleep(0.3)
-        runner = next(n for n in ("w1", "w2") if jid in cluster.worker_jobs(n, "match started"))
+        runner = until(
+            lambda: next((n for n in ("w1", "w2") if jid in cluster.worker_jobs(n, "match started")), None),
+            what="a worker's log naming the job",
+        )
         other = "w2" if runner == "w1" else "w1"
         cluster.kill_worker(runner)
         body = wait_for(c, jid, timeout=VISIBILITY_S + 120)
