@@ -4,8 +4,7 @@ filtered (``service.pipeline.refine``); a level gives a ``LevelResult``."""
 
 from __future__ import annotations
 
-import time
-from collections import Counter, defaultdict
+from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import PathState, Penalties, VerticalScan, aggregate_blocks
 from service.pipeline.sgm import paths as sgm_paths
 from service.pipeline.strips import cache_disk_bytes, cost_cache, margin_rows, plan_strips
+from service.pipeline.timings import Timings
 from service.pipeline.validation import left_right_check
 from service.pipeline.volume import ROW_BLOCK, RowBlock, block_spans
 
@@ -102,14 +102,14 @@ def directions(view: View, config: MatchConfig) -> tuple[tuple[int, int], ...]:
     return sgm_paths(getattr(view.cost, "sgm_directions", None) or config.directions)
 
 
-def cost_blocks(view: View, rows: slice, timings: dict[str, float]) -> list[RowBlock]:
-    t = time.perf_counter()
+def cost_blocks(view: View, rows: slice, timings: Timings) -> list[RowBlock]:
     f0 = view.cost.feature_seconds
-    vol = view.cost.blocks(rows, view.lo[rows], view.hi[rows])
+    with timings.stage("cost"):
+        vol = view.cost.blocks(rows, view.lo[rows], view.hi[rows])
     features = view.cost.feature_seconds - f0  # learned costs: network inference, apart from similarity
     if features:
         timings["features"] += features
-    timings["cost"] += time.perf_counter() - t - features
+        timings["cost"] -= features
     return vol
 
 
@@ -117,7 +117,7 @@ def wta(
     view: View,
     rows: slice,
     config: MatchConfig,
-    timings: dict[str, float],
+    timings: Timings,
     enter: dict[int, PathState] | None = None,
     keep: dict[int, set[int]] | None = None,
     cached: SeamStore | None = None,
@@ -125,30 +125,27 @@ def wta(
     """Cost volume, SGM and winner-take-all of one view over ``rows``; the vertical paths enter
     with ``enter`` and the states at ``keep`` are returned (``aggregate_blocks``). The cost
     blocks come from ``cached`` when it holds them all."""
-    t = time.perf_counter()
-    vol = kept_blocks(cached, rows) if cached is not None else None
-    timings["cost"] += time.perf_counter() - t
+    with timings.stage("cost"):
+        vol = kept_blocks(cached, rows) if cached is not None else None
     if vol is None:
         vol = cost_blocks(view, rows, timings)
-    t = time.perf_counter()
     other = view.other if view.penalties.edges else None
     kept: dict[tuple[int, int], PathState] = {}
-    blocks = aggregate_blocks(
-        vol,
-        view.penalties,
-        view.guide,
-        directions(view, config),
-        other,
-        rows.start,
-        enter,
-        keep,
-        kept,
-        view.cost.kernels,
-    )
-    timings["sgm"] += time.perf_counter() - t
-    t = time.perf_counter()
-    d, has = winner_take_all_blocks(blocks, view.lo[rows].shape, view.cost.kernels)
-    timings["disparity"] += time.perf_counter() - t
+    with timings.stage("sgm"):
+        blocks = aggregate_blocks(
+            vol,
+            view.penalties,
+            view.guide,
+            directions(view, config),
+            other,
+            rows.start,
+            enter,
+            keep,
+            kept,
+            view.cost.kernels,
+        )
+    with timings.stage("disparity"):
+        d, has = winner_take_all_blocks(blocks, view.lo[rows].shape, view.cost.kernels)
     return vol, d, has, kept
 
 
@@ -162,7 +159,7 @@ def upward_states(
     view: View,
     strips: list[tuple[int, int, int, int]],
     config: MatchConfig,
-    timings: dict[str, float],
+    timings: Timings,
     report: Progress | None = None,
 ) -> tuple[SeamStore, SeamStore]:
     """The upward paths' state at the row below each strip (``e1``), from one upward scan over
@@ -178,14 +175,13 @@ def upward_states(
     want = {e1 for *_, e1 in strips if e1 < view.guide.shape[0]}
     other = view.other if view.penalties.edges else None
     budget = config.memory_budget_mb * 2**20 / 2
-    t = time.perf_counter()
     cores = [slice(r0, r1) for r0, r1, _, _ in strips]
     requests = cores + [slice(e0, e1) for *_, e0, e1 in strips]
     if report is not None:
         report(0.0, "planning the strips")
         view.cost.on_step = lambda f, stage: report(PLAN_SHARE * f, f"planning the strips: {stage}")
-    view.cost.plan_rows(view.lo, view.hi, requests, cores, budget, cache_disk_bytes(config))
-    timings["cost"] += time.perf_counter() - t
+    with timings.stage("cost"):
+        view.cost.plan_rows(view.lo, view.hi, requests, cores, budget, cache_disk_bytes(config))
     states = SeamStore(budget)
     costs = cost_cache(config)
     reads = Counter(r for *_, e0, e1 in strips for r in range(e0, e1, ROW_BLOCK))
@@ -202,20 +198,18 @@ def upward_states(
             view.cost.on_step = step
             step(0.0, "costs")
         blocks = cost_blocks(view, rows, timings)
-        t = time.perf_counter()
         if r1 > highest:  # above the highest row whose state is read, the scan has no use
-            for r, state in upward.advance(blocks, rows, want).items():
-                states.put(r, state)
-        timings["sgm"] += time.perf_counter() - t
-        t = time.perf_counter()
-        keep_blocks(costs, blocks, r0, reads=reads.__getitem__)
-        timings["cost"] += time.perf_counter() - t
+            with timings.stage("sgm"):
+                for r, state in upward.advance(blocks, rows, want).items():
+                    states.put(r, state)
+        with timings.stage("cost"):
+            keep_blocks(costs, blocks, r0, reads=reads.__getitem__)
     view.cost.on_step = None
     return states, costs
 
 
 def match_level(
-    views: tuple[View, View], config: MatchConfig, timings: dict[str, float], progress: Progress, last: bool = False
+    views: tuple[View, View], config: MatchConfig, timings: Timings, progress: Progress, last: bool = False
 ) -> LevelResult:
     """One level matched in row strips (``LevelResult``). At the ``last`` (full-resolution)
     level nothing reads the right disparity after the left-right check, so it is neither
@@ -228,8 +222,7 @@ def match_level(
         row_band, w, config.memory_budget_mb, margin_rows(config), left.cost.bytes_per_pixel, left.cost.bytes_per_cell
     )
     threads = views_in_threads(left, config)
-    t_left: dict[str, float] = defaultdict(float)
-    t_right: dict[str, float] = defaultdict(float)
+    t_left, t_right = Timings(), Timings()
     up = ((SeamStore(0), SeamStore(0)), (SeamStore(0), SeamStore(0)))
     strips_progress = progress
     if len(strips) > 1:  # SGM's paths cross the strips as one pass over the level would
@@ -290,14 +283,14 @@ def match_strips(
     strips: list[tuple[int, int, int, int]],
     up: tuple[tuple[SeamStore, SeamStore], tuple[SeamStore, SeamStore]],
     config: MatchConfig,
-    timings: dict[str, float],
-    t_left: dict[str, float],
-    t_right: dict[str, float],
+    timings: Timings,
+    t_left: Timings,
+    t_right: Timings,
     progress: Progress,
     last: bool,
     threads: bool = True,
 ):
-    """``_match_level``'s strips, top to bottom, each view's upward paths entering from ``up``
+    """``match_level``'s strips, top to bottom, each view's upward paths entering from ``up``
     (per view: the upward states and the cost blocks of ``upward_states``)."""
     left, right = views
     h, w = left.guide.shape
@@ -336,40 +329,36 @@ def match_strips(
         )
         down = [{1: kept[(1, seam)]} if (1, seam) in kept else {} for kept in (kept_l, kept_r)]
         for part in (t_left, t_right):
-            for key, v in part.items():
-                timings[key] += v
-            part.clear()
+            timings.add(part)
         left.cost.on_step = None
         progress((r0 + 0.9 * (r1 - r0)) / h, f"rows {r0}-{r1} of {h}: both views matched")
-        t = time.perf_counter()
-        dr, has_r = dm[:, ::-1], has_m[:, ::-1]
-        ok, ok_r = left.valid[ext], right.valid[ext][:, ::-1]
-        o, m = left_right_check(d, dr, config.lr_threshold)
-        o |= ok & ~has
-        o_r, m_r = left_right_check(dm, d[:, ::-1], config.lr_threshold)
-        o_r = o_r[:, ::-1] | (ok_r & ~has_r)
-        if left.occlusion_similarity > 0:  # learned levels: no convincing match is an occlusion too
-            tau = left.occlusion_similarity
-            o |= ok & has & ~m & (similarity_at(vol, d, left.cost) < tau)
-            o_r |= ok_r & has_r & ~m_r[:, ::-1] & (similarity_at(vol_r, dm, right.cost) < tau)[:, ::-1]
-        if flagged is not None and flagged_r is not None:
-            flagged[r0:r1] = np.where((o | m)[core], d[core], np.nan)
-            flagged_r[r0:r1] = np.where((o_r | m_r[:, ::-1])[core], dr[core], np.nan)
-        d = finish(d, o, m, ok, left.guide[ext], config)
-        if not last:
-            dr = finish(dr, o_r, m_r[:, ::-1], ok_r, right.guide[ext][:, ::-1], config)
-        s = similarity_at(vol, d, left.cost)
-        disp[r0:r1] = d[core]
-        if disp_r is not None:
-            disp_r[r0:r1] = dr[core]
-        sim[r0:r1] = np.clip(s[core], 0.0, 1.0)
-        occ[r0:r1] = o[core] & ok[core]
-        mism[r0:r1] = m[core] & ok[core]
-        timings["validation"] += time.perf_counter() - t
+        with timings.stage("validation"):
+            dr, has_r = dm[:, ::-1], has_m[:, ::-1]
+            ok, ok_r = left.valid[ext], right.valid[ext][:, ::-1]
+            o, m = left_right_check(d, dr, config.lr_threshold)
+            o |= ok & ~has
+            o_r, m_r = left_right_check(dm, d[:, ::-1], config.lr_threshold)
+            o_r = o_r[:, ::-1] | (ok_r & ~has_r)
+            if left.occlusion_similarity > 0:  # learned levels: no convincing match is an occlusion too
+                tau = left.occlusion_similarity
+                o |= ok & has & ~m & (similarity_at(vol, d, left.cost) < tau)
+                o_r |= ok_r & has_r & ~m_r[:, ::-1] & (similarity_at(vol_r, dm, right.cost) < tau)[:, ::-1]
+            if flagged is not None and flagged_r is not None:
+                flagged[r0:r1] = np.where((o | m)[core], d[core], np.nan)
+                flagged_r[r0:r1] = np.where((o_r | m_r[:, ::-1])[core], dr[core], np.nan)
+            d = finish(d, o, m, ok, left.guide[ext], config)
+            if not last:
+                dr = finish(dr, o_r, m_r[:, ::-1], ok_r, right.guide[ext][:, ::-1], config)
+            s = similarity_at(vol, d, left.cost)
+            disp[r0:r1] = d[core]
+            if disp_r is not None:
+                disp_r[r0:r1] = dr[core]
+            sim[r0:r1] = np.clip(s[core], 0.0, 1.0)
+            occ[r0:r1] = o[core] & ok[core]
+            mism[r0:r1] = m[core] & ok[core]
         progress(r1 / h, f"rows {r0}-{r1} of {h}: checked and filled")
-    t = time.perf_counter()
-    fill_missing(disp, left.valid, left.prior)
-    if disp_r is not None:
-        fill_missing(disp_r, right.valid[:, ::-1], lambda rows: right.prior(rows)[:, ::-1])
-    timings["validation"] += time.perf_counter() - t
+    with timings.stage("validation"):
+        fill_missing(disp, left.valid, left.prior)
+        if disp_r is not None:
+            fill_missing(disp_r, right.valid[:, ::-1], lambda rows: right.prior(rows)[:, ::-1])
     return LevelResult(disp, sim, occ, mism, disp_r, len(strips), flagged, flagged_r)

@@ -10,8 +10,6 @@ follows SGM reads rows within the margins only. Disparity sign: left (x, y) <-> 
 
 from __future__ import annotations
 
-import time
-from collections import defaultdict
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -24,6 +22,7 @@ from service.pipeline.kernels import KernelsError, resolve
 from service.pipeline.level import LevelResult, Progress, View, cap_band, match_level
 from service.pipeline.noise import noise_ratio, noise_scale
 from service.pipeline.penalties import level_penalties, occlusion_similarity
+from service.pipeline.timings import Timings
 
 __all__ = ["MatchConfig", "MatchResult", "Progress", "learned_level_set", "level_plan", "match"]
 
@@ -79,13 +78,12 @@ def match(
         plan = list(levels)
         assert (plan[-1].index, plan[-1].shape) == (0, shape), (plan[-1], shape)
     assert abs(disp_min) < shape[1] and abs(disp_max) < shape[1] and disp_min <= disp_max, (disp_min, disp_max)
-    timings: dict[str, float] = defaultdict(float)
-    t0 = time.perf_counter()
+    timings = Timings()
     top = plan[0].index
-    pyr: list[list | None] = [pyramid.build(left, lv, top), pyramid.build(right, rv, top)]
+    with timings.stage("pyramid"):
+        pyr: list[list | None] = [pyramid.build(left, lv, top), pyramid.build(right, rv, top)]
     # the pyramid holds what the levels need: the caller's images go when the caller lets them
     del left, right
-    timings["pyramid"] += time.perf_counter() - t0
     # Work is roughly proportional to pixels x band: coarse levels weigh little.
     weights = np.array([lvl.shape[0] * lvl.shape[1] for lvl in plan], float)
     weights /= weights.sum()
@@ -102,7 +100,6 @@ def match(
             hi = np.full(lvl.shape, lvl.disp_max, dtype)
             lo_r, hi_r = lo.copy(), hi.copy()
         else:
-            t = time.perf_counter()
             args = (
                 lvl.shape,
                 lvl.disp_min,
@@ -112,10 +109,10 @@ def match(
                 config.dilate_plane_up,
             )
             assert disp_r is not None  # set with disp by the level above
-            lo, hi = propagate(disp, *args, flagged_raw=raw)
-            lo_r, hi_r = propagate(disp_r, *args, flagged_raw=raw_r)
+            with timings.stage("intervals"):
+                lo, hi = propagate(disp, *args, flagged_raw=raw)
+                lo_r, hi_r = propagate(disp_r, *args, flagged_raw=raw_r)
             disp = disp_r = raw = raw_r = out = None  # the coarser level's maps, read for the last time
-            timings["intervals"] += time.perf_counter() - t
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
         capped = cap_band(lo, hi, ok_l, config.max_band) + cap_band(lo_r, hi_r, ok_r, config.max_band)

@@ -318,3 +318,26 @@ def test_blocks_cells_puts_each_block_cell_on_its_pixels_band(monkeypatch, kerne
                     if 0 <= j < cells.shape[1]:
                         want[y, x, k] = cells[y - r0, j, x]
     np.testing.assert_array_equal(got, want)
+
+
+def test_timings_add_each_blocks_seconds_to_its_stage():
+    import time
+
+    from service.pipeline.timings import Timings
+
+    t, view = Timings(), Timings()
+    with t.stage("sgm"):
+        time.sleep(0.02)
+    with t.stage("sgm"):
+        pass
+    with view.stage("cost"):
+        time.sleep(0.01)
+    assert t["sgm"] >= 0.02 and t["cost"] == 0.0
+    t.add(view)
+    assert t["cost"] >= 0.01 and not view
+    try:
+        with t.stage("validation"):
+            raise ValueError
+    except ValueError:
+        pass
+    assert "validation" in t  # a stage that raised is counted too
