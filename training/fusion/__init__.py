@@ -1,16 +1,18 @@
 """Train a cost-fusion classifier (``similarity fused``): a fusion model of its own, or a feature model's.
 
 Samples: for each training scene and pyramid level 0 and 1, the classifier's inputs (``FusionSpec``:
-NCC, SGM-aggregated NCC, the model's cosine) in the banded volumes the matcher would build: intervals
-propagated from the true disparity as the matcher propagates its coarse one ([min - 7, max + 7]
-over 7 x 7, with a random error of the coarse level), or the whole range as at the pyramid's top.
-The inputs come from ``FusedCost.inputs`` (``fusion_inputs``) on those volumes: exactly what the
-matcher feeds the classifier. Target per cell: max(0, 1 - |d - D|) at non-occluded
+NCC and census at their windows, Birchfield-Tomasi, their SGM aggregations, and the model's cosine
+where the spec reads it) in banded volumes like the matcher's: intervals made from the true
+disparity with a random error, dilated by 7 in disparity over 7 x 7 (``samples.level_bands``,
+near the matcher's ``intervals.propagate`` but not it), or the whole range as at the pyramid's
+top. The inputs come from ``FusedCost.inputs`` on those volumes: exactly what the matcher feeds
+the classifier. Target per cell: max(0, 1 - |d - D|) at non-occluded
 pixels (soft, so the cost keeps a sub-pixel shape), 0 at every cell of an occluded pixel.
 
 Scenes: tsukuba, venus and teddy (never cones), procedural aerial scenes and warped photographs
-from seeds that no validation or evaluation set uses. Run:
-``python -m training fuse --model msaff [--scenes 24] [--minutes 3] [--hidden 16]``.
+from seeds that no validation or evaluation set uses. Run ``python -m training fuse`` (the shipped
+classifier's full command is its card's ``fusion.command``; ``--steps N`` instead of ``--minutes``
+gives the same classifier on every machine).
 
 The package: ``scenes`` (what it trains on), ``samples`` (the cells and their targets),
 ``cache`` (samples on disk, by recipe), ``classifier`` (train, export, check) and ``fit`` (the

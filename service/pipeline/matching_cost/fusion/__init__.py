@@ -15,8 +15,9 @@ and per pixel of the left view: the grey gradient magnitude, the grey standard d
 5 x 5 and the distance to the nearest strong grey edge (clipped at ``EDGE_DISTANCE_CLIP`` px,
 divided by it), and where the spec asks (``FusionSpec.noise_input``) the share of that standard
 deviation the pair's sensor noise explains (``noise.pair_noise``); per cell, its place between the
-lowest and highest cosine winners nearby and the right image's edge distance at x - d
-(``inputs.fusion_inputs``). The classifier is an ONNX graph
+lowest and highest winners nearby of the last cost (the cosine, or the last aggregated cost where
+the spec reads no cosine, as the shipped ``fusion`` does) and the right image's edge distance at
+x - d (``inputs.fusion_inputs``). The classifier is an ONNX graph
 shipped with the model (``fusion`` in its card); it reads ``inputs`` (F, N) float32 (one input
 per row, one cell per column) and writes ``logits`` (N,). The cost is the match's negative
 log-likelihood, -log sigmoid(logit), clipped and scaled (``NLL_SCALE``, ``NLL_CLIP``).
