@@ -17,7 +17,8 @@ def _overrides(items: list[str]) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """``python -m training`` and its subcommands, without running anything."""
     ap = argparse.ArgumentParser(prog="python -m training", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train (or resume) a run from a TOML config")
@@ -257,6 +258,11 @@ def main(argv: list[str] | None = None) -> int:
         "changes only the classifier or its seed skips the collection); a cache collected with other "
         "features, inputs, scenes or pixel counts is refused",
     )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     if args.command == "train":
         from training.loop import load_config, train
@@ -312,64 +318,17 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else (first_dir / "selection.json" if first_dir else None)
         select(checkpoints, args.middlebury or None, args.reference, models_dir(), out)
     elif args.command == "fuse":
-        from service.pipeline.matching_cost.fusion.inputs import RANGE_WINDOW
-        from service.pipeline.matching_cost.fusion.spec import FUSION_WINDOWS
-        from training.fusion import MIDDLEBURY_TRAINING, check_middlebury_scenes, fuse
+        from pydantic import ValidationError
 
-        scenes = tuple(args.middlebury_scenes) if args.middlebury_scenes is not None else MIDDLEBURY_TRAINING
-        if not args.aggregation_scale > 0:
-            ap.error(f"--aggregation-scale must be positive, not {args.aggregation_scale}")
-        if args.noise_adaptive is not None:
-            from service.pipeline.noise import ramp
+        from training.fusion import FuseRecipe, fuse
 
-            try:
-                ramp(*args.noise_adaptive)
-            except ValueError as exc:
-                ap.error(f"--noise-adaptive: {exc}")
         try:
-            check_middlebury_scenes(scenes)
-        except ValueError as exc:
-            ap.error(f"--middlebury-scenes: {exc}")
-
-        if args.name is not None and not args.without_cosine:
-            ap.error("--name names a fusion model of its own, which only a classifier --without-cosine is")
-        fuse(
-            args.model,
-            args.middlebury or None,
-            args.scenes,
-            args.minutes,
-            args.hidden,
-            args.pixels,
-            aggregated=tuple(args.aggregated),
-            census=tuple(args.census),
-            bt=args.bt,
-            windows=tuple(args.windows) if args.windows is not None else FUSION_WINDOWS,
-            cache=args.cache,
-            directions=args.directions,
-            prune=args.prune,
-            aggregate_cosine=args.aggregate_cosine,
-            check_scenes=args.check_scenes,
-            middlebury_pixels=args.middlebury_pixels,
-            sgm_directions=args.sgm_directions,
-            cross_check=args.cross_check,
-            noise_input=args.noise_input,
-            aggregation_scale=args.aggregation_scale,
-            seed=args.seed,
-            schedule=args.schedule,
-            saturated=args.saturated,
-            steep=args.steep,
-            middlebury_scenes=scenes,
-            range_window=args.range_window if args.range_window is not None else RANGE_WINDOW,
-            cosine=not args.without_cosine,
-            weak_features=tuple(args.weak_features),
-            pseudo=tuple(args.pseudo),
-            pseudo_pixels=args.pseudo_pixels,
-            steps=args.steps,
-            members=args.members,
-            noisy=args.noisy,
-            noise_adaptive=tuple(args.noise_adaptive) if args.noise_adaptive else None,
-            name=args.name,
-        )
+            recipe = FuseRecipe.from_args(args)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            where = "--" + "-".join(str(p) for p in err["loc"][:1]).replace("_", "-") if err["loc"] else "fuse"
+            ap.error(f"{where}: {err['msg']}")
+        fuse(recipe, cache=args.cache)
     elif args.command == "split-mlp":
         from training.export import add_mlp_split
 

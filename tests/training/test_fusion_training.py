@@ -272,3 +272,37 @@ def test_fuse_refuses_a_bad_noise_ramp_before_any_work():
         timeout=120,
     )
     assert run.returncode == 2 and "--noise-adaptive" in run.stderr and "from < to" in run.stderr
+
+
+def test_the_recipe_is_checked_first_and_its_command_gives_it_back():
+    """``python -m training fuse``'s options are one validated recipe; the command a card records
+    is made from it (before 2026-12-25 written out by hand, option by option), and parses back
+    into the same recipe."""
+    import shlex
+
+    from pydantic import ValidationError
+
+    from training.__main__ import build_parser
+    from training.fusion import FuseRecipe
+
+    def parsed(words):
+        return FuseRecipe.from_args(build_parser().parse_args(words))
+
+    given = ["fuse", "--middlebury", "", "--scenes", "2", "--steps", "150", "--census", "5", "--bt"]
+    given += ["--aggregated", "0", "1", "--without-cosine", "--name", "mine", "--noise-adaptive", "0.5", "0.7", "3"]
+    recipe = parsed(given)
+    assert recipe.steps == 150 and recipe.census == (5,) and not recipe.cosine and recipe.name == "mine"
+    words = shlex.split(recipe.command())
+    assert words[:4] == ["python", "-m", "training", "fuse"] and "--without-cosine" in words
+    assert parsed(words[3:]) == recipe
+    assert recipe.recorded()["aggregated"] == [0, 1] and "middlebury" not in recipe.recorded()
+    for bad, field in (
+        (["--middlebury-scenes", "cones"], "middlebury_scenes"),
+        (["--members", "0"], "members"),
+        (["--aggregation-scale", "0"], "aggregation_scale"),
+        (["--noise-adaptive", "0.8", "0.5", "2"], "noise_adaptive"),
+        (["--name", "mine"], None),  # a named fusion model reads no cosine
+    ):
+        with pytest.raises(ValidationError) as info:
+            parsed(["fuse", *bad])
+        assert field is None or info.value.errors()[0]["loc"][0] == field

@@ -15,13 +15,14 @@ classifier's full command is its card's ``fusion.command``; ``--steps N`` instea
 gives the same classifier on every machine).
 
 The package: ``scenes`` (what it trains on), ``samples`` (the cells and their targets),
-``cache`` (samples on disk, by recipe), ``classifier`` (train, export, check) and ``fit`` (the
-whole run and its card).
+``cache`` (samples on disk, by recipe), ``classifier`` (train, export, check), ``recipe`` (the
+validated recipe of a run, written to its card) and ``fit`` (the whole run and its card).
 """
 
 from training.fusion.cache import read_cache, sample_recipe, write_cache
 from training.fusion.classifier import SCHEDULES, evaluate_wta, export_classifier, train_classifier
 from training.fusion.fit import DEFAULT_FUSION_NAME, fit, fuse, weak_cards
+from training.fusion.recipe import FuseRecipe
 from training.fusion.samples import aggregation_penalties, collect, distance_to_jumps, scene_samples
 from training.fusion.scenes import (
     MIDDLEBURY_TRAINING,
@@ -36,6 +37,7 @@ from training.fusion.scenes import (
 
 __all__ = [
     "DEFAULT_FUSION_NAME",
+    "FuseRecipe",
     "MIDDLEBURY_TRAINING",
     "NOISY_LEVELS",
     "SCHEDULES",

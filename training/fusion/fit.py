@@ -12,8 +12,7 @@ import numpy as np
 
 from service.inference import card as card_schema
 from service.inference import registry
-from service.pipeline.matching_cost.fusion.inputs import RANGE_WINDOW
-from service.pipeline.matching_cost.fusion.spec import FUSION_WINDOWS, FusionSpec
+from service.pipeline.matching_cost.fusion.spec import FusionSpec
 from service.pipeline.noise import ramp
 from training.data.sample import StereoSample
 from training.fusion.cache import Sampling, read_cache, sample_recipe, write_cache
@@ -25,6 +24,7 @@ from training.fusion.classifier import (
     export_classifier,
     train_classifier,
 )
+from training.fusion.recipe import FuseRecipe
 from training.fusion.samples import aggregation_penalties, collect
 from training.fusion.scenes import (
     MIDDLEBURY_TRAINING,
@@ -55,127 +55,55 @@ def weak_cards(card: registry.ModelCard, folders: Sequence[str | Path]) -> list[
     return cards
 
 
-def fuse(
-    model_name: str,
-    middlebury_root: str | None,
-    scenes: int = 24,
-    minutes: float = 3.0,
-    hidden: int = 16,
-    pixels: int = 20000,
-    seed: int = 0,
-    aggregated: tuple[int, ...] = (0,),
-    census: tuple[int, ...] = (),
-    bt: bool = False,
-    windows: tuple[int, ...] = FUSION_WINDOWS,
-    cache: str | None = None,
-    directions: int = 8,
-    prune: float = 0.2,
-    aggregate_cosine: bool = False,
-    check_scenes: int = 4,
-    middlebury_pixels: int | None = None,
-    sgm_directions: int = 4,
-    cross_check: bool = False,
-    noise_input: bool = False,
-    aggregation_scale: float = 1.0,
-    schedule: str = "step",
-    saturated: int = 0,
-    middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
-    range_window: int = RANGE_WINDOW,
-    cosine: bool = True,
-    weak_features: Sequence[str] = (),
-    steps: int | None = None,
-    steep: int = 0,
-    pseudo: Sequence[str | Path] = (),
-    pseudo_pixels: int | None = None,
-    members: int = 1,
-    noisy: int = 0,
-    noise_adaptive: tuple[float, float, float] | None = None,
-    name: str | None = None,
-    log=print,
-) -> dict:
-    """Train a fusion classifier on the cells of ``model_name`` (a model of
-    ``DEEPSIM_MODELS_DIR``) and record it (file, SHA-256, inputs, training data, WTA check): one
-    that reads the model's cosine as ``<model>-fusion.onnx`` in the model's card; one that reads
-    none (``cosine=False``) as a fusion model of its own, ``name`` (default ``fusion``:
-    ``fit``). ``pseudo``: pseudo-labelled pairs (``training.data.pseudo`` files, or folders of
-    them), ``pseudo_pixels`` pixels each (default ``pixels``)."""
-    extra = pseudo_pairs(pseudo)
+def fuse(recipe: FuseRecipe, cache: str | None = None, log=print) -> dict:
+    """Train a fusion classifier as ``recipe`` says, on the cells of its model (a model of
+    ``DEEPSIM_MODELS_DIR``), and record it (file, SHA-256, inputs, training data, WTA check, the
+    recipe and its command): one that reads the model's cosine as ``<model>-fusion.onnx`` in the
+    model's card; one that reads none as a fusion model of its own, ``recipe.name`` (default
+    ``fusion``: ``fit``). ``cache``: samples on disk (``cache.read_cache``)."""
+    r = recipe
     spec = FusionSpec(
-        windows=windows,
-        census=census,
-        bt=bt,
-        aggregated=aggregated,
-        directions=directions,
-        prune=prune,
-        aggregate_cosine=aggregate_cosine,
-        sgm_directions=sgm_directions,
-        cross_check=cross_check,
-        range_window=range_window,
-        cosine=cosine,
-        noise_input=noise_input,
-        penalties=aggregation_penalties(aggregation_scale),
-        noise_adaptive=ramp(*noise_adaptive) if noise_adaptive else None,
-    )
-    command = (
-        f"python -m training fuse --model {model_name} --scenes {scenes} "
-        + (f"--steps {steps} " if steps is not None else f"--minutes {minutes} ")
-        + f"--hidden {hidden} --pixels {pixels} "
-        + (f"--middlebury-pixels {middlebury_pixels} " if middlebury_pixels is not None else "")
-        + f"--check-scenes {check_scenes} --sgm-directions {sgm_directions} "
-        + f"--aggregated {' '.join(map(str, aggregated))} "
-        + ("--windows" + "".join(f" {w}" for w in windows) + " " if tuple(windows) != FUSION_WINDOWS else "")
-        + (f"--census {' '.join(map(str, census))} " if census else "")
-        + ("--bt " if bt else "")
-        + f"--directions {directions} --prune {prune}"
-        + (" --aggregate-cosine" if aggregate_cosine else "")
-        + (" --cross-check" if cross_check else "")
-        + (" --noise-input" if noise_input else "")
-        + (f" --aggregation-scale {aggregation_scale}" if aggregation_scale != 1.0 else "")
-        + (f" --seed {seed}" if seed else "")
-        + (f" --schedule {schedule}" if schedule != "step" else "")
-        + (f" --saturated {saturated}" if saturated else "")
-        + (f" --steep {steep}" if steep else "")
-        + (f" --noisy {noisy}" if noisy else "")
-        + (" --noise-adaptive " + " ".join(f"{v:g}" for v in noise_adaptive) if noise_adaptive else "")
-        + (f" --range-window {range_window}" if range_window != RANGE_WINDOW else "")
-        + ("" if cosine else " --without-cosine")
-        + (f" --weak-features {' '.join(map(str, weak_features))}" if weak_features else "")
-        + (
-            f" --middlebury-scenes {' '.join(middlebury_scenes)}"
-            if tuple(middlebury_scenes) != MIDDLEBURY_TRAINING
-            else ""
-        )
-        + ("" if middlebury_root else " --middlebury ''")
-        + (f" --pseudo {' '.join(map(str, pseudo))}" if pseudo else "")
-        + (f" --pseudo-pixels {pseudo_pixels}" if pseudo and pseudo_pixels is not None else "")
-        + (f" --members {members}" if members != 1 else "")
-        + (f" --name {name}" if name is not None else "")
+        windows=r.windows,
+        census=r.census,
+        bt=r.bt,
+        aggregated=r.aggregated,
+        directions=r.directions,
+        prune=r.prune,
+        aggregate_cosine=r.aggregate_cosine,
+        sgm_directions=r.sgm_directions,
+        cross_check=r.cross_check,
+        range_window=r.range_window,
+        cosine=r.cosine,
+        noise_input=r.noise_input,
+        penalties=aggregation_penalties(r.aggregation_scale),
+        noise_adaptive=ramp(*r.noise_adaptive) if r.noise_adaptive else None,
     )
     return fit(
-        model_name,
+        r.model,
         registry.models_dir(),
         spec,
-        middlebury_root,
-        scenes,
-        minutes,
-        hidden,
-        pixels,
-        seed=seed,
+        r.middlebury,
+        r.scenes,
+        r.minutes,
+        r.hidden,
+        r.pixels,
+        seed=r.seed,
         cache=cache,
-        check_scenes=check_scenes,
-        middlebury_pixels=middlebury_pixels,
-        command=command,
-        schedule=schedule,
-        saturated=saturated,
-        middlebury_scenes=middlebury_scenes,
-        weak_features=weak_features,
-        steps=steps,
-        steep=steep,
-        extra=extra,
-        extra_pixels=pseudo_pixels,
-        members=members,
-        noisy=noisy,
-        fusion_name=name,
+        check_scenes=r.check_scenes,
+        middlebury_pixels=r.middlebury_pixels,
+        command=r.command(),
+        recipe=r.recorded(),
+        schedule=r.schedule,
+        saturated=r.saturated,
+        middlebury_scenes=r.middlebury_scenes,
+        weak_features=r.weak_features,
+        steps=r.steps,
+        steep=r.steep,
+        extra=pseudo_pairs(r.pseudo),
+        extra_pixels=r.pseudo_pixels,
+        members=r.members,
+        noisy=r.noisy,
+        fusion_name=r.name,
         log=log,
     )
 
@@ -196,6 +124,7 @@ def fit(
     extra: Sequence[StereoSample] = (),
     extra_pixels: int | None = None,
     command: str = "",
+    recipe: dict | None = None,
     schedule: str = "step",
     saturated: int = 0,
     middlebury_scenes: Sequence[str] = MIDDLEBURY_TRAINING,
@@ -310,6 +239,7 @@ def fit(
             f"warped seed {SEED_CHECK + 1}), level 0",
             "parity_max_abs": parity,
             "command": command,
+            **({"recipe": recipe} if recipe is not None else {}),
             "date": _dt.date.today().isoformat(),
         }
     )
