@@ -5,6 +5,7 @@ Create sessions inside worker processes, never before a fork."""
 from __future__ import annotations
 
 import os
+import threading
 from functools import lru_cache
 
 import numpy as np
@@ -37,11 +38,19 @@ def session(path: str, threads: int, mtime: float, replica: int = 0):
     return ort.InferenceSession(path, sess_options=so, providers=providers)
 
 
-def run_options():
-    import onnxruntime as ort
+_THREAD = threading.local()
 
-    ro = ort.RunOptions()
-    ro.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+
+def run_options():
+    """This thread's run options (made once per thread, not once per call): the arena shrinks
+    after each run, so a match's peak follows what it holds."""
+    ro = getattr(_THREAD, "run_options", None)
+    if ro is None:
+        import onnxruntime as ort
+
+        ro = ort.RunOptions()
+        ro.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+        _THREAD.run_options = ro
     return ro
 
 
