@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
@@ -43,29 +44,47 @@ def propagate(
     dilate_plane_up: int | None = None,
     flagged_raw: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel search interval [lo, hi] (inclusive, ``interval_dtype``) at the finer level.
+    """Per-pixel search interval [lo, hi] (inclusive, ``interval_dtype``) at the finer level:
+    the coarse disparity (NaN where it has none) upsampled x2, then ``dilate``d.
+    ``flagged_raw`` (coarse shape, NaN elsewhere): the coarse winner-take-all disparities, before
+    the left-right fill, at the pixels whose check failed; the maximum takes them too, so that a
+    foreground edge the fill gave the background (occluded) or a median (mismatched) stays under
+    the upper bound."""
+    raw = None if flagged_raw is None else (lambda: upsample_disparity(flagged_raw, shape))
+    # no name here holds the upsampled map: ``dilate`` frees it once its bounds are taken
+    return dilate(
+        upsample_disparity(coarse_disp, shape), disp_min, disp_max, dilate_disp, dilate_plane, dilate_plane_up, raw
+    )
 
-    The coarse disparity (NaN where it has none) is upsampled x2, then the interval is
-    [min - dilate_disp, max + dilate_disp] over a (2 * dilate_plane + 1)^2 neighbourhood,
-    clipped to [disp_min, disp_max]; with ``dilate_plane_up`` the maximum is taken over its own
-    (2 * dilate_plane_up + 1)^2 neighbourhood. ``flagged_raw`` (coarse shape, NaN elsewhere):
-    the coarse winner-take-all disparities, before the left-right fill, at the pixels whose
-    check failed; the maximum takes them too, so that a foreground edge the fill gave the
-    background (occluded) or a median (mismatched) stays under the upper bound. Pixels with no
-    coarse value around (isolated valid pixels along nodata borders) take the interval of the
-    nearest pixel that has one; only a level with no coarse value at all gets the whole range.
-    """
-    up = upsample_disparity(coarse_disp, shape)
+
+def dilate(
+    disp: np.ndarray,
+    disp_min: int,
+    disp_max: int,
+    dilate_disp: int = 7,
+    dilate_plane: int = 3,
+    dilate_plane_up: int | None = None,
+    raw: Callable[[], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The search interval [lo, hi] (inclusive, ``interval_dtype``) around a disparity map of
+    the same level (float32, NaN where it has none; overwritten): [min - dilate_disp, max +
+    dilate_disp] over a (2 * dilate_plane + 1)^2 neighbourhood, clipped to [disp_min, disp_max];
+    with ``dilate_plane_up`` the maximum is taken over its own (2 * dilate_plane_up + 1)^2
+    neighbourhood, and with ``raw`` over the disparities it gives too (made only when the lower
+    bound is done, to hold fewer maps at once). Pixels with no value around (isolated valid
+    pixels along nodata borders) take the interval of the nearest pixel that has one; only a map
+    with no value at all gives the whole range. What the matcher's levels and the fusion
+    classifier's training samples (``training.fusion.samples``) both use."""
+    up = disp
+    del disp  # the only reference left is ``up``, freed once the bounds are taken
     size = 2 * dilate_plane + 1
     missing = np.isnan(up)
     up[missing] = np.inf
     low = minimum_filter(up, size=size, mode="nearest")
     up[missing] = -np.inf
     del missing
-    if flagged_raw is not None:  # the coarse level's own winners where its fill replaced them
-        raw = upsample_disparity(flagged_raw, shape)
-        np.fmax(up, raw, out=up)
-        del raw
+    if raw is not None:  # the coarse level's own winners where its fill replaced them
+        np.fmax(up, raw(), out=up)
     size_up = size if dilate_plane_up is None else 2 * dilate_plane_up + 1
     high = maximum_filter(up, size=size_up, mode="nearest")
     del up

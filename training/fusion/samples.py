@@ -6,10 +6,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.ndimage import maximum_filter, minimum_filter
 
 from service.inference import registry
 from service.pipeline import pyramid
+from service.pipeline.intervals import dilate
 from service.pipeline.matching_cost.fusion.cost import FusedCost
 from service.pipeline.matching_cost.fusion.spec import AGGREGATION_PENALTIES, FusionSpec
 from service.pipeline.sgm import Penalties
@@ -69,14 +69,13 @@ def level_bands(
     truth: np.ndarray, dmin: int, dmax: int, rng: np.random.Generator, full: bool
 ) -> tuple[np.ndarray, np.ndarray]:
     """Intervals as the matcher builds them: the whole range, or the coarse disparity (the truth
-    with a random error) dilated by 7 in disparity over 7 x 7."""
+    with a random error) dilated by 7 in disparity over 7 x 7 (``intervals.dilate``)."""
     shape = truth.shape
     if full:
         return np.full(shape, dmin, np.int32), np.full(shape, dmax, np.int32)
     filled = np.where(np.isfinite(truth), truth, np.nanmedian(truth))
-    coarse = np.rint(filled + rng.normal(0.0, 0.7, shape)).astype(np.int32)
-    lo = np.clip(minimum_filter(coarse, 7) - 7, dmin, dmax)
-    hi = np.clip(maximum_filter(coarse, 7) + 7, dmin, dmax)
+    coarse = np.rint(filled + rng.normal(0.0, 0.7, shape)).astype(np.float32)
+    lo, hi = dilate(coarse, dmin, dmax, dilate_disp=7, dilate_plane=3)  # the matcher's dilation
     return lo.astype(np.int32), hi.astype(np.int32)
 
 
