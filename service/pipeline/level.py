@@ -18,7 +18,7 @@ from service.pipeline.config import MatchConfig
 from service.pipeline.disparity import winner_take_all_blocks
 from service.pipeline.kernels import thread_share
 from service.pipeline.refine import fill_missing, finish, similarity_at
-from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
+from service.pipeline.seams import SpillStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import PathState, Penalties, VerticalScan, aggregate_blocks
 from service.pipeline.sgm import paths as sgm_paths
 from service.pipeline.strips import cache_disk_bytes, cost_cache, margin_rows, plan_strips
@@ -120,7 +120,7 @@ def wta(
     timings: Timings,
     enter: dict[int, PathState] | None = None,
     keep: dict[int, set[int]] | None = None,
-    cached: SeamStore | None = None,
+    cached: SpillStore | None = None,
 ):
     """Cost volume, SGM and winner-take-all of one view over ``rows``; the vertical paths enter
     with ``enter`` and the states at ``keep`` are returned (``aggregate_blocks``). The cost
@@ -161,7 +161,7 @@ def upward_states(
     config: MatchConfig,
     timings: Timings,
     report: Progress | None = None,
-) -> tuple[SeamStore, SeamStore]:
+) -> tuple[SpillStore, SpillStore]:
     """The upward paths' state at the row below each strip (``e1``), from one upward scan over
     the level's strip cores, bottom first, as far up as the highest such row: what each strip's
     upward paths enter with, so that strips give the sums of one pass over the level. Costs
@@ -182,7 +182,7 @@ def upward_states(
         view.cost.on_step = lambda f, stage: report(PLAN_SHARE * f, f"planning the strips: {stage}")
     with timings.stage("cost"):
         view.cost.plan_rows(view.lo, view.hi, requests, cores, budget, cache_disk_bytes(config))
-    states = SeamStore(budget)
+    states = SpillStore(budget)
     costs = cost_cache(config)
     reads = Counter(r for *_, e0, e1 in strips for r in range(e0, e1, ROW_BLOCK))
     upward = VerticalScan(view.penalties, view.guide, directions(view, config), -1, other, view.cost.kernels)
@@ -223,7 +223,7 @@ def match_level(
     )
     threads = views_in_threads(left, config)
     t_left, t_right = Timings(), Timings()
-    up = ((SeamStore(0), SeamStore(0)), (SeamStore(0), SeamStore(0)))
+    up = ((SpillStore(0), SpillStore(0)), (SpillStore(0), SpillStore(0)))
     strips_progress = progress
     if len(strips) > 1:  # SGM's paths cross the strips as one pass over the level would
 
@@ -281,7 +281,7 @@ def both(
 def match_strips(
     views: tuple[View, View],
     strips: list[tuple[int, int, int, int]],
-    up: tuple[tuple[SeamStore, SeamStore], tuple[SeamStore, SeamStore]],
+    up: tuple[tuple[SpillStore, SpillStore], tuple[SpillStore, SpillStore]],
     config: MatchConfig,
     timings: Timings,
     t_left: Timings,

@@ -1,4 +1,5 @@
-"""States of SGM's vertical paths held between row strips (``SeamStore``).
+"""What a level cut into row strips keeps between its passes (``SpillStore``): the states of SGM's
+vertical paths, and the cost blocks its upward pass computed for the strips.
 
 A level cut into row strips gives the SGM sums of one pass over it when each strip's vertical
 paths enter with their state at the row beyond it (``sgm.PathState``). Those states are computed
@@ -57,8 +58,9 @@ def _alive(pid: int) -> bool:
     return True
 
 
-class SeamStore:
-    """Path states by key (an image row, or a tuple naming the scan and the row), kept in
+class SpillStore:
+    """Arrays kept between a level's passes, in memory up to a share of the budget and spilled to
+    disk beyond it: path states by key (an image row, or a tuple naming the scan and the row), kept in
     memory while they take at most ``SEAM_SHARE`` of ``budget_bytes``, else written to a
     temporary folder (removed with the store) while it holds at most ``disk_bytes``; each is
     dropped after its last read. The matcher keeps a level's cost blocks in one too, as
@@ -132,7 +134,7 @@ class SeamStore:
             self.folder = None
 
 
-def keep_blocks(store: SeamStore, blocks: list[RowBlock], row0: int, key: Hashable = (), reads=lambda row: 1) -> None:
+def keep_blocks(store: SpillStore, blocks: list[RowBlock], row0: int, key: Hashable = (), reads=lambda row: 1) -> None:
     """Put cost blocks (rows ``row0 + r0`` ..) in ``store``, each as (costs, band offset) under
     ``(key, its first row)`` for ``reads(first row)`` reads; those that find no room are left out
     (``kept_blocks`` then finds their rows missing)."""
@@ -141,7 +143,7 @@ def keep_blocks(store: SeamStore, blocks: list[RowBlock], row0: int, key: Hashab
 
 
 def kept_blocks(
-    store: SeamStore, rows: slice, key: Hashable = (), block_rows: int = ROW_BLOCK
+    store: SpillStore, rows: slice, key: Hashable = (), block_rows: int = ROW_BLOCK
 ) -> list[RowBlock] | None:
     """The cost blocks of image ``rows`` that ``keep_blocks`` put under ``key``, as blocks of
     rows relative to ``rows.start``; None when one is missing (the others are read all the

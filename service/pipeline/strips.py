@@ -9,7 +9,7 @@ import tempfile
 import numpy as np
 
 from service.pipeline.config import MatchConfig
-from service.pipeline.seams import SeamStore
+from service.pipeline.seams import SpillStore
 from service.pipeline.volume import ROW_BLOCK
 
 #: bytes per candidate cell of a strip (at its widest row-block band), both views together: each
@@ -87,7 +87,7 @@ def cache_disk_bytes(config: MatchConfig) -> float:
     return min(config.cost_cache_mb * 2**20, free / 2) / 2
 
 
-def cost_cache(config: MatchConfig) -> SeamStore:
+def cost_cache(config: MatchConfig) -> SpillStore:
     """One view's store of a level's cost blocks between the upward pass and the strips: on
     disk (none held in memory: the budget is the strips'), within ``cache_disk_bytes``."""
-    return SeamStore(0, cache_disk_bytes(config))
+    return SpillStore(0, cache_disk_bytes(config))

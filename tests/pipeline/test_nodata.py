@@ -216,13 +216,13 @@ def test_seam_store_reads_each_state_as_often_as_it_was_put(tmp_path, monkeypatc
     as they were put for, and nothing is left once read or closed."""
     import tempfile
 
-    from service.pipeline.seams import SEAM_SHARE, SeamStore
+    from service.pipeline.seams import SEAM_SHARE, SpillStore
     from service.pipeline.sgm import PathState
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     a = PathState(np.arange(24, dtype=np.float32).reshape(2, 3, 4), 5)
     b = PathState(-np.ones((2, 3, 4), np.float32), -7)
-    store = SeamStore(a.values.nbytes / SEAM_SHARE)  # room for one state in memory
+    store = SpillStore(a.values.nbytes / SEAM_SHARE)  # room for one state in memory
     store.put((0, 1, 9), a, reads=2)
     store.put((0, -1, 9), b)
     assert list(tmp_path.iterdir())  # b went to disk

@@ -20,7 +20,7 @@ from service.pipeline.matching_cost.ncc import ZeroMeanNCC
 from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
 from service.pipeline.memory import fusion_strip_bytes
 from service.pipeline.noise import noise_ratio, noise_scale, pair_noise
-from service.pipeline.seams import SeamStore, keep_blocks, kept_blocks
+from service.pipeline.seams import SpillStore, keep_blocks, kept_blocks
 from service.pipeline.sgm import (
     Penalties,
     VerticalScan,
@@ -96,7 +96,7 @@ class FusedCost(MatchingCost):
         self.sgm_directions = self.spec.sgm_directions
         self.source = mirrored_of  # the left view's cost, whose context images this one mirrors
         self.bytes_per_cell, self.bytes_per_pixel = fusion_strip_bytes(self.spec)
-        self.states: SeamStore | None = None
+        self.states: SpillStore | None = None
         #: the factor on the aggregated inputs' penalties for the prepared pair (``noise_scale``)
         self.aggregation_scale = 1.0
         self.level_lo: np.ndarray | None = None
@@ -169,7 +169,7 @@ class FusedCost(MatchingCost):
         """Each request is computed on its rows and ``range_window // 2`` more on either side
         (the winner-range inputs read that far), and the SGM-aggregated inputs' vertical paths
         enter it with their state at the rows beyond: from one downward and one upward scan of
-        those inputs over ``chunks``, here (their states in a ``SeamStore``). The downward scan
+        those inputs over ``chunks``, here (their states in a ``SpillStore``). The downward scan
         keeps the inputs' blocks it computes for the upward one, within ``disk_bytes`` on disk;
         those that do not fit are computed again."""
         self.end_rows()
@@ -178,8 +178,8 @@ class FusedCost(MatchingCost):
         spans = [self._extended(r, n) for r in requests]
         down = Counter(a - 1 for a, _ in spans if a > 0)
         up = Counter(b for _, b in spans if b < n)
-        self.states = SeamStore(budget_bytes)
-        blocks_kept = SeamStore(0, disk_bytes)
+        self.states = SpillStore(budget_bytes)
+        blocks_kept = SpillStore(0, disk_bytes)
         # each scan runs only as far as the last row whose state a request reads, and the
         # downward one keeps only the blocks the upward one reaches
         last_down = max(down, default=-1)
