@@ -146,7 +146,7 @@ def resolve(params: MatchParams) -> Resolved:
             f"model {name!r} does not ship the {sim} similarity; it offers {', '.join(card.similarities)}",
         )
     if params.precision != "fp32":
-        if not _runs_features(card, sim):
+        if not card.runs_features(sim):
             raise Refused(
                 "precision-without-graph", "precision", str(registry.no_feature_graph(name, params.precision))
             )
@@ -166,12 +166,6 @@ def _card(name: str) -> registry.ModelCard:
         if exc.server_side:
             raise
         raise Refused("unknown-model", "model", str(exc)) from None
-
-
-def _runs_features(card: registry.ModelCard, similarity: str) -> bool:
-    if similarity == "fused":
-        return card.fusion_reads_features
-    return card.features is not None
 
 
 def config_for(params: MatchParams, base: MatchConfig | None = None, resolved: Resolved | None = None) -> MatchConfig:
@@ -255,7 +249,7 @@ def plan(
     planned = tuple(
         PlannedLevel(lv.index, lv.shape, lv.disp_min, lv.disp_max, lv.matcher, _cost_id(lv, config)) for lv in levels
     )
-    features = card is not None and learned and _runs_features(card, config.similarity)
+    features = card is not None and learned and card.runs_features(config.similarity)
     return MatchPlan(
         model=config.model,
         similarity=config.similarity if card is not None else None,
@@ -278,7 +272,7 @@ def plan(
 
 def _cost_id(level: pyramid.Level, config: MatchConfig) -> str:
     if level.matcher == "ncc":
-        w = config.window if level.index > config.fine_from else config.fine_window
+        w = config.ncc_window(level.index)
         return f"ncc:{w}x{w}"
     cost = f"{level.matcher}/{config.similarity}"
     return cost + (f"/{config.precision}" if config.precision != "fp32" else "")

@@ -110,23 +110,17 @@ class ModelCard:
         ``fusion.cosine``, true when unset); without it ``fused`` runs no feature graph."""
         return not self.is_fusion and bool((self.card.get("fusion") or {}).get("cosine", True))
 
-    def precisions_for(self, similarity: str) -> list[str]:
-        """The feature-graph precisions that change ``similarity``: fp32 only for a fusion that
-        runs no feature graph (int8 would be a no-op), else ``precisions``."""
-        if similarity == "fused" and not self.fusion_reads_features:
-            return ["fp32"]
-        return self.precisions
+    def runs_features(self, similarity: str) -> bool:
+        """Whether ``similarity`` runs the feature network: the cosine and the MLP do, a fusion
+        only when its classifier reads the cosine (``fusion_reads_features``)."""
+        if similarity == "fused":
+            return self.fusion_reads_features
+        return self.features is not None
 
-    def check_precision(self, similarity: str, precision: str) -> None:
-        """ModelError unless ``precision`` is shipped (``features_for``) and changes ``similarity``
-        (``precisions_for``)."""
-        if similarity == "fused" and not self.fusion_reads_features:
-            if precision != "fp32":
-                raise no_feature_graph(self.name, precision)
-            return
-        self.features_for(precision)
-        if precision not in self.precisions_for(similarity):
-            raise no_feature_graph(self.name, precision)
+    def precisions_for(self, similarity: str) -> list[str]:
+        """The feature-graph precisions that change ``similarity``: fp32 only where it runs no
+        feature graph (int8 would be a no-op), else ``precisions``."""
+        return self.precisions if self.runs_features(similarity) else ["fp32"]
 
     @property
     def default_similarity(self) -> str:

@@ -175,5 +175,10 @@ class MatchConfig:
         if errors:
             raise ConfigError(errors)
 
+    def ncc_window(self, level: int) -> int:
+        """The NCC window (px) at pyramid ``level``: ``window`` above ``fine_from``, else
+        ``fine_window``."""
+        return self.window if level > self.fine_from else self.fine_window
+
     def as_dict(self) -> dict:
         return asdict(self)

@@ -116,7 +116,7 @@ def match(
         # The right view is matched as a left view in mirrored images: mirrored right (x', y)
         # matches mirrored left (x' - d, y) with the same d, so one code path serves both.
         capped = cap_band(lo, hi, ok_l, config.max_band) + cap_band(lo_r, hi_r, ok_r, config.max_band)
-        window = config.window if lvl.index > config.fine_from else config.fine_window
+        window = config.ncc_window(lvl.index)
         cost = matching_cost.create(
             lvl.matcher, window, config.similarity, config.threads, config.precision, config.mlp_split
         )
