@@ -163,13 +163,15 @@ def test_banded_sums_are_the_row_blocks(form, directions):
     np.testing.assert_array_equal(ref, got)
 
 
-@pytest.mark.parametrize("cost", ["census3", "census5", "census7", "bt"])
+@pytest.mark.parametrize("cost", ["census3", "census5", "census7", "bt", "ncc3", "ncc7"])
 @pytest.mark.parametrize("nodata", [False, True], ids=["whole", "nodata"])
 def test_window_cost_blocks_are_the_reference(cost, nodata):
-    """Census codes and census and BT blocks filled cell by cell by the kernels: the same costs
-    and candidates as the reference's disparity boxes, on ragged intervals (some empty), strips
-    at the top and the bottom of the level and, with nodata, holes in both views."""
+    """Census codes and census, BT and NCC blocks filled cell by cell by the kernels: the same
+    costs and candidates as the reference's disparity boxes, on ragged intervals (some empty),
+    strips at the top and the bottom of the level and, with nodata, holes in both views (NCC's
+    windows over the valid pairs, and too few of them)."""
     from service.pipeline.matching_cost.census import Census
+    from service.pipeline.matching_cost.ncc import ZeroMeanNCC
     from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
 
     rng = np.random.default_rng(11)
@@ -178,13 +180,15 @@ def test_window_cost_blocks_are_the_reference(cost, nodata):
     lv, rv = np.ones((h, w), bool), np.ones((h, w), bool)
     if nodata:
         lv[5:14, 20:31] = False
+        lv[30:45, 60:90] = rng.random((15, 30)) < 0.3  # sparse: windows with too few valid pairs
         rv[rng.random((h, w)) < 0.03] = False
     lo = rng.integers(-6, 30, (h, w)).astype(np.int32)
     hi = lo + rng.integers(-1, 12, (h, w)).astype(np.int32)  # hi < lo: no interval
     for rows in (slice(0, h - 5), slice(ROW_BLOCK + 3, h)):  # both borders of the level
         got, banded = {}, {}
         for kernels in ("numpy", "numba"):
-            c = Census(int(cost[-1])) if cost.startswith("census") else BirchfieldTomasi()
+            size = int(cost[-1]) if cost[-1].isdigit() else 0
+            c = Census(size) if cost.startswith("census") else ZeroMeanNCC(size) if size else BirchfieldTomasi()
             c.kernels = kernels
             c.prepare(left, right, lv, rv)
             got[kernels] = c.blocks(rows, lo[rows], hi[rows])

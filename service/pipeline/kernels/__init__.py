@@ -166,14 +166,16 @@ def warmup() -> dict[str, float]:
     winner_take_all_blocks(sums, (20, 12), "numba")
     out["gathers"] = round(time.perf_counter() - t, 3)
     from service.pipeline.matching_cost.census import Census
+    from service.pipeline.matching_cost.ncc import ZeroMeanNCC
     from service.pipeline.matching_cost.pixelwise import BirchfieldTomasi
 
     t = time.perf_counter()
     holes = np.ones((20, 12), bool)
     holes[3, 4] = False
-    for window_cost in (Census(5), BirchfieldTomasi()):
+    for window_cost in (Census(5), BirchfieldTomasi(), ZeroMeanNCC(3)):
         window_cost.kernels = "numba"
-        # census: the valid-neighbour codes too; a mirrored view's reversed images and masks
+        # with nodata: census's valid-neighbour codes, NCC's masked windows; a mirrored view's
+        # reversed images and masks
         for valid in (np.ones((20, 12), bool), holes):
             for img, ok in ((grey, valid), (grey[:, ::-1], valid[:, ::-1])):
                 window_cost.prepare(img, img, ok, ok)

@@ -1,7 +1,8 @@
-"""Census and Birchfield-Tomasi costs written straight into row blocks, compiled with numba: the
-same cells and float32 operations as ``matching_cost.census`` and ``matching_cost.pixelwise``
-(the reference, which fills the blocks one disparity box at a time), so the same costs bit for
-bit.
+"""Census, Birchfield-Tomasi and NCC costs written straight into row blocks, compiled with numba:
+the same cells and float32 operations as ``matching_cost.census``, ``matching_cost.pixelwise``
+and ``matching_cost.ncc`` (the reference, which fills the blocks one disparity box at a time), so
+the same costs bit for bit (NCC: wherever SciPy's float64 running sums are exact,
+``docs/kernels.md``).
 
 Blocks are (rows, K_b, W) disparity-major (``volume.RowBlock``): cell (i, j, x) of a block at
 band offset ``off`` is disparity ``off + j`` (pixels) of strip row ``b0 + i``; the ``_banded``
@@ -234,3 +235,201 @@ def census_codes(
                         code |= np.uint64(1) << np.uint64(k)
                     k += 1
             out[s, x] = code
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _term(kind: int, pl, pr, vl, vr, a: int, u: int, v: int) -> np.float32:  # pragma: no cover
+    """One pixel pair's float32 term of an NCC window mean, at padded row ``a``, left column
+    ``u``, right column ``v``: ``kind`` 0 the product l * r; with the pairs valid in both
+    windows (b = vl * vr): 1 b, 2 l * b, 3 r * b, 4 (l * b) * l, 5 (r * b) * r, 6 (l * b) * r."""
+    if kind == 0:
+        return pl[a, u] * pr[a, v]
+    b = vl[a, u] * vr[a, v]
+    if kind == 1:
+        return b
+    if kind == 2:
+        return pl[a, u] * b
+    if kind == 3:
+        return pr[a, v] * b
+    if kind == 4:
+        return (pl[a, u] * b) * pl[a, u]
+    if kind == 5:
+        return (pr[a, v] * b) * pr[a, v]
+    return (pl[a, u] * b) * pr[a, v]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _window_mean(kind: int, pl, pr, vl, vr, s: int, u: int, v: int, win: int) -> np.float32:  # pragma: no cover
+    """SciPy's ``uniform_filter`` of ``_term`` over the window whose top-left is padded row
+    ``s``, left column ``u`` and right column ``v``, as the reference computes it: two passes
+    (down the columns, then along the row), each pass's sums in float64, divided by the window
+    and rounded to float32. SciPy keeps running sums where this adds each window afresh: the
+    same value wherever those float64 sums are exact (``docs/kernels.md``)."""
+    total = 0.0
+    for dx in range(win):
+        col = 0.0
+        for dy in range(win):
+            col += np.float64(_term(kind, pl, pr, vl, vr, s + dy, u + dx, v + dx))
+        total += np.float64(np.float32(col / win))
+    return np.float32(total / win)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ncc_masked(pl, pr, vl, vr, s: int, x: int, d: int, win: int, eps, ww, enough) -> np.float32:  # pragma: no cover
+    """One cell's NCC cost over the pixel pairs valid in both windows (``ZeroMeanNCC._masked``'s),
+    ``INV`` where fewer than ``enough`` of the window's ``ww`` pairs are."""
+    u, v = x, x - d
+    n = _window_mean(1, pl, pr, vl, vr, s, u, v, win)
+    if not n * ww >= enough:
+        return INV
+    safe = max(n, np.float32(1e-6))
+    ml = _window_mean(2, pl, pr, vl, vr, s, u, v, win) / safe
+    mr = _window_mean(3, pl, pr, vl, vr, s, u, v, win) / safe
+    var_l = _window_mean(4, pl, pr, vl, vr, s, u, v, win) / safe - ml * ml
+    var_r = _window_mean(5, pl, pr, vl, vr, s, u, v, win) / safe - mr * mr
+    cov = _window_mean(6, pl, pr, vl, vr, s, u, v, win) / safe - ml * mr
+    ncc = cov / np.sqrt((max(var_l, np.float32(0.0)) + eps) * (max(var_r, np.float32(0.0)) + eps))
+    ncc = min(max(ncc, np.float32(-1.0)), np.float32(1.0))
+    return (np.float32(1.0) - ncc) * np.float32(0.5)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ncc_row(stats: tuple, s: int, d: int, xa: int, xb: int, win: int, scratch: tuple, out) -> None:  # pragma: no cover
+    """Whole-window NCC costs (``ZeroMeanNCC._box``'s) of strip row ``s`` at disparity ``d``
+    into ``out[x]`` for the image columns x in [xa, xb): ``_window_mean``'s two passes run
+    along the row (each window column's mean once, shared by the windows that hold it), every
+    loop on views from their first element (so that numba vectorises them); ``scratch``: rows
+    (float64, float32, float64) of at least the row's padded width."""
+    pl, pr, mean_l, mean_r, std_l, std_r = stats[:6]
+    acc, cm, tot = scratch
+    nu = xb - xa + win - 1
+    nx = xb - xa
+    col = acc[:nu]
+    for u in range(nu):
+        col[u] = 0.0
+    for dy in range(win):
+        a = pl[s + dy, xa : xa + nu]
+        b = pr[s + dy, xa - d : xa - d + nu]
+        for u in range(nu):
+            col[u] += np.float64(a[u] * b[u])
+    means = cm[:nu]
+    for u in range(nu):
+        means[u] = np.float32(col[u] / win)
+    total = tot[:nx]
+    for x in range(nx):
+        total[x] = 0.0
+    for dx in range(win):
+        m = cm[dx : dx + nx]
+        for x in range(nx):
+            total[x] += np.float64(m[x])
+    ml = mean_l[s, xa:xb]
+    mr = mean_r[s, xa - d : xb - d]
+    sl = std_l[s, xa:xb]
+    sr = std_r[s, xa - d : xb - d]
+    o = out[xa:xb]
+    for x in range(nx):
+        cross = np.float32(total[x] / win)
+        cross = cross - ml[x] * mr[x]
+        cross = cross / (sl[x] * sr[x])
+        cross = min(max(cross, np.float32(-1.0)), np.float32(1.0))
+        o[x] = (np.float32(1.0) - cross) * np.float32(0.5)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def ncc_block(
+    cost: np.ndarray,
+    y0: int,
+    b0: int,
+    off: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lvalid: np.ndarray,
+    rvalid: np.ndarray,
+    stats: tuple,
+    win: int,
+    eps: np.float32,
+    ww: np.float32,
+    enough: np.float32,
+) -> None:  # pragma: no cover - compiled
+    """One block's NCC costs (``census_block``'s layout): ``stats`` the strip's padded images,
+    window means and deviations, padded masks and whole-window flags (``ZeroMeanNCC._strip``;
+    the masks empty without nodata). Each row's column means are computed once per disparity,
+    over the columns its candidates span, and shared by the window's cells."""
+    pl, pr, _, _, _, _, vl, vr, full_l, full_r = stats
+    rows, kb, w = cost.shape
+    masked = vl.shape[0] > 0
+    for i in prange(rows):
+        s = b0 + i
+        y = y0 + s
+        scratch = (np.empty(w + win, np.float64), np.empty(w + win, np.float32), np.empty(w, np.float64))
+        for j in range(kb):
+            d = off + j
+            out = cost[i, j]
+            xa, xb = w, -1
+            for x in range(w):
+                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
+                    xa = min(xa, x)
+                    xb = x
+            if xb >= 0:
+                _ncc_row(stats, s, d, xa, xb + 1, win, scratch, out)
+            for x in range(w):
+                if not _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
+                    out[x] = INV
+                elif masked and not (full_l[s, x] and full_r[s, x - d]):
+                    out[x] = _ncc_masked(pl, pr, vl, vr, s, x, d, win, eps, ww, enough)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def ncc_banded(
+    cost: np.ndarray,
+    y0: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    lvalid: np.ndarray,
+    rvalid: np.ndarray,
+    stats: tuple,
+    win: int,
+    eps: np.float32,
+    ww: np.float32,
+    enough: np.float32,
+) -> None:  # pragma: no cover - compiled
+    """``ncc_block``'s costs on the banded layout (``census_banded``'s); every cell written.
+    Each row's column means are computed once per disparity over the columns of the pixels
+    that want it, then each pixel reads its cells' windows from them."""
+    pl, pr, _, _, _, _, vl, vr, full_l, full_r = stats
+    rows, w, k = cost.shape
+    masked = vl.shape[0] > 0
+    for s in prange(rows):
+        y = y0 + s
+        dmin, dmax = 0, -1
+        for x in range(w):
+            if lo[s, x] <= hi[s, x]:
+                if dmax < dmin:
+                    dmin, dmax = lo[s, x], hi[s, x]
+                else:
+                    dmin, dmax = min(dmin, lo[s, x]), max(dmax, hi[s, x])
+        nd = dmax - dmin + 1
+        first = np.full(max(nd, 0), w, np.int64)
+        last = np.full(max(nd, 0), -1, np.int64)
+        for x in range(w):
+            out = cost[s, x]
+            for j in range(k):
+                out[j] = INV
+                d = lo[s, x] + j
+                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
+                    first[d - dmin] = min(first[d - dmin], x)
+                    last[d - dmin] = x
+        rowcost = np.empty((max(nd, 0), w), np.float32)
+        scratch = (np.empty(w + win, np.float64), np.empty(w + win, np.float32), np.empty(w, np.float64))
+        for e in range(nd):
+            if last[e] >= 0:
+                _ncc_row(stats, s, dmin + e, first[e], last[e] + 1, win, scratch, rowcost[e])
+        for x in range(w):
+            out = cost[s, x]
+            for j in range(k):
+                d = lo[s, x] + j
+                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
+                    if masked and not (full_l[s, x] and full_r[s, x - d]):
+                        out[j] = _ncc_masked(pl, pr, vl, vr, s, x, d, win, eps, ww, enough)
+                    else:
+                        out[j] = rowcost[d - dmin, x]

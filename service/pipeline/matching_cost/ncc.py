@@ -64,6 +64,37 @@ class ZeroMeanNCC(WindowCost):
                 masks.append((np.pad(slab, ((0, 0), (half, half)), mode="symmetric").astype(np.float32), full))
             (self.valid_l_pad, self.full_l), (self.valid_r_pad, self.full_r) = masks
 
+    compiled_blocks = True
+
+    def _stats(self) -> tuple:
+        """The strip's arrays the compiled kernels read (``kernels.window.ncc_block``)."""
+        c = np.ascontiguousarray
+        if self.all_valid:
+            none, never = np.empty((0, 0), np.float32), np.empty((0, 0), bool)
+            masks = (none, none, never, never)
+        else:
+            masks = (c(self.valid_l_pad), c(self.valid_r_pad), c(self.full_l), c(self.full_r))
+        arrays = (self.left_pad, self.right_pad, self.mean_l, self.mean_r, self.std_l, self.std_r)
+        return (*(c(a, np.float32) for a in arrays), *masks)
+
+    def _limits(self) -> tuple[np.float32, np.float32]:
+        """The window's pairs and the fewest valid ones a masked cell needs, as ``_masked``
+        compares them (float32)."""
+        ww = self.window * self.window
+        return np.float32(ww), np.float32(max(3.0, ww / 3.0))
+
+    def _kernel_block(
+        self, cost: np.ndarray, y0: int, b0: int, off: int, lo: np.ndarray, hi: np.ndarray, valid
+    ) -> None:
+        from service.pipeline.kernels.window import ncc_block
+
+        ncc_block(cost, y0, b0, off, lo, hi, *valid, self._stats(), self.window, self.eps, *self._limits())  # type: ignore[call-arg]
+
+    def _kernel_banded(self, cost: np.ndarray, y0: int, lo: np.ndarray, hi: np.ndarray, valid) -> None:
+        from service.pipeline.kernels.window import ncc_banded
+
+        ncc_banded(cost, y0, lo, hi, *valid, self._stats(), self.window, self.eps, *self._limits())  # type: ignore[call-arg]
+
     def _masked(self, ra: int, rb: int, x0: int, x1: int, d: int) -> tuple[np.ndarray, np.ndarray]:
         """NCC cost over the pixels valid in both windows, and whether enough of them are
         (at least a third of the window), for the box of strip rows [ra, rb) and columns [x0, x1)."""
@@ -85,7 +116,8 @@ class ZeroMeanNCC(WindowCost):
         cov = mean(lp * self.right_pad[sl_r]) / safe - ml * mr
         ncc = cov / np.sqrt((np.maximum(var_l, 0) + self.eps) * (np.maximum(var_r, 0) + self.eps))
         np.clip(ncc, -1.0, 1.0, out=ncc)
-        return ((1.0 - ncc) * np.float32(0.5)).astype(np.float32), n * (w * w) >= max(3.0, w * w / 3.0)
+        ww, enough = self._limits()
+        return ((1.0 - ncc) * np.float32(0.5)).astype(np.float32), n * ww >= enough
 
     def _box(self, ra: int, rb: int, x0: int, x1: int, d: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """NCC costs of the box; where a window reaches nodata, over the valid pairs only."""
