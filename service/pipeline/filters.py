@@ -8,6 +8,8 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy.ndimage import maximum_filter, median_filter
 
+from service.pipeline.kernels import compiled
+
 
 def median(disp: np.ndarray, size: int = 3) -> np.ndarray:
     """size x size median; pixels with NaN in their window keep their own value."""
@@ -49,6 +51,7 @@ def weighted_median(
     sigma_px: float = 3.0,
     pixels_per_chunk: int = 4096,
     threads: int = 2,
+    kernels: str | None = None,
 ) -> np.ndarray:
     """Joint weighted median of ``disp`` over (2 radius + 1)² windows, each neighbour weighted
     by exp(-|guide(p) - guide(q)| / sigma_grey - |p - q| / sigma_px) (guide in 0..1 grey).
@@ -60,7 +63,8 @@ def weighted_median(
     ``pixels_per_chunk`` pixels each (about 45 bytes per pixel and neighbour: 9 MB per chunk at
     the default 7 x 7, whatever the image size), ``threads`` chunks at a time (NumPy's sorts and
     gathers release the GIL); each pixel's window is one row of (value, neighbour) keys sorted
-    as int64."""
+    as int64. ``kernels``: numpy (here, the reference) or numba (``kernels.filters``: the same
+    map, bit for bit)."""
     if radius < 1:
         return disp
     h, w = disp.shape
@@ -71,8 +75,11 @@ def weighted_median(
     dpad = np.pad(disp.astype(np.float32, copy=False), radius, mode="constant", constant_values=np.nan)
     gpad = np.pad(guide.astype(np.float32, copy=False), radius, mode="edge")
     spatial = np.array([np.hypot(dy, dx) / sigma_px for dy, dx in offsets], np.float32)
-    slot = np.arange(k, dtype=np.int64)
     out = disp.astype(np.float32, copy=True)
+    if compiled(kernels):
+        _compiled_median(dpad, gpad, np.float32(sigma_grey), spatial, radius, out)
+        return out
+    slot = np.arange(k, dtype=np.int64)
     rows_per_chunk = max(1, pixels_per_chunk // w)
 
     def chunk_median(y0: int) -> None:
@@ -115,3 +122,26 @@ def weighted_median(
         for y0 in starts:
             chunk_median(y0)
     return out
+
+
+#: bytes of neighbour weights the compiled median holds at a time (rows of (W, K) float32)
+COMPILED_CHUNK_BYTES = 8 << 20
+
+
+def _compiled_median(dpad, gpad, sigma_grey, spatial, radius: int, out: np.ndarray) -> None:
+    """``weighted_median`` by the compiled kernels, in place on ``out``: each chunk of rows'
+    weights as exponents (``kernels.filters.exponents``), NumPy's ``exp`` of them (the
+    reference's), then the medians (``kernels.filters.medians``)."""
+    from service.pipeline.kernels.filters import exponents, medians
+
+    h, w = out.shape
+    k = spatial.size
+    rows = max(1, min(h, COMPILED_CHUNK_BYTES // (4 * w * k)))
+    buf = np.empty((rows, w, k), np.float32)
+    dpad = np.ascontiguousarray(dpad)
+    bits = dpad.view(np.int32)
+    for y0 in range(0, h, rows):
+        t = buf[: min(rows, h - y0)]
+        exponents(np.ascontiguousarray(gpad), y0, radius, sigma_grey, spatial, t)
+        np.exp(t, out=t)
+        medians(dpad, bits, t, y0, radius, out)

@@ -28,7 +28,9 @@ def finish(
     if config.fill_occlusions:
         d = fill_invalid(d, occluded, mismatched if config.fill_mismatches else np.zeros_like(mismatched), ok)
     if config.weighted_median:
-        d = weighted_median(d, guide, config.wm_radius, config.wm_sigma_grey, config.wm_sigma_px)
+        d = weighted_median(
+            d, guide, config.wm_radius, config.wm_sigma_grey, config.wm_sigma_px, kernels=config.kernels
+        )
     else:
         d = median(d, config.median_size)
     d[~ok] = np.nan

@@ -273,6 +273,30 @@ def test_pixel_stats_are_the_reference(band):
     assert not ref.valid[4:9, 3:7].any() and ref.valid.any()
 
 
+@pytest.mark.parametrize(("radius", "sigma_grey", "sigma_px"), [(1, 0.1, 2.0), (3, 0.03, 4.0), (5, 0.05, 3.0)])
+def test_weighted_median_is_the_reference(radius, sigma_grey, sigma_px):
+    """The guided weighted median: the same map bit for bit, with NaN pixels and neighbours,
+    negative values and signed zeros (keys in the reference's order), flat patches (ties fall
+    by slot) and a row with no finite pixel."""
+    from service.pipeline.filters import weighted_median
+
+    rng = np.random.default_rng(13)
+    h, w = 61, 87
+    x = np.arange(w)[None, :]
+    disp = (4 * np.sin(x / 9.0) + (x > 40) * 6 + rng.normal(0, 0.4, (h, w))).astype(np.float32)
+    disp[rng.random((h, w)) < 0.05] = np.nan
+    disp[10:20, 10:30] = np.float32(-2.5)
+    disp[25, :] = np.float32(-0.0)
+    disp[26, ::2] = np.float32(0.0)
+    disp[40, :] = np.nan
+    guide = rng.random((h, w), dtype=np.float32)
+    guide[30:50, 50:70] = np.float32(0.5)
+    ref = weighted_median(disp, guide, radius, sigma_grey, sigma_px, kernels="numpy")
+    got = weighted_median(disp, guide, radius, sigma_grey, sigma_px, kernels="numba")
+    np.testing.assert_array_equal(ref, got)
+    assert not np.array_equal(ref, disp, equal_nan=True)
+
+
 @pytest.fixture(scope="module")
 def scene():
     return random_dot_scene(160, seed=5)

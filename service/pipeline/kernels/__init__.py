@@ -182,4 +182,10 @@ def warmup() -> dict[str, float]:
                 window_cost.blocks(slice(0, 20), lo, lo + 2)
                 window_cost.volume(slice(0, 20), lo, lo + 2)
     out["window costs"] = round(time.perf_counter() - t, 3)
+    from service.pipeline.filters import weighted_median
+
+    t = time.perf_counter()
+    weighted_median(np.where(holes, grey, np.nan), grey, 2, 0.05, 3.0, kernels="numba")
+    weighted_median(grey[:, ::-1], grey[:, ::-1], 2, 0.05, 3.0, kernels="numba")  # a mirrored view's
+    out["filters"] = round(time.perf_counter() - t, 3)
     return out
