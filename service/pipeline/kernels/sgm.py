@@ -59,46 +59,46 @@ def vertical(
     state_offset: int,
     fresh: bool,
     step: int,
-    shifts: np.ndarray,
+    shift: int,
     pen: tuple,
     threads: int,
 ) -> np.ndarray:  # pragma: no cover - compiled
-    """The vertical paths ``shifts`` (previous pixel (y - step, x - shift)) of one row block over
-    its rows ``rows`` (block-relative, in scan order), entering with ``state`` ((npath, Kp, W), the
-    L of image row ``row0 + rows[0] - step`` on band ``state_offset``; ``fresh``: the paths start
-    at ``rows[0]``); the L of each row added (summed over the paths in order) into ``sums``
-    (the block's shape, or empty: no sums). ``pen`` is ``_params``' tuple, whose guide and other
-    images are the whole level (H, W) (``row0``: the block's first image row). Returns the state
-    at the last row, (npath, K, W). ``threads``: the launching thread's numba threads, one column
-    chunk each."""
+    """The vertical path ``shift`` (previous pixel (y - step, x - shift)) of one row block over
+    its rows ``rows`` (block-relative, in scan order), entering with ``state`` ((1, Kp, W), the
+    L of image row ``row0 + rows[0] - step`` on band ``state_offset``; ``fresh``: the path starts
+    at ``rows[0]``); the L of each row added into ``sums`` (the block's shape, or empty: no
+    sums) in the same loop that computes it, and its minimum over the band kept beside. ``pen``
+    is ``_params``' tuple, whose guide and other images are the whole level (H, W) (``row0``: the
+    block's first image row). Returns the state at the last row, (1, K, W). ``threads``: the
+    launching thread's numba threads, one column chunk each."""
     mode, p1, p2, alpha, beta, gamma, tau, lut1, lut2, guide, other = pen
-    npath = shifts.shape[0]
     k = cost.shape[1]
     w = cost.shape[2]
     kp = state.shape[1]
     add = sums.shape[0] > 0
     delta = offset - state_offset
-    mprev = np.empty((npath, w), np.float32)
-    mcur = np.empty((npath, w), np.float32)
-    for q in range(npath):
-        for x in range(w):
-            mprev[q, x] = INV
-        if not fresh:
-            for j in range(kp):
-                for x in range(w):
-                    mprev[q, x] = min(mprev[q, x], state[q, j, x])
+    t = shift
+    inf = np.float32(np.inf)
+    mprev = np.full(w, INV, np.float32)
+    if not fresh:
+        for j in range(kp):
+            for x in range(w):
+                mprev[x] = min(mprev[x], state[0, j, x])
+    mcur = np.empty(w, np.float32)
     invrow = np.full(w, INV, np.float32)
-    # one chunk of columns per thread (at least CHUNK wide): each (cell, path) loop is a long run
+    # one chunk of columns per thread (at least CHUNK wide): each cell loop is a long run
     chunk = max(CHUNK, (w + threads - 1) // threads)
     nchunk = (w + chunk - 1) // chunk
-    pen2 = np.empty((nchunk, npath, chunk), np.float32)
-    e1a = np.empty((nchunk, npath, chunk), np.float32)
+    pen2 = np.empty((nchunk, chunk), np.float32)
+    e1a = np.empty((nchunk, chunk), np.float32)
     e1b = np.empty_like(e1a)
     e2a = np.empty_like(e1a)
     e2b = np.empty_like(e1a)
-    # the other image's steps of each path at the right pixels x - d: index x - j + k - 1
-    right = np.zeros((npath, w + k - 1), np.int8)
-    bufs = (np.empty((npath, k, w), np.float32), np.empty((npath, k, w), np.float32))
+    # where no sums are kept, each row's sums go to a scratch row of each chunk
+    scratch = np.empty((nchunk, chunk), np.float32)
+    # the other image's steps at the right pixels x - d: index x - j + k - 1
+    right = np.zeros(w + k - 1, np.int8)
+    bufs = (np.empty((1, k, w), np.float32), np.empty((1, k, w), np.float32))
     prev = state
     for n in range(rows.shape[0]):
         r = rows[n]
@@ -107,99 +107,96 @@ def vertical(
         cur = bufs[n % 2]
         start = fresh and n == 0
         if mode == 2 and not start:
-            for q in range(npath):
-                for a in range(-(offset + k - 1), w - offset):
-                    right[q, a + offset + k - 1] = _step(other[i], a, other[ip], a - shifts[q], tau)
+            for a in range(-(offset + k - 1), w - offset):
+                right[a + offset + k - 1] = _step(other[i], a, other[ip], a - t, tau)
         for c in prange(nchunk):
             x0 = c * chunk
             x1 = min(w, x0 + chunk)
+            pc = pen2[c]
             if not start:
-                for q in range(npath):
-                    t = shifts[q]
-                    pc = pen2[c, q]
-                    if mode == 1:
-                        for x in range(x0, x1):
-                            g = np.float32(0.0)
-                            if 0 <= x - t < w:
-                                g = guide[ip, x - t]
-                            pc[x - x0] = _adaptive(alpha, beta, gamma, p1, guide[i, x], g)
-                    elif mode == 2:
-                        vert = 3 if t == 0 else 0
-                        for x in range(x0, x1):
-                            e = _step(guide[i], x, guide[ip], x - t, tau) + vert
-                            e1a[c, q, x - x0] = lut1[e]
-                            e1b[c, q, x - x0] = lut1[e + 1]
-                            e2a[c, q, x - x0] = lut2[e]
-                            e2b[c, q, x - x0] = lut2[e + 1]
-                    else:
-                        for x in range(x0, x1):
-                            pc[x - x0] = p2
+                if mode == 1:
+                    for x in range(x0, x1):
+                        g = np.float32(0.0)
+                        if 0 <= x - t < w:
+                            g = guide[ip, x - t]
+                        pc[x - x0] = _adaptive(alpha, beta, gamma, p1, guide[i, x], g)
+                elif mode == 2:
+                    vert = 3 if t == 0 else 0
+                    for x in range(x0, x1):
+                        e = _step(guide[i], x, guide[ip], x - t, tau) + vert
+                        e1a[c, x - x0] = lut1[e]
+                        e1b[c, x - x0] = lut1[e + 1]
+                        e2a[c, x - x0] = lut2[e]
+                        e2b[c, x - x0] = lut2[e + 1]
+                else:
+                    for x in range(x0, x1):
+                        pc[x - x0] = p2
+            mc = mcur[x0:x1]
+            for x in range(x1 - x0):
+                mc[x] = inf
+            # pixels whose previous one lies inside the image
+            a0 = max(x0, t)
+            a1 = min(x1, w + t)
+            if start or a0 >= a1:
+                a0 = x1
+                a1 = x1
+            nx = a1 - a0
+            vm = mprev[a0 - t : a1 - t]
             for j in range(k):
                 jp = j + delta
                 cj = cost[r, j]
-                for q in range(npath):
-                    t = shifts[q]
-                    # pixels whose previous one lies inside the image
-                    a0 = max(x0, t)
-                    a1 = min(x1, w + t)
-                    if start or a0 >= a1:
-                        a0 = x1
-                        a1 = x1
-                    ra = prev[q, jp - 1] if 0 <= jp - 1 < kp else invrow
-                    rb = prev[q, jp + 1] if 0 <= jp + 1 < kp else invrow
-                    rc = prev[q, jp] if 0 <= jp < kp else invrow
-                    mq = mprev[q]
-                    pc = pen2[c, q]
-                    rq = right[q]
-                    out = cur[q, j]
-                    for x in range(x0, a0):
-                        out[x] = np.float32(0.0) + cj[x]
-                    # views from the first pixel on, so that the loop indices start at 0
-                    nx = a1 - a0
-                    va = ra[a0 - t : a1 - t]
-                    vb = rb[a0 - t : a1 - t]
-                    vc = rc[a0 - t : a1 - t]
-                    vm = mq[a0 - t : a1 - t]
-                    vo = out[a0:a1]
-                    vcj = cj[a0:a1]
-                    if mode == 2:
-                        # the table's two entries a pixel can take: right step or not
-                        f1 = e1a[c, q, a0 - x0 : a1 - x0]
-                        g1 = e1b[c, q, a0 - x0 : a1 - x0]
-                        f2 = e2a[c, q, a0 - x0 : a1 - x0]
-                        g2 = e2b[c, q, a0 - x0 : a1 - x0]
-                        vr = rq[a0 - j + k - 1 : a1 - j + k - 1]
-                        for u in range(nx):
-                            flat = vr[u] == 0
-                            m = vm[u]
-                            v = min(va[u], vb[u]) + (f1[u] if flat else g1[u])
-                            v = min(v, vc[u])
-                            v = min(v, m + (f2[u] if flat else g2[u]))
-                            vo[u] = (v - m) + vcj[u]
-                    else:
-                        vp = pc[a0 - x0 : a1 - x0]
-                        for u in range(nx):
-                            m = vm[u]
-                            v = min(va[u], vb[u]) + p1
-                            v = min(v, vc[u])
-                            v = min(v, m + vp[u])
-                            vo[u] = (v - m) + vcj[u]
-                    for x in range(a1, x1):
-                        out[x] = np.float32(0.0) + cj[x]
-                    mc = mcur[q]
-                    if j == 0:
-                        for x in range(x0, x1):
-                            mc[x] = out[x]
-                    else:
-                        for x in range(x0, x1):
-                            mc[x] = min(mc[x], out[x])
-                if add:
-                    s = sums[r, j]
-                    for x in range(x0, x1):
-                        v = cur[0, j, x]
-                        for q in range(1, npath):
-                            v = v + cur[q, j, x]
-                        s[x] = s[x] + v
+                out = cur[0, j]
+                s = sums[r, j, x0:x1] if add else scratch[c, : x1 - x0]
+                # a path's first pixels (L = C, as 0 + C): before and after those with a previous
+                for x in range(x0, a0):
+                    v = np.float32(0.0) + cj[x]
+                    out[x] = v
+                    mc[x - x0] = min(mc[x - x0], v)
+                    s[x - x0] = s[x - x0] + v
+                for x in range(a1, x1):
+                    v = np.float32(0.0) + cj[x]
+                    out[x] = v
+                    mc[x - x0] = min(mc[x - x0], v)
+                    s[x - x0] = s[x - x0] + v
+                ra = prev[0, jp - 1] if 0 <= jp - 1 < kp else invrow
+                rb = prev[0, jp + 1] if 0 <= jp + 1 < kp else invrow
+                rc = prev[0, jp] if 0 <= jp < kp else invrow
+                # views from the first pixel on, so that the loop indices start at 0 (vectorised)
+                va = ra[a0 - t : a1 - t]
+                vb = rb[a0 - t : a1 - t]
+                vc = rc[a0 - t : a1 - t]
+                vo = out[a0:a1]
+                vcj = cj[a0:a1]
+                vmc = mc[a0 - x0 : a1 - x0]
+                vs = s[a0 - x0 : a1 - x0]
+                if mode == 2:
+                    # the table's two entries a pixel can take: right step or not
+                    f1 = e1a[c, a0 - x0 : a1 - x0]
+                    g1 = e1b[c, a0 - x0 : a1 - x0]
+                    f2 = e2a[c, a0 - x0 : a1 - x0]
+                    g2 = e2b[c, a0 - x0 : a1 - x0]
+                    vr = right[a0 - j + k - 1 : a1 - j + k - 1]
+                    for u in range(nx):
+                        flat = vr[u] == 0
+                        m = vm[u]
+                        v = min(va[u], vb[u]) + (f1[u] if flat else g1[u])
+                        v = min(v, vc[u])
+                        v = min(v, m + (f2[u] if flat else g2[u]))
+                        v = (v - m) + vcj[u]
+                        vo[u] = v
+                        vmc[u] = min(vmc[u], v)
+                        vs[u] = vs[u] + v
+                else:
+                    vp = pc[a0 - x0 : a1 - x0]
+                    for u in range(nx):
+                        m = vm[u]
+                        v = min(va[u], vb[u]) + p1
+                        v = min(v, vc[u])
+                        v = min(v, m + vp[u])
+                        v = (v - m) + vcj[u]
+                        vo[u] = v
+                        vmc[u] = min(vmc[u], v)
+                        vs[u] = vs[u] + v
         prev = cur
         mprev, mcur = mcur, mprev
         kp = k
@@ -330,7 +327,7 @@ def _segments(rb, row0: int, step: int, keep) -> tuple[np.ndarray, list[tuple[in
 
 
 def _path_block(rb, cost, acc, row0, step, keep, shift, params, threads, state, state_offset, fresh, kept):
-    """One path (``shift``, (1,) int64) over one block: its L added into ``acc``; its state after
+    """One path (``shift``, px) over one block: its L added into ``acc``; its state after
     each kept row into ``kept[row]`` as (values, offset). Returns the state, its band offset and
     False (the path no longer starts fresh)."""
     rows, segments = _segments(rb, row0, step, keep)
@@ -369,9 +366,7 @@ def _scan_vertical(blocks, sums, params, row0: int, step: int, shifts, enter, ke
             cost = np.ascontiguousarray(rb.cost)
             acc = np.zeros_like(cost) if sums is not None else _NO_SUMS
             for q in range(len(sh)):
-                paths[q] = _path_block(
-                    rb, cost, acc, row0, step, keep, sh[q : q + 1], params, threads, *paths[q], kept[q]
-                )
+                paths[q] = _path_block(rb, cost, acc, row0, step, keep, int(sh[q]), params, threads, *paths[q], kept[q])
             if sums is not None:
                 sums[b] += acc
     else:
@@ -412,7 +407,7 @@ def _pipelined(blocks, sums, params, row0, step, sh, enter, keep, kept, order, w
                 if q == 0:
                     accs[b] = np.zeros_like(cost) if sums is not None else _NO_SUMS
                 acc = accs[b]
-                here = _path_block(rb, cost, acc, row0, step, keep, sh[q : q + 1], params, 1, *here, kept[q])
+                here = _path_block(rb, cost, acc, row0, step, keep, int(sh[q]), params, 1, *here, kept[q])
                 if q == npath - 1:
                     if sums is not None:
                         sums[b] += acc
