@@ -33,6 +33,26 @@ PAD = 2
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _min_of(out: np.ndarray, o: int, n: int) -> np.float32:  # pragma: no cover - compiled
+    """The minimum of INV and out[o .. o + n), over four running minima (the same value as one:
+    L is never NaN, and never -0, so the order cannot show)."""
+    m0, m1, m2, m3 = INV, INV, INV, INV
+    u = np.uint64(o)
+    end = np.uint64(o + n)
+    four = np.uint64(4)
+    while u + four <= end:
+        m0 = min(m0, out[u])
+        m1 = min(m1, out[u + np.uint64(1)])
+        m2 = min(m2, out[u + np.uint64(2)])
+        m3 = min(m3, out[u + np.uint64(3)])
+        u += four
+    while u < end:
+        m0 = min(m0, out[u])
+        u += np.uint64(1)
+    return min(min(m0, m1), min(m2, m3))
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _pixel(
     c: np.ndarray,
     ci: int,
@@ -50,38 +70,43 @@ def _pixel(
     """One pixel of one path: ``out[oi + PAD + j]`` for its ``n`` cells from its costs
     ``c[ci + j]`` and the previous pixel's padded L at ``prev[pi]`` (``np_`` cells, its interval
     starting ``delta`` cells below this one's, its minimum ``m``); the pads of ``out`` set.
-    Returns this pixel's minimum. Flat arrays and indices: no view is made per pixel."""
-    # a neighbour's index clamped into the previous pixel's padded cells: outside its interval,
-    # an INVALID pad
-    top = pi + PAD + np_ + 1
+    Returns this pixel's minimum. Flat arrays, no view per pixel; the cells whose three
+    neighbours lie in the previous pixel's padded cells run on unsigned indices (numba checks a
+    signed index for wraparound, which keeps LLVM from vectorising the loop); beyond them every
+    neighbour is an INVALID pad, so their L takes the same operations on INVALID."""
     mp = m + p2
     base = pi + PAD + delta
     o = oi + PAD
-    mn = INV  # the pixel's minimum, in cell order (every L is at most INV)
-    for j in range(n):
-        r = base + j
-        a = prev[min(max(r - 1, pi), top)]
-        b = prev[min(max(r + 1, pi), top)]
-        v = min(a, b) + p1
-        v = min(v, prev[min(max(r, pi), top)])
+    ja = min(max(0, -1 - delta), n)
+    jz = max(min(n, np_ - delta + 1), ja)
+    edge = min(min(min(INV, INV) + p1, INV), mp)
+    for j in range(ja):
+        out[o + j] = (edge - m) + c[ci + j]
+    one = np.uint64(1)
+    ub = np.uint64(base + ja)
+    uo = np.uint64(o + ja)
+    uc = np.uint64(ci + ja)
+    for j in range(np.uint64(jz - ja)):
+        r = ub + j
+        v = min(prev[r - one], prev[r + one]) + p1
+        v = min(v, prev[r])
         v = min(v, mp)
-        v = (v - m) + c[ci + j]
-        out[o + j] = v
-        mn = min(mn, v)
+        out[uo + j] = (v - m) + c[uc + j]
+    for j in range(jz, n):
+        out[o + j] = (edge - m) + c[ci + j]
     _pads(out, oi, n)
-    return mn
+    return _min_of(out, o, n)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _fresh(c: np.ndarray, ci: int, n: int, out: np.ndarray, oi: int) -> np.float32:  # pragma: no cover - compiled
     """A path's first pixel: L = C (as 0 + C); the pads set. Returns its minimum."""
-    mn = INV
-    for j in range(n):
-        v = np.float32(0.0) + c[ci + j]
-        out[oi + PAD + j] = v
-        mn = min(mn, v)
+    uo = np.uint64(oi + PAD)
+    uc = np.uint64(ci)
+    for j in range(np.uint64(n)):
+        out[uo + j] = np.float32(0.0) + c[uc + j]
     _pads(out, oi, n)
-    return mn
+    return _min_of(out, oi + PAD, n)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -163,12 +188,14 @@ def vertical(
                     pi = q * cap + pstart[xp]
                     delta = offset[y, x] - poff[xp]
                     mcur[q, x] = _pixel(c, ci, n, prev, pi, pwid[xp], delta, mprev[q, xp], p1, jump, cur, oi)
-            o = cstart[x] + PAD
-            for j in range(n):
-                v = cur[o + j]
+            # the paths' L summed in order, added into the sums (unsigned indices: vectorised)
+            uo = np.uint64(cstart[x] + PAD)
+            uc = np.uint64(ci)
+            for j in range(np.uint64(n)):
+                v = cur[uo + j]
                 for q in range(1, npath):
-                    v = v + cur[q * cap + o + j]
-                s_[ci + j] = (np.float32(0.0) + v) if first else (s_[ci + j] + v)
+                    v = v + cur[np.uint64(q * cap) + uo + j]
+                s_[uc + j] = (np.float32(0.0) + v) if first else (s_[uc + j] + v)
         for x in range(w):
             poff[x] = offset[y, x]
             pwid[x] = width[y, x]
@@ -219,15 +246,16 @@ def horizontal(
                     m = _pixel(
                         c, row + x * k, n, buf, a, width[y, xp], offset[y, x] - offset[y, xp], m, p1, jump, buf, b
                     )
-                ai = x * k
-                for j in range(n):
-                    acc[ai + j] = acc[ai + j] + buf[b + PAD + j]
+                ua = np.uint64(x * k)
+                ub = np.uint64(b + PAD)
+                for j in range(np.uint64(n)):
+                    acc[ua + j] = acc[ua + j] + buf[ub + j]
                 a, b = b, a
         for x in range(w):
             n = width[y, x]
-            ci = row + x * k
-            ai = x * k
-            for j in range(n):
+            ci = np.uint64(row + x * k)
+            ai = np.uint64(x * k)
+            for j in range(np.uint64(n)):
                 v = INV if c[ci + j] >= THRESHOLD else s_[ci + j] + acc[ai + j]
                 s_[ci + j] = v * scale
             for j in range(n, k):
