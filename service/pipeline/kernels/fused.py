@@ -16,16 +16,20 @@ from service.pipeline.kernels import INVALID_THRESHOLD as THRESHOLD
 @njit(cache=True, parallel=True, nogil=True)
 def and_candidates(cost: np.ndarray, valid: np.ndarray, width: np.ndarray, first: bool) -> None:  # pragma: no cover
     """valid &= cost < INVALID_THRESHOLD over each pixel's ``width`` first cells (``first``:
-    valid = that); the cells beyond them are no candidates."""
+    valid = that); the cells beyond them are no candidates. Flat arrays on unsigned indices and
+    no branch per cell, so that LLVM vectorises the cells (``docs/kernels.md``)."""
     n, w, k = cost.shape
+    c = cost.reshape(n * w * k)
+    v = valid.reshape(n * w * k)
     for y in prange(n):
         for x in range(w):
             m = min(width[y, x], k)
-            for j in range(m):
-                valid[y, x, j] = (first or valid[y, x, j]) and cost[y, x, j] < THRESHOLD
+            at = np.uint64((y * w + x) * k)
+            for j in range(np.uint64(m)):
+                v[at + j] = (first | v[at + j]) & (c[at + j] < THRESHOLD)
             if first:
-                for j in range(m, k):
-                    valid[y, x, j] = False
+                for j in range(np.uint64(m), np.uint64(k)):
+                    v[at + j] = False
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -34,22 +38,29 @@ def best_and_margin(
 ) -> None:  # pragma: no cover - compiled
     """Per pixel over its candidates: the best cost (0 where none), its first band index (0
     where none) and the margin to the best candidate at least two cells from it (1 where there
-    is none): ``inputs._best_and_margin`` on the masked volume."""
+    is none): ``inputs._best_and_margin`` on the masked volume. The running best is a select,
+    not a branch (which the cells' order would mispredict half the time)."""
     n, w, k = cost.shape
     inf = np.float32(np.inf)
+    c = cost.reshape(n * w * k)
+    v = valid.reshape(n * w * k)
     for y in prange(n):
         for x in range(w):
             bv = inf
             bi = 0
             m = min(width[y, x], k)  # no candidate beyond a pixel's interval
+            at = np.uint64((y * w + x) * k)
             for j in range(m):
-                if valid[y, x, j] and cost[y, x, j] < bv:
-                    bv = cost[y, x, j]
-                    bi = j
+                cj = c[at + np.uint64(j)]
+                take = v[at + np.uint64(j)] & (cj < bv)
+                bv = cj if take else bv
+                bi = j if take else bi
             second = inf
             for j in range(m):
-                if valid[y, x, j] and (j < bi - 1 or j > bi + 1) and cost[y, x, j] < second:
-                    second = cost[y, x, j]
+                cj = c[at + np.uint64(j)]
+                far = (j < bi - 1) | (j > bi + 1)
+                take = v[at + np.uint64(j)] & far & (cj < second)
+                second = cj if take else second
             kbest[y, x] = bi
             if bv < inf:
                 best[y, x] = bv
