@@ -37,14 +37,13 @@ def _wanted(lo, hi, lvalid, rvalid, s: int, y: int, x: int, d: int, w: int) -> b
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _census_cell(
-    code_l, code_r, mask_l, mask_r, masked: bool, s: int, x: int, d: int, scale, min_bits
-):  # pragma: no cover
-    """One candidate's census cost (``census_block``'s), ``INV`` under ``min_bits`` valid bits."""
-    diff = code_l[s, x] ^ code_r[s, x - d]
+def _census_cell(code_l, code_r, mask_l, mask_r, masked: bool, s: int, x: int, xr, scale, min_bits):  # pragma: no cover
+    """One candidate's census cost (``census_block``'s) at right column ``xr``, ``INV`` under
+    ``min_bits`` valid bits."""
+    diff = code_l[s, x] ^ code_r[s, xr]
     if not masked:
         return np.float32(_popcount(diff)) * scale
-    both = mask_l[s, x] & mask_r[s, x - d]
+    both = mask_l[s, x] & mask_r[s, xr]
     count = np.float32(_popcount(both))
     if count >= min_bits:
         return np.float32(_popcount(diff & both)) / max(count, np.float32(1.0))
@@ -52,11 +51,11 @@ def _census_cell(
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s: int, x: int, d: int, bt_scale):  # pragma: no cover
-    """One candidate's BT cost (``bt_block``'s)."""
+def _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s: int, x: int, xr, bt_scale):  # pragma: no cover
+    """One candidate's BT cost (``bt_block``'s) at right column ``xr``."""
     il = grey_l[s, x]
-    ir = grey_r[s, x - d]
-    a = max(il - max_r[s, x - d], min_r[s, x - d] - il)
+    ir = grey_r[s, xr]
+    a = max(il - max_r[s, xr], min_r[s, xr] - il)
     b = max(ir - max_l[s, x], min_l[s, x] - ir)
     return min(max(min(a, b), np.float32(0.0)) / bt_scale, np.float32(1.0))
 
@@ -94,7 +93,7 @@ def census_block(
             for x in range(w):
                 v = INV
                 if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
-                    v = _census_cell(code_l, code_r, mask_l, mask_r, masked, s, x, d, scale, min_bits)
+                    v = _census_cell(code_l, code_r, mask_l, mask_r, masked, s, x, x - d, scale, min_bits)
                 out[x] = v
 
 
@@ -128,8 +127,21 @@ def bt_block(
             for x in range(w):
                 v = INV
                 if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
-                    v = _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s, x, d, bt_scale)
+                    v = _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s, x, x - d, bt_scale)
                 out[x] = v
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cells(lo, hi, lvalid, s: int, y: int, x: int, w: int, k: int) -> tuple[int, int]:  # pragma: no cover
+    """The band cells [ja, jz) of pixel (strip row s, image row y, column x) of the banded
+    layout that can be candidates: inside its interval, right pixel x - d inside the image, the
+    left pixel valid (``_wanted`` but the right pixel's mask, which the cell loop reads)."""
+    if not lvalid[y, x]:
+        return 0, 0
+    base = lo[s, x]
+    ja = max(0, x - w + 1 - base)
+    jz = min(min(k, hi[s, x] - base + 1), x - base + 1)
+    return ja, max(ja, jz)
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -148,20 +160,26 @@ def census_banded(
     min_bits: float,
 ) -> None:  # pragma: no cover - compiled
     """``census_block``'s costs on the banded layout: ``cost`` (rows, W, K), cell (s, x, j) for
-    disparity ``lo[s, x] + j``; every cell written."""
+    disparity ``lo[s, x] + j``; every cell written. Each pixel's possible candidates are one run
+    of cells (``_cells``), indexed unsigned (``docs/kernels.md``), its right mask a select."""
     rows, w, k = cost.shape
     masked = mask_l.shape[0] > 0
+    flat = cost.reshape(rows * w * k)
     for s in prange(rows):
         y = y0 + s
+        rv = rvalid[y]
         for x in range(w):
-            out = cost[s, x]
-            base = lo[s, x]
-            for j in range(k):
-                d = base + j
-                v = INV
-                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
-                    v = _census_cell(code_l, code_r, mask_l, mask_r, masked, s, x, d, scale, min_bits)
-                out[j] = v
+            at = (s * w + x) * k
+            ja, jz = _cells(lo, hi, lvalid, s, y, x, w, k)
+            for j in range(ja):
+                flat[at + j] = INV
+            for j in range(jz, k):
+                flat[at + j] = INV
+            xr0 = x - lo[s, x]
+            for j in range(np.uint64(ja), np.uint64(jz)):
+                xr = np.uint64(xr0) - j
+                v = _census_cell(code_l, code_r, mask_l, mask_r, masked, s, x, xr, scale, min_bits)
+                flat[np.uint64(at) + j] = v if rv[xr] else INV
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -182,17 +200,22 @@ def bt_banded(
 ) -> None:  # pragma: no cover - compiled
     """``bt_block``'s costs on the banded layout (``census_banded``'s); every cell written."""
     rows, w, k = cost.shape
+    flat = cost.reshape(rows * w * k)
     for s in prange(rows):
         y = y0 + s
+        rv = rvalid[y]
         for x in range(w):
-            out = cost[s, x]
-            base = lo[s, x]
-            for j in range(k):
-                d = base + j
-                v = INV
-                if _wanted(lo, hi, lvalid, rvalid, s, y, x, d, w):
-                    v = _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s, x, d, bt_scale)
-                out[j] = v
+            at = (s * w + x) * k
+            ja, jz = _cells(lo, hi, lvalid, s, y, x, w, k)
+            for j in range(ja):
+                flat[at + j] = INV
+            for j in range(jz, k):
+                flat[at + j] = INV
+            xr0 = x - lo[s, x]
+            for j in range(np.uint64(ja), np.uint64(jz)):
+                xr = np.uint64(xr0) - j
+                v = _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s, x, xr, bt_scale)
+                flat[np.uint64(at) + j] = v if rv[xr] else INV
 
 
 @njit(cache=True, nogil=True, inline="always")
