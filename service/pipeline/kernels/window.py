@@ -233,7 +233,7 @@ def census_codes(
     """out[s, x]: bit k set where the k-th neighbour (row-major over the window, centre left out)
     of image pixel (r0 + s, x) is below it or, for a ``mask`` (``image`` then bool), is true;
     the image's symmetric borders (``Census.codes`` and ``Census.valid_codes``). The border's
-    column indices are looked up, not computed per neighbour."""
+    column indices are looked up, not computed per neighbour; ``out`` C-contiguous."""
     h, w = image.shape
     half = window // 2
     cols = np.empty(w + 2 * half, np.int64)
@@ -241,23 +241,29 @@ def census_codes(
         cols[u] = _symmetric(u - half, w)
     for s in prange(r1 - r0):
         y = r0 + s
-        rows = np.empty(window, np.int64)
-        for dy in range(window):
-            rows[dy] = _symmetric(y + dy - half, h)
+        # the row's codes built neighbour by neighbour over the whole row: each neighbour row
+        # once with its border columns, then one vectorised pass per neighbour
+        code = out[s]
         for x in range(w):
-            centre = image[y, x]
-            code = np.uint64(0)
-            k = 0
-            for dy in range(window):
-                yy = rows[dy]
-                for dx in range(window):
-                    if dy == half and dx == half:
-                        continue
-                    nb = image[yy, cols[x + dx]]
-                    if (nb != 0) if mask else (nb < centre):
-                        code |= np.uint64(1) << np.uint64(k)
-                    k += 1
-            out[s, x] = code
+            code[x] = np.uint64(0)
+        centre = np.empty(w, image.dtype)
+        for x in range(w):
+            centre[x] = image[y, x]
+        padded = np.empty(w + 2 * half, image.dtype)
+        k = 0
+        for dy in range(window):
+            yy = _symmetric(y + dy - half, h)
+            for u in range(w + 2 * half):
+                padded[u] = image[yy, cols[u]]
+            for dx in range(window):
+                if dy == half and dx == half:
+                    continue
+                nb = padded[dx : dx + w]
+                bit = np.uint64(1) << np.uint64(k)
+                for x in range(w):
+                    hit = (nb[x] != 0) if mask else (nb[x] < centre[x])
+                    code[x] |= bit if hit else np.uint64(0)
+                k += 1
 
 
 @njit(cache=True, nogil=True, inline="always")
