@@ -46,73 +46,64 @@ def blocks_cells(parts: list[tuple[int, int, int, np.ndarray]], offset: np.ndarr
     return total
 
 
-@njit(cache=True, nogil=True)
-def block_span(cost: np.ndarray, offset: np.ndarray, r0: int, r1: int) -> tuple[int, int, bool]:  # pragma: no cover
-    """(band offset, band, any candidate) of the rows [r0, r1) of a banded volume: from the
-    first to one past the last candidate cell (cost below the threshold) of any pixel."""
+@njit(cache=True, parallel=True, nogil=True)
+def pixel_spans(cost: np.ndarray, first: np.ndarray, last: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Per pixel of a banded volume (n, W, K): its first and last candidate cell (cost below the
+    threshold), -1 for both where it has none."""
     n, w, k = cost.shape
-    lo = 0
-    hi = 0
-    found = False
-    for y in range(r0, r1):
+    for y in prange(n):
         for x in range(w):
-            first = -1
-            last = -1
+            a = -1
+            z = -1
             for j in range(k):
                 if cost[y, x, j] < THRESHOLD:
-                    if first < 0:
-                        first = j
-                    last = j
-            if first >= 0:
-                a = offset[y, x] + first
-                b = offset[y, x] + last + 1
-                if not found:
-                    lo, hi, found = a, b, True
-                else:
-                    lo = min(lo, a)
-                    hi = max(hi, b)
-    return lo, hi - lo, found
+                    if a < 0:
+                        a = j
+                    z = j
+            first[y, x] = a
+            last[y, x] = z
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def fill_block(dense: np.ndarray, cost: np.ndarray, offset: np.ndarray, r0: int, lo: int) -> None:  # pragma: no cover
-    """dense[i, m, x] = cost[r0 + i, x, m - (offset - lo)] for the pixels with a candidate, where
-    that cell lies in the pixel's band; every other cell INV (``volume._to_block``'s copies)."""
+def fill_block(
+    dense: np.ndarray, cost: np.ndarray, offset: np.ndarray, first: np.ndarray, r0: int, lo: int
+) -> None:  # pragma: no cover - compiled
+    """dense[i, m, x] = cost[r0 + i, x, m - (offset - lo)] for the pixels with a candidate
+    (``first`` >= 0), where that cell lies in the pixel's band; every other cell INV
+    (``volume._to_block``'s copies). Each block row is written whole, in order."""
     rows, kb, w = dense.shape
     k = cost.shape[2]
     for i in prange(rows):
         y = r0 + i
-        for m in range(kb):
-            for x in range(w):
-                dense[i, m, x] = INV
+        shift = np.empty(w, np.int64)
         for x in range(w):
-            has = False
-            for j in range(k):
-                if cost[y, x, j] < THRESHOLD:
-                    has = True
-                    break
-            if not has:
-                continue
-            shift = offset[y, x] - lo
-            for j in range(k):
-                m = j + shift
-                if m >= 0 and m < kb:
-                    dense[i, m, x] = cost[y, x, j]
+            # a pixel without candidates: a shift that puts every cell outside its band
+            shift[x] = offset[y, x] - lo if first[y, x] >= 0 else kb + k
+        for m in range(kb):
+            out = dense[i, m]
+            for x in range(w):
+                j = m - shift[x]
+                out[x] = cost[y, x, j] if 0 <= j < k else INV
 
 
 def to_blocks(cost: np.ndarray, offset: np.ndarray, rows: int) -> list[tuple[int, int, int, np.ndarray]]:
-    """``volume.to_blocks``' (r0, r1, offset, cells) with the compiled span and copies."""
+    """``volume.to_blocks``' (r0, r1, offset, cells) with the compiled spans and copies."""
     c = np.ascontiguousarray(cost)
     off = np.ascontiguousarray(offset, dtype=np.int64)
     n, w, _ = c.shape
+    first = np.empty((n, w), np.int64)
+    last = np.empty((n, w), np.int64)
+    pixel_spans(c, first, last)
     out = []
     for r0 in range(0, n, rows):
         r1 = min(n, r0 + rows)
-        lo, kb, found = block_span(c, off, r0, r1)
-        if not found:
+        has = first[r0:r1] >= 0
+        if not has.any():
             out.append((r0, r1, 0, np.full((r1 - r0, 1, w), INV, np.float32)))
             continue
+        lo = int((off[r0:r1] + first[r0:r1])[has].min())
+        kb = int((off[r0:r1] + last[r0:r1])[has].max()) + 1 - lo
         dense = np.empty((r1 - r0, kb, w), np.float32)
-        fill_block(dense, c, off, r0, lo)
-        out.append((r0, r1, int(lo), dense))
+        fill_block(dense, c, off, first, r0, lo)
+        out.append((r0, r1, lo, dense))
     return out
