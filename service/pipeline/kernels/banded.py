@@ -188,14 +188,26 @@ def vertical(
                     pi = q * cap + pstart[xp]
                     delta = offset[y, x] - poff[xp]
                     mcur[q, x] = _pixel(c, ci, n, prev, pi, pwid[xp], delta, mprev[q, xp], p1, jump, cur, oi)
-            # the paths' L summed in order, added into the sums (unsigned indices: vectorised)
+            # the paths' L summed in order, added into the sums (unsigned indices, and the three
+            # paths of a diagonal group spelt out: no inner loop, so that the cells vectorise)
             uo = np.uint64(cstart[x] + PAD)
             uc = np.uint64(ci)
-            for j in range(np.uint64(n)):
-                v = cur[uo + j]
-                for q in range(1, npath):
-                    v = v + cur[np.uint64(q * cap) + uo + j]
-                s_[uc + j] = (np.float32(0.0) + v) if first else (s_[uc + j] + v)
+            nu = np.uint64(n)
+            if npath == 3:
+                u1 = uo + np.uint64(cap)
+                u2 = uo + np.uint64(2 * cap)
+                if first:
+                    for j in range(nu):
+                        s_[uc + j] = np.float32(0.0) + ((cur[uo + j] + cur[u1 + j]) + cur[u2 + j])
+                else:
+                    for j in range(nu):
+                        s_[uc + j] = s_[uc + j] + ((cur[uo + j] + cur[u1 + j]) + cur[u2 + j])
+            else:
+                for j in range(nu):
+                    v = cur[uo + j]
+                    for q in range(1, npath):
+                        v = v + cur[np.uint64(q * cap) + uo + j]
+                    s_[uc + j] = (np.float32(0.0) + v) if first else (s_[uc + j] + v)
         for x in range(w):
             poff[x] = offset[y, x]
             pwid[x] = width[y, x]

@@ -462,3 +462,45 @@ def ncc_banded(
                         out[j] = _ncc_masked(pl, pr, vl, vr, s, x, d, win, eps, ww, enough)
                     else:
                         out[j] = rowcost[d - dmin, x]
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def ncc_window_stats(
+    pad: np.ndarray, win: int, eps: np.float32, mean: np.ndarray, std: np.ndarray
+) -> None:  # pragma: no cover
+    """``ZeroMeanNCC._strip``'s window means and deviations of one image's strip: ``pad`` the
+    strip's rows with ``win // 2`` rows and columns of symmetric border on each side, ``mean``
+    and ``std`` (rows, W). SciPy's ``uniform_filter`` as ``_window_mean`` computes it (two passes,
+    float64 sums, means rounded to float32), of the values and of their float32 squares; then
+    std = sqrt(max(mean(v²) - mean², 0) + eps) in float32."""
+    n, w = mean.shape
+    nu = w + win - 1
+    for s in prange(n):
+        a1 = np.zeros(nu, np.float64)
+        a2 = np.zeros(nu, np.float64)
+        for dy in range(win):
+            row = pad[s + dy, :nu]
+            for u in range(nu):
+                v = row[u]
+                a1[u] += np.float64(v)
+                a2[u] += np.float64(v * v)
+        t1 = np.empty(nu, np.float32)
+        t2 = np.empty(nu, np.float32)
+        for u in range(nu):
+            t1[u] = np.float32(a1[u] / win)
+            t2[u] = np.float32(a2[u] / win)
+        b1 = np.zeros(w, np.float64)
+        b2 = np.zeros(w, np.float64)
+        for dx in range(win):
+            c1 = t1[dx : dx + w]
+            c2 = t2[dx : dx + w]
+            for x in range(w):
+                b1[x] += np.float64(c1[x])
+                b2[x] += np.float64(c2[x])
+        m_out = mean[s]
+        s_out = std[s]
+        for x in range(w):
+            m = np.float32(b1[x] / win)
+            var = np.float32(b2[x] / win) - m * m
+            m_out[x] = m
+            s_out[x] = np.sqrt(max(var, np.float32(0.0)) + eps)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.ndimage import minimum_filter, uniform_filter
 
+from service.pipeline.kernels import compiled
 from service.pipeline.matching_cost.window import WindowCost
 
 
@@ -51,6 +52,14 @@ class ZeroMeanNCC(WindowCost):
         for image in (self.left, self.right):
             slab = np.asarray(image[rows], np.float32)
             pad = np.pad(slab, ((0, 0), (half, half)), mode="symmetric")
+            if compiled(self.kernels):  # the same statistics (``kernels.window.ncc_window_stats``)
+                from service.pipeline.kernels.window import ncc_window_stats
+
+                mean = np.empty((r1 - r0, slab.shape[1]), np.float32)
+                std = np.empty_like(mean)
+                ncc_window_stats(pad, w, self.eps, mean, std)
+                out.append((pad, mean, std))
+                continue
             mean = uniform_filter(slab, w, mode="reflect")
             var = uniform_filter(slab * slab, w, mode="reflect") - mean**2
             std = np.sqrt(np.maximum(var, 0) + self.eps)
