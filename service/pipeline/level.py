@@ -335,9 +335,9 @@ def match_strips(
         with timings.stage("validation"):
             dr, has_r = dm[:, ::-1], has_m[:, ::-1]
             ok, ok_r = left.valid[ext], right.valid[ext][:, ::-1]
-            o, m = left_right_check(d, dr, config.lr_threshold)
+            o, m = left_right_check(d, dr, config.lr_threshold, config.kernels)
             o |= ok & ~has
-            o_r, m_r = left_right_check(dm, d[:, ::-1], config.lr_threshold)
+            o_r, m_r = left_right_check(dm, d[:, ::-1], config.lr_threshold, config.kernels)
             o_r = o_r[:, ::-1] | (ok_r & ~has_r)
             if left.occlusion_similarity > 0:  # learned levels: no convincing match is an occlusion too
                 tau = left.occlusion_similarity

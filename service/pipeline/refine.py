@@ -26,7 +26,8 @@ def finish(
     and at the valid pixels that nothing fills along their row (a row whose right image is all
     nodata), which ``fill_missing`` fills once the level is whole."""
     if config.fill_occlusions:
-        d = fill_invalid(d, occluded, mismatched if config.fill_mismatches else np.zeros_like(mismatched), ok)
+        mism = mismatched if config.fill_mismatches else np.zeros_like(mismatched)
+        d = fill_invalid(d, occluded, mism, ok, config.kernels)
     if config.weighted_median:
         d = weighted_median(
             d, guide, config.wm_radius, config.wm_sigma_grey, config.wm_sigma_px, kernels=config.kernels

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.pipeline.kernels import compiled
+
 
 def left_right_check(
-    disp_left: np.ndarray, disp_right: np.ndarray, threshold: float = 1.0
+    disp_left: np.ndarray, disp_right: np.ndarray, threshold: float = 1.0, kernels: str | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """(occluded, mismatched) boolean (H, W) from the left and right disparities.
 
@@ -15,8 +17,18 @@ def left_right_check(
     differs by more than ``threshold``. After Hirschmueller (2008), a failed pixel is
     occluded when no right pixel maps onto it (within ``threshold``), and mismatched when
     some right pixel does (it could have been matched). NaN left pixels are neither.
+    ``kernels``: numpy (here, the reference) or numba (``kernels.validation``: the same masks).
     """
     h, w = disp_left.shape
+    if compiled(kernels):
+        from service.pipeline.kernels.validation import left_right
+
+        occ, mism = np.empty((h, w), bool), np.empty((h, w), bool)
+        dl = np.ascontiguousarray(disp_left, np.float32)
+        left_right(
+            dl, np.ascontiguousarray(disp_right, np.float32), np.float32(threshold), int(np.floor(threshold)), occ, mism
+        )
+        return occ, mism
     rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
     cols = np.arange(w, dtype=np.float32)[None, :]
     have = np.isfinite(disp_left)
@@ -54,14 +66,24 @@ def _nearest_kept(disp: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.nd
     return left_val, right_val
 
 
-def fill_invalid(disp: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def fill_invalid(
+    disp: np.ndarray, occluded: np.ndarray, mismatched: np.ndarray, valid: np.ndarray, kernels: str | None = None
+) -> np.ndarray:
     """Fill failed pixels along each row from the nearest kept disparities on both sides.
 
     Occluded pixels take the farther (smaller) of the two, the background side
     (Hirschmueller 2008); mismatched pixels take the median of the two and their own value.
     ``valid`` marks the pixels that must end with a value; a side with no kept value is
-    ignored, and rows with no kept value at all are left as they are.
+    ignored, and rows with no kept value at all are left as they are. ``kernels``: numpy (here,
+    the reference) or numba (``kernels.validation``: the same map).
     """
+    if compiled(kernels):
+        from service.pipeline.kernels.validation import fill
+
+        out = np.array(disp, np.float32, order="C")
+        c = np.ascontiguousarray
+        fill(c(disp, np.float32), c(occluded, bool), c(mismatched, bool), c(valid, bool), out)
+        return out
     keep = np.isfinite(disp) & ~occluded & ~mismatched
     left_val, right_val = _nearest_kept(disp, keep)
     out = disp.copy()

@@ -297,6 +297,34 @@ def test_weighted_median_is_the_reference(radius, sigma_grey, sigma_px):
     assert not np.array_equal(ref, disp, equal_nan=True)
 
 
+@pytest.mark.parametrize("threshold", [1.0, 0.5, 2.0])
+def test_left_right_check_and_fill_are_the_reference(threshold):
+    """The left-right check's occluded and mismatched masks and the fill of the failed pixels:
+    the same, with NaN in both maps, matches outside the image, halves that round to even and
+    rows with no kept pixel."""
+    from service.pipeline.validation import fill_invalid, left_right_check
+
+    rng = np.random.default_rng(17)
+    h, w = 40, 90
+    x = np.arange(w)[None, :]
+    dl = (6 + 4 * np.sin(x / 11.0) + rng.normal(0, 0.8, (h, w))).astype(np.float32)
+    dl[rng.random((h, w)) < 0.05] = np.nan
+    dl[3, ::3] = np.float32(2.5)  # x - d at a half: rounds to even
+    dr = (6 + 4 * np.sin((x + 6) / 11.0) + rng.normal(0, 0.8, (h, w))).astype(np.float32)
+    dr[rng.random((h, w)) < 0.05] = np.nan
+    dr[7] = np.nan  # a row no right pixel reaches
+    valid = rng.random((h, w)) > 0.1
+    ref = left_right_check(dl, dr, threshold, "numpy")
+    got = left_right_check(dl, dr, threshold, "numba")
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(a, b)
+    occ, mism = ref
+    assert occ.any() and mism.any()
+    filled = [fill_invalid(dl, occ, mism, valid, k) for k in ("numpy", "numba")]
+    np.testing.assert_array_equal(filled[0], filled[1])
+    assert not np.array_equal(filled[0], dl, equal_nan=True)
+
+
 @pytest.fixture(scope="module")
 def scene():
     return random_dot_scene(160, seed=5)
