@@ -138,10 +138,10 @@ def _compiled_median(dpad, gpad, sigma_grey, spatial, radius: int, out: np.ndarr
     k = spatial.size
     rows = max(1, min(h, COMPILED_CHUNK_BYTES // (4 * w * k)))
     buf = np.empty((rows, w, k), np.float32)
-    dpad = np.ascontiguousarray(dpad)
+    dpad, gpad = np.ascontiguousarray(dpad), np.ascontiguousarray(gpad)
     bits = dpad.view(np.int32)
     for y0 in range(0, h, rows):
         t = buf[: min(rows, h - y0)]
-        exponents(np.ascontiguousarray(gpad), y0, radius, sigma_grey, spatial, t)
+        exponents(gpad, y0, radius, sigma_grey, spatial, t)
         np.exp(t, out=t)
         medians(dpad, bits, t, y0, radius, out)

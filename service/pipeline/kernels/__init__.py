@@ -186,7 +186,6 @@ def warmup() -> dict[str, float]:
 
     t = time.perf_counter()
     weighted_median(np.where(holes, grey, np.nan), grey, 2, 0.05, 3.0, kernels="numba")
-    weighted_median(grey[:, ::-1], grey[:, ::-1], 2, 0.05, 3.0, kernels="numba")  # a mirrored view's
     from service.pipeline.validation import fill_invalid, left_right_check
 
     disp = grey * 4

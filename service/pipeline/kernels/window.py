@@ -144,6 +144,20 @@ def _cells(lo, hi, lvalid, s: int, y: int, x: int, w: int, k: int) -> tuple[int,
     return ja, max(ja, jz)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _run(flat, lo, hi, lvalid, s: int, y: int, x: int, w: int, k: int) -> tuple[int, int, int, int]:  # pragma: no cover
+    """Pixel (s, y, x) of a banded kernel: its cells outside ``_cells``' run set to ``INV`` in
+    ``flat`` (the layout flattened); returns (its first cell's index in ``flat``, the run's
+    [ja, jz), the right column of its cell 0)."""
+    at = (s * w + x) * k
+    ja, jz = _cells(lo, hi, lvalid, s, y, x, w, k)
+    for j in range(ja):
+        flat[at + j] = INV
+    for j in range(jz, k):
+        flat[at + j] = INV
+    return at, ja, jz, x - lo[s, x]
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def census_banded(
     cost: np.ndarray,
@@ -169,13 +183,7 @@ def census_banded(
         y = y0 + s
         rv = rvalid[y]
         for x in range(w):
-            at = (s * w + x) * k
-            ja, jz = _cells(lo, hi, lvalid, s, y, x, w, k)
-            for j in range(ja):
-                flat[at + j] = INV
-            for j in range(jz, k):
-                flat[at + j] = INV
-            xr0 = x - lo[s, x]
+            at, ja, jz, xr0 = _run(flat, lo, hi, lvalid, s, y, x, w, k)
             for j in range(np.uint64(ja), np.uint64(jz)):
                 xr = np.uint64(xr0) - j
                 v = _census_cell(code_l, code_r, mask_l, mask_r, masked, s, x, xr, scale, min_bits)
@@ -205,13 +213,7 @@ def bt_banded(
         y = y0 + s
         rv = rvalid[y]
         for x in range(w):
-            at = (s * w + x) * k
-            ja, jz = _cells(lo, hi, lvalid, s, y, x, w, k)
-            for j in range(ja):
-                flat[at + j] = INV
-            for j in range(jz, k):
-                flat[at + j] = INV
-            xr0 = x - lo[s, x]
+            at, ja, jz, xr0 = _run(flat, lo, hi, lvalid, s, y, x, w, k)
             for j in range(np.uint64(ja), np.uint64(jz)):
                 xr = np.uint64(xr0) - j
                 v = _bt_cell(grey_l, grey_r, min_l, max_l, min_r, max_r, s, x, xr, bt_scale)
