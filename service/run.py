@@ -81,8 +81,16 @@ def run_match(
     if plan is None:
         files = {f: getattr(req, f) for f in FILE_FIELDS}
         plan = plan_files(req, files, base=config, limits=Limits(max_pixels=max_pixels), label=label)
+    allocator.tune()  # freed blocks reused within the match, handed back after it (service.pipeline.memory)
+    try:
+        return _matched(req, plan, progress)
+    finally:
+        allocator.release()
+
+
+def _matched(req: MatchRequest, plan: MatchPlan, progress: Progress | None) -> dict:
+    """``run_match`` once planned: read, match, write."""
     config = plan.config
-    allocator.return_large_blocks()  # the peak follows what the match holds (service.pipeline.memory)
     seams.remove_stale_folders()  # what a killed match left on disk (its kept costs: gigabytes)
     t0 = time.perf_counter()
     pair = read_pair(req.left, req.right, req.left_mask, req.right_mask)

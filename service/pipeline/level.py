@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from service.core import allocator
 from service.pipeline import matching_cost
 from service.pipeline.config import MatchConfig
 from service.pipeline.disparity import winner_take_all_blocks
@@ -357,6 +358,7 @@ def match_strips(
             occ[r0:r1] = o[core] & ok[core]
             mism[r0:r1] = m[core] & ok[core]
         progress(r1 / h, f"rows {r0}-{r1} of {h}: checked and filled")
+        allocator.release()
     with timings.stage("validation"):
         fill_missing(disp, left.valid, left.prior)
         if disp_r is not None:

@@ -1,7 +1,8 @@
-"""glibc's allocator hands large blocks back: a freed 8 MiB array leaves nothing resident once
-``return_large_blocks`` has run, where glibc's rising threshold keeps it (before 2026-12-25 this
-test checked only that the call returned True)."""
+"""How a match's memory is allocated (``service.core.allocator``), measured in a child process:
+a freed block under the mmap threshold is reused without a page fault and handed back by
+``release``; a freed block over it leaves nothing resident."""
 
+import json
 import platform
 import subprocess
 import sys
@@ -9,28 +10,49 @@ import sys
 import pytest
 
 PROBE = """
-import sys
+import json, resource, sys
 import numpy as np
 from service.core import allocator
-if sys.argv[1] == "fixed":
-    assert allocator.return_large_blocks()
-    assert allocator.return_large_blocks()  # once per process; a second call changes nothing
+tuned = sys.argv[1] == "tuned"
+if tuned:
+    assert allocator.tune()
+    assert allocator.tune()  # once per process; a second call changes nothing
 def rss():
-    return int(open("/proc/self/statm").read().split()[1]) * 4096
+    return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+out = {}
 base = rss()
+a = np.ones(8 << 20, np.uint8)  # under the threshold
+del a
+f = faults()
 for _ in range(3):
     a = np.ones(8 << 20, np.uint8)
     del a
-print((rss() - base) / 2**20)
+out["faults_again"] = faults() - f
+out["kept_small"] = rss() - base
+allocator.release()
+out["kept_after_release"] = rss() - base
+base = rss()
+b = np.ones(64 << 20, np.uint8)  # over it
+del b
+out["kept_large"] = rss() - base
+print(json.dumps(out))
 """
 
 
-def _kept_mib(mode: str) -> float:
+def _probe(mode: str) -> dict:
     out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True, check=True)
-    return float(out.stdout.strip())
+    return json.loads(out.stdout)
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
-def test_a_freed_large_block_is_returned_to_the_system():
-    assert _kept_mib("default") >= 6.0  # what the fix is for: glibc keeps the block
-    assert _kept_mib("fixed") < 2.0
+def test_freed_blocks_are_reused_then_handed_back():
+    tuned = _probe("tuned")
+    # 8 MiB is 2048 pages: each np.ones of it again faults none of them in
+    assert tuned["faults_again"] < 200, tuned
+    assert tuned["kept_small"] >= 6.0, tuned  # kept for the next block
+    assert tuned["kept_after_release"] < 2.0, tuned
+    assert tuned["kept_large"] < 2.0, tuned
+    default = _probe("default")  # glibc's first threshold (128 KiB) maps the block afresh
+    assert default["faults_again"] > 2 * tuned["faults_again"] + 100, (default, tuned)

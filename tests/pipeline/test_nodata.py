@@ -300,7 +300,8 @@ def test_the_default_pipelines_estimate_is_never_under_its_peak(tmp_path):
     fused cost's declared bytes per cell overcount what it holds (docs/pipeline.md, "Memory model"), so the
     estimate is above the peak: 1.4 times it on 2026-12-25 (1.33 at 1024^2, ``python -m
     benchmarks.memory_large --sizes 1024 --model fusion --learned-levels 0 --memory-mb 64
-    --nodata``). Before that day this test accepted anything up to twice the peak."""
+    --nodata``), 1.1 to 1.3 times it since a strip's freed blocks are kept for its next ones
+    (``service.core.allocator``). Before that day this test accepted anything up to twice the peak."""
     estimate, peak_mb, _ = _estimate_and_peak(tmp_path, 768, ["--memory-mb", "128"])
     assert peak_mb <= estimate["peak_memory_mb"] < 1.6 * peak_mb, (estimate, peak_mb)
 
