@@ -13,8 +13,9 @@ benchmarks.allocator``, ``docs/performance.md``, "The allocator"). Now:
   it does not depend on what ran before) come from one heap (one arena, which the views' threads
   share), which keeps up to ``TRIM_THRESHOLD_BYTES`` free at its top: what one row block or
   batch frees, the next one reuses without a fault. With glibc's own settings (an arena per
-  thread, the rising threshold) and the same releases, the peak of a 768^2 default match varied from 470 to 575 MiB over three runs, above
-  the estimate once; with one, 420 to 500 over six (``tests/pipeline/test_nodata.py``'s pair);
+  thread, the rising threshold) and the same releases, the peak of a 768^2 default match varied
+  from 470 to 575 MiB over three runs, above the estimate once; with one arena, 420 to 500 over
+  six (``tests/pipeline/test_nodata.py``'s pair);
 - larger blocks (the strips' volumes) are mapped on their own and unmapped when freed;
 - ``release`` (``malloc_trim``) hands the heap's free pages back at the end of each strip
   (``level.match_strips``) and of each match, so that the peak follows what a strip holds
