@@ -10,12 +10,11 @@ RSS at once: the default then spent about 30% of its time in page faults (``pyth
 benchmarks.allocator``, ``docs/performance.md``, "The allocator"). Now:
 
 - blocks under ``MMAP_THRESHOLD_BYTES`` (32 MiB, the largest threshold glibc takes, fixed so that
-  it does not depend on what ran before) come from one heap (one arena, which the views' threads
-  share), which keeps up to ``TRIM_THRESHOLD_BYTES`` free at its top: what one row block or
-  batch frees, the next one reuses without a fault. With glibc's own settings (an arena per
-  thread, the rising threshold) and the same releases, the peak of a 768^2 default match varied
-  from 470 to 575 MiB over three runs, above the estimate once; with one arena, 420 to 500 over
-  six (``tests/pipeline/test_nodata.py``'s pair);
+  it does not depend on what ran before) come from glibc's heaps (one per thread), which keep up
+  to ``TRIM_THRESHOLD_BYTES`` free at their top: what one row block or batch frees, the next one
+  reuses without a fault (``service.pipeline.memory.HEAP_KEPT_MB`` counts what they keep). One
+  heap for all threads (``M_ARENA_MAX`` 1) kept the peak lower but was slower in a process that
+  runs other work beside (``benchmarks.peers``: Pandora);
 - larger blocks (the strips' volumes) are mapped on their own and unmapped when freed;
 - ``release`` (``malloc_trim``) hands the heap's free pages back at the end of each strip
   (``level.match_strips``) and of each match, so that the peak follows what a strip holds
@@ -30,7 +29,7 @@ import functools
 import sys
 
 #: mallopt's parameter numbers (glibc's malloc.h)
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_ARENA_MAX = -1, -3, -8
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 #: blocks from this size up are mapped on their own and unmapped when freed (bytes; glibc takes
 #: at most 32 MiB)
 MMAP_THRESHOLD_BYTES = 32 << 20
@@ -64,7 +63,6 @@ def tune() -> bool:
             for param, value in (
                 (M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES),
                 (M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES),
-                (M_ARENA_MAX, 1),
             )
         )
     return _tuned

@@ -42,6 +42,10 @@ LEARNED_FIXED_MB = 250.0
 #: ``--model ncc`` and with ``--model msaff --similarity fused --learned-levels 0``, the difference
 #: of their peaks with a margin
 FUSION_FIXED_MB = 60.0
+#: what the views' heaps keep free beside a learned level's strips (MiB; ``service.core.allocator``
+#: keeps a strip's freed blocks under 32 MiB for its next ones): the 768^2 default of
+#: tests/pipeline/test_nodata.py peaked 60 to 145 MiB higher than with every block mapped afresh
+HEAP_KEPT_MB = 96.0
 #: whole-image bytes per full-resolution pixel of an NCC match at its finest level: both views'
 #: masks and nodata-filled images, their int16 intervals and the output maps (about 28), and what
 #: the allocator keeps of the levels and the reading before them (``service.core.allocator``)
@@ -125,7 +129,7 @@ def estimate(shape: tuple[int, int], disp_min: int, disp_max: int, config, plan=
     runs_features = fusion is None or fusion.cosine
     fixed = base_mb(config.kernels)
     if any(lv.matcher != "ncc" for lv in plan):
-        fixed += LEARNED_FIXED_MB if runs_features else FUSION_FIXED_MB
+        fixed += (LEARNED_FIXED_MB if runs_features else FUSION_FIXED_MB) + HEAP_KEPT_MB
     levels, peak = [], 0.0
     # each level's pixels, weighted by the rows its strips compute (margins) and the upward pass
     work = 0.0
