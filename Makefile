@@ -73,6 +73,7 @@ bench: venv
 	$(PY) -m benchmarks.end_to_end
 	$(PY) -m benchmarks.view_threads
 	$(PY) -m benchmarks.peers
+	$(PY) -m benchmarks.allocator
 	$(PY) -m benchmarks.learned_speed
 	$(PY) -m benchmarks.memory_large
 	$(PY) -m benchmarks.http_load
