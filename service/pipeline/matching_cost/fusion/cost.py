@@ -42,12 +42,6 @@ CELLS_PER_RUN = 1 << 18
 #: aggregations (up to BASE_SHARE), the per-pixel statistics (up to STATS_SHARE) and the
 #: classifier's runs (the rest): roughly their times (``python -m benchmarks.fused_stages``)
 BASE_SHARE, STATS_SHARE = 0.55, 0.65
-#: candidate cells per classifier call
-CELLS_PER_RUN = 1 << 18
-#: the shares of a strip's fused cost that its progress gives the base volumes and their
-#: aggregations (up to BASE_SHARE), the per-pixel statistics (up to STATS_SHARE) and the
-#: classifier's runs (the rest): roughly their times (``python -m benchmarks.fused_stages``)
-BASE_SHARE, STATS_SHARE = 0.55, 0.65
 
 
 class FusedCost(MatchingCost):
