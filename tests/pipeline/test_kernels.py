@@ -266,7 +266,9 @@ def test_pixel_stats_are_the_reference(band):
     got = pixel_stats(costs, offset, 5, kernels="numba")
     ref_cut = pixel_stats(cut, offset, 5, kernels="numpy")
     got_cut = pixel_stats(cut, offset, 5, kernels="numba", hi=ends)  # reads each pixel's interval only
-    for r, g in ((ref, got), (ref_cut, got_cut)):
+    # beyond each pixel's interval no cell is a candidate, whatever the volumes hold there
+    got_uncut = pixel_stats(costs, offset, 5, kernels="numba", hi=ends)
+    for r, g in ((ref, got), (ref_cut, got_cut), (ref_cut, got_uncut)):
         np.testing.assert_array_equal(r.valid, g.valid)
         for a, b in zip(r.best + r.margin + [r.wmin, r.wmax], g.best + g.margin + [g.wmin, g.wmax]):
             np.testing.assert_array_equal(a, b)

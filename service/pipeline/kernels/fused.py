@@ -15,21 +15,26 @@ from service.pipeline.kernels import INVALID_THRESHOLD as THRESHOLD
 
 @njit(cache=True, parallel=True, nogil=True)
 def and_candidates(cost: np.ndarray, valid: np.ndarray, width: np.ndarray, first: bool) -> None:  # pragma: no cover
-    """valid &= cost < INVALID_THRESHOLD over each pixel's ``width`` first cells (``first``:
-    valid = that); the cells beyond them are no candidates. Flat arrays on unsigned indices and
-    no branch per cell, so that LLVM vectorises the cells (``docs/kernels.md``)."""
+    """valid &= cost < INVALID_THRESHOLD (``first``: valid = that), then (``first``) every cell
+    beyond each pixel's ``width`` first cells no candidate. The comparison runs over a whole
+    row's cells at once, each pixel's band included (one long loop LLVM vectorises, where a
+    pixel's interval alone is too short for its vector loop: ``docs/kernels.md``); flat arrays
+    on unsigned indices."""
     n, w, k = cost.shape
     c = cost.reshape(n * w * k)
     v = valid.reshape(n * w * k)
     for y in prange(n):
-        for x in range(w):
-            m = min(width[y, x], k)
-            at = np.uint64((y * w + x) * k)
-            for j in range(np.uint64(m)):
-                v[at + j] = (first | v[at + j]) & (c[at + j] < THRESHOLD)
-            if first:
-                for j in range(np.uint64(m), np.uint64(k)):
+        row = np.uint64(y * w * k)
+        if first:
+            for j in range(np.uint64(w * k)):
+                v[row + j] = c[row + j] < THRESHOLD
+            for x in range(w):
+                at = np.uint64((y * w + x) * k)
+                for j in range(np.uint64(min(max(width[y, x], 0), k)), np.uint64(k)):
                     v[at + j] = False
+        else:
+            for j in range(np.uint64(w * k)):
+                v[row + j] = v[row + j] & (c[row + j] < THRESHOLD)
 
 
 @njit(cache=True, parallel=True, nogil=True)
