@@ -21,13 +21,12 @@ import json, resource, sys, tempfile, time
 from pathlib import Path
 from benchmarks.peers import aerial_pair, middlebury_pair, ours_match
 from service.core import allocator
-mode, pair_name, spec, repeats, data = sys.argv[1:6]
+mode, pair_name, spec, repeats, data, folder = sys.argv[1:7]
 if mode != "shipped":
-    allocator._tuned = False  # tune() then leaves glibc's and numpy's defaults alone
+    allocator._tuned = False  # tune() then leaves glibc's defaults alone
 if mode == "fixed1m":
-    import ctypes
-    ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)
-folder = Path(tempfile.mkdtemp())
+    allocator._libc().mallopt(allocator.M_MMAP_THRESHOLD, 1 << 20)
+folder = Path(tempfile.mkdtemp(dir=folder))
 pair = aerial_pair(1024, folder) if pair_name == "aerial" else middlebury_pair(data, pair_name, folder)
 ours_match(spec, pair, str(folder / "warm"))
 rows = []
@@ -55,10 +54,10 @@ def main() -> None:
     args = ap.parse_args()
     got: dict[str, list[dict]] = {m: [] for m in args.modes}
     peaks: dict[str, float] = {m: 0.0 for m in args.modes}
-    with tempfile.TemporaryDirectory():
+    with tempfile.TemporaryDirectory() as tmp:  # the children's pairs and outputs
         for _ in range(args.rounds):
             for mode in got:
-                cmd = [sys.executable, "-c", CHILD, mode, args.pair, args.spec, str(args.repeats), args.data]
+                cmd = [sys.executable, "-c", CHILD, mode, args.pair, args.spec, str(args.repeats), args.data, tmp]
                 out = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
                 got[mode] += out["rows"]
                 peaks[mode] = max(peaks[mode], out["peak_mb"])
